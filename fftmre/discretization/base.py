@@ -1,0 +1,66 @@
+"""The interface every discretization implements."""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def weighted_mean(X, w):
+    """<X> = (1/N) sum_e sum_q w_q X[e, q] for X (N, nq, 3, 3)."""
+    out = np.zeros((3, 3))
+    N, nq = X.shape[0], X.shape[1]
+    for e in range(N):
+        for q in range(nq):
+            for i in range(3):
+                for j in range(3):
+                    out[i, j] += w[q] * X[e, q, i, j]
+    return out / N
+
+
+class Discretization:
+    """Gradient at quadrature points and its weighted transpose on a :class:`~fftmre.grid.Grid`.
+
+    Attributes
+    ----------
+    nq : int
+        Quadrature points per voxel.
+    weights : (nq,) array
+        Quadrature weights, summing to one (a voxel average).
+    """
+
+    name = "base"
+    nq = 1
+    weights = np.ones(1)
+
+    def __init__(self, grid):
+        self.grid = grid
+
+    @property
+    def n_points(self):
+        return self.grid.n_voxels * self.nq
+
+    def symbols(self):
+        """Gradient symbols D (nq, 3, *cshape), complex, in 1/m: grad u at q = IFFT(D_q[j] u_hat[i])."""
+        raise NotImplementedError
+
+    def gradient(self, u, out):
+        """Write grad u at quadrature points: u (c, n1, n2, n3) -> out (n_voxels, nq, c, 3)."""
+        raise NotImplementedError
+
+    def divergence(self, P, out):
+        """Weighted transpose of :meth:`gradient`: P (n_voxels, nq, c, 3) -> out (c, n1, n2, n3).
+
+        Defined by sum(out * du) == sum_e sum_q w_q P[e, q] : (grad du)[e, q] for every du,
+        i.e. the gradient of the voxel-summed energy with respect to the nodal field.
+        """
+        raise NotImplementedError
+
+    def mean(self, X):
+        """Cell average of a tensor field at quadrature points, (N, nq, 3, 3) -> (3, 3)."""
+        return weighted_mean(X, self.weights)
+
+    def divergence_symbol(self):
+        """B(k) = sum_q w_q D_q (3, *cshape): the symbol of the voxel-mean divergence."""
+        D = self.symbols()
+        return np.tensordot(self.weights, D, axes=(0, 0))

@@ -1,0 +1,112 @@
+"""Trilinear (Q1) voxel finite elements with 2x2x2 Gauss quadrature.
+
+Nodes sit at voxel corners: node (i, j, k) is the corner shared by voxels
+(i-a1, j-a2, k-a3), a in {0,1}^3, so nodal and voxel fields have the same shape
+on a periodic grid. The gradient and its transpose are local stencils evaluated
+in real space; only the preconditioner needs FFTs.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .base import Discretization
+
+_GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
+_CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)
+
+
+def shape_gradients(h, points=None):
+    """dN[q, a, d]: derivative along d (1/m) of the shape function of corner a at Gauss point q."""
+    if points is None:
+        points = [(g1, g2, g3) for g1 in _GAUSS for g2 in _GAUSS for g3 in _GAUSS]
+    L = lambda a, t: t if a else 1.0 - t  # noqa: E731 - 1-D linear shape functions
+    dN = np.zeros((len(points), 8, 3))
+    for q, xi in enumerate(points):
+        for a, corner in enumerate(_CORNERS):
+            for d in range(3):
+                val = (2.0 * corner[d] - 1.0) / h[d]
+                for e in range(3):
+                    if e != d:
+                        val *= L(corner[e], xi[e])
+                dN[q, a, d] = val
+    return dN
+
+
+@numba.njit(cache=True, parallel=True)
+def q1_gradient(u, dN, out):
+    """grad u at Gauss points: out[e,q,c,d] = sum_a dN[q,a,d] u[c, node(e,a)]."""
+    nc, n1, n2, n3 = u.shape
+    nq = dN.shape[0]
+    for i in numba.prange(n1):
+        ui = np.empty((8, nc))
+        for j in range(n2):
+            for k in range(n3):
+                e = (i * n2 + j) * n3 + k
+                for a in range(8):
+                    ii = (i + (a >> 2)) % n1
+                    jj = (j + ((a >> 1) & 1)) % n2
+                    kk = (k + (a & 1)) % n3
+                    for c in range(nc):
+                        ui[a, c] = u[c, ii, jj, kk]
+                for q in range(nq):
+                    for c in range(nc):
+                        for d in range(3):
+                            s = 0.0
+                            for a in range(8):
+                                s += dN[q, a, d] * ui[a, c]
+                            out[e, q, c, d] = s
+
+
+@numba.njit(cache=True, parallel=True)
+def q1_divergence(P, dN, w, out):
+    """Nodal forces f[c,n] = sum over voxels e touching node n of sum_q w_q P[e,q,c,:] . dN[q,a(e,n),:]."""
+    nc, n1, n2, n3 = out.shape
+    nq = dN.shape[0]
+    for i in numba.prange(n1):
+        for j in range(n2):
+            for k in range(n3):
+                for c in range(nc):
+                    out[c, i, j, k] = 0.0
+                for a in range(8):
+                    ii = (i - (a >> 2)) % n1
+                    jj = (j - ((a >> 1) & 1)) % n2
+                    kk = (k - (a & 1)) % n3
+                    e = (ii * n2 + jj) * n3 + kk
+                    for q in range(nq):
+                        for c in range(nc):
+                            s = 0.0
+                            for d in range(3):
+                                s += P[e, q, c, d] * dN[q, a, d]
+                            out[c, i, j, k] += w[q] * s
+
+
+class TrilinearFE(Discretization):
+    """Q1 voxel elements, 8 Gauss points per voxel, fields at the voxel corners."""
+
+    name = "fe"
+    nq = 8
+    weights = np.full(8, 1.0 / 8.0)
+
+    def __init__(self, grid):
+        super().__init__(grid)
+        self.dN = shape_gradients(grid.voxel_size)
+
+    def symbols(self):
+        ks, _ = self.grid.index_frequencies()
+        D = np.zeros((self.nq, 3) + self.grid.cshape, dtype=np.complex128)
+        for a, (a1, a2, a3) in enumerate(_CORNERS):
+            phase = np.exp(1j * (ks[0] * a1 + ks[1] * a2 + ks[2] * a3))
+            for q in range(self.nq):
+                for d in range(3):
+                    if self.dN[q, a, d] != 0.0:
+                        D[q, d] += self.dN[q, a, d] * phase
+        return D
+
+    def gradient(self, u, out):
+        q1_gradient(u, self.dN, out)
+        return out
+
+    def divergence(self, P, out):
+        q1_divergence(P, self.dN, self.weights, out)
+        return out

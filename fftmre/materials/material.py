@@ -1,0 +1,118 @@
+"""Material parameters of a phase (SI units) and the paper's material table."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+MU0 = 4.0e-7 * math.pi  # vacuum permeability (H/m)
+
+LAWS = ("neohooke", "svk")
+
+
+@dataclass(frozen=True)
+class Material:
+    """One phase of the composite.
+
+    Parameters
+    ----------
+    mu : float
+        Elastic shear modulus (Pa).
+    mu_v : float
+        Shear modulus of the viscous (Maxwell) branch (Pa); 0 means no branch.
+    tau_v : float
+        Viscosity of the branch (Pa s).
+    chi : float
+        Magnetic susceptibility (-); 0 means non-magnetizable (vacuum permeability only).
+    mu0_ms : float
+        Saturation magnetization times mu0 (T); only used when chi > 0.
+    kappa : float or None
+        Bulk modulus (Pa). None (default) makes the phase incompressible (J = 1 held by a
+        per-voxel pressure); a finite value gives a compressible neo-Hookean phase with
+        energy mu/2 (J^-2/3 I1 - 3) + kappa/2 (ln J)^2.
+    law : "neohooke" | "svk"
+        "svk" is Saint-Venant-Kirchhoff (lambda/2 (tr E)^2 + mu E:E with lambda = K - 2 mu / 3),
+        a test material for comparisons with other codes; it needs ``K`` (bulk modulus).
+    K : float or None
+        Bulk modulus for the "svk" law (Pa).
+    name : str
+        Label used in logs and files.
+    """
+
+    mu: float
+    mu_v: float = 0.0
+    tau_v: float = 1.0
+    chi: float = 0.0
+    mu0_ms: float = 0.0
+    kappa: float | None = None
+    law: str = "neohooke"
+    K: float | None = None
+    name: str = ""
+
+    def __post_init__(self):
+        def bad(msg):
+            raise ValueError(f"Material {self.name or ''}: {msg}".replace("  ", " "))
+
+        for key in ("mu", "mu_v", "tau_v", "chi", "mu0_ms"):
+            v = getattr(self, key)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                bad(f"{key} must be a finite number, got {v!r}")
+        if self.law not in LAWS:
+            bad(f"unknown law {self.law!r}: use one of {LAWS}")
+        if self.mu <= 0:
+            bad(f"shear modulus mu must be > 0 Pa, got {self.mu}")
+        if self.mu_v < 0:
+            bad(f"viscous modulus mu_v must be >= 0 Pa, got {self.mu_v}")
+        if self.mu_v > 0 and self.tau_v <= 0:
+            bad(f"viscosity tau_v must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
+        if self.chi < 0:
+            bad(f"susceptibility chi must be >= 0, got {self.chi}")
+        if self.chi > 0 and self.mu0_ms <= 0:
+            bad(f"saturation mu0_ms must be > 0 T for a magnetizable phase (chi = {self.chi}), got {self.mu0_ms}")
+        if self.kappa is not None and not (math.isfinite(self.kappa) and self.kappa > 0):
+            bad(f"bulk modulus kappa must be > 0 Pa or None (incompressible), got {self.kappa}")
+        if self.law == "svk":
+            if self.K is None or not (math.isfinite(self.K) and self.K > 0):
+                bad("the 'svk' law needs a bulk modulus K > 0 (Pa)")
+            if self.mu_v > 0 or self.chi > 0:
+                bad("the 'svk' law is a purely elastic test material (mu_v = chi = 0)")
+
+    @property
+    def incompressible(self) -> bool:
+        return self.law == "neohooke" and self.kappa is None
+
+    @property
+    def viscous(self) -> bool:
+        return self.mu_v > 0
+
+    @property
+    def magnetizable(self) -> bool:
+        return self.chi > 0
+
+    @property
+    def ms(self) -> float:
+        """Saturation magnetization (A/m)."""
+        return self.mu0_ms / MU0
+
+    @property
+    def rest_modulus(self) -> float:
+        """Instantaneous shear modulus mu + mu_v (Pa), the stiffness a fast load sees."""
+        return self.mu + self.mu_v
+
+    def with_(self, **changes) -> "Material":
+        """A copy with some parameters changed."""
+        return replace(self, **changes)
+
+
+def paper_materials(rounded: bool = True):
+    """(matrix, particle) of the reference study's Table 1.
+
+    PDMS matrix: mu = 1.03 kPa, mu_v = 1.52 kPa, tau_v = 0.22 kPa s, chi = 0.
+    CIP particles: mu = 81.78 GPa, chi = 30, mu0 ms = 2.5 T; both incompressible.
+    ``rounded=False`` gives the unrounded matrix values 1.034, 1.515, 0.217 kPa (s).
+    """
+    if rounded:
+        matrix = Material(mu=1.03e3, mu_v=1.52e3, tau_v=0.22e3, name="matrix")
+    else:
+        matrix = Material(mu=1.034e3, mu_v=1.515e3, tau_v=0.217e3, name="matrix")
+    particle = Material(mu=81.78e9, chi=30.0, mu0_ms=2.5, name="particle")
+    return matrix, particle

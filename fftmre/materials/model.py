@@ -1,0 +1,108 @@
+"""The constitutive model of a whole RVE: which law acts at which point.
+
+Phases are given by a voxel phase map; each phase evaluates only its own points
+with its own law, so a phase without a property (viscosity, magnetization,
+compressibility) pays nothing for it. Stresses are in units of ``stress_scale``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import neohooke as nh
+
+
+class MechanicsModel:
+    """Stress and tangent action of all phases at all quadrature points.
+
+    Parameters
+    ----------
+    materials : sequence of Material, indexed by phase id
+    phase : (n_voxels,) int array
+    nq, weights : quadrature points per voxel and their weights
+    stress_scale : float (Pa), divides every modulus
+    """
+
+    def __init__(self, materials, phase, nq, weights, stress_scale, penalty=1.0):
+        self.materials = list(materials)
+        self.nq = int(nq)
+        self.w = np.ascontiguousarray(weights, dtype=np.float64)
+        self.scale = float(stress_scale)
+        phase = np.asarray(phase).ravel()
+        self.n_voxels = phase.size
+        ids = np.unique(phase)
+        if ids.min() < 0 or ids.max() >= len(self.materials):
+            raise ValueError(
+                f"phase map uses ids {ids.tolist()} but {len(self.materials)} materials were given "
+                "(materials are indexed by phase id: 0 = matrix, 1 = particles, ...)")
+        q = np.arange(self.nq)
+        self.phases = []  # (material, voxel idx, point idx)
+        for pid in ids:
+            vox = np.flatnonzero(phase == pid).astype(np.int64)
+            pts = (vox[:, None] * self.nq + q[None, :]).ravel().astype(np.int64)
+            self.phases.append((int(pid), self.materials[pid], vox, pts))
+        inc = [vox for pid, mat, vox, pts in self.phases if mat.incompressible]
+        self.inc_vox = np.sort(np.concatenate(inc)) if inc else np.zeros(0, np.int64)
+        self.incompressible_mask = np.zeros(self.n_voxels, bool)
+        self.incompressible_mask[self.inc_vox] = True
+        # Augmentation modulus gamma = penalty * (mu + mu_v): the linearized incompressible phase
+        # at rest is then an isotropic deviatoric medium with shear modulus mu + mu_v plus gamma
+        # on the voxel-mean dilatation, the same ratio in every phase, which is exactly what the
+        # reference-medium preconditioner inverts.
+        self.penalty = float(penalty)
+        self.gamma = np.zeros(self.n_voxels)
+        self.ref_modulus = np.zeros(self.n_voxels)  # local stiffness for preconditioner scaling
+        for pid, mat, vox, pts in self.phases:
+            self.ref_modulus[vox] = mat.rest_modulus / self.scale
+            if mat.incompressible:
+                self.gamma[vox] = self.penalty * mat.rest_modulus / self.scale
+        self._stored = {}
+
+    @property
+    def all_incompressible(self) -> bool:
+        return self.inc_vox.size == self.n_voxels
+
+    @property
+    def max_modulus(self) -> float:
+        return float(self.ref_modulus.max())
+
+    def rest_pressure(self):
+        """Pressure (scaled) of the stress-free reference state: zero with the isochoric energies."""
+        return np.zeros(self.n_voxels)
+
+    def stress(self, F, p, P, Jbar):
+        """P at all points for F (n_points, 3, 3) and voxel pressure p; Jbar for incompressible voxels."""
+        for pid, mat, vox, pts in self.phases:
+            mu = mat.mu / self.scale
+            if mat.law == "svk":
+                A = self._tangent_store(pid, pts.size)
+                K = mat.K / self.scale
+                nh.saint_venant_kirchhoff(F, pts, K - 2.0 * mu / 3.0, mu, P, A)
+            elif mat.kappa is not None:
+                A = self._tangent_store(pid, pts.size)
+                nh.compressible_neohooke(F, pts, mu, mat.kappa / self.scale, P, A)
+            else:
+                nh.neohooke_stress(F, pts, mu, P)
+        if self.inc_vox.size:
+            nh.pressure_stress(F, self.inc_vox, self.nq, self.w, p, self.gamma, P, Jbar)
+        return P
+
+    def tangent_apply(self, F, p, Jbar, dF, dp, dP, dc):
+        """dP = dP/dF [dF] + dP/dp [dp] and dc = linearized voxel volume change (incompressible voxels).
+
+        Must follow a call of :meth:`stress` at the same F and p (stored tangents).
+        """
+        for pid, mat, vox, pts in self.phases:
+            if mat.law == "svk" or mat.kappa is not None:
+                nh.stored_tangent_apply(self._stored[pid], pts, dF, dP, False)
+            else:
+                nh.neohooke_tangent_apply(F, pts, mat.mu / self.scale, dF, dP)
+        if self.inc_vox.size:
+            nh.pressure_tangent_apply(F, self.inc_vox, self.nq, self.w, p, self.gamma, Jbar, dF, dp, dP, dc)
+        return dP
+
+    def _tangent_store(self, pid, n):
+        A = self._stored.get(pid)
+        if A is None or A.shape[0] != n:
+            A = np.empty((n, 3, 3, 3, 3))
+            self._stored[pid] = A
+        return A

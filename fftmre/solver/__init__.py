@@ -1,0 +1,5 @@
+"""Newton-Krylov solution of the cell problem and its time loop."""
+from .errors import ConvergenceError
+from .stepping import solve
+
+__all__ = ["solve", "ConvergenceError"]

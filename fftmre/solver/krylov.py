@@ -1,0 +1,137 @@
+"""Matrix-free Krylov methods on flat float64 vectors.
+
+Stopping tests use the preconditioner norm ||r||_M = sqrt(r . M r), in which a
+residual is measured as the displacement (strain) a reference medium would need
+to remove it: it means the same at stiffness contrast 10 and 1e8, unlike the raw
+residual that stiff particles dominate.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class KrylovInfo:
+    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown")
+
+    def __init__(self):
+        self.iterations = 0
+        self.converged = False
+        self.residual = math.nan
+        self.initial = math.nan
+        self.breakdown = ""
+
+
+def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
+    """Preconditioned MINRES for symmetric (indefinite) A with SPD preconditioner M.
+
+    Stops when the M-norm of the residual falls below rtol times that of b.
+    Returns (x, KrylovInfo).
+    """
+    n = b.size
+    info = KrylovInfo()
+    x = np.zeros(n) if x0 is None else x0.copy()
+    r1 = b - A(x) if x0 is not None else b.copy()
+    y = M(r1)
+    beta1 = float(r1 @ y)
+    if beta1 < 0:
+        info.breakdown = "preconditioner is not positive definite"
+        return x, info
+    beta1 = math.sqrt(beta1)
+    info.initial = beta1
+    if beta1 == 0.0:
+        info.converged, info.residual = True, 0.0
+        return x, info
+    oldb, beta, dbar, epsln, phibar = 0.0, beta1, 0.0, 0.0, beta1
+    cs, sn = -1.0, 0.0
+    w = np.zeros(n)
+    w2 = np.zeros(n)
+    r2 = r1.copy()
+    v = np.empty(n)
+    for k in range(1, maxiter + 1):
+        np.multiply(y, 1.0 / beta, out=v)
+        y = A(v)
+        if k >= 2:
+            y -= (beta / oldb) * r1
+        alfa = float(v @ y)
+        y -= (alfa / beta) * r2
+        r1, r2 = r2, y
+        y = M(r2)
+        oldb = beta
+        beta2 = float(r2 @ y)
+        if beta2 < 0:
+            info.breakdown = "preconditioner is not positive definite"
+            break
+        beta = math.sqrt(beta2)
+        oldeps = epsln
+        delta = cs * dbar + sn * alfa
+        gbar = sn * dbar - cs * alfa
+        epsln = sn * beta
+        dbar = -cs * beta
+        gamma = max(math.hypot(gbar, beta), 1e-300)
+        cs, sn = gbar / gamma, beta / gamma
+        phi = cs * phibar
+        phibar = sn * phibar
+        w1 = w2
+        w2 = w
+        w = (v - oldeps * w1 - delta * w2) / gamma
+        x += phi * w
+        info.iterations = k
+        info.residual = phibar
+        if not math.isfinite(phibar):
+            info.breakdown = "non-finite residual"
+            break
+        if phibar <= rtol * beta1:
+            info.converged = True
+            break
+        if beta == 0.0:  # exact invariant subspace: x is the solution
+            info.converged = True
+            break
+    return x, info
+
+
+def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None):
+    """Preconditioned conjugate gradients for SPD A; stops on the M-norm of the residual.
+
+    Returns (x, KrylovInfo). A negative curvature p.Ap <= 0 (the tangent lost definiteness,
+    e.g. at a buckling point) stops the iteration with ``breakdown`` set.
+    """
+    info = KrylovInfo()
+    x = np.zeros(b.size) if x0 is None else x0.copy()
+    r = b - A(x) if x0 is not None else b.copy()
+    z = M(r)
+    rho = float(r @ z)
+    if rho < 0:
+        info.breakdown = "preconditioner is not positive definite"
+        return x, info
+    info.initial = math.sqrt(rho)
+    target = rtol * info.initial
+    if rho == 0.0:
+        info.converged, info.residual = True, 0.0
+        return x, info
+    p = z.copy()
+    for k in range(1, maxiter + 1):
+        q = A(p)
+        pq = float(p @ q)
+        if not pq > 0.0:
+            info.breakdown = "negative curvature of the tangent (loss of stability)" if pq <= 0 else \
+                "non-finite operator"
+            break
+        alpha = rho / pq
+        x += alpha * p
+        r -= alpha * q
+        z = M(r)
+        rho_new = float(r @ z)
+        info.iterations = k
+        info.residual = math.sqrt(max(rho_new, 0.0))
+        if not math.isfinite(rho_new):
+            info.breakdown = "non-finite residual"
+            break
+        if info.residual <= target:
+            info.converged = True
+            break
+        p *= rho_new / rho
+        p += z
+        rho = rho_new
+    return x, info

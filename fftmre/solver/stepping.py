@@ -1,0 +1,251 @@
+"""The time loop: increments, automatic cut-back and regrowth, accepted history.
+
+``solve`` reads top to bottom: set up the grid, discretization, materials and
+preconditioner once; then for every nominal increment, interpolate the targets,
+run Newton (cutting the increment back on failure) and record the converged
+state. Whatever was accepted stays in the result even when a later increment
+fails for good.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..discretization import make_discretization
+from ..grid import Grid
+from ..loading import LoadError, validate_steps
+from ..materials.material import Material
+from ..materials.model import MechanicsModel
+from ..preconditioner import MechanicalPreconditioner
+from ..result import Result
+from .errors import ConvergenceError, NewtonFailure
+from .increment import CellProblem, NewtonOptions, newton_solve
+
+logger = logging.getLogger("fftmre")
+
+
+def _phase_map(rve):
+    phase = getattr(rve, "phase", rve)
+    phase = np.asarray(phase)
+    if phase.ndim != 3:
+        raise ValueError(f"the RVE phase map must be 3-D, got shape {phase.shape}")
+    if not np.issubdtype(phase.dtype, np.integer):
+        raise ValueError(f"the RVE phase map must hold integer phase ids, got dtype {phase.dtype}")
+    size = getattr(rve, "size", (1.0, 1.0, 1.0))
+    return phase, size
+
+
+def _check_materials(materials, phase):
+    materials = list(materials)
+    for i, m in enumerate(materials):
+        if not isinstance(m, Material):
+            raise TypeError(f"materials[{i}] is a {type(m).__name__}, expected fftmre.Material")
+    ids = np.unique(phase)
+    if ids.min() < 0 or ids.max() >= len(materials):
+        raise ValueError(f"phase map uses ids {ids.tolist()} but only {len(materials)} materials were given")
+    return materials
+
+
+def _check_fully_prescribed(steps, materials, phase):
+    """With every phase incompressible, a fully prescribed Fbar must keep det = 1 at every increment."""
+    if not all(materials[i].incompressible for i in np.unique(phase)):
+        return
+    F_prev = np.eye(3)
+    known = True
+    for n, s in enumerate(steps, 1):
+        if s.F_given.all():
+            for i in range(1, s.increments + 1):
+                if not known and i < s.increments:
+                    continue
+                Ft = s.F_value if not known else F_prev + (s.F_value - F_prev) * i / s.increments
+                d = np.linalg.det(Ft)
+                if abs(d - 1.0) > 1e-9:
+                    raise LoadError(
+                        f"step {n}: every component of F is prescribed but det F = {d:.6g} != 1 at increment {i}, "
+                        "which an incompressible RVE cannot follow; leave a component free (set it to 'x' and "
+                        "prescribe P there), or give increments whose targets keep det F = 1")
+            F_prev, known = s.F_value, True
+        else:
+            known = False
+
+
+def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, max_newton=30,
+          max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
+          fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0):
+    """Solve the periodic cell problem of ``rve`` under the load ``steps``.
+
+    Parameters
+    ----------
+    rve : RVE or (n1, n2, n3) integer array
+        Phase map (0 = matrix, 1 = particles, ...) and cell size (m).
+    materials : sequence of Material, indexed by phase id.
+    steps : Step or list of Step
+        Mixed macroscopic control; see :class:`fftmre.Step`.
+    discretization : "fe" | "fourier"
+        Trilinear voxel elements (default; robust at high contrast) or trigonometric collocation.
+    tol : float
+        Equilibrium and stress-control tolerance: rms strain of the reference-medium correction (-).
+    tol_J : float
+        max |J - 1| in incompressible voxels.
+    max_newton, max_krylov : iteration bounds per increment and per Newton step.
+    penalty : float
+        Augmented-Lagrangian modulus of the incompressibility constraint over the phase's shear
+        modulus. It does not change the converged answer (J = 1 is imposed exactly by the
+        pressure); it conditions the saddle-point system.
+    max_cutbacks : int
+        How many times an increment may be halved before the solve stops.
+    threads : int, FFT and kernel threads (default all cores).
+    fft_backend, planner : see :class:`fftmre.grid.Grid`.
+    fields : bool
+        Keep the final local fields in ``Result.fields`` (F, P, pressure, J, phase, u).
+    verbose : 0, 1 (a line per increment) or 2 (a line per Newton iteration); uses logging "fftmre".
+    on_increment : callable(result, k), called after every accepted nominal increment k.
+
+    Returns
+    -------
+    Result. Raises ConvergenceError (with ``.result`` holding every accepted increment) when an
+    increment cannot converge even after ``max_cutbacks`` halvings.
+    """
+    t_setup = time.perf_counter()
+    steps = validate_steps(steps)
+    phase, size = _phase_map(rve)
+    materials = _check_materials(materials, phase)
+    for s in steps:
+        if s.magnetic is not None:
+            raise NotImplementedError("magnetic loads (H, B, b) are not available in this version of fftmre")
+    _check_fully_prescribed(steps, materials, phase)
+    if verbose and not logger.handlers:
+        h = logging.StreamHandler()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(h)
+        logger.setLevel(logging.INFO)
+    log = logger.info if verbose else None
+
+    present = np.unique(phase)
+    sigma0 = min(materials[i].rest_modulus for i in present)  # stress unit: the softest phase
+    grid = Grid(phase.shape, size, threads=threads, backend=fft_backend, planner=planner)
+    if grid.backend == "pyfftw":
+        grid.prepare(1, 3, 9)
+    disc = make_discretization(discretization, grid)
+    if incompressibility not in ("mixed", "penalty"):
+        raise ValueError(f"incompressibility must be 'mixed' or 'penalty', got {incompressibility!r}")
+    beta = float(penalty)
+    if not beta > 0:
+        raise ValueError(f"penalty must be > 0 (augmentation modulus / shear modulus), got {penalty}")
+    model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta)
+    if model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
+        lam0, gamma0 = -2.0 / 3.0, beta
+    else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
+        lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
+    precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
+                                       lam0=lam0, gamma0=gamma0)
+    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed")
+    opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov)
+
+    result = Result()
+    result.info = {
+        "discretization": discretization, "grid": grid.shape, "size": grid.size, "threads": grid.threads,
+        "fft_backend": grid.backend, "plan_time": grid.plan_time, "stress_scale": sigma0,
+        "physics": ["mechanics"] + (["incompressibility"] if model.inc_vox.size else []),
+    }
+    R0, info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)
+    result.info["setup_time"] = time.perf_counter() - t_setup
+    if verbose:
+        logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}; "
+                    f"set-up {result.info['setup_time']:.2f} s (FFT plans {grid.plan_time:.2f} s)")
+    _record(result, problem, 0.0, info0["Pbar"] * sigma0, dict(newton=0, krylov=0, cutbacks=0, time=0.0,
+                                                           norms=(0.0, 0.0, 0.0)))
+    n_total = sum(s.increments for s in steps)
+    k_inc = 0
+    t = 0.0
+    for n_step, step in enumerate(steps, 1):
+        free = ~step.F_given
+        F_start = problem.Fbar.copy()
+        P_start = result.P_mech[-1] / sigma0
+        F_end = np.where(step.F_given, step.F_value, 0.0)
+        P_end = np.where(free, step.P_value / sigma0, 0.0)
+        t0, dur = t, step.duration
+        dt_nom = dur / step.increments
+        dt_sub = dt_nom
+        successes = 0
+        for i in range(1, step.increments + 1):
+            k_inc += 1
+            t_goal = t0 + dur * i / step.increments
+            agg = dict(newton=0, krylov=0, cutbacks=0, time=0.0)
+            while t < t_goal - 1e-12 * dur:
+                t_next = min(t + dt_sub, t_goal)
+                frac = (t_next - t0) / dur
+                F_t = F_start + (F_end - F_start) * frac
+                P_t = P_start + (P_end - P_start) * frac
+                problem.set_control(free, np.where(free, P_t, 0.0))
+                F_target = np.where(step.F_given, F_t, problem.Fbar)
+                snapshot = (problem.u.copy(), problem.p.copy(), problem.Fbar.copy())
+                try:
+                    st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None)
+                except NewtonFailure as fail:
+                    problem.u[...], problem.p[...], problem.Fbar = snapshot
+                    agg["cutbacks"] += 1
+                    successes = 0
+                    dt_sub *= 0.5
+                    if verbose:
+                        logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
+                    if dt_sub < dt_nom / 2 ** max_cutbacks:
+                        result.converged = False
+                        result.error = (f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
+                                        f"{max_cutbacks} cut-backs: {fail.message}")
+                        result.info["total_time"] = time.perf_counter() - t_setup
+                        result.finalize()
+                        raise ConvergenceError(
+                            result.error + ". The result holds every converged increment; try smaller "
+                            "increments, a looser tol, or a capped particle stiffness.",
+                            reason=fail.reason, increment=k_inc, iteration=fail.iteration, voxel=fail.voxel,
+                            result=result) from None
+                    continue
+                t = t_next
+                for key in ("newton", "krylov", "time"):
+                    agg[key] += st[key]
+                agg["norms"] = st["norms"]
+                last_P = st["Pbar"]
+                successes += 1
+                if successes >= 2 and dt_sub < dt_nom:
+                    dt_sub = min(2.0 * dt_sub, dt_nom)
+                    successes = 0
+            _record(result, problem, t, last_P * sigma0, agg)
+            if verbose:
+                logger.info(f"increment {k_inc}/{n_total} t = {t:.4g} s: {agg['newton']} Newton, "
+                            f"{agg['krylov']} Krylov, {agg['cutbacks']} cut-backs, {agg['time']:.2f} s, "
+                            f"|J-1| {agg['norms'][1]:.1e}")
+            if on_increment is not None:
+                on_increment(result, k_inc)
+    if fields:
+        result.fields = _fields(problem, sigma0, phase)
+    result.info["total_time"] = time.perf_counter() - t_setup
+    return result.finalize()
+
+
+def _reference_lambda(materials, present, sigma0):
+    """Lame lambda (scaled) of the softest present phase, as the reference medium's."""
+    soft = min((materials[i] for i in present), key=lambda m: m.rest_modulus)
+    bulk = soft.K if soft.law == "svk" else soft.kappa
+    return max(bulk - 2.0 * soft.mu / 3.0, 0.0) / sigma0
+
+
+def _record(result, problem, t, Pbar, agg):
+    result.append(time=t, F=problem.Fbar.copy(), P=np.array(Pbar), P_mech=np.array(Pbar),
+                  newton_iterations=agg["newton"], krylov_iterations=agg["krylov"], cutbacks=agg["cutbacks"],
+                  wall_time=agg["time"], max_J_error=agg["norms"][1], residual=agg["norms"][0])
+
+
+def _fields(problem, sigma0, phase):
+    problem.evaluate(problem.u, problem.p, problem.Fbar)
+    w = problem.w
+    sh = problem.grid.shape
+    Fv = np.tensordot(problem.F, w, axes=(1, 0))  # voxel averages (n_voxels, 3, 3)
+    Pv = np.tensordot(problem.P, w, axes=(1, 0)) * sigma0
+    J = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq) @ w
+    return {
+        "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (problem.p * sigma0).reshape(sh),
+        "J": J.reshape(sh), "phase": np.asarray(phase).copy(), "u": np.moveaxis(problem.u.copy(), 0, -1),
+    }
