@@ -142,6 +142,8 @@ class CellProblem:
         z[s[0]] = self.zu.ravel()
         if self.has_p:
             self.precond.apply_p(r[s[1]], z[s[1]])
+            if self.gauge:  # keep the Krylov space off the undetermined mean pressure
+                z[s[1]] -= z[s[1]].mean()
         z[s[2]] = self.Cff_inv @ r[s[2]]
         return z
 
@@ -232,6 +234,10 @@ def newton_solve(problem, F_target, opts, log=None):
         b = -R
         if has_jump:
             b -= problem.apply(np.zeros(problem.size), dFbar_given=jump)
+        if problem.gauge and problem.has_p:
+            # the mean volume change cannot move when Fbar is fully prescribed: only the rest of
+            # the constraint residual is in the range of the operator
+            b[problem.slices[1]] -= b[problem.slices[1]].mean()
         Mb = problem.apply_preconditioner(b)
         eb = math.sqrt(max(float(b @ Mb), 0.0) / (problem.nv * problem.mu0))
         # inexact Newton forcing on an absolute scale: the rhs of a load jump is dominated by the

@@ -1,0 +1,1 @@
+"""Benchmarks of fftmre (``python -m bench core [--quick]``); see bench/CORE.md."""

@@ -1,0 +1,22 @@
+"""Entry point: ``python -m bench core [--quick] [--parts ...]``."""
+import sys
+
+from . import core
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: python -m bench core [--quick] [--parts iteration,compile,contrast,memory] "
+              "[--sizes 32,64] [--report-only]\n       python -m bench core --help")
+        return 0
+    if argv[0] == "core":
+        return core.main(argv[1:])
+    if argv[0] == "_worker":
+        return core.worker_main(argv[1:])
+    print(f"unknown benchmark {argv[0]!r}; available: core", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,875 @@
+"""Core performance benchmarks of fftmre.
+
+    python -m bench core --quick                 # everything, small sizes (~10-15 min on 2 cores)
+    python -m bench core                         # full mode (larger grids, 20 % compression)
+    python -m bench core --parts iteration --sizes 128
+    python -m bench core --report-only           # regenerate bench/CORE.md from results/core.json
+
+Parts
+-----
+iteration  time of one MINRES iteration (A x + M r + vector updates) over the time of the FFTs it
+           performs, with a split into FFTs, gradient/divergence, constitutive kernels,
+           preconditioner kernels and vector work; FFT planning time (cold wisdom).
+compile    numba compile time: first call vs second call, with an empty and with the normal cache.
+contrast   Newton/Krylov iterations, wall time and P33 versus particle/matrix stiffness contrast.
+memory     peak RSS increase of a solve per voxel (fresh subprocess per case).
+
+Every heavy case runs in its own subprocess (one at a time) so that memory, FFTW wisdom and numba
+caches can be controlled and a per-case wall-time cap can be enforced. Results are merged into
+bench/results/core.json under the mode ("quick" / "full") and part; bench/CORE.md is regenerated
+from that file after every part.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import select
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+RESULTS = os.path.join(HERE, "results", "core.json")
+REPORT = os.path.join(HERE, "CORE.md")
+
+MATRIX_MU = 1.03e3  # Pa
+CONTRASTS = [1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7]
+PARTS = ("iteration", "compile", "contrast", "memory")
+UNIAXIAL_F_GIVEN = [[False, False, False], [True, False, False], [True, True, True]]
+
+MODES = {
+    "quick": dict(sizes=[32, 64], contrast_n=16, contrast_strain=0.05, contrast_increments=1,
+                  contrast_cap=60.0, memory_sizes=[64],
+                  # 16^3 is too small for threads: on the shared 2-core machine a 2-thread numba pool made one
+                  # MINRES iteration 5x slower (88 vs 17 ms) than a single thread
+                  contrast_env={"NUMBA_NUM_THREADS": "1"}),
+    "full": dict(sizes=[32, 64, 128], contrast_n=24, contrast_strain=0.20, contrast_increments=4,
+                 contrast_cap=240.0, memory_sizes=[64, 128],
+                 contrast_env={}),
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# problem set-up (mirrors fftmre.solver.stepping.solve; fftmre itself is not modified)
+# ----------------------------------------------------------------------------------------------
+
+def materials_for(contrast, matrix_mu=MATRIX_MU):
+    import fftmre
+    return [fftmre.Material(mu=matrix_mu, name="matrix"), fftmre.Material(mu=contrast * matrix_mu, name="particle")]
+
+
+def uniaxial_steps(strain, increments):
+    import fftmre
+    return [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 1.0 - strain]],
+                        P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]], duration=1.0, increments=increments)]
+
+
+def build_problem(rve, materials, discretization="fe", incompressibility="mixed", penalty=50.0,
+                  threads=None, planner=None):
+    """CellProblem exactly as ``fftmre.solve`` builds it (same lines as in stepping.py)."""
+    import numpy as np
+    from fftmre.discretization import make_discretization
+    from fftmre.grid import Grid
+    from fftmre.materials.model import MechanicsModel
+    from fftmre.preconditioner import MechanicalPreconditioner
+    from fftmre.solver.increment import CellProblem
+    from fftmre.solver.stepping import _reference_lambda
+
+    phase = np.asarray(rve.phase)
+    size = rve.size
+    present = np.unique(phase)
+    sigma0 = min(materials[i].rest_modulus for i in present)
+    grid = Grid(phase.shape, size, threads=threads, planner=planner)
+    if grid.backend == "pyfftw":
+        grid.prepare(1, 3, 9)
+    disc = make_discretization(discretization, grid)
+    beta = float(penalty)
+    model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta)
+    if model.inc_vox.size:
+        lam0, gamma0 = -2.0 / 3.0, beta
+    else:
+        lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
+    precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
+                                       lam0=lam0, gamma0=gamma0)
+    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed")
+    return problem, sigma0
+
+
+def compressed_state(problem, lam=0.9, seed=0):
+    """Uniaxial control, Fbar = diag(lam^-1/2, lam^-1/2, lam) (isochoric) plus a small random u."""
+    import numpy as np
+    free = ~np.array(UNIAXIAL_F_GIVEN)
+    problem.set_control(free, np.zeros((3, 3)))
+    problem.Fbar = np.diag([lam ** -0.5, lam ** -0.5, lam])
+    rng = np.random.default_rng(seed)
+    h = min(problem.grid.voxel_size)
+    problem.u[...] = 1e-3 * h * rng.standard_normal(problem.u.shape)
+    R, info = problem.evaluate(problem.u, problem.p, problem.Fbar)
+    return R
+
+
+# ----------------------------------------------------------------------------------------------
+# part 1: time per Krylov iteration vs its FFTs
+# ----------------------------------------------------------------------------------------------
+
+class _Profiler:
+    """Exclusive wall time per category of nested wrapped calls."""
+
+    def __init__(self):
+        self.excl = {}
+        self.calls = {}
+        self._stack = []
+
+    def wrap(self, cat, fn):
+        def wrapped(*a, **k):
+            self._stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                el = time.perf_counter() - t0
+                child = self._stack.pop()
+                self.excl[cat] = self.excl.get(cat, 0.0) + el - child
+                self.calls[cat] = self.calls.get(cat, 0) + 1
+                if self._stack:
+                    self._stack[-1] += el
+        return wrapped
+
+
+def _record_ffts(problem):
+    """The (direction, n_components, scalar, aligned-in, aligned-out) of every FFT call in A x + M r."""
+    import numpy as np
+    import pyfftw
+    g = problem.grid
+    log = []
+    orig_f, orig_b = g.rfft, g.irfft
+    al = pyfftw.simd_alignment
+
+    def isal(a):
+        return a is None or a.ctypes.data % al == 0
+
+    def rf(x, out=None):
+        log.append(("r2c", 1 if x.ndim == 3 else x.shape[0], x.ndim == 3, isal(x), isal(out)))
+        return orig_f(x, out)
+
+    def ib(xh, out=None):
+        log.append(("c2r", 1 if xh.ndim == 3 else xh.shape[0], xh.ndim == 3, isal(xh), isal(out)))
+        return orig_b(xh, out)
+
+    g.rfft, g.irfft = rf, ib
+    v = np.random.default_rng(1).standard_normal(problem.size)
+    c0 = g.fft_count
+    y = problem.apply(v)
+    problem.apply_preconditioner(y)
+    count = g.fft_count - c0
+    del g.rfft, g.irfft  # back to the class methods
+    return log, count
+
+
+def _fft_floor(grid, log, reps, raw=False):
+    """Time ``reps`` repetitions of the recorded FFT sequence on aligned buffers of the same shapes."""
+    import numpy as np
+    bufs = {}
+    rng = np.random.default_rng(2)
+    for _, c, scalar, _, _ in log:
+        key = (c, scalar)
+        if key not in bufs:
+            a = grid.empty_real(None if scalar else c)
+            a[...] = rng.standard_normal(a.shape)
+            b = grid.empty_complex(None if scalar else c)
+            grid.rfft(a, b)
+            bufs[key] = (a, b)
+    ops = []
+    for kind, c, scalar, _, _ in log:
+        a, b = bufs[(c, scalar)]
+        if raw:
+            fwd, bwd = grid._plans[c]
+            ops.append(fwd.execute if kind == "r2c" else bwd.execute)
+        else:
+            ops.append((lambda a=a, b=b: grid.rfft(a, b)) if kind == "r2c" else (lambda a=a, b=b: grid.irfft(b, a)))
+    if raw:  # raw plans operate on their own internal arrays
+        for c in {c for _, c, _, _, _ in log}:
+            fwd, bwd = grid._plans[c]
+            fwd.input_array[...] = rng.standard_normal(fwd.input_array.shape)
+            fwd.execute()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for op in ops:
+            op()
+    t = time.perf_counter() - t0
+    finite = all(bool(np.isfinite(a).all()) for a, _ in bufs.values())
+    return t, finite
+
+
+def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3):
+    """Worker: part 1 at one grid size and discretization. Returns a dict."""
+    import numba
+    import numpy as np
+    import fftmre
+    from fftmre.solver.krylov import minres
+
+    if iters is None:
+        iters = {16: 30, 24: 20, 32: 12, 48: 8, 64: 6, 96: 4, 128: 3}.get(n, 4)
+    rve = fftmre.lattice("sc", 0.2, n)
+    mats = materials_for(contrast)
+    t0 = time.perf_counter()
+    problem, _ = build_problem(rve, mats, discretization)
+    t_build = time.perf_counter() - t0
+    g = problem.grid
+    plan_time = g.plan_time
+    t0 = time.perf_counter()
+    R = compressed_state(problem)
+    t_eval = time.perf_counter() - t0
+    b = -R
+    log, count = _record_ffts(problem)
+    A, M = problem.apply, problem.apply_preconditioner
+    # warm-up (compilation / cache load, first-touch of pages)
+    minres(A, b, M, rtol=0.0, maxiter=2)
+    _fft_floor(g, log, 1)
+    it_times, floor_times, raw_times, ratios, n_its = [], [], [], [], []
+    finite = True
+    for _ in range(rounds):  # interleaved so that both see the same machine load
+        t0 = time.perf_counter()
+        x, kinfo = minres(A, b, M, rtol=0.0, maxiter=iters)
+        t_it = (time.perf_counter() - t0) / max(kinfo.iterations, 1)
+        t_fl, fin = _fft_floor(g, log, kinfo.iterations)
+        t_fl /= max(kinfo.iterations, 1)
+        t_raw, _ = _fft_floor(g, log, kinfo.iterations, raw=True)
+        t_raw /= max(kinfo.iterations, 1)
+        finite &= fin
+        it_times.append(t_it)
+        floor_times.append(t_fl)
+        raw_times.append(t_raw)
+        ratios.append(t_it / t_fl)
+        n_its.append(kinfo.iterations)
+    # instrumented run: exclusive time per category
+    prof = _Profiler()
+    saved = {}
+    targets = [(g, "rfft", "fft"), (g, "irfft", "fft"),
+               (problem.disc, "gradient", "grad_div"), (problem.disc, "divergence", "grad_div"),
+               (problem.disc, "mean", "mean"), (problem.model, "tangent_apply", "constitutive"),
+               (problem.precond, "apply_u", "precond_kernel"), (problem.precond, "apply_p", "precond_kernel")]
+    for obj, name, cat in targets:
+        saved[(id(obj), name)] = obj
+        setattr(obj, name, prof.wrap(cat, getattr(obj, name)))
+    Aw = prof.wrap("operator_glue", A)
+    Mw = prof.wrap("operator_glue", M)
+    t0 = time.perf_counter()
+    _, kinfo = minres(Aw, b, Mw, rtol=0.0, maxiter=iters)
+    t_prof = time.perf_counter() - t0
+    for obj, name, cat in targets:
+        delattr(obj, name)
+    k = max(kinfo.iterations, 1)
+    split = {c: v / k for c, v in prof.excl.items()}
+    split["minres_updates"] = t_prof / k - sum(split.values())
+    split["vector_work"] = split["minres_updates"] + split.get("operator_glue", 0.0)
+    med = lambda a: float(np.median(a))  # noqa: E731
+    nbytes_vec = problem.size * 8
+    return {
+        "n": n, "discretization": discretization, "contrast": contrast, "voxels": g.n_voxels,
+        "unknowns": problem.size, "fft_threads": g.threads, "numba_threads": numba.get_num_threads(),
+        "iterations_per_round": n_its, "rounds": rounds,
+        "t_iteration": med(it_times), "t_fft_floor": med(floor_times), "t_fft_raw": med(raw_times),
+        "ratio": med(ratios), "ratio_all": ratios, "ratio_raw": med(it_times) / med(raw_times),
+        "t_iteration_all": it_times, "t_fft_floor_all": floor_times,
+        "fft_components_per_iteration": count, "fft_calls": [list(x[:3]) for x in log],
+        "fft_misaligned_calls": [list(x) for x in log if not (x[3] and x[4])],
+        "floor_buffers_finite": finite,
+        "split": split, "t_iteration_instrumented": t_prof / k, "split_calls_per_iteration":
+            {c: v / k for c, v in prof.calls.items()},
+        "plan_time": plan_time, "build_time": t_build, "first_evaluate_time": t_eval,
+        "vector_bytes": nbytes_vec, "fft_in_iteration_over_floor": split.get("fft", 0.0) / med(floor_times)
+        / (prof.calls.get("fft", 0) / k / max(len(log), 1)),
+        "loadavg": os.getloadavg(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+    }
+
+
+def compile_case(discretization, n=16):
+    """Worker: first vs second call of every kernel an iteration uses (numba compile or cache load)."""
+    import numpy as np
+    import fftmre
+    t_imp = time.perf_counter()
+    rve = fftmre.lattice("sc", 0.2, n)
+    mats = materials_for(1e3)
+    out = {"discretization": discretization, "n": n}
+    t0 = time.perf_counter()
+    problem, _ = build_problem(rve, mats, discretization, planner="estimate")
+    out["build"] = time.perf_counter() - t0
+    free = ~np.array(UNIAXIAL_F_GIVEN)
+    problem.set_control(free, np.zeros((3, 3)))
+    problem.Fbar = np.diag([0.9 ** -0.5, 0.9 ** -0.5, 0.9])
+    v = np.random.default_rng(0).standard_normal(problem.size)
+    for label, fn in [("evaluate", lambda: problem.evaluate(problem.u, problem.p, problem.Fbar)),
+                      ("apply", lambda: problem.apply(v)),
+                      ("apply_preconditioner", lambda: problem.apply_preconditioner(v))]:
+        t0 = time.perf_counter()
+        fn()
+        t1 = time.perf_counter()
+        fn()
+        t2 = time.perf_counter()
+        out[label] = {"first": t1 - t0, "second": t2 - t1}
+    out["total_first_minus_second"] = sum(out[k]["first"] - out[k]["second"]
+                                          for k in ("evaluate", "apply", "apply_preconditioner"))
+    out["wall"] = time.perf_counter() - t_imp
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# part 2: contrast sweep
+# ----------------------------------------------------------------------------------------------
+
+def contrast_case(n, contrast, discretization, incompressibility, strain, increments, max_krylov=3000,
+                  max_cutbacks=2, tol=1e-8):
+    import numpy as np
+    import fftmre
+    rve = fftmre.lattice("sc", 0.2, n)
+    mats = materials_for(contrast)
+    steps = uniaxial_steps(strain, increments)
+    rec = {"n": n, "contrast": contrast, "discretization": discretization, "incompressibility": incompressibility,
+           "strain": strain, "increments": increments, "max_krylov": max_krylov, "max_cutbacks": max_cutbacks,
+           "tol": tol}
+    t0 = time.perf_counter()
+    try:
+        res = fftmre.solve(rve, mats, steps, discretization=discretization, incompressibility=incompressibility,
+                           tol=tol, max_krylov=max_krylov, max_cutbacks=max_cutbacks)
+        rec["converged"] = True
+        rec["error"] = ""
+    except fftmre.ConvergenceError as e:
+        res = e.result
+        rec["converged"] = False
+        rec["error"] = str(e)
+    except Exception as e:  # a crash is a result too
+        rec.update(converged=False, error=f"{type(e).__name__}: {e}", wall=time.perf_counter() - t0)
+        return rec
+    rec["wall"] = time.perf_counter() - t0
+    rec["accepted_increments"] = int(res.n_increments)
+    rec["newton"] = int(np.sum(res.newton_iterations))
+    rec["krylov"] = int(np.sum(res.krylov_iterations))
+    rec["cutbacks"] = int(np.sum(res.cutbacks))
+    rec["P33"] = float(res.P[-1][2, 2]) if len(res.P) else None
+    rec["F33"] = float(res.F[-1][2, 2]) if len(res.F) else None
+    rec["F11"] = float(res.F[-1][0, 0]) if len(res.F) else None
+    rec["max_J_error"] = float(res.max_J_error[-1]) if len(res.max_J_error) else None
+    rec["setup_time"] = res.info.get("setup_time")
+    rec["plan_time"] = res.info.get("plan_time")
+    rec["loadavg"] = os.getloadavg()
+    import numba
+    rec["numba_threads"] = numba.get_num_threads()
+    return rec
+
+
+def contrast_series(spec):
+    """Worker: one (discretization, incompressibility) series; prints one JSON line per case."""
+    cap = spec["cap"]
+    for c in spec["contrasts"]:
+        rec = contrast_case(spec["n"], c, spec["discretization"], spec["incompressibility"], spec["strain"],
+                            spec["increments"], spec.get("max_krylov", 3000), spec.get("max_cutbacks", 2),
+                            spec.get("tol", 1e-8))
+        print("RESULT " + json.dumps(rec), flush=True)
+        if not rec["converged"] or rec["wall"] > cap:
+            break
+
+
+# ----------------------------------------------------------------------------------------------
+# part 3: memory
+# ----------------------------------------------------------------------------------------------
+
+def _vmrss_kb():
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
+def memory_case(n, discretization, incompressibility="mixed", strain=0.05, max_newton=1, max_krylov=20):
+    """Worker: peak RSS increase of a (bounded) solve over the RSS before it, in a fresh process."""
+    import gc
+    import resource
+    import tracemalloc
+    import numpy as np
+    import fftmre
+    mats = materials_for(1e3)
+    steps = uniaxial_steps(strain, 1)
+    # warm-up on a tiny grid: numba kernels loaded/compiled, FFTW imported, before the baseline
+    fftmre.solve(fftmre.lattice("sc", 0.2, 8), mats, steps, discretization=discretization,
+                 incompressibility=incompressibility, tol=1e-6)
+    rve = fftmre.lattice("sc", 0.2, n)
+    phase_bytes = np.asarray(rve.phase).nbytes
+    gc.collect()
+    rss0 = _vmrss_kb()
+    hwm0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    converged, err = True, ""
+    try:
+        res = fftmre.solve(rve, mats, steps, discretization=discretization, incompressibility=incompressibility,
+                           tol=1e-8, max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=0)
+        newton, krylov = int(res.newton_iterations.sum()), int(res.krylov_iterations.sum())
+    except fftmre.ConvergenceError as e:
+        converged, err = False, str(e).split(". The result")[0]
+        newton, krylov = None, None
+    wall = time.perf_counter() - t0
+    _, tpeak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    hwm1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    nv = n ** 3
+    return {"n": n, "discretization": discretization, "incompressibility": incompressibility, "voxels": nv,
+            "rss_before_kb": rss0, "hwm_before_kb": hwm0, "hwm_after_kb": hwm1,
+            "rss_increase_bytes": (hwm1 - rss0) * 1024, "bytes_per_voxel_rss": (hwm1 - rss0) * 1024 / nv,
+            "tracemalloc_peak_bytes": tpeak, "bytes_per_voxel_tracemalloc": tpeak / nv,
+            "phase_map_bytes": phase_bytes, "wall": wall, "solve_completed": converged, "stop_reason": err,
+            "max_newton": max_newton, "max_krylov": max_krylov, "newton": newton, "krylov": krylov}
+
+
+# ----------------------------------------------------------------------------------------------
+# subprocess plumbing
+# ----------------------------------------------------------------------------------------------
+
+def worker_main(argv):
+    kind, spec = argv[0], json.loads(argv[1])
+    if kind == "iteration":
+        out = iteration_case(**spec)
+    elif kind == "compile":
+        out = compile_case(**spec)
+    elif kind == "memory":
+        out = memory_case(**spec)
+    elif kind == "contrast":
+        contrast_series(spec)
+        return 0
+    else:
+        raise SystemExit(f"unknown worker {kind}")
+    print("RESULT " + json.dumps(out), flush=True)
+    return 0
+
+
+def _run_worker(kind, spec, env=None, timeout=None):
+    """Run one worker subprocess; returns (list of RESULT dicts, status, stderr tail)."""
+    cmd = [sys.executable, "-m", "bench", "_worker", kind, json.dumps(spec)]
+    e = dict(os.environ)
+    e.update(env or {})
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = proc.communicate(timeout=timeout)
+    results = [json.loads(l[7:]) for l in out.splitlines() if l.startswith("RESULT ")]
+    status = "ok" if proc.returncode == 0 else f"exit code {proc.returncode}"
+    return results, status, err[-2000:]
+
+
+def _run_series(spec, cap, env=None):
+    """Run a contrast series worker, killing it when one case runs past ``cap`` seconds."""
+    cmd = [sys.executable, "-m", "bench", "_worker", "contrast", json.dumps(spec)]
+    e = dict(os.environ)
+    e.update(env or {})
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            bufsize=1)
+    results = []
+    t_case = time.perf_counter()
+    killed = None
+    buf = ""
+    while True:
+        left = cap + 30.0 - (time.perf_counter() - t_case)  # +30 s: process start, imports, set-up
+        if left <= 0:
+            killed = spec["contrasts"][len(results)]
+            proc.kill()  # the worker this function started, by its handle
+            break
+        r, _, _ = select.select([proc.stdout], [], [], min(left, 5.0))
+        if not r:
+            continue
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if line.startswith("RESULT "):
+            rec = json.loads(line[7:])
+            results.append(rec)
+            _say(f"  {rec['discretization']:7s} {rec['incompressibility']:7s} contrast {rec['contrast']:.0e}: "
+                 f"{'ok ' if rec['converged'] else 'FAIL'} newton {rec.get('newton')} krylov {rec.get('krylov')} "
+                 f"{rec['wall']:.1f} s P33 {rec.get('P33')}")
+            t_case = time.perf_counter()
+    proc.wait()
+    err = proc.stderr.read()[-2000:]
+    return results, killed, err, proc.returncode
+
+
+def _say(msg):
+    print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# orchestration
+# ----------------------------------------------------------------------------------------------
+
+def _load():
+    if os.path.exists(RESULTS):
+        with open(RESULTS) as fh:
+            return json.load(fh)
+    return {}
+
+
+def _save(data):
+    os.makedirs(os.path.dirname(RESULTS), exist_ok=True)
+    tmp = RESULTS + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(data, fh, indent=1)
+    os.replace(tmp, RESULTS)
+
+
+def _machine():
+    import numba
+    import numpy
+    try:
+        import pyfftw
+        fftw = pyfftw.__version__
+    except Exception:  # pragma: no cover
+        fftw = None
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((l.split(":", 1)[1].strip() for l in fh if l.startswith("model name")), "")
+    except OSError:
+        pass
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                text=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "fftmre"], cwd=ROOT, capture_output=True,
+                                    text=True).stdout.strip())
+    except OSError:
+        commit, dirty = "", None
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "numpy": numpy.__version__,
+            "numba": numba.__version__, "pyfftw": fftw, "commit": commit, "fftmre_dirty": dirty,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def run_iteration(mode, cfg, command):
+    rows = []
+    for n in cfg["sizes"]:
+        cache = tempfile.mkdtemp(prefix="fftmre-bench-wisdom-")
+        try:
+            for disc in ("fe", "fourier"):
+                _say(f"[iteration] {n}^3 {disc} ...")
+                t0 = time.perf_counter()
+                res, status, err = _run_worker("iteration", {"n": n, "discretization": disc},
+                                               env={"FFTMRE_CACHE": cache}, timeout=900)
+                if res:
+                    r = res[0]
+                    r["plan_cold"] = disc == "fe"  # first grid of this size with an empty wisdom cache
+                    rows.append(r)
+                    _say(f"  t_it {r['t_iteration'] * 1e3:.1f} ms, FFT floor {r['t_fft_floor'] * 1e3:.1f} ms, "
+                         f"ratio {r['ratio']:.2f}, plan {r['plan_time']:.2f} s ({time.perf_counter() - t0:.0f} s)")
+                else:
+                    rows.append({"n": n, "discretization": disc, "error": status + ": " + err})
+                    _say(f"  failed: {status}\n{err}")
+        finally:
+            shutil.rmtree(cache, ignore_errors=True)
+    return {"command": command, "rows": rows}
+
+
+def run_compile(mode, cfg, command):
+    rows = []
+    for cache_kind in ("empty", "warm"):
+        for disc in ("fe", "fourier"):
+            tmp = tempfile.mkdtemp(prefix="fftmre-bench-numba-") if cache_kind == "empty" else None
+            env = {"NUMBA_CACHE_DIR": tmp} if tmp else {}
+            _say(f"[compile] {disc}, {cache_kind} numba cache ...")
+            try:
+                res, status, err = _run_worker("compile", {"discretization": disc}, env=env, timeout=900)
+            finally:
+                if tmp:
+                    shutil.rmtree(tmp, ignore_errors=True)
+            if res:
+                r = res[0]
+                r["cache"] = cache_kind
+                rows.append(r)
+                _say(f"  first-second {r['total_first_minus_second']:.2f} s")
+            else:
+                rows.append({"discretization": disc, "cache": cache_kind, "error": status + ": " + err})
+                _say(f"  failed: {status}\n{err}")
+    return {"command": command, "rows": rows}
+
+
+def run_contrast(mode, cfg, command):
+    series = []
+    cap = cfg["contrast_cap"]
+    for disc in ("fe", "fourier"):
+        for inc in ("mixed", "penalty"):
+            _say(f"[contrast] {disc} {inc} {cfg['contrast_n']}^3 ...")
+            spec = {"n": cfg["contrast_n"], "contrasts": CONTRASTS, "discretization": disc, "incompressibility": inc,
+                    "strain": cfg["contrast_strain"], "increments": cfg["contrast_increments"], "cap": cap,
+                    "max_krylov": 3000, "max_cutbacks": 2, "tol": 1e-8}
+            res, killed, err, rc = _run_series(spec, cap, cfg.get("contrast_env"))
+            done = {r["contrast"] for r in res}
+            skipped = [c for c in CONTRASTS if c not in done and c != killed]
+            note = ""
+            if killed is not None:
+                note = f"killed at contrast {killed:g} after the {cap:.0f} s cap"
+            elif rc != 0:
+                note = f"worker exit code {rc}: {err[-500:]}"
+            elif res and (not res[-1]["converged"]):
+                note = f"stopped after the failure at contrast {res[-1]['contrast']:g}"
+            elif res and res[-1]["wall"] > cap:
+                note = f"stopped: contrast {res[-1]['contrast']:g} took {res[-1]['wall']:.0f} s > {cap:.0f} s"
+            # error from the stiffness cap: relative to the largest-contrast converged answer
+            conv = [r for r in res if r["converged"] and r.get("P33") is not None]
+            ref = max(conv, key=lambda r: r["contrast"]) if conv else None
+            for r in res:
+                if ref is not None and r.get("P33") is not None and r["converged"]:
+                    r["P33_rel_error_vs_ref"] = r["P33"] / ref["P33"] - 1.0
+            series.append({"discretization": disc, "incompressibility": inc, "cases": res, "killed": killed,
+                           "skipped": skipped, "note": note, "reference_contrast": ref["contrast"] if ref else None})
+    return {"command": command, "n": cfg["contrast_n"], "strain": cfg["contrast_strain"],
+            "increments": cfg["contrast_increments"], "cap": cap, "matrix_mu": MATRIX_MU, "series": series,
+            "env": cfg.get("contrast_env", {})}
+
+
+def run_memory(mode, cfg, command):
+    rows = []
+    for n in cfg["memory_sizes"]:
+        for disc in ("fe", "fourier"):
+            _say(f"[memory] {n}^3 {disc} ...")
+            res, status, err = _run_worker("memory", {"n": n, "discretization": disc}, timeout=1200)
+            if res:
+                r = res[0]
+                rows.append(r)
+                _say(f"  {r['bytes_per_voxel_rss']:.0f} B/voxel (RSS), {r['bytes_per_voxel_tracemalloc']:.0f} "
+                     f"B/voxel (tracemalloc), {r['wall']:.0f} s")
+            else:
+                rows.append({"n": n, "discretization": disc, "error": status + ": " + err})
+                _say(f"  failed: {status}\n{err}")
+    return {"command": command, "rows": rows}
+
+
+RUNNERS = {"iteration": run_iteration, "compile": run_compile, "contrast": run_contrast, "memory": run_memory}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m bench core", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small sizes (about 10-15 minutes)")
+    ap.add_argument("--parts", default=",".join(PARTS), help=f"comma list of {', '.join(PARTS)}")
+    ap.add_argument("--sizes", default=None, help="grid sizes of the iteration part, e.g. 32,64,128")
+    ap.add_argument("--memory-sizes", default=None, help="grid sizes of the memory part, e.g. 64,128")
+    ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
+    ap.add_argument("--report-only", action="store_true", help="only regenerate bench/CORE.md")
+    args = ap.parse_args(argv)
+    if args.report_only:
+        write_report(_load())
+        _say(f"wrote {REPORT}")
+        return 0
+    mode = "quick" if args.quick else "full"
+    cfg = dict(MODES[mode])
+    if args.sizes:
+        cfg["sizes"] = [int(s) for s in args.sizes.split(",")]
+    if args.memory_sizes:
+        cfg["memory_sizes"] = [int(s) for s in args.memory_sizes.split(",")]
+    if args.cap:
+        cfg["contrast_cap"] = args.cap
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    for p in parts:
+        if p not in RUNNERS:
+            ap.error(f"unknown part {p!r}; use {', '.join(PARTS)}")
+    data = _load()
+    data.setdefault("machine", {})
+    data["machine"][mode] = _machine()
+    for p in parts:
+        cmd = "python -m bench core" + (" --quick" if args.quick else "") + f" --parts {p}"
+        if p == "iteration" and args.sizes:
+            cmd += f" --sizes {args.sizes}"
+        if p == "memory" and args.memory_sizes:
+            cmd += f" --memory-sizes {args.memory_sizes}"
+        if p == "contrast" and args.cap:
+            cmd += f" --cap {args.cap:g}"
+        t0 = time.perf_counter()
+        out = RUNNERS[p](mode, cfg, cmd)
+        out["elapsed"] = time.perf_counter() - t0
+        data = _load()  # merge: another invocation may have written meanwhile
+        data.setdefault("machine", {})[mode] = _machine()
+        data.setdefault(mode, {})
+        if p == "iteration" and mode in data and "iteration" in data[mode] and args.sizes:
+            # keep the rows of sizes not rerun
+            old = [r for r in data[mode]["iteration"].get("rows", []) if r.get("n") not in cfg["sizes"]]
+            out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("discretization", "")))
+            out["command"] = "python -m bench core" + (" --quick" if args.quick else "") + " --parts iteration" + \
+                (f" (sizes {','.join(str(r['n']) for r in old)} from an earlier run)" if old else "") + \
+                f"; sizes {args.sizes}: {cmd}"
+        if p == "memory" and mode in data and "memory" in data[mode] and args.memory_sizes:
+            old = [r for r in data[mode]["memory"].get("rows", []) if r.get("n") not in cfg["memory_sizes"]]
+            out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("discretization", "")))
+            out["command"] = cmd + (" (other sizes from an earlier run)" if old else "")
+        data[mode][p] = out
+        _save(data)
+        write_report(data)
+        _say(f"[{p}] done in {out['elapsed']:.0f} s -> {RESULTS}, {REPORT}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# report
+# ----------------------------------------------------------------------------------------------
+
+def _f(x, fmt=".3g", none="-"):
+    if x is None:
+        return none
+    try:
+        return format(x, fmt)
+    except (TypeError, ValueError):
+        return str(x)
+
+
+def _table(header, rows):
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _report_iteration(sec):
+    L = [f"Command: `{sec['command']}`", ""]
+    rows, split_rows, err_rows = [], [], []
+    for r in sec["rows"]:
+        if "error" in r:
+            err_rows.append(f"- {r['n']}^3 {r['discretization']}: {r['error'][:300]}")
+            continue
+        met = "-" if r["n"] < 64 else ("yes" if r["ratio"] <= 1.5 else "**no**")
+        rows.append([f"{r['n']}^3", r["discretization"], r["fft_components_per_iteration"],
+                     _f(r["t_iteration"] * 1e3, ".1f"), _f(r["t_fft_floor"] * 1e3, ".1f"),
+                     _f(r["ratio"], ".2f"), " / ".join(_f(x, ".2f") for x in r["ratio_all"]), met,
+                     _f(r["t_fft_raw"] * 1e3, ".1f"), _f(r["ratio_raw"], ".2f"),
+                     _f(r.get("fft_in_iteration_over_floor"), ".2f"), len(r["fft_misaligned_calls"]),
+                     f"{r['fft_threads']}/{r['numba_threads']}", _f(r.get("loadavg", [None])[0], ".1f")])
+        s = r["split"]
+        tot = r["t_iteration_instrumented"]
+        pc = lambda k: f"{s.get(k, 0.0) * 1e3:.1f} ({100 * s.get(k, 0.0) / tot:.0f} %)"  # noqa: E731
+        split_rows.append([f"{r['n']}^3", r["discretization"], _f(tot * 1e3, ".1f"), pc("fft"), pc("grad_div"),
+                           pc("constitutive"), pc("precond_kernel"), pc("mean"), pc("vector_work"),
+                           f"{s.get('operator_glue', 0) * 1e3:.1f} / {s.get('minres_updates', 0) * 1e3:.1f}"])
+    L.append(_table(["grid", "disc.", "FFT comps/it", "t_it (ms)", "FFT floor (ms)", "ratio", "ratio per round",
+                     "<= 1.5 met", "raw FFTW (ms)", "ratio vs raw", "FFT in iteration / floor", "misaligned FFT calls",
+                     "threads FFT/numba", "load avg"],
+                    rows))
+    L += ["", "Split of one instrumented iteration (ms, share of the instrumented iteration time; "
+          "exclusive times, FFT time taken out of the calls that contain it):", ""]
+    L.append(_table(["grid", "disc.", "t_it instr. (ms)", "FFTs", "gradient/divergence", "constitutive (tangent)",
+                     "preconditioner kernels", "mean <dP>", "vector work", "glue / MINRES updates"], split_rows))
+    plan = [[f"{r['n']}^3", r["discretization"], _f(r["plan_time"], ".2f"),
+             "cold (empty wisdom)" if r.get("plan_cold") else "wisdom from the previous row",
+             _f(r["build_time"], ".2f"), _f(r["first_evaluate_time"], ".2f")]
+            for r in sec["rows"] if "error" not in r]
+    L += ["", "FFT planning (FFTW_MEASURE, plans for 1, 3 and 9 components), set-up and first evaluate (s):", ""]
+    L.append(_table(["grid", "disc.", "plan time", "wisdom", "problem build (incl. plans)", "first evaluate"], plan))
+    if err_rows:
+        L += ["", "Failed cases:", ""] + err_rows
+    return L
+
+
+def _report_compile(sec):
+    L = [f"Command: `{sec['command']}`", ""]
+    rows = []
+    for r in sec["rows"]:
+        if "error" in r:
+            rows.append([r["discretization"], r["cache"], "error", r["error"][:200], "", "", ""])
+            continue
+        rows.append([r["discretization"], r["cache"]] +
+                    [f"{r[k]['first']:.2f} / {r[k]['second'] * 1e3:.1f} ms" for k in
+                     ("evaluate", "apply", "apply_preconditioner")] +
+                    [_f(r["total_first_minus_second"], ".2f"), _f(r["build"], ".2f")])
+    L.append(_table(["disc.", "numba cache", "evaluate first (s) / second", "apply first / second",
+                     "preconditioner first / second", "first - second total (s)", "build (s)"], rows))
+    L += ["", "`empty`: NUMBA_CACHE_DIR set to a fresh directory (true compile; fe and fourier run in separate "
+          "processes, so each pays for every kernel it uses). `warm`: the normal on-disk cache (load time).", ""]
+    return L
+
+
+def _report_contrast(sec):
+    L = [f"Command: `{sec['command']}`", "",
+         f"SC lattice 20 %, {sec['n']}^3 voxels, matrix mu = {sec['matrix_mu']:g} Pa, both phases incompressible, "
+         f"uniaxial compression {100 * sec['strain']:.0f} % in {sec['increments']} increment(s), tol 1e-8, "
+         f"max_krylov 3000, max_cutbacks 2, per-case cap {sec['cap']:.0f} s (a series stops after a failure or a "
+         "case over the cap). P33 error = P33(contrast) / P33(largest converged contrast of the series) - 1. "
+         f"Environment of the solve processes: {sec.get('env') or 'default (all cores)'}.", ""]
+    rows = []
+    for s in sec["series"]:
+        for r in s["cases"]:
+            rows.append([s["discretization"], s["incompressibility"], f"{r['contrast']:.0e}",
+                         "yes" if r["converged"] else "**no**", _f(r.get("newton"), "d"), _f(r.get("krylov"), "d"),
+                         _f(r.get("cutbacks"), "d"), _f(r.get("wall"), ".1f"), _f(r.get("P33"), ".5g"),
+                         _f(r.get("P33_rel_error_vs_ref"), ".2e"), _f(r.get("max_J_error"), ".1e")])
+        if s["killed"] is not None:
+            rows.append([s["discretization"], s["incompressibility"], f"{s['killed']:.0e}", "**killed (cap)**",
+                         "", "", "", f"> {sec['cap']:.0f}", "", "", ""])
+        for c in s["skipped"]:
+            rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}", "skipped", "", "", "", "", "", "",
+                         ""])
+    L.append(_table(["disc.", "incompr.", "contrast", "converged", "Newton", "Krylov", "cut-backs", "wall (s)",
+                     "P33 (Pa)", "P33 error vs ref", "max abs(J-1)"], rows))
+    notes = []
+    for s in sec["series"]:
+        if s["note"]:
+            notes.append(f"- {s['discretization']}/{s['incompressibility']}: {s['note']}")
+        for r in s["cases"]:
+            if not r["converged"] and r.get("error"):
+                notes.append(f"- {s['discretization']}/{s['incompressibility']} contrast {r['contrast']:g}: "
+                             f"`{r['error'][:400]}`")
+    if notes:
+        L += ["", "Failures and stops:", ""] + notes
+    return L
+
+
+def _report_memory(sec):
+    L = [f"Command: `{sec['command']}`", "",
+         "Peak RSS (getrusage ru_maxrss) after the solve minus VmRSS before it, in a fresh process after a tiny "
+         "warm-up solve (kernels loaded); tracemalloc peak counts numpy/pyFFTW arrays only. The solve is the 5 % "
+         "uniaxial compression at contrast 1e3, bounded to one Newton iteration (MINRES capped at 20 iterations, line search included) and then stopped "
+         "(every work array of a solve is allocated in its first Newton iteration).", ""]
+    rows = []
+    for r in sec["rows"]:
+        if "error" in r:
+            rows.append([f"{r['n']}^3", r["discretization"], "error", r["error"][:200], "", "", ""])
+            continue
+        rows.append([f"{r['n']}^3", r["discretization"], _f(r["rss_increase_bytes"] / 2 ** 20, ".0f"),
+                     _f(r["bytes_per_voxel_rss"], ".0f"), _f(r["bytes_per_voxel_tracemalloc"], ".0f"),
+                     _f(r["wall"], ".0f"), "completed" if r["solve_completed"] else "stopped at the bound"])
+    L.append(_table(["grid", "disc.", "RSS increase (MiB)", "bytes/voxel (RSS)", "bytes/voxel (tracemalloc)",
+                     "solve wall (s)", "solve"], rows))
+    return L
+
+
+def write_report(data):
+    L = ["# fftmre core benchmarks", "",
+         "Generated by `bench/core.py` from `bench/results/core.json` "
+         "(regenerate with `python -m bench core --report-only`). The machine is shared and noisy (2 cores): "
+         "compare the ratios, which are measured within one run, rather than absolute times.", ""]
+    for mode in ("quick", "full"):
+        if mode not in data:
+            continue
+        m = data.get("machine", {}).get(mode, {})
+        L += [f"## {mode} mode", "",
+              f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores; Python {m.get('python')}, numpy "
+              f"{m.get('numpy')}, numba {m.get('numba')}, pyFFTW {m.get('pyfftw')}; fftmre commit {m.get('commit')}"
+              f"{' (fftmre/ has uncommitted changes)' if m.get('fftmre_dirty') else ''}; last run {m.get('date')}.",
+              ""]
+        sec = data[mode]
+        if "iteration" in sec:
+            L += ["### 1. Time per Krylov iteration over the time of its FFTs", "",
+                  "SC 20 %, contrast 1e3, incompressible, mixed formulation (MINRES), state: homogeneous isochoric "
+                  "10 % compression plus a small random displacement, evaluated once. t_it = time of `minres` "
+                  "with rtol = 0 divided by its iterations (each: `apply`, `apply_preconditioner`, vector "
+                  "updates; plus one extra preconditioner application per call). FFT floor = the same sequence "
+                  "of `grid.rfft`/`irfft` calls (recorded during one iteration, same component counts) on "
+                  "aligned buffers; raw FFTW = the same plans' `execute()` without pyFFTW's call overhead and "
+                  "inverse normalisation. Median of 3 interleaved rounds. Target: ratio <= 1.5 at 64^3 and 128^3.",
+                  ""]
+            L += _report_iteration(sec["iteration"]) + [""]
+        if "compile" in sec:
+            L += ["### Numba compile time (first call vs second call, 16^3)", ""]
+            L += _report_compile(sec["compile"]) + [""]
+        if "contrast" in sec:
+            L += ["### 2. Iterations and wall time versus stiffness contrast", ""]
+            L += _report_contrast(sec["contrast"]) + [""]
+        if "memory" in sec:
+            L += ["### 3. Memory per voxel", ""]
+            L += _report_memory(sec["memory"]) + [""]
+    with open(REPORT, "w") as fh:
+        fh.write("\n".join(L) + "\n")

@@ -1,0 +1,75 @@
+"""Load specifications are checked before any computation, with the component named."""
+import numpy as np
+import pytest
+
+import fftmre
+from fftmre import LoadError, Material, Step
+
+OK_F = [["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]]
+OK_P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]
+
+
+def solve(step, mats=None):
+    return fftmre.solve(np.zeros((4, 4, 4), np.int8), mats or [Material(mu=1e3)], step)
+
+
+@pytest.mark.parametrize("F,P,msg", [
+    ([["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]], [[0, 0, 0], ["x", 0, 0], ["x", "x", 0]], "33 is prescribed twice"),
+    ([["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]], [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]], "33 is prescribed neither"),
+    ([["x", "x", "x"], ["x", "x", "x"], [0, 0, 0.9]], [[0, 0, 0], [0, 0, 0], ["x", "x", "x"]], "rotation about axis 3"),
+    ([["x", "x", "x"], [0, "x", "x"], [0, 0, float("nan")]], OK_P, "F33 = nan is not finite"),
+    ([["x", "x"], [0, "x", "x"], [0, 0, 0.9]], OK_P, "row 1 must have 3 entries"),
+    ([["x", "x", "x"], [0, "x", "x"], [0, 0, "0.9"]], OK_P, "F33 must be a number"),
+])
+def test_bad_mixed_control(F, P, msg):
+    with pytest.raises(LoadError, match=msg):
+        solve(Step(F=F, P=P))
+
+
+def test_bad_step_fields():
+    with pytest.raises(LoadError, match="duration"):
+        solve(Step(F=OK_F, P=OK_P, duration=0))
+    with pytest.raises(LoadError, match="increments"):
+        solve(Step(F=OK_F, P=OK_P, increments=0))
+    with pytest.raises(LoadError, match="at most one magnetic"):
+        solve(Step(F=OK_F, P=OK_P, H=[0, 0, 1], b=[0, 0, 0.01]))
+    with pytest.raises(LoadError, match="3-vector"):
+        solve(Step(F=OK_F, P=OK_P, b=[0, 0.01]))
+    with pytest.raises(LoadError, match="no steps"):
+        solve([])
+
+
+def test_incompressible_fully_prescribed_needs_unit_determinant():
+    with pytest.raises(LoadError, match="det F = 0.9"):
+        solve(Step(F=[[1, 0, 0], [0, 1, 0], [0, 0, 0.9]], P=[["x"] * 3] * 3))
+    # a compressible phase can follow it
+    r = solve(Step(F=[[1, 0, 0], [0, 1, 0], [0, 0, 0.9]], P=[["x"] * 3] * 3), [Material(mu=1e3, kappa=3e3)])
+    assert r.F[-1][2, 2] == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("kw,msg", [
+    (dict(mu=-1.0), "mu must be > 0"), (dict(mu=1.0, mu_v=1.0, tau_v=0.0), "tau_v must be > 0"),
+    (dict(mu=1.0, chi=2.0), "mu0_ms must be > 0"), (dict(mu=1.0, kappa=0.0), "kappa must be > 0"),
+    (dict(mu=1.0, law="svk"), "needs a bulk modulus K"), (dict(mu=float("inf")), "finite"),
+    (dict(mu=1.0, law="foo"), "unknown law"),
+])
+def test_bad_material(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        Material(**kw)
+
+
+def test_phase_map_and_materials_must_match():
+    with pytest.raises(ValueError, match="ids"):
+        fftmre.solve(np.ones((4, 4, 4), np.int8) * 2, [Material(mu=1.0)], Step(F=OK_F, P=OK_P))
+    with pytest.raises(ValueError, match="3-D"):
+        fftmre.solve(np.zeros((4, 4), np.int8), [Material(mu=1.0)], Step(F=OK_F, P=OK_P))
+    with pytest.raises(ValueError, match="integer"):
+        fftmre.solve(np.zeros((4, 4, 4)), [Material(mu=1.0)], Step(F=OK_F, P=OK_P))
+
+
+def test_paper_materials():
+    m, p = fftmre.paper_materials()
+    assert (m.mu, m.mu_v, m.tau_v, m.chi) == (1.03e3, 1.52e3, 0.22e3, 0.0)
+    assert (p.mu, p.chi, p.mu0_ms) == (81.78e9, 30.0, 2.5)
+    assert m.incompressible and p.incompressible and m.viscous and p.magnetizable
+    assert p.mu / m.mu == pytest.approx(7.94e7, rel=1e-3)

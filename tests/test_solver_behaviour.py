@@ -1,0 +1,107 @@
+"""Newton convergence rate, formulation agreement, invariance, grid refinement, failure handling."""
+import numpy as np
+import pytest
+
+import fftmre
+from fftmre import Material, Step
+from fftmre.microstructure import rotation90_matrix
+
+COMPRESS = dict(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.95]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])
+MATS = [Material(mu=1.0e3), Material(mu=1.0e4)]
+
+
+def test_newton_converges_quadratically(caplog):
+    """Near the solution each residual is bounded by a constant times the square of the previous one."""
+    rve = fftmre.lattice("sc", 0.2, 8)
+    hist = []
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="fftmre"):
+        res = fftmre.solve(rve, MATS, Step(**COMPRESS), tol=1e-11, verbose=2)
+    for rec in caplog.records:
+        msg = rec.getMessage()
+        if msg.strip().startswith("newton") and "applying" not in msg:
+            hist.append(float(msg.split("equilibrium")[1].split()[0]))
+    assert res.converged and len(hist) >= 3
+    e = np.array(hist)
+    e = e[e > 1e-13]
+    # observed order from the last three residuals above round-off
+    orders = np.log(e[2:] / 1.0) / np.log(e[1:-1])
+    assert orders[-1] > 1.6, f"residual history {e}"
+
+
+def test_mixed_and_penalty_formulations_agree():
+    """The saddle-point (MINRES) and augmented-Lagrangian (CG + multiplier updates) solves are two
+    routes to the same discrete problem: same stress, same J = 1."""
+    rve = fftmre.lattice("sc", 0.2, 8)
+    a = fftmre.solve(rve, MATS, Step(**COMPRESS), tol=1e-10, incompressibility="mixed")
+    b = fftmre.solve(rve, MATS, Step(**COMPRESS), tol=1e-10, tol_J=1e-8, incompressibility="penalty",
+                     max_newton=80)
+    assert b.P[-1][2, 2] == pytest.approx(a.P[-1][2, 2], rel=1e-6)
+    assert np.allclose(a.F[-1], b.F[-1], atol=1e-7)
+    assert a.max_J_error[-1] <= 1e-6 and b.max_J_error[-1] <= 1e-8
+
+
+@pytest.mark.parametrize("disc", ["fe", "fourier"])
+def test_rotating_rve_and_load_rotates_the_answer(disc):
+    """An RVE without cubic symmetry, rotated by 90 degrees about e1 with its load: P' = R P R^T."""
+    rve = fftmre.random_spheres(10, 3, 0.15, seed=3)
+    R = rotation90_matrix(0, 1)
+    rot = rve.rotated90(0, 1)
+    a, b = 0.95, 1.02
+    F = np.diag([a, b, 1 / (a * b)])
+    Fr = R @ F @ R.T
+    mats = [Material(mu=1.0e3), Material(mu=1.0e4)]
+    r1 = fftmre.solve(rve, mats, Step(F=F.tolist(), P=[["x"] * 3] * 3), discretization=disc, tol=1e-10)
+    r2 = fftmre.solve(rot, mats, Step(F=Fr.tolist(), P=[["x"] * 3] * 3), discretization=disc, tol=1e-10)
+    P1, P2 = r1.P[-1], r2.P[-1]
+    # the random RVE is anisotropic: shear stresses under a diagonal load
+    assert np.abs(P1 - np.diag(np.diag(P1))).max() > 1e-3 * np.abs(P1).max()
+    assert np.allclose(R @ P1 @ R.T, P2, atol=1e-6 * np.abs(P1).max())
+
+
+def test_grid_refinement_converges():
+    """SC lattice at 20 %: successive refinements change the stress less and less."""
+    vals, ns = [], (8, 16, 24)
+    for n in ns:
+        rve = fftmre.lattice("sc", 0.2, n)
+        r = fftmre.solve(rve, [Material(mu=1.0e3), Material(mu=1.0e4)], Step(**COMPRESS), tol=1e-9)
+        vals.append(r.P[-1][2, 2])
+    d1, d2 = abs(vals[1] - vals[0]), abs(vals[2] - vals[1])
+    rate = np.log(d1 / d2) / np.log((1 / ns[0] - 1 / ns[1]) / (1 / ns[1] - 1 / ns[2]))
+    print(f"P33 at n = {ns}: {vals}; observed order of the differences {rate:.2f}")
+    assert d2 < d1
+
+
+def test_fully_prescribed_gauge_zero_mean_hydrostatic_cauchy_stress():
+    rve = fftmre.lattice("sc", 0.2, 8)
+    a = 0.9
+    F = np.diag([a ** -0.5, a ** -0.5, a])
+    r = fftmre.solve(rve, MATS, Step(F=F.tolist(), P=[["x"] * 3] * 3), tol=1e-10)
+    P = r.P[-1]
+    assert abs(np.trace(P @ r.F[-1].T)) < 1e-8 * np.abs(P).max()
+    # gauge-invariant part: the uniaxial stress difference is negative in compression
+    assert P[2, 2] / F[2, 2] - P[0, 0] / F[0, 0] < 0
+
+
+def test_failure_keeps_converged_increments():
+    """A load the bounded Newton cannot follow stops with ConvergenceError and keeps the history."""
+    steps = [Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.99]], P=COMPRESS["P"], increments=1),
+             Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.45]], P=COMPRESS["P"], increments=1)]
+    rve = fftmre.lattice("sc", 0.2, 8)
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, MATS, steps, max_newton=3, max_cutbacks=1)
+    e = err.value
+    assert e.increment == 2 and e.reason
+    assert e.result.n_increments == 1 and not e.result.converged
+    assert e.result.F[-1][2, 2] == pytest.approx(0.99)
+    assert "cut-backs" in str(e)
+
+
+def test_cutback_gives_the_same_answer_as_small_increments():
+    rve = fftmre.lattice("sc", 0.2, 8)
+    step = lambda k: Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.85]], P=COMPRESS["P"], increments=k)  # noqa
+    big = fftmre.solve(rve, MATS, step(1), max_newton=4, max_cutbacks=4, tol=1e-10)
+    small = fftmre.solve(rve, MATS, step(4), tol=1e-10)
+    assert big.cutbacks[-1] >= 1
+    assert big.P[-1][2, 2] == pytest.approx(small.P[-1][2, 2], rel=1e-7)
