@@ -11,7 +11,6 @@ the paper's particle modulus (contrast 8e7) on a finer grid.
 import argparse
 import time
 
-import numpy as np
 
 import fftmre
 

@@ -161,7 +161,6 @@ def _branch_ode(c, time, stretch, rtol, atol, sensitivity=False):
         A = -2.0 * c * (np.diag(C) - C[None, :] / 3.0)
         if not sensitivity:
             return A
-        w = -2.0 * C * y[3:]
         Js = np.zeros((6, 6))
         Js[:3, :3] = A
         # d/de of c (w - mean w) with w_j = -2 Ce_j s_j, dCe_j/de_j = -2 Ce_j

@@ -1,8 +1,6 @@
 """Maxwell-branch kernel: consistent tangent, convergence, accuracy in dt, det Fv, objectivity."""
 
-import time
 
-import numba
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -214,20 +212,16 @@ def test_failures_are_flagged_not_looped():
         assert np.array_equal(Fv[1], np.eye(3)) and np.all(np.isfinite(P[1])) and np.all(np.isfinite(T[1]))
 
 
-def test_throughput_64cube():
-    M = 64 ** 3
+def test_update_converges_on_many_random_points():
+    """Every point of a large random batch converges, for both updates (throughput: bench/)."""
+    M = 16 ** 3
     rng = np.random.default_rng(0)
     F = np.eye(3) + 0.05 * rng.standard_normal((M, 3, 3))
     Fv_old = np.broadcast_to(np.eye(3), (M, 3, 3)).copy()
     Fv, P = np.empty_like(F), np.empty_like(F)
     T = np.empty((M, 3, 3, 3, 3))
     flags = np.empty(M, dtype=np.int32)
-    viscous_update(F, Fv_old, MU_V, TAU_V, 0.0, 0, Fv, P, T, flags)   # compile, touch the pages
-    rates = {}
-    for name, code in (("backward_euler", 0), ("exponential", EXPONENTIAL)):
-        t0 = time.perf_counter()
+    for code in (0, EXPONENTIAL):
         viscous_update(F, Fv_old, MU_V, TAU_V, 0.05 * RELAX, code, Fv, P, T, flags)
-        rates[name] = M / (time.perf_counter() - t0)
         assert np.all(flags == CONVERGED)
-    print(f"\nviscous_update on 64^3 points, {numba.get_num_threads()} thread(s), dt = 0.05 tau: "
-          f"backward Euler {rates['backward_euler']:.3g} points/s, exponential {rates['exponential']:.3g} points/s")
+        assert np.all(np.isfinite(P)) and np.all(np.isfinite(T))

@@ -59,7 +59,6 @@ phase of susceptibility ``chi``.  ``chi >= 0`` and ``ms >= 0`` are assumed.
 
 import math
 
-import numba
 import numpy as np
 from numba import njit, prange
 

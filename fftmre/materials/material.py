@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 MU0 = 4.0e-7 * math.pi  # vacuum permeability (H/m)
 
