@@ -206,7 +206,7 @@ def _fft_floor(grid, log, reps, raw=False):
     return t, finite
 
 
-def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3):
+def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, threads=None):
     """Worker: part 1 at one grid size and discretization. Returns a dict."""
     import numba
     import numpy as np
@@ -218,7 +218,9 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3):
     rve = fftmre.lattice("sc", 0.2, n)
     mats = materials_for(contrast)
     t0 = time.perf_counter()
-    problem, _ = build_problem(rve, mats, discretization)
+    if threads:
+        numba.set_num_threads(int(threads))
+    problem, _ = build_problem(rve, mats, discretization, threads=threads)
     t_build = time.perf_counter() - t0
     g = problem.grid
     plan_time = g.plan_time
@@ -286,6 +288,7 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3):
         "vector_bytes": nbytes_vec, "fft_in_iteration_over_floor": split.get("fft", 0.0) / med(floor_times)
         / (prof.calls.get("fft", 0) / k / max(len(log), 1)),
         "loadavg": os.getloadavg(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+        "threads_setting": int(threads) if threads else "default",
     }
 
 
@@ -546,14 +549,17 @@ def _machine():
 
 def run_iteration(mode, cfg, command):
     rows = []
+    threads = cfg.get("threads")
     for n in cfg["sizes"]:
         cache = tempfile.mkdtemp(prefix="fftmre-bench-wisdom-")
         try:
             for disc in ("fe", "fourier"):
-                _say(f"[iteration] {n}^3 {disc} ...")
+                _say(f"[iteration] {n}^3 {disc} threads {threads or 'default'} ...")
                 t0 = time.perf_counter()
-                res, status, err = _run_worker("iteration", {"n": n, "discretization": disc},
-                                               env={"FFTMRE_CACHE": cache}, timeout=900)
+                spec = {"n": n, "discretization": disc}
+                if threads:
+                    spec["threads"] = threads
+                res, status, err = _run_worker("iteration", spec, env={"FFTMRE_CACHE": cache}, timeout=900)
                 if res:
                     r = res[0]
                     r["plan_cold"] = disc == "fe"  # first grid of this size with an empty wisdom cache
@@ -561,7 +567,8 @@ def run_iteration(mode, cfg, command):
                     _say(f"  t_it {r['t_iteration'] * 1e3:.1f} ms, FFT floor {r['t_fft_floor'] * 1e3:.1f} ms, "
                          f"ratio {r['ratio']:.2f}, plan {r['plan_time']:.2f} s ({time.perf_counter() - t0:.0f} s)")
                 else:
-                    rows.append({"n": n, "discretization": disc, "error": status + ": " + err})
+                    rows.append({"n": n, "discretization": disc, "error": status + ": " + err,
+                                 "threads_setting": threads or "default"})
                     _say(f"  failed: {status}\n{err}")
         finally:
             shutil.rmtree(cache, ignore_errors=True)
@@ -652,6 +659,8 @@ def main(argv=None):
     ap.add_argument("--parts", default=",".join(PARTS), help=f"comma list of {', '.join(PARTS)}")
     ap.add_argument("--sizes", default=None, help="grid sizes of the iteration part, e.g. 32,64,128")
     ap.add_argument("--memory-sizes", default=None, help="grid sizes of the memory part, e.g. 64,128")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="iteration part: FFT and numba threads (default: fftmre's defaults)")
     ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
     ap.add_argument("--report-only", action="store_true", help="only regenerate bench/CORE.md")
     args = ap.parse_args(argv)
@@ -667,6 +676,8 @@ def main(argv=None):
         cfg["memory_sizes"] = [int(s) for s in args.memory_sizes.split(",")]
     if args.cap:
         cfg["contrast_cap"] = args.cap
+    if args.threads:
+        cfg["threads"] = args.threads
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     for p in parts:
         if p not in RUNNERS:
@@ -678,6 +689,8 @@ def main(argv=None):
         cmd = "python -m bench core" + (" --quick" if args.quick else "") + f" --parts {p}"
         if p == "iteration" and args.sizes:
             cmd += f" --sizes {args.sizes}"
+        if p == "iteration" and args.threads:
+            cmd += f" --threads {args.threads}"
         if p == "memory" and args.memory_sizes:
             cmd += f" --memory-sizes {args.memory_sizes}"
         if p == "contrast" and args.cap:
@@ -688,13 +701,19 @@ def main(argv=None):
         data = _load()  # merge: another invocation may have written meanwhile
         data.setdefault("machine", {})[mode] = _machine()
         data.setdefault(mode, {})
-        if p == "iteration" and mode in data and "iteration" in data[mode] and args.sizes:
-            # keep the rows of sizes not rerun
-            old = [r for r in data[mode]["iteration"].get("rows", []) if r.get("n") not in cfg["sizes"]]
-            out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("discretization", "")))
-            out["command"] = "python -m bench core" + (" --quick" if args.quick else "") + " --parts iteration" + \
-                (f" (sizes {','.join(str(r['n']) for r in old)} from an earlier run)" if old else "") + \
-                f"; sizes {args.sizes}: {cmd}"
+        if p == "iteration" and mode in data and "iteration" in data[mode] and (args.sizes or args.threads):
+            # keep the rows (sizes, thread settings) not rerun, with the command that made them
+            prev = data[mode]["iteration"]
+            tag = args.threads or "default"
+            for r in prev.get("rows", []):
+                r.setdefault("command", prev.get("command"))
+            old = [r for r in prev.get("rows", []) if not (r.get("n") in cfg["sizes"]
+                                                            and r.get("threads_setting", "default") == tag)]
+            for r in out["rows"]:
+                r["command"] = cmd
+            out["rows"] = sorted(old + out["rows"], key=lambda r: (str(r.get("threads_setting", "default")),
+                                                                   r.get("n", 0), r.get("discretization", "")))
+            out["command"] = "see the command column"
         if p == "memory" and mode in data and "memory" in data[mode] and args.memory_sizes:
             old = [r for r in data[mode]["memory"].get("rows", []) if r.get("n") not in cfg["memory_sizes"]]
             out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("discretization", "")))
@@ -726,14 +745,20 @@ def _table(header, rows):
 
 
 def _report_iteration(sec):
-    L = [f"Command: `{sec['command']}`", ""]
+    cmds = sorted({r.get("command") or sec["command"] for r in sec["rows"]})
+    if len(cmds) == 1:
+        L = [f"Command: `{cmds[0]}`", ""]
+    else:
+        L = ["Commands: " + "; ".join(f"`{c}`" for c in cmds) + " (threads column: `default` rows come from the "
+             "command without `--threads`)", ""]
     rows, split_rows, err_rows = [], [], []
     for r in sec["rows"]:
         if "error" in r:
             err_rows.append(f"- {r['n']}^3 {r['discretization']}: {r['error'][:300]}")
             continue
         met = "-" if r["n"] < 64 else ("yes" if r["ratio"] <= 1.5 else "**no**")
-        rows.append([f"{r['n']}^3", r["discretization"], r["fft_components_per_iteration"],
+        rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
+                     r["fft_components_per_iteration"],
                      _f(r["t_iteration"] * 1e3, ".1f"), _f(r["t_fft_floor"] * 1e3, ".1f"),
                      _f(r["ratio"], ".2f"), " / ".join(_f(x, ".2f") for x in r["ratio_all"]), met,
                      _f(r["t_fft_raw"] * 1e3, ".1f"), _f(r["ratio_raw"], ".2f"),
@@ -742,23 +767,38 @@ def _report_iteration(sec):
         s = r["split"]
         tot = r["t_iteration_instrumented"]
         pc = lambda k: f"{s.get(k, 0.0) * 1e3:.1f} ({100 * s.get(k, 0.0) / tot:.0f} %)"  # noqa: E731
-        split_rows.append([f"{r['n']}^3", r["discretization"], _f(tot * 1e3, ".1f"), pc("fft"), pc("grad_div"),
+        split_rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
+                           _f(tot * 1e3, ".1f"), pc("fft"), pc("grad_div"),
                            pc("constitutive"), pc("precond_kernel"), pc("mean"), pc("vector_work"),
                            f"{s.get('operator_glue', 0) * 1e3:.1f} / {s.get('minres_updates', 0) * 1e3:.1f}"])
-    L.append(_table(["grid", "disc.", "FFT comps/it", "t_it (ms)", "FFT floor (ms)", "ratio", "ratio per round",
+    L.append(_table(["grid", "disc.", "threads", "FFT comps/it", "t_it (ms)", "FFT floor (ms)", "ratio", "ratio per round",
                      "<= 1.5 met", "raw FFTW (ms)", "ratio vs raw", "FFT in iteration / floor", "misaligned FFT calls",
                      "threads FFT/numba", "load avg"],
                     rows))
     L += ["", "Split of one instrumented iteration (ms, share of the instrumented iteration time; "
           "exclusive times, FFT time taken out of the calls that contain it):", ""]
-    L.append(_table(["grid", "disc.", "t_it instr. (ms)", "FFTs", "gradient/divergence", "constitutive (tangent)",
+    L.append(_table(["grid", "disc.", "threads", "t_it instr. (ms)", "FFTs", "gradient/divergence", "constitutive (tangent)",
                      "preconditioner kernels", "mean <dP>", "vector work", "glue / MINRES updates"], split_rows))
-    plan = [[f"{r['n']}^3", r["discretization"], _f(r["plan_time"], ".2f"),
+    plan = [[f"{r['n']}^3", r["discretization"] + f" (threads {r.get('threads_setting', 'default')})",
+             _f(r["plan_time"], ".2f"),
              "cold (empty wisdom)" if r.get("plan_cold") else "wisdom from the previous row",
              _f(r["build_time"], ".2f"), _f(r["first_evaluate_time"], ".2f")]
             for r in sec["rows"] if "error" not in r]
     L += ["", "FFT planning (FFTW_MEASURE, plans for 1, 3 and 9 components), set-up and first evaluate (s):", ""]
     L.append(_table(["grid", "disc.", "plan time", "wisdom", "problem build (incl. plans)", "first evaluate"], plan))
+    big = [r for r in sec["rows"] if "error" not in r and r["n"] >= 64]
+    if big:
+        L += ["", "Target ratio <= 1.5 at 64^3 and 128^3: " + "; ".join(
+            f"{r['n']}^3 {r['discretization']} (threads {r.get('threads_setting', 'default')}) "
+            f"{r['ratio']:.2f} {'met' if r['ratio'] <= 1.5 else 'NOT met'}" for r in big) + "."]
+        worst = {}
+        for r in big:
+            s = {k: v for k, v in r["split"].items() if k not in ("operator_glue", "minres_updates")}
+            k = max(s, key=s.get)
+            worst[(r["n"], r["discretization"], str(r.get("threads_setting", "default")))] = \
+                f"{k} {100 * s[k] / r['t_iteration_instrumented']:.0f} %"
+        L += ["", "Largest share of the iteration: " + "; ".join(f"{n}^3 {d} (threads {t}): {v}"
+                                                          for (n, d, t), v in worst.items()) + "."]
     if err_rows:
         L += ["", "Failed cases:", ""] + err_rows
     return L

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 
+import numba
 import numpy as np
 
 from ..discretization import make_discretization
@@ -96,7 +97,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         pressure); it conditions the saddle-point system.
     max_cutbacks : int
         How many times an increment may be halved before the solve stops.
-    threads : int, FFT and kernel threads (default all cores).
+    threads : int, FFT and kernel threads (default: all cores from 32^3 voxels on, one below).
     fft_backend, planner : see :class:`fftmre.grid.Grid`.
     fields : bool
         Keep the final local fields in ``Result.fields`` (F, P, pressure, J, phase, u).
@@ -108,8 +109,25 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     Result. Raises ConvergenceError (with ``.result`` holding every accepted increment) when an
     increment cannot converge even after ``max_cutbacks`` halvings.
     """
-    t_setup = time.perf_counter()
     steps = validate_steps(steps)
+    phase, _ = _phase_map(rve)
+    n_threads = threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
+    previous = numba.get_num_threads()
+    # small grids: one thread; a parallel region costs more to synchronise than it saves there
+    numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return _solve(rve, materials, steps, discretization=discretization, tol=tol, tol_J=tol_J,
+                      max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
+                      threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
+                      verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
+                      penalty=penalty)
+    finally:
+        numba.set_num_threads(previous)
+
+
+def _solve(rve, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
+           threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty):
+    t_setup = time.perf_counter()
     phase, size = _phase_map(rve)
     materials = _check_materials(materials, phase)
     for s in steps:
