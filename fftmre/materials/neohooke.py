@@ -181,6 +181,13 @@ def pressure_tangent_apply(F, vox, nq, w, p, gamma, Jbar, dF, dp, dP, dc):
 
 
 @numba.njit(cache=True, parallel=True)
+def cofactors(F, out):
+    """out[m] = J F^-T at every point."""
+    for m in numba.prange(F.shape[0]):
+        cof3(F[m], out[m])
+
+
+@numba.njit(cache=True, parallel=True)
 def jacobians(F, out):
     """out[m] = det F[m]."""
     for m in numba.prange(F.shape[0]):

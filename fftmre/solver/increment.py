@@ -302,14 +302,13 @@ def newton_solve(problem, F_target, opts, log=None):
 
 
 def _apply_gauge(problem, Fbar):
-    """Shift the (undetermined) mean pressure so that the mean hydrostatic Cauchy stress is zero."""
-    problem.evaluate(problem.u, problem.p, Fbar)
-    Pbar = np.tensordot(problem.P, problem.w, axes=(1, 0)).mean(axis=0)
-    C = np.empty((problem.nv * problem.nq, 3, 3))
-    Fp = problem.F.reshape(-1, 3, 3)
-    # <cof F>: the response of <P> to a uniform pressure shift
-    cof = np.linalg.det(Fp)[:, None, None] * np.linalg.inv(Fp).transpose(0, 2, 1)
-    C[...] = cof
-    cbar = np.tensordot(C.reshape(problem.nv, problem.nq, 3, 3), problem.w, axes=(1, 0)).mean(axis=0)
+    """Shift the (undetermined) mean pressure so that the mean hydrostatic Cauchy stress is zero.
+
+    Uses the stress of the last evaluation, which is the accepted line-search state.
+    """
+    Pbar = problem.disc.mean(problem.P)
+    cof = np.empty_like(problem.dF)  # scratch: <J F^-T> is the response of <P> to a uniform pressure
+    nh.cofactors(problem.F.reshape(-1, 3, 3), cof.reshape(-1, 3, 3))
+    cbar = problem.disc.mean(cof)
     c = np.trace(Pbar @ Fbar.T) / np.trace(cbar @ Fbar.T)
     problem.p[problem.inc] += c

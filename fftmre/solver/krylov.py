@@ -46,6 +46,7 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
     oldb, beta, dbar, epsln, phibar = 0.0, beta1, 0.0, 0.0, beta1
     cs, sn = -1.0, 0.0
     w = np.zeros(n)
+    w1 = np.zeros(n)
     w2 = np.zeros(n)
     r2 = r1.copy()
     v = np.empty(n)
@@ -73,9 +74,12 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
         cs, sn = gbar / gamma, beta / gamma
         phi = cs * phibar
         phibar = sn * phibar
-        w1 = w2
-        w2 = w
-        w = (v - oldeps * w1 - delta * w2) / gamma
+        # w_new = (v - oldeps w1 - delta w2) / gamma, rotating the three buffers in place
+        w1, w2, w = w2, w, w1
+        np.multiply(w1, -oldeps, out=w)
+        w += v
+        w -= delta * w2
+        w *= 1.0 / gamma
         x += phi * w
         info.iterations = k
         info.residual = phibar
