@@ -81,6 +81,10 @@ def test_laminate_shear_along_layers(disc):
     assert np.allclose(np.diag(Fm), 1.0, atol=1e-8)
     assert abs(Fm[0, 1]) < 1e-8 and abs(Fm[1, 2]) < 1e-8
     assert np.abs(res.P[-1] - np.diag(np.diag(res.P[-1]))).max() == pytest.approx(tau, rel=1e-7)
+    # pressure in the paper's convention P = mu F - p F^-T: P33 = mu - p = 0 in every layer
+    p = res.fields["pressure"]
+    assert np.allclose(p[phase == 0], mats[0].mu, rtol=1e-6)
+    assert np.allclose(p[phase == 1], mats[1].mu, rtol=1e-6)
 
 
 @pytest.mark.parametrize("disc", ["fe", "fourier"])

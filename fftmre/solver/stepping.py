@@ -100,7 +100,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     threads : int, FFT and kernel threads (default: all cores from 32^3 voxels on, one below).
     fft_backend, planner : see :class:`fftmre.grid.Grid`.
     fields : bool
-        Keep the final local fields in ``Result.fields`` (F, P, pressure, J, phase, u).
+        Keep the final local fields in ``Result.fields``: voxel-averaged F, P (Pa), pressure (Pa, the
+        paper's convention P = mu F - p J F^-T), J, phase, and the displacement fluctuation u (m).
     verbose : 0, 1 (a line per increment) or 2 (a line per Newton iteration); uses logging "fftmre".
     on_increment : callable(result, k), called after every accepted nominal increment k.
 
@@ -262,8 +263,17 @@ def _fields(problem, sigma0, phase):
     sh = problem.grid.shape
     Fv = np.tensordot(problem.F, w, axes=(1, 0))  # voxel averages (n_voxels, 3, 3)
     Pv = np.tensordot(problem.P, w, axes=(1, 0)) * sigma0
-    J = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq) @ w
+    Jq = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq)
+    J = Jq @ w
+    # the paper writes P = mu F - p J F^-T; the isochoric energies used here give the same stress
+    # with p_paper = p + mu J^-2/3 I1 / 3 (per quadrature point, averaged over the voxel)
+    I1 = (problem.F ** 2).sum(axis=(2, 3))
+    mu = np.zeros(problem.nv)
+    for pid, mat, vox, pts in problem.model.phases:
+        mu[vox] = mat.mu / sigma0
+    p_paper = problem.p + mu * ((Jq ** (-2.0 / 3.0) * I1 / 3.0) @ w)
+    p_paper[~problem.model.incompressible_mask] = 0.0
     return {
-        "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (problem.p * sigma0).reshape(sh),
+        "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (p_paper * sigma0).reshape(sh),
         "J": J.reshape(sh), "phase": np.asarray(phase).copy(), "u": np.moveaxis(problem.u.copy(), 0, -1),
     }
