@@ -35,7 +35,7 @@ def test_cg_solves_spd_and_flags_negative_curvature():
     assert not info.converged and "negative curvature" in info.breakdown
 
 
-def test_relative_tolerance_is_met_not_exceeded_much():
+def test_stopping_test_guarantees_the_requested_tolerance():
     A, D, b = _system(False, seed=3)
     for rtol in (1e-2, 1e-6):
         x, info = cg(lambda v: A @ v, b, lambda r: D @ r, rtol=rtol, maxiter=500)

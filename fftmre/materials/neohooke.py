@@ -199,32 +199,35 @@ def jacobians(F, out):
 @numba.njit(cache=True, parallel=True)
 def compressible_neohooke(F, idx, mu, kappa, P, A):
     """P and tangent A of the isochoric-split neo-Hookean at the points idx (A rows by idx order)."""
-    for n in numba.prange(idx.size):
-        m = idx[n]
-        f = F[m]
-        J = det3(f)
+    nchunk = (idx.size + _CHUNK - 1) // _CHUNK
+    for ch in numba.prange(nchunk):
         C = np.empty((3, 3))
-        cof3(f, C)
-        Fit = C / J  # F^-T
-        I1 = 0.0
-        for i in range(3):
-            for j in range(3):
-                I1 += f[i, j] * f[i, j]
-        a = mu * J ** (-2.0 / 3.0)
-        lnJ = np.log(J)
-        for i in range(3):
-            for j in range(3):
-                P[m, i, j] = a * (f[i, j] - I1 / 3.0 * Fit[i, j]) + kappa * lnJ * Fit[i, j]
-        for i in range(3):
-            for j in range(3):
-                for k in range(3):
-                    for l in range(3):
-                        v = a * ((1.0 if (i == k and j == l) else 0.0)
-                                 - 2.0 / 3.0 * (f[i, j] * Fit[k, l] + Fit[i, j] * f[k, l])
-                                 + 2.0 / 9.0 * I1 * Fit[i, j] * Fit[k, l]
-                                 + I1 / 3.0 * Fit[i, l] * Fit[k, j])
-                        v += kappa * (Fit[i, j] * Fit[k, l] - lnJ * Fit[i, l] * Fit[k, j])
-                        A[n, i, j, k, l] = v
+        Fit = np.empty((3, 3))
+        for n in range(ch * _CHUNK, min(idx.size, (ch + 1) * _CHUNK)):
+            m = idx[n]
+            f = F[m]
+            J = det3(f)
+            cof3(f, C)
+            I1 = 0.0
+            for i in range(3):
+                for j in range(3):
+                    Fit[i, j] = C[i, j] / J  # F^-T
+                    I1 += f[i, j] * f[i, j]
+            a = mu * J ** (-2.0 / 3.0)
+            lnJ = np.log(J)
+            for i in range(3):
+                for j in range(3):
+                    P[m, i, j] = a * (f[i, j] - I1 / 3.0 * Fit[i, j]) + kappa * lnJ * Fit[i, j]
+            for i in range(3):
+                for j in range(3):
+                    for k in range(3):
+                        for l in range(3):
+                            v = a * ((1.0 if (i == k and j == l) else 0.0)
+                                     - 2.0 / 3.0 * (f[i, j] * Fit[k, l] + Fit[i, j] * f[k, l])
+                                     + 2.0 / 9.0 * I1 * Fit[i, j] * Fit[k, l]
+                                     + I1 / 3.0 * Fit[i, l] * Fit[k, j])
+                            v += kappa * (Fit[i, j] * Fit[k, l] - lnJ * Fit[i, l] * Fit[k, j])
+                            A[n, i, j, k, l] = v
 
 
 # -- Saint-Venant-Kirchhoff: W = lambda/2 (tr E)^2 + mu E:E --
@@ -232,37 +235,41 @@ def compressible_neohooke(F, idx, mu, kappa, P, A):
 @numba.njit(cache=True, parallel=True)
 def saint_venant_kirchhoff(F, idx, lam, mu, P, A):
     """P = F S, S = lambda tr(E) I + 2 mu E, and its tangent at the points idx."""
-    for n in numba.prange(idx.size):
-        m = idx[n]
-        f = F[m]
-        E = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += f[k, i] * f[k, j]
-                E[i, j] = 0.5 * (s - (1.0 if i == j else 0.0))
-        trE = E[0, 0] + E[1, 1] + E[2, 2]
-        S = 2.0 * mu * E
-        for i in range(3):
-            S[i, i] += lam * trE
-        FFt = f @ f.T
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += f[i, k] * S[k, j]
-                P[m, i, j] = s
-        for i in range(3):
-            for j in range(3):
-                for k in range(3):
-                    for l in range(3):
-                        v = lam * f[i, j] * f[k, l] + mu * f[i, l] * f[k, j]
-                        if i == k:
-                            v += S[l, j]
-                        if j == l:
-                            v += mu * FFt[i, k]
-                        A[n, i, j, k, l] = v
+    nchunk = (idx.size + _CHUNK - 1) // _CHUNK
+    for ch in numba.prange(nchunk):
+        S = np.empty((3, 3))
+        FFt = np.empty((3, 3))
+        for n in range(ch * _CHUNK, min(idx.size, (ch + 1) * _CHUNK)):
+            m = idx[n]
+            f = F[m]
+            for i in range(3):
+                for j in range(3):
+                    c = 0.0  # (F^T F)_ij
+                    b = 0.0  # (F F^T)_ij
+                    for k in range(3):
+                        c += f[k, i] * f[k, j]
+                        b += f[i, k] * f[j, k]
+                    S[i, j] = mu * (c - (1.0 if i == j else 0.0))  # 2 mu E
+                    FFt[i, j] = b
+            trE = 0.5 * (FFt[0, 0] + FFt[1, 1] + FFt[2, 2] - 3.0)  # tr E = (tr F F^T - 3)/2
+            for i in range(3):
+                S[i, i] += lam * trE
+            for i in range(3):
+                for j in range(3):
+                    c = 0.0
+                    for k in range(3):
+                        c += f[i, k] * S[k, j]
+                    P[m, i, j] = c
+            for i in range(3):
+                for j in range(3):
+                    for k in range(3):
+                        for l in range(3):
+                            v = lam * f[i, j] * f[k, l] + mu * f[i, l] * f[k, j]
+                            if i == k:
+                                v += S[l, j]
+                            if j == l:
+                                v += mu * FFt[i, k]
+                            A[n, i, j, k, l] = v
 
 
 @numba.njit(cache=True, parallel=True)

@@ -52,7 +52,6 @@ class CellProblem:
         self.dP = np.empty_like(self.F)
         self.Jbar = np.ones(nv)
         self.dc = np.zeros(nv)
-        self.ru = g.empty_real(3)
         self.zu = g.empty_real(3)
         self.inc = model.inc_vox
         # mixed: pressures are Krylov unknowns beside u, a symmetric saddle point solved by MINRES;
@@ -137,8 +136,7 @@ class CellProblem:
     def apply_preconditioner(self, r):
         s = self.slices
         z = np.empty_like(r)
-        self.ru[...] = r[s[0]].reshape(3, *self.grid.shape)
-        self.precond.apply_u(self.ru, self.zu)
+        self.precond.apply_u(r[s[0]].reshape(3, *self.grid.shape), self.zu)
         z[s[0]] = self.zu.ravel()
         if self.has_p:
             self.precond.apply_p(r[s[1]], z[s[1]])

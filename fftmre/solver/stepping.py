@@ -111,13 +111,13 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     increment cannot converge even after ``max_cutbacks`` halvings.
     """
     steps = validate_steps(steps)
-    phase, _ = _phase_map(rve)
+    phase, size = _phase_map(rve)
     n_threads = threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
     previous = numba.get_num_threads()
     # small grids: one thread; a parallel region costs more to synchronise than it saves there
     numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        return _solve(rve, materials, steps, discretization=discretization, tol=tol, tol_J=tol_J,
+        return _solve(phase, size, materials, steps, discretization=discretization, tol=tol, tol_J=tol_J,
                       max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
                       threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
@@ -126,10 +126,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         numba.set_num_threads(previous)
 
 
-def _solve(rve, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
+def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty):
     t_setup = time.perf_counter()
-    phase, size = _phase_map(rve)
     materials = _check_materials(materials, phase)
     for s in steps:
         if s.magnetic is not None:
