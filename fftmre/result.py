@@ -55,6 +55,20 @@ class Result:
             setattr(self, k, np.asarray(v, dtype=dtype))
         return self
 
+    def current_fields(self):
+        """Local fields of the current state (inside ``on_increment``; the final state after the solve)."""
+        fn = getattr(self, "_fields_fn", None)
+        if fn is None:
+            raise RuntimeError("current_fields() is available during and after fftmre.solve only")
+        return fn()
+
+    def checkpoint(self):
+        """Arrays from which ``fftmre.solve(..., restart=checkpoint)`` continues after the last increment."""
+        fn = getattr(self, "_checkpoint_fn", None)
+        if fn is None:
+            raise RuntimeError("checkpoint() is available during and after fftmre.solve only")
+        return fn()
+
     @property
     def n_increments(self):
         return len(self.time) - 1

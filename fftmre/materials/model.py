@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import neohooke as nh
+from . import viscous as vb
 
 
 class MechanicsModel:
@@ -22,7 +23,7 @@ class MechanicsModel:
     stress_scale : float (Pa), divides every modulus
     """
 
-    def __init__(self, materials, phase, nq, weights, stress_scale, penalty=1.0):
+    def __init__(self, materials, phase, nq, weights, stress_scale, penalty=1.0, viscous_update="backward_euler"):
         self.materials = list(materials)
         self.nq = int(nq)
         self.w = np.ascontiguousarray(weights, dtype=np.float64)
@@ -56,6 +57,48 @@ class MechanicsModel:
             if mat.incompressible:
                 self.gamma[vox] = self.penalty * mat.rest_modulus / self.scale
         self._stored = {}
+        # Maxwell branches: state only at the points of phases with mu_v > 0
+        self.viscous_method = vb.method_code(viscous_update)
+        self.dt = 0.0
+        self.branches = []
+        for pid, mat, vox, pts in self.phases:
+            if mat.viscous:
+                n = pts.size
+                Fv = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+                self.branches.append({"pid": pid, "mat": mat, "pts": pts, "Fv_old": Fv, "Fv": Fv.copy(),
+                                      "A": np.empty((n, 3, 3, 3, 3)), "flags": np.zeros(n, np.int32)})
+        self.failed_points = 0
+
+    # -- internal state (viscous branches) ----------------------------------
+    @property
+    def has_state(self) -> bool:
+        return bool(self.branches)
+
+    def begin_increment(self, dt):
+        """Time step (s) of the increment being solved; Fv_old is the last accepted state."""
+        self.dt = float(dt)
+
+    def accept(self):
+        """The increment converged: its Fv becomes the start of the next one."""
+        for b in self.branches:
+            b["Fv_old"][...] = b["Fv"]
+
+    def state(self):
+        """Accepted internal variables, {"Fv_<phase id>": (n_points, 3, 3)} (for checkpoints)."""
+        return {f"Fv_{b['pid']}": b["Fv_old"].copy() for b in self.branches}
+
+    def set_state(self, state):
+        for b in self.branches:
+            key = f"Fv_{b['pid']}"
+            if key in state:
+                b["Fv_old"][...] = state[key]
+
+    def max_det_Fv_error(self):
+        """max |det Fv - 1| over the accepted viscous state (the backward-Euler drift)."""
+        err = 0.0
+        for b in self.branches:
+            err = max(err, float(np.abs(np.linalg.det(b["Fv_old"]) - 1.0).max()))
+        return err
 
     @property
     def all_incompressible(self) -> bool:
@@ -82,6 +125,12 @@ class MechanicsModel:
                 nh.compressible_neohooke(F, pts, mu, mat.kappa / self.scale, P, A)
             else:
                 nh.neohooke_stress(F, pts, mu, P)
+        self.failed_points = 0
+        for b in self.branches:
+            m = b["mat"]
+            vb.isochoric_branch(F, b["pts"], b["Fv_old"], m.mu_v / self.scale, m.tau_v / self.scale, self.dt,
+                                self.viscous_method, b["Fv"], P, b["A"], b["flags"])
+            self.failed_points += int(np.count_nonzero(b["flags"]))
         if self.inc_vox.size:
             nh.pressure_stress(F, self.inc_vox, self.nq, self.w, p, self.gamma, P, Jbar)
         return P
@@ -96,6 +145,8 @@ class MechanicsModel:
                 nh.stored_tangent_apply(self._stored[pid], pts, dF, dP, False)
             else:
                 nh.neohooke_tangent_apply(F, pts, mat.mu / self.scale, dF, dP)
+        for b in self.branches:
+            nh.stored_tangent_apply(b["A"], b["pts"], dF, dP, True)
         if self.inc_vox.size:
             nh.pressure_tangent_apply(F, self.inc_vox, self.nq, self.w, p, self.gamma, Jbar, dF, dp, dP, dc)
         return dP

@@ -755,3 +755,81 @@ def viscous_step(F, Fv_old, mu_v, tau_v, dt, method="backward_euler"):
     viscous_update(Fm, Fvm, float(mu_v), float(tau_v), float(dt), code, Fv_new, P_v, dPdF, flags)
     return (Fv_new.reshape(batch + (3, 3)), P_v.reshape(batch + (3, 3)),
             dPdF.reshape(batch + (3, 3, 3, 3)), flags.reshape(batch))
+
+
+# -- isochoric form for incompressible phases ---------------------------------------------------
+
+@numba.njit(cache=True, parallel=True)
+def isochoric_branch(F, idx, Fv_old, mu_v, tau_v, dt, method, Fv_new, P, A, flags):
+    """Branch of an incompressible phase, evaluated on the isochoric part of F: P[idx] += P_v, A = dP_v/dF.
+
+    psi_v(F) = psi_v^paper(J^-1/3 F): identical to the paper's branch where J = 1, and free of the
+    dilatational stiffness that a pressure per voxel (not per point) could not control.
+    With Fh = J^-1/3 F, Ph = P_v^paper(Fh), s = Ph : Fh (physics in one line)::
+
+        P = J^-1/3 Ph - s/3 F^-T
+
+    and A follows by the chain rule through Fh(F), including dFv/dF of the return map.
+    F, P: (M, 3, 3) all points; idx: (n,) points of the phase; Fv_old, Fv_new (n, 3, 3);
+    A (n, 3, 3, 3, 3); flags (n,) as :func:`viscous_update`.
+    """
+    n = idx.size
+    nchunk = (n + _CHUNK - 1) // _CHUNK
+    for c in numba.prange(nchunk):
+        ws = _workspace()
+        Fh = np.empty((3, 3))
+        Ph = np.empty((3, 3))
+        Ah = np.empty((3, 3, 3, 3))
+        Fi = np.empty((3, 3))
+        G = np.empty((3, 3))
+        H = np.empty((3, 3))
+        ds = np.empty((3, 3))
+        for r in range(c * n // nchunk, (c + 1) * n // nchunk):
+            m = idx[r]
+            J = _inv3(F[m], Fi)  # Fi = F^-1, so F^-T_kl = Fi[l, k]
+            if not (J > 0.0 and math.isfinite(J)):
+                flags[r] = BREAKDOWN
+                for i in range(3):
+                    for j in range(3):
+                        Fv_new[r, i, j] = Fv_old[r, i, j]
+                        for k in range(3):
+                            for l in range(3):
+                                A[r, i, j, k, l] = 0.0
+                continue
+            a = J ** (-1.0 / 3.0)
+            for i in range(3):
+                for j in range(3):
+                    Fh[i, j] = a * F[m, i, j]
+            flags[r] = viscous_point(Fh, Fv_old[r], mu_v, tau_v, dt, method, Fv_new[r], Ph, Ah, ws)
+            s = 0.0
+            for i in range(3):
+                for j in range(3):
+                    s += Ph[i, j] * Fh[i, j]
+            # G = Ah : F, H_kl = F : Ah[:, :, k, l]; GF = G : F
+            GF = 0.0
+            for i in range(3):
+                for j in range(3):
+                    g = 0.0
+                    h = 0.0
+                    for k in range(3):
+                        for l in range(3):
+                            g += Ah[i, j, k, l] * F[m, k, l]
+                            h += F[m, k, l] * Ah[k, l, i, j]
+                    G[i, j] = g
+                    H[i, j] = h
+            for i in range(3):
+                for j in range(3):
+                    GF += G[i, j] * F[m, i, j]
+            PF = s / a  # Ph : F
+            for k in range(3):
+                for l in range(3):
+                    ds[k, l] = a * a * (H[k, l] - Fi[l, k] * GF / 3.0) + a * (Ph[k, l] - Fi[l, k] * PF / 3.0)
+            for i in range(3):
+                for j in range(3):
+                    P[m, i, j] += a * Ph[i, j] - s / 3.0 * Fi[j, i]
+                    for k in range(3):
+                        for l in range(3):
+                            A[r, i, j, k, l] = (-a * Fi[l, k] * Ph[i, j] / 3.0
+                                                + a * a * (Ah[i, j, k, l] - Fi[l, k] * G[i, j] / 3.0)
+                                                - ds[k, l] * Fi[j, i] / 3.0
+                                                + s / 3.0 * Fi[l, i] * Fi[j, k])

@@ -187,6 +187,9 @@ def newton_solve(problem, F_target, opts, log=None):
             bad = ~np.isfinite(problem.P).all(axis=(1, 2, 3))
             vox = _worst_voxel(problem, bad) if bad.any() else None
             raise NewtonFailure("nonfinite", f"non-finite stress (voxel {vox})", it, vox)
+        if problem.model.failed_points:
+            raise NewtonFailure("return_map", f"the viscous return map did not converge at "
+                                f"{problem.model.failed_points} points", it)
         MR = problem.apply_preconditioner(R)
         eu, ej, ef, merit = problem.norms(R, MR)
         jump = np.where(given, F_target - Fbar, 0.0)
@@ -271,7 +274,7 @@ def newton_solve(problem, F_target, opts, log=None):
             J = np.empty(problem.F.shape[0] * problem.nq)
             nh.jacobians(problem.F.reshape(-1, 3, 3), J)
             Jmin_seen = float(J.min())
-            ok = np.all(np.isfinite(Rt)) and Jmin_seen > 0.0
+            ok = np.all(np.isfinite(Rt)) and Jmin_seen > 0.0 and not problem.model.failed_points
             if ok:
                 if has_jump:
                     accepted = True

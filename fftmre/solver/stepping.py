@@ -74,7 +74,8 @@ def _check_fully_prescribed(steps, materials, phase):
 
 def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, max_newton=30,
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
-          fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0):
+          fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
+          viscous_update="backward_euler", restart=None):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -103,7 +104,13 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         Keep the final local fields in ``Result.fields``: voxel-averaged F, P (Pa), pressure (Pa, the
         paper's convention P = mu F - p J F^-T), J, phase, and the displacement fluctuation u (m).
     verbose : 0, 1 (a line per increment) or 2 (a line per Newton iteration); uses logging "fftmre".
-    on_increment : callable(result, k), called after every accepted nominal increment k.
+    on_increment : callable(result, k), called after every accepted nominal increment k; inside it
+        ``result.current_fields()`` gives the local fields of the current state and
+        ``result.checkpoint()`` a dict of arrays from which ``solve(..., restart=...)`` continues.
+    viscous_update : "backward_euler" (the paper's update of Fv, default) | "exponential"
+        (volume preserving). Used only in phases with mu_v > 0.
+    restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
+        the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
     Returns
     -------
@@ -121,13 +128,14 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
                       threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
-                      penalty=penalty)
+                      penalty=penalty, viscous_update=viscous_update, restart=restart)
     finally:
         numba.set_num_threads(previous)
 
 
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
-           threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty):
+           threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
+           viscous_update, restart):
     t_setup = time.perf_counter()
     materials = _check_materials(materials, phase)
     for s in steps:
@@ -152,7 +160,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     beta = float(penalty)
     if not beta > 0:
         raise ValueError(f"penalty must be > 0 (augmentation modulus / shear modulus), got {penalty}")
-    model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta)
+    model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,
+                           viscous_update=viscous_update)
     if model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
         lam0, gamma0 = -2.0 / 3.0, beta
     else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
@@ -166,30 +175,50 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     result.info = {
         "discretization": discretization, "grid": grid.shape, "size": grid.size, "threads": grid.threads,
         "fft_backend": grid.backend, "plan_time": grid.plan_time, "stress_scale": sigma0,
-        "physics": ["mechanics"] + (["incompressibility"] if model.inc_vox.size else []),
+        "physics": ["mechanics"] + (["incompressibility"] if model.inc_vox.size else [])
+                   + ([f"viscosity ({viscous_update})"] if model.has_state else []),
     }
+    n_total = sum(s.increments for s in steps)
+    k_restart = 0
+    if restart is not None:
+        k_restart = _apply_restart(problem, model, restart, n_total)
     R0, info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)
     result.info["setup_time"] = time.perf_counter() - t_setup
     if verbose:
         logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}; "
                     f"set-up {result.info['setup_time']:.2f} s (FFT plans {grid.plan_time:.2f} s)")
-    _record(result, problem, 0.0, info0["Pbar"] * sigma0, dict(newton=0, krylov=0, cutbacks=0, time=0.0,
-                                                           norms=(0.0, 0.0, 0.0)))
-    n_total = sum(s.increments for s in steps)
+    t = float(restart["t"]) if restart is not None else 0.0
+    P0 = np.asarray(restart["P_mech"]) if restart is not None else info0["Pbar"] * sigma0
+    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0)))
+    here = {"F_start": problem.Fbar.copy(), "P_start": P0.copy(), "k": k_restart}
+    result._fields_fn = lambda: _fields(problem, sigma0, phase)
+    result._checkpoint_fn = lambda: _checkpoint(problem, model, result, here, n_total)
     k_inc = 0
-    t = 0.0
     for n_step, step in enumerate(steps, 1):
         free = ~step.F_given
-        F_start = problem.Fbar.copy()
-        P_start = result.P_mech[-1] / sigma0
+        k_first = k_inc + 1
+        if k_inc + step.increments <= k_restart:  # the whole step is already done
+            k_inc += step.increments
+            continue
+        if k_restart >= k_first:  # restarting inside this step: its start state is in the checkpoint
+            F_start, P_start = np.asarray(restart["F_start"]), np.asarray(restart["P_start"]) / sigma0
+        else:
+            F_start = problem.Fbar.copy()
+            P_start = result.P_mech[-1] / sigma0
+        here["F_start"], here["P_start"] = F_start.copy(), P_start * sigma0
         F_end = np.where(step.F_given, step.F_value, 0.0)
         P_end = np.where(free, step.P_value / sigma0, 0.0)
         t0, dur = t, step.duration
+        if restart is not None and k_restart >= k_first:
+            t0 = float(restart["t_start"])
+        here["t_start"] = t0
         dt_nom = dur / step.increments
         dt_sub = dt_nom
         successes = 0
         for i in range(1, step.increments + 1):
             k_inc += 1
+            if k_inc <= k_restart:
+                continue
             t_goal = t0 + dur * i / step.increments
             agg = dict(newton=0, krylov=0, cutbacks=0, time=0.0)
             while t < t_goal - 1e-12 * dur:
@@ -200,6 +229,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 problem.set_control(free, np.where(free, P_t, 0.0))
                 F_target = np.where(step.F_given, F_t, problem.Fbar)
                 snapshot = (problem.u.copy(), problem.p.copy(), problem.Fbar.copy())
+                model.begin_increment(t_next - t)
                 try:
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None)
                 except NewtonFailure as fail:
@@ -222,6 +252,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                             result=result) from None
                     continue
                 t = t_next
+                model.accept()
                 for key in ("newton", "krylov", "time"):
                     agg[key] += st[key]
                 agg["norms"] = st["norms"]
@@ -231,6 +262,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     dt_sub = min(2.0 * dt_sub, dt_nom)
                     successes = 0
             _record(result, problem, t, last_P * sigma0, agg)
+            here["k"] = k_inc
             if verbose:
                 logger.info(f"increment {k_inc}/{n_total} t = {t:.4g} s: {agg['newton']} Newton, "
                             f"{agg['krylov']} Krylov, {agg['cutbacks']} cut-backs, {agg['time']:.2f} s, "
@@ -239,8 +271,39 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 on_increment(result, k_inc)
     if fields:
         result.fields = _fields(problem, sigma0, phase)
+    if model.has_state:
+        result.info["max_det_Fv_error"] = model.max_det_Fv_error()
     result.info["total_time"] = time.perf_counter() - t_setup
     return result.finalize()
+
+
+def _checkpoint(problem, model, result, here, n_total):
+    """Everything needed to continue the solve after the last accepted increment."""
+    state = {"u": problem.u.copy(), "p": problem.p.copy(), "Fbar": problem.Fbar.copy(),
+             "t": np.float64(result.time[-1]), "increment": np.int64(here["k"]), "n_total": np.int64(n_total),
+             "P_mech": np.array(result.P_mech[-1]), "F_start": here["F_start"].copy(),
+             "P_start": np.array(here["P_start"]),
+             "t_start": np.float64(here.get("t_start", 0.0))}
+    state.update(model.state())
+    return state
+
+
+def _apply_restart(problem, model, restart, n_total):
+    need = ("u", "p", "Fbar", "t", "increment", "n_total", "P_mech", "F_start", "P_start", "t_start")
+    missing = [k for k in need if k not in restart]
+    if missing:
+        raise ValueError(f"restart checkpoint lacks {missing}; pass the dict of Result.checkpoint()")
+    if int(restart["n_total"]) != n_total:
+        raise ValueError(f"restart checkpoint is from a load of {int(restart['n_total'])} increments, "
+                         f"this one has {n_total}: restart with the same steps")
+    if np.shape(restart["u"]) != problem.u.shape:
+        raise ValueError(f"restart checkpoint is for a {np.shape(restart['u'])[1:]} grid, "
+                         f"this RVE is {problem.u.shape[1:]}")
+    problem.u[...] = restart["u"]
+    problem.p[...] = restart["p"]
+    problem.Fbar = np.array(restart["Fbar"], dtype=float)
+    model.set_state(restart)
+    return int(restart["increment"])
 
 
 def _reference_lambda(materials, present, sigma0):
@@ -257,6 +320,7 @@ def _record(result, problem, t, Pbar, agg):
 
 
 def _fields(problem, sigma0, phase):
+    problem.model.begin_increment(0.0)  # the accepted state itself: no further viscous flow
     problem.evaluate(problem.u, problem.p, problem.Fbar)
     w = problem.w
     sh = problem.grid.shape
