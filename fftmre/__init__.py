@@ -1,20 +1,26 @@
 """fftmre: FFT-based homogenization of soft magnetorheological elastomers on voxel RVEs.
 
-Public API: microstructures (lattice, laminate, single_sphere, random_spheres),
-materials (Material, paper_materials), loads (Step) and the solver (solve).
-All quantities are SI: Pa, s, T, A/m, m.
+Public API: microstructures (lattice, laminate, single_sphere, random_spheres, particle_chain),
+materials (Material, paper_materials), loads (Step), the solver (solve), the magnetic-only solve
+(solve_magnetic), Monte-Carlo ensembles (ensemble), scenes (Scene, load_scene, scenes), outputs
+(read_result) and analysis (relaxation_time). All quantities are SI: Pa, s, T, A/m, m.
 """
+from . import scenes
+from .analysis import relaxation_time
+from .calibrate import calibrate_matrix
+from .ensemble import EnsembleResult, ensemble
 from .loading import LoadError, Step
+from .magnetostatics import solve_magnetic
 from .materials import MU0, Material, paper_materials
+from .microstructure import RVE, laminate, lattice, particle_chain, random_spheres, single_sphere
+from .output import read_result
 from .result import Result
+from .scene import Scene, SceneError, SceneStep, load_scene
 from .solver import ConvergenceError, solve
-
-try:
-    from .microstructure import RVE, laminate, lattice, random_spheres, single_sphere  # noqa: F401
-except ImportError:  # pragma: no cover - while the microstructure package is incomplete
-    pass
 
 __version__ = "0.1.0"
 
 __all__ = ["Step", "LoadError", "Material", "paper_materials", "MU0", "Result", "solve", "ConvergenceError",
-           "RVE", "lattice", "laminate", "single_sphere", "random_spheres"]
+           "RVE", "lattice", "laminate", "single_sphere", "random_spheres", "particle_chain",
+           "solve_magnetic", "ensemble", "EnsembleResult", "Scene", "SceneStep", "SceneError", "load_scene",
+           "scenes", "read_result", "relaxation_time", "calibrate_matrix"]

@@ -406,4 +406,77 @@ def calibrate_matrix(curves, x0=None, *, model="ode", max_dt=None, labels=None,
                              rms, int(res.nfev), cov, tables, fitted, list(labels))
 
 
-__all__ = ["calibrate_matrix", "MatrixCalibration", "CalibrationError"]
+def rve_response(mu, mu_v, tau_v, table, rve, particle, solve_options=None):
+    """Nominal stress P33 (Pa) of an RVE with the matrix (mu, mu_v, tau_v) at the instants of a
+    (time, stretch, stress) table: one increment per sample interval, stress-free lateral faces."""
+    from .loading import Step
+    from .materials import Material
+    from .solver import solve
+
+    t, lam = table[:, 0], table[:, 1]
+    steps = [Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, float(lam[i])]],
+                  P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]], duration=float(t[i] - t[i - 1]), increments=1)
+             for i in range(1, t.size)]
+    matrix = Material(mu=mu, mu_v=mu_v, tau_v=tau_v)
+    res = solve(rve, [matrix, particle], steps, **(solve_options or {}))
+    return res.P_mech[:, 2, 2]
+
+
+def calibrate_rve(curves, rve, particle, x0=None, *, solve_options=None, labels=None, max_nfev=60):
+    """Fit the matrix (mu, mu_v, tau_v) so that a particle-filled RVE reproduces uniaxial curves.
+
+    The slow path of :func:`calibrate_matrix`: every model evaluation is a full ``fftmre.solve`` of
+    ``rve`` (matrix = phase 0, ``particle`` = phase 1) over each curve's instants, so use small
+    grids and few samples. ``x0`` defaults to the homogeneous fit of the same curves (an upper
+    bound of the matrix moduli, the particles stiffening the RVE). Jacobians by finite differences
+    in the logarithms of the parameters. Returns a :class:`MatrixCalibration`.
+    """
+    if isinstance(curves, (str, os.PathLike)) or (isinstance(curves, np.ndarray) and curves.ndim == 2):
+        curves = [curves]
+    if labels is None:
+        labels = [f"curve {k}" for k in range(len(curves))]
+    tables = []
+    for k, (curve, label) in enumerate(zip(curves, labels)):
+        arr = _load(curve, label)
+        _validate(arr, label, HOLD_RISE_TOL)
+        if abs(arr[0, 1] - 1.0) > 1e-12:
+            raise ValueError(f"{label}: an RVE curve must start from the undeformed state (stretch 1), "
+                             f"got {arr[0, 1]}")
+        tables.append(arr)
+    if x0 is None:
+        h = calibrate_matrix(tables)
+        x0 = (h.mu, h.mu_v, h.tau_v)
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (3,) or not np.all(np.isfinite(x0)) or np.any(x0 <= 0.0):
+        raise ValueError(f"x0 must be three positive numbers (mu, mu_v, tau_v), got {x0}")
+    scales = [np.max(np.abs(arr[:, 2])) for arr in tables]
+    data = np.concatenate([arr[:, 2] / sc for arr, sc in zip(tables, scales)])
+
+    def model(z):
+        mu, mu_v, tau_v = np.exp(z)
+        return [rve_response(mu, mu_v, tau_v, arr, rve, particle, solve_options) for arr in tables]
+
+    def fun(z):
+        return np.concatenate([m / sc for m, sc in zip(model(z), scales)]) - data
+
+    z0 = np.log(x0)
+    res = least_squares(fun, z0, jac="2-point", diff_step=1e-4, method="trf", x_scale=1.0,
+                        ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+    if not res.success or not np.all(np.isfinite(res.x)):
+        raise CalibrationError(f"the RVE fit did not converge after {res.nfev} evaluations ({res.message})")
+    mu, mu_v, tau_v = np.exp(res.x)
+    n_data = data.size
+    s2 = 2.0 * res.cost / max(n_data - 3, 1)
+    try:
+        cov = s2 * np.linalg.inv(res.jac.T @ res.jac)
+    except np.linalg.LinAlgError:
+        cov = np.full((3, 3), np.inf)
+    se = np.exp(res.x) * np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    fitted = model(res.x)
+    resid = np.concatenate([f - arr[:, 2] for f, arr in zip(fitted, tables)])
+    return MatrixCalibration(float(mu), float(mu_v), float(tau_v), float(se[0]), float(se[1]), float(se[2]),
+                             float(np.sqrt(np.mean(resid ** 2))), int(res.nfev), cov, tables, fitted,
+                             list(labels))
+
+
+__all__ = ["calibrate_matrix", "calibrate_rve", "rve_response", "MatrixCalibration", "CalibrationError"]

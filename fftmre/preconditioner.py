@@ -124,3 +124,41 @@ class MechanicalPreconditioner:
         o = out.reshape(self.grid.shape)
         np.multiply(self.s, self._pr, out=o)
         return out
+
+
+class MagneticPreconditioner:
+    """Inverse of the reference operator G^T w mu_ref G of the discretization, by FFT.
+
+    ``k0(xi) = mu_ref sum_q w_q |D_q(xi)|^2`` is a real scalar per frequency; frequencies where it
+    vanishes (the mean; for ``"fourier"`` also the Nyquist-only modes) are mapped to 0.
+    """
+
+    def __init__(self, disc, mu_ref):
+        self.grid = grid = disc.grid
+        self.mu_ref = float(mu_ref)
+        if not self.mu_ref > 0:
+            raise ValueError(f"reference permeability must be > 0, got {mu_ref}")
+        D = disc.symbols()
+        k0 = np.zeros(grid.cshape)
+        for q in range(D.shape[0]):
+            for d in range(3):
+                k0 += disc.weights[q] * (D[q, d].real ** 2 + D[q, d].imag ** 2)
+        del D
+        kmax = k0.max()
+        ok = k0 > 1e-12 * kmax
+        kinv = np.zeros(grid.cshape)
+        kinv[ok] = 1.0 / (self.mu_ref * k0[ok])
+        kinv[0, 0, 0] = 0.0
+        self.kinv = kinv
+        self.symbol = k0  # sum_q w_q |D_q|^2 (1/m^2)
+        self._rh = grid.empty_complex(1)
+        self._zr = grid.empty_real(1)
+
+    def apply(self, r, out):
+        """out = (G^T w mu_ref G)^+ r for a nodal scalar field (any shape with n1*n2*n3 entries)."""
+        g = self.grid
+        g.rfft(r.reshape((1,) + g.shape), self._rh)
+        self._rh *= self.kinv
+        g.irfft(self._rh, self._zr)
+        out.reshape(self._zr.shape)[...] = self._zr
+        return out

@@ -20,6 +20,9 @@ class Result:
     wall_time : (n+1,) s spent on each increment
     max_J_error : (n+1,) max |Jbar - 1| over incompressible voxels at convergence
     residual : (n+1,) final equilibrium residual (dimensionless strain)
+    H, B : (n+1, 3) average Lagrangian field (A/m) and induction (T); zero without a field
+    b, h, m : (n+1, 3) Eulerian average induction b = J^-1 Fbar <B> (T), field h = Fbar^-T Hbar (A/m)
+        and magnetization m = b/mu0 - h (A/m)
     fields : dict of final local fields when requested (see :func:`fftmre.solve`)
     converged : bool, False if the solve stopped early (then ``error`` says why)
     info : dict, solver set-up (discretization, active physics, plan and compile times, ...)
@@ -35,13 +38,18 @@ class Result:
     wall_time: list = field(default_factory=list)
     max_J_error: list = field(default_factory=list)
     residual: list = field(default_factory=list)
+    H: list = field(default_factory=list)
+    B: list = field(default_factory=list)
+    b: list = field(default_factory=list)
+    h: list = field(default_factory=list)
+    m: list = field(default_factory=list)
     fields: dict = field(default_factory=dict)
     converged: bool = True
     error: str = ""
     info: dict = field(default_factory=dict)
 
     _HISTORY = ("time", "F", "P", "P_mech", "newton_iterations", "krylov_iterations", "cutbacks",
-                "wall_time", "max_J_error", "residual")
+                "wall_time", "max_J_error", "residual", "H", "B", "b", "h", "m")
 
     def append(self, **row):
         for k in self._HISTORY:

@@ -135,3 +135,25 @@ def test_calibration_rejects_malformed_curves(tmp_path):
 def test_calibration_reports_non_convergence():
     with pytest.raises(CalibrationError, match="did not converge after 1 evaluations"):
         calibrate_matrix(synthetic_curves(), max_nfev=1)
+
+
+def test_rve_calibration_recovers_the_matrix_of_a_laminate():
+    """Slow path: synthetic curves of a particle-filled RVE at two rates give back the matrix."""
+    import fftmre
+    from fftmre.calibrate import calibrate_rve, rve_response
+
+    phase = np.zeros((2, 2, 4), int)
+    phase[:, :, 3] = 1  # layers normal to the load: a stiff layer in series with the matrix
+    particle = fftmre.Material(mu=20e3)
+    true = (1.0e3, 1.5e3, 0.2e3)
+    curves = []
+    for t_end in (0.05, 0.5):
+        t = np.linspace(0.0, t_end, 6)
+        lam = 1.0 - 0.1 * t / t_end
+        table = np.column_stack((t, lam, np.zeros_like(t)))
+        table[:, 2] = rve_response(*true, table, phase, particle)
+        curves.append(table)
+    fit = calibrate_rve(curves, phase, particle, x0=(1.5e3, 1.0e3, 0.3e3))
+    assert fit.mu == pytest.approx(true[0], rel=0.02)
+    assert fit.mu_v == pytest.approx(true[1], rel=0.02)
+    assert fit.tau_v == pytest.approx(true[2], rel=0.02)

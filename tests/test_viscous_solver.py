@@ -99,11 +99,11 @@ def test_cut_back_matches_small_increments(monkeypatch):
     real = stepping.newton_solve
     calls = {"n": 0}
 
-    def failing_once(problem, F_target, opts, log=None):
+    def failing_once(problem, F_target, opts, log=None, **kw):
         calls["n"] += 1
         if calls["n"] == 2:  # the second increment fails once
             raise NewtonFailure("max_iterations", "forced failure", 0)
-        return real(problem, F_target, opts, log)
+        return real(problem, F_target, opts, log, **kw)
 
     monkeypatch.setattr(stepping, "newton_solve", failing_once)
     lam, dt = 0.9, 0.025

@@ -68,6 +68,7 @@ class MechanicsModel:
                 self.branches.append({"pid": pid, "mat": mat, "pts": pts, "Fv_old": Fv, "Fv": Fv.copy(),
                                       "A": np.empty((n, 3, 3, 3, 3)), "flags": np.zeros(n, np.int32)})
         self.failed_points = 0
+        self.multiplier_geometry = False
 
     # -- internal state (viscous branches) ----------------------------------
     @property
@@ -131,6 +132,14 @@ class MechanicsModel:
             vb.isochoric_branch(F, b["pts"], b["Fv_old"], m.mu_v / self.scale, m.tau_v / self.scale, self.dt,
                                 self.viscous_method, b["Fv"], P, b["A"], b["flags"])
             self.failed_points += int(np.count_nonzero(b["flags"]))
+            if self.viscous_method == vb.BACKWARD_EULER:
+                # the paper's update derives from no incremental potential: its exact tangent is
+                # slightly nonsymmetric (1e-7 .. 1e-2 of its size, growing with strain and dt). Its
+                # symmetric part keeps the symmetric Krylov solvers valid at the price of a linear
+                # Newton tail of that relative size.
+                A = b["A"].reshape(-1, 9, 9)
+                A += np.swapaxes(A, 1, 2)
+                A *= 0.5
         if self.inc_vox.size:
             nh.pressure_stress(F, self.inc_vox, self.nq, self.w, p, self.gamma, P, Jbar)
         return P
@@ -148,6 +157,12 @@ class MechanicsModel:
         for b in self.branches:
             nh.stored_tangent_apply(b["A"], b["pts"], dF, dP, True)
         if self.inc_vox.size:
+            if self.multiplier_geometry:
+                # geometric stiffness of the multiplier p alone: the penalty's share gamma (Jbar - 1) is
+                # large and indefinite away from the solution and vanishes at it (Jbar = 1), so Newton
+                # keeps its asymptotic rate while CG sees an SPD operator. Passing p + gamma (Jbar - 1)
+                # makes the kernel's total pressure p - gamma (Jbar - 1) equal to p.
+                p = p + self.gamma * (Jbar - 1.0)
             nh.pressure_tangent_apply(F, self.inc_vox, self.nq, self.w, p, self.gamma, Jbar, dF, dp, dP, dc)
         return dP
 

@@ -24,19 +24,24 @@ import numpy as np
 
 from ..materials import neohooke as nh
 from .errors import NewtonFailure
-from .krylov import cg, minres
+from .krylov import cg, gmres, minres
 
 
 class CellProblem:
-    """Fields, residual, tangent operator and preconditioner of one RVE on one discretization."""
+    """Fields, residual, tangent operator and preconditioner of one RVE on one discretization.
 
-    def __init__(self, disc, model, precond, mu0=1.0, mixed=True):
+    With a :class:`~fftmre.materials.magnetic_model.MagneticModel` the unknowns gain the nodal
+    potential fluctuation phi (H_q = Hbar - grad_q phi) and the free components h of Hbar
+    (B- or b-control); the residual of phi is G^T (w B), the gradient of the same energy, so the
+    system stays symmetric: a minimum in u, a maximum in phi (MINRES).
+    """
+
+    def __init__(self, disc, model, precond, mu0=1.0, mixed=True, magnetic=None, magnetic_precond=None):
         self.disc = disc
-        self.grid = disc.grid
+        self.grid = g = disc.grid
         self.model = model
         self.precond = precond
         self.mu0 = float(mu0)
-        g = self.grid
         nv, nq = g.n_voxels, disc.nq
         self.nv, self.nq = nv, nq
         self.w = disc.weights
@@ -58,30 +63,61 @@ class CellProblem:
         # otherwise (and without incompressible phases) the system is SPD and CG is used, the
         # pressures being augmented-Lagrangian multipliers updated between converged Newton solves
         self.has_constraint = self.inc.size > 0
-        self.has_p = self.has_constraint and mixed
+        self.magnetic = magnetic
+        self.has_phi = magnetic is not None
+        self.has_p = self.has_constraint and (mixed or self.has_phi)  # a field makes it a saddle point anyway
         self._zero_p = np.zeros(nv)
+        if self.has_phi:
+            self.mprecond = magnetic_precond
+            self.phi = g.empty_real(1)
+            self.phi[...] = 0.0
+            self.Hbar = np.zeros(3)
+            self.H = np.empty((nv, nq, 1, 3))
+            self.dH = np.empty_like(self.H)
+            self.dB = np.empty((nv * nq, 3))
+            self.zphi = g.empty_real(1)
+        self.P_offset = np.zeros((3, 3))  # <P> - <P_mech> of the last evaluation (lagged in the Jacobian)
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
 
     # -- control -----------------------------------------------------------
-    def set_control(self, free, P_target):
-        """free[i,j]: Fbar_ij is unknown and <P>_ij = P_target_ij is imposed."""
+    def set_control(self, free, P_target, H_free=None, B_target=None, stress_measure="paper"):
+        """free[i,j]: Fbar_ij is unknown and <P_mech>_ij = P_target_ij is imposed.
+
+        H_free[k]: Hbar_k is unknown and <B>_k = B_target_k (a callable of Fbar for b-control).
+        """
         self.free = np.asarray(free, bool)
         self.free_idx = np.flatnonzero(self.free.ravel())
         self.nf = self.free_idx.size
         self.P_target = np.asarray(P_target, float)
+        self.H_free = np.zeros(3, bool) if H_free is None else np.asarray(H_free, bool)
+        self.h_idx = np.flatnonzero(self.H_free)
+        self.nh = self.h_idx.size if self.has_phi else 0
+        self.B_target = B_target
+        self.stress_measure = stress_measure
+        # under a field the controlled averages (<P_mech>, a b-control target) are not derivatives of
+        # the energy: their exact rows make the Newton system nonsymmetric (GMRES)
+        self.nonsymmetric = self.has_phi and (self.nf > 0 or callable(B_target))
         nv = self.nv
-        npr = nv if self.has_p else 0
-        self.slices = (slice(0, 3 * nv), slice(3 * nv, 3 * nv + npr), slice(3 * nv + npr, 3 * nv + npr + self.nf))
-        self.size = 3 * nv + npr + self.nf
+        sizes = [3 * nv, nv if self.has_p else 0, self.nf, nv if self.has_phi else 0, self.nh]
+        ends = np.cumsum(sizes)
+        # slices: 0 u, 1 p, 2 free Fbar, 3 phi, 4 free Hbar
+        self.slices = tuple(slice(int(e - n), int(e)) for e, n in zip(ends, sizes))
+        self.size = int(ends[-1])
         self.Cff_inv = self.precond.macro_inverse(self.free_idx) / nv
+        if self.has_phi:
+            self.Chh_inv = 1.0 / (nv * self.mprecond.mu_ref)
 
     @property
     def gauge(self):
         """The mean pressure is undetermined when Fbar is fully prescribed and every phase is incompressible."""
         return self.nf == 0 and self.model.all_incompressible
 
+    def _B_target(self, Fbar):
+        t = self.B_target
+        return t(Fbar) if callable(t) else np.asarray(t, float)
+
     # -- residual ----------------------------------------------------------
-    def evaluate(self, u, p, Fbar):
+    def evaluate(self, u, p, Fbar, phi=None, Hbar=None):
         """Stress, residual and its norms at a state. Returns (R, info dict)."""
         F = self.F
         self.disc.gradient(u, F)
@@ -90,28 +126,67 @@ class CellProblem:
         P = self.P.reshape(-1, 3, 3)
         self.model.stress(Fp, p, P, self.Jbar)
         R = np.zeros(self.size)
-        ru = R[self.slices[0]].reshape(3, *self.grid.shape)
+        s = self.slices
+        info = {}
+        if self.has_phi:
+            phi = self.phi if phi is None else phi
+            Hbar = self.Hbar if Hbar is None else Hbar
+            Pmech_bar = self.disc.mean(self.P)
+            self.disc.gradient(phi, self.H)
+            np.subtract(Hbar, self.H, out=self.H)
+            self.magnetic.evaluate(Fp, self.H.reshape(-1, 3), P)
+            B = self.magnetic.B
+            self.disc.divergence(B.reshape(self.nv, self.nq, 1, 3), R[s[3]].reshape(1, *self.grid.shape))
+            Bbar = np.tensordot(self.w, B.reshape(self.nv, self.nq, 3).mean(axis=0), axes=(0, 0))
+            info["Bbar"] = Bbar
+            info["Hbar"] = np.array(Hbar)
+        ru = R[s[0]].reshape(3, *self.grid.shape)
         self.disc.divergence(self.P, ru)
         Pbar = self.disc.mean(self.P)
+        if self.has_phi:
+            self._lin = (np.array(Fbar, float), Bbar)
+            info["Pmech"] = self._mechanical_measure(Pbar, Pmech_bar, Fbar, Bbar)
+            self.P_offset = Pbar - info["Pmech"]
+        else:
+            info["Pmech"] = Pbar
+            self.P_offset = np.zeros((3, 3))
+        info["Pbar"] = Pbar
         if self.has_p:
-            rp = R[self.slices[1]]
+            rp = R[s[1]]
             rp[self.inc] = -(self.Jbar[self.inc] - 1.0)
-        dPf = (Pbar - self.P_target).ravel()[self.free_idx]
-        R[self.slices[2]] = self.nv * dPf
-        return R, {"Pbar": Pbar, "dP_free": dPf}
+        dPf = (info["Pmech"] - self.P_target).ravel()[self.free_idx]
+        R[s[2]] = self.nv * dPf
+        info["dP_free"] = dPf
+        if self.nh:
+            dB = (self._B_target(Fbar) - Bbar)[self.h_idx]
+            R[s[4]] = self.nv * dB
+            info["dB_free"] = dB
+        return R, info
+
+    def _mechanical_measure(self, Pbar, Pmech_bar, Fbar, Bbar):
+        """The average stress the mechanical control acts on (physics.md section 5)."""
+        if self.stress_measure == "paper":
+            return Pmech_bar
+        # "danas": total average stress minus the Maxwell stress of bbar in the surrounding vacuum
+        return Pbar - _vacuum_maxwell(Fbar, Bbar)
 
     def norms(self, R, MR):
-        """Dimensionless norms of the residual: equilibrium (rms strain), |J-1|max, stress BC."""
+        """Dimensionless norms of the residual: equilibrium (rms strain and field), |J-1|max, averages."""
         s = self.slices
         n = self.nv * self.mu0
-        eu = math.sqrt(max(float(R[s[0]] @ MR[s[0]]), 0.0) / n)
+        eu = float(R[s[0]] @ MR[s[0]])
+        if self.has_phi:
+            eu += float(R[s[3]] @ MR[s[3]])
+        eu = math.sqrt(max(eu, 0.0) / n)
         ej = float(np.abs(self.Jbar[self.inc] - 1.0).max()) if self.has_constraint else 0.0
         ef = float(np.abs(R[s[2]]).max()) / (self.nv * self.mu0) if self.nf else 0.0
+        if self.nh:
+            ef = max(ef, float(np.abs(R[s[4]]).max()) / self.nv)
         merit = max(float(R @ MR), 0.0) / n
         return eu, ej, ef, merit
 
     # -- linear operator ---------------------------------------------------
-    def apply(self, x, dFbar_given=None):
+    def apply(self, x, dFbar_given=None, dHbar_given=None):
         """A x: the linearized residual (state of the last :meth:`evaluate`)."""
         s = self.slices
         du = x[s[0]].reshape(3, *self.grid.shape)
@@ -126,11 +201,34 @@ class CellProblem:
         self.model.tangent_apply(self.F.reshape(-1, 3, 3), self.p, self.Jbar, self.dF.reshape(-1, 3, 3),
                                  dp, self.dP.reshape(-1, 3, 3), self.dc)
         y = np.zeros(self.size)
+        if self.has_phi:
+            dPmech_bar = self.disc.mean(self.dP)
+            dHbar = np.zeros(3)
+            dHbar[self.h_idx] = x[s[4]]
+            if dHbar_given is not None:
+                dHbar = dHbar + dHbar_given
+            self.disc.gradient(x[s[3]].reshape(1, *self.grid.shape), self.dH)
+            np.subtract(dHbar, self.dH, out=self.dH)
+            self.magnetic.tangent_apply(self.dF.reshape(-1, 3, 3), self.dH.reshape(-1, 3),
+                                        self.dP.reshape(-1, 3, 3), self.dB)
+            self.disc.divergence(self.dB.reshape(self.nv, self.nq, 1, 3), y[s[3]].reshape(1, *self.grid.shape))
+            dBbar = np.tensordot(self.w, self.dB.reshape(self.nv, self.nq, 3).mean(axis=0), axes=(0, 0))
+            if self.nh:
+                dBt = _directional(self._B_target, self._lin[0], dFbar) if callable(self.B_target) else 0.0
+                y[s[4]] = self.nv * (dBt - dBbar)[self.h_idx]
         self.disc.divergence(self.dP, y[s[0]].reshape(3, *self.grid.shape))
         if self.has_p:
             y[s[1]][self.inc] = -self.dc[self.inc]
         if self.nf:
-            y[s[2]] = self.nv * self.disc.mean(self.dP).ravel()[self.free_idx]
+            if not self.has_phi:
+                dPc = self.disc.mean(self.dP)
+            elif self.stress_measure == "paper":
+                dPc = dPmech_bar
+            else:
+                Fb, Bb = self._lin
+                dPc = self.disc.mean(self.dP) - _directional(lambda F, B: _vacuum_maxwell(F, B), Fb, dFbar,
+                                                             Bb, dBbar)
+            y[s[2]] = self.nv * dPc.ravel()[self.free_idx]
         return y
 
     def apply_preconditioner(self, r):
@@ -143,14 +241,33 @@ class CellProblem:
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure
                 z[s[1]] -= z[s[1]].mean()
         z[s[2]] = self.Cff_inv @ r[s[2]]
+        if self.has_phi:
+            self.mprecond.apply(r[s[3]], self.zphi)
+            z[s[3]] = self.zphi.ravel()
+            z[s[4]] = self.Chh_inv * r[s[4]]
         return z
+
+
+def _vacuum_maxwell(Fbar, Bbar):
+    """J sigma_M Fbar^-T: the Maxwell stress of bbar = Fbar <B> / J in vacuum, as a nominal stress (mu0 = 1)."""
+    J = np.linalg.det(Fbar)
+    b = Fbar @ Bbar / J
+    sigma_M = np.outer(b, b) - 0.5 * (b @ b) * np.eye(3)
+    return J * sigma_M @ np.linalg.inv(Fbar).T
+
+
+def _directional(f, F, dF, B=None, dB=None, h=1e-30):
+    """Directional derivative of a smooth matrix function by the complex step (exact to round-off)."""
+    if B is None:
+        return f(F + 1j * h * dF).imag / h
+    return f(F + 1j * h * dF, B + 1j * h * dB).imag / h
 
 
 class NewtonOptions:
     """Tolerances and bounds of the Newton-Krylov solve (all dimensionless)."""
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
-                 line_search=8, stagnation=4):
+                 line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
@@ -158,6 +275,8 @@ class NewtonOptions:
         self.max_krylov = int(max_krylov)
         self.line_search = int(line_search)
         self.stagnation = int(stagnation)
+        self.forcing_power = float(forcing_power)
+        self.forcing_power_coef = float(forcing_power_coef)
 
 
 def _worst_voxel(problem, values):
@@ -165,11 +284,13 @@ def _worst_voxel(problem, values):
     return tuple(int(v) for v in np.unravel_index(i, problem.grid.shape))
 
 
-def newton_solve(problem, F_target, opts, log=None):
-    """Solve one increment in place: problem.u, p, Fbar move to the converged state.
+def newton_solve(problem, F_target, opts, log=None, H_target=None):
+    """Solve one increment in place: problem.u, p, Fbar (and phi, Hbar) move to the converged state.
 
     F_target: (3, 3) average deformation gradient; its prescribed (non-free) components are
-    imposed, the free ones are a start value. Returns a stats dict; raises NewtonFailure.
+    imposed, the free ones are a start value. H_target: (3,) scaled average field, imposed on
+    the components that are not free (magnetic problems only). Returns a stats dict; raises
+    NewtonFailure.
     """
     t0 = time.perf_counter()
     free = problem.free
@@ -179,6 +300,10 @@ def newton_solve(problem, F_target, opts, log=None):
     tol = max(opts.tol, floor)
     stats = {"newton": 0, "krylov": 0, "residual": [], "linear_rtol": []}
     Fbar = problem.Fbar.copy()
+    magnetic = problem.has_phi
+    H_given = ~problem.H_free if magnetic else np.zeros(3, bool)
+    if H_target is None:
+        H_target = problem.Hbar if magnetic else np.zeros(3)
     best = math.inf
     stalled = 0
     for it in range(opts.max_newton + 1):
@@ -193,7 +318,8 @@ def newton_solve(problem, F_target, opts, log=None):
         MR = problem.apply_preconditioner(R)
         eu, ej, ef, merit = problem.norms(R, MR)
         jump = np.where(given, F_target - Fbar, 0.0)
-        has_jump = bool(np.any(jump != 0.0))
+        hjump = np.where(H_given, H_target - problem.Hbar, 0.0) if magnetic else None
+        has_jump = bool(np.any(jump != 0.0)) or magnetic and bool(np.any(hjump != 0.0))
         stats["residual"].append((eu, ej, ef))
         if log:
             log(f"  newton {it}: equilibrium {eu:.3e}  |J-1| {ej:.3e}  stress {ef:.3e}"
@@ -216,6 +342,9 @@ def newton_solve(problem, F_target, opts, log=None):
             stats["time"] = time.perf_counter() - t0
             stats["norms"] = (eu, ej, ef)
             stats["Pbar"] = info["Pbar"]
+            stats["Pmech"] = info["Pmech"]
+            if magnetic:
+                stats["Bbar"], stats["Hbar"] = info["Bbar"], info["Hbar"]
             return stats
         if it == opts.max_newton:
             raise NewtonFailure("max_iterations",
@@ -234,7 +363,7 @@ def newton_solve(problem, F_target, opts, log=None):
         # right-hand side: -R minus the linear response to the remaining prescribed jump
         b = -R
         if has_jump:
-            b -= problem.apply(np.zeros(problem.size), dFbar_given=jump)
+            b -= problem.apply(np.zeros(problem.size), dFbar_given=jump, dHbar_given=hjump)
         if problem.gauge and problem.has_p:
             # the mean volume change cannot move when Fbar is fully prescribed: only the rest of
             # the constraint residual is in the range of the operator
@@ -243,10 +372,10 @@ def newton_solve(problem, F_target, opts, log=None):
         eb = math.sqrt(max(float(b @ Mb), 0.0) / (problem.nv * problem.mu0))
         # inexact Newton forcing on an absolute scale: the rhs of a load jump is dominated by the
         # stiff particles' response, so a relative tolerance would mean nothing there
-        e_ref = float(np.abs(jump).max()) if has_jump else eu
-        target = max(0.1 * tol, min(opts.krylov_tol_max * e_ref, e_ref * e_ref))
+        e_ref = max(float(np.abs(jump).max()), float(np.abs(hjump).max()) if magnetic else 0.0) if has_jump else eu
+        target = max(0.1 * tol, min(opts.krylov_tol_max * e_ref, opts.forcing_power_coef * e_ref ** opts.forcing_power))
         eta = min(0.5, target / max(eb, 1e-300))
-        krylov = minres if problem.has_p else cg
+        krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
         dx, kinfo = krylov(problem.apply, b, problem.apply_preconditioner, rtol=eta, maxiter=opts.max_krylov)
         stats["krylov"] += kinfo.iterations
         if log:
@@ -264,13 +393,21 @@ def newton_solve(problem, F_target, opts, log=None):
         dFf[problem.free_idx] = dx[s[2]]
         dFbar = dFf.reshape(3, 3) + jump
         u0, p0 = problem.u.copy(), problem.p.copy()
+        if magnetic:
+            phi0, H0 = problem.phi.copy(), problem.Hbar.copy()
+            dphi = dx[s[3]].reshape(problem.phi.shape)
+            dH = hjump.copy()
+            dH[problem.h_idx] += dx[s[4]]
+        phi_try = H_try = None
         alpha, accepted = 1.0, False
         Jmin_seen = None
         for _ in range(opts.line_search + 1):
             u_try = u0 + alpha * du
             p_try = p0 + alpha * dx[s[1]] if problem.has_p else p0
             F_try = Fbar + alpha * dFbar
-            Rt, _ = problem.evaluate(u_try, p_try, F_try)
+            if magnetic:
+                phi_try, H_try = phi0 + alpha * dphi, H0 + alpha * dH
+            Rt, info_t = problem.evaluate(u_try, p_try, F_try, phi_try, H_try)
             J = np.empty(problem.F.shape[0] * problem.nq)
             nh.jacobians(problem.F.reshape(-1, 3, 3), J)
             Jmin_seen = float(J.min())
@@ -296,18 +433,20 @@ def newton_solve(problem, F_target, opts, log=None):
         problem.u[...] = u_try
         problem.p[...] = p_try
         Fbar = F_try
+        if magnetic:
+            problem.phi[...] = phi_try
+            problem.Hbar = H_try
         if problem.gauge:
-            _apply_gauge(problem, Fbar)
+            _apply_gauge(problem, Fbar, info_t["Pmech"])
         stats.setdefault("alphas", []).append(alpha)
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _apply_gauge(problem, Fbar):
-    """Shift the (undetermined) mean pressure so that the mean hydrostatic Cauchy stress is zero.
+def _apply_gauge(problem, Fbar, Pbar):
+    """Shift the (undetermined) mean pressure so that the mean hydrostatic mechanical Cauchy stress is zero.
 
-    Uses the stress of the last evaluation, which is the accepted line-search state.
+    Pbar: average mechanical stress of the last evaluation, which is the accepted line-search state.
     """
-    Pbar = problem.disc.mean(problem.P)
     cof = np.empty_like(problem.dF)  # scratch: <J F^-T> is the response of <P> to a uniform pressure
     nh.cofactors(problem.F.reshape(-1, 3, 3), cof.reshape(-1, 3, 3))
     cbar = problem.disc.mean(cof)

@@ -139,3 +139,86 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None):
         p += z
         rho = rho_new
     return x, info
+
+
+def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
+    """Right-preconditioned restarted GMRES minimizing the M-norm of the residual.
+
+    For the nonsymmetric Newton systems (macroscopic rows of magnetic problems). The Arnoldi basis
+    is M-orthonormal: v_i . M v_j = delta_ij, with z_i = M v_i kept beside v_i so that every
+    iteration costs one A and one M, like MINRES; the residual norm is then ||r||_M exactly, the
+    same stopping measure as the symmetric solvers. Classical Gram-Schmidt with one
+    re-orthogonalization (BLAS-2 on the stored basis).
+    """
+    n = b.size
+    info = KrylovInfo()
+    x = np.zeros(n) if x0 is None else x0.copy()
+    m = max(1, int(restart))
+    V = np.empty((m + 1, n))
+    Z = np.empty((m + 1, n))
+    b_norm = None
+    while True:
+        r = b - A(x) if (x0 is not None or info.iterations) else b.copy()
+        z = M(r)
+        beta = float(r @ z)
+        if beta < 0:
+            info.breakdown = "preconditioner is not positive definite"
+            return x, info
+        beta = math.sqrt(beta)
+        if b_norm is None:
+            b_norm = beta
+            info.initial = beta
+        info.residual = beta
+        if beta <= rtol * b_norm or beta == 0.0:
+            info.converged = True
+            return x, info
+        if info.iterations >= maxiter:
+            return x, info
+        V[0] = r / beta
+        Z[0] = z / beta
+        H = np.zeros((m + 1, m))
+        cs = np.zeros(m)
+        sn = np.zeros(m)
+        g = np.zeros(m + 1)
+        g[0] = beta
+        k = 0
+        for j in range(m):
+            w = A(Z[j])
+            pw = M(w)
+            for _ in range(2):  # CGS2
+                h = Z[: j + 1] @ w
+                w -= h @ V[: j + 1]
+                pw -= h @ Z[: j + 1]
+                H[: j + 1, j] += h
+            hn = float(w @ pw)
+            info.iterations += 1
+            hn = math.sqrt(hn) if hn > 0 else 0.0
+            H[j + 1, j] = hn
+            for i in range(j):  # apply the previous rotations to the new column
+                t = cs[i] * H[i, j] + sn[i] * H[i + 1, j]
+                H[i + 1, j] = -sn[i] * H[i, j] + cs[i] * H[i + 1, j]
+                H[i, j] = t
+            d = math.hypot(H[j, j], H[j + 1, j])
+            if d == 0.0:
+                info.breakdown = "GMRES breakdown (zero Hessenberg column)"
+                break
+            cs[j], sn[j] = H[j, j] / d, H[j + 1, j] / d
+            H[j, j], H[j + 1, j] = d, 0.0
+            g[j + 1] = -sn[j] * g[j]
+            g[j] = cs[j] * g[j]
+            k = j + 1
+            info.residual = abs(g[j + 1])
+            if info.residual <= rtol * b_norm or info.iterations >= maxiter or hn == 0.0:
+                break
+            V[j + 1] = w / hn
+            Z[j + 1] = pw / hn
+        if k:
+            y = np.linalg.solve(np.triu(H[:k, :k]), g[:k])
+            x += y @ Z[:k]
+        if info.breakdown:
+            return x, info
+        if info.residual <= rtol * b_norm:
+            info.converged = True
+            return x, info
+        if info.iterations >= maxiter:
+            return x, info

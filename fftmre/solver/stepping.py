@@ -17,9 +17,10 @@ import numpy as np
 from ..discretization import make_discretization
 from ..grid import Grid
 from ..loading import LoadError, validate_steps
-from ..materials.material import Material
+from ..materials.material import MU0, Material
+from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
-from ..preconditioner import MechanicalPreconditioner
+from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
 from .increment import CellProblem, NewtonOptions, newton_solve
@@ -75,7 +76,7 @@ def _check_fully_prescribed(steps, materials, phase):
 def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, max_newton=30,
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
-          viscous_update="backward_euler", restart=None):
+          viscous_update="backward_euler", restart=None, stress_measure="paper"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -109,6 +110,12 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         ``result.checkpoint()`` a dict of arrays from which ``solve(..., restart=...)`` continues.
     viscous_update : "backward_euler" (the paper's update of Fv, default) | "exponential"
         (volume preserving). Used only in phases with mu_v > 0.
+    stress_measure : "paper" (default) | "danas"
+        The average stress that ``Step(P=...)`` prescribes and ``Result.P_mech`` reports under a
+        field: "paper", <P_mech>, the average of the pointwise mechanical stress (physics.md
+        section 5); "danas", the total average stress minus the Maxwell stress of bbar in the
+        surrounding vacuum, J (bbar (x) bbar - |bbar|^2 I / 2) / mu0 Fbar^-T. Without a field both
+        equal the total average stress.
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -128,19 +135,21 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
                       threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
-                      penalty=penalty, viscous_update=viscous_update, restart=restart)
+                      penalty=penalty, viscous_update=viscous_update, restart=restart,
+                      stress_measure=stress_measure)
     finally:
         numba.set_num_threads(previous)
 
 
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
-           viscous_update, restart):
+           viscous_update, restart, stress_measure):
     t_setup = time.perf_counter()
     materials = _check_materials(materials, phase)
-    for s in steps:
-        if s.magnetic is not None:
-            raise NotImplementedError("magnetic loads (H, B, b) are not available in this version of fftmre")
+    if stress_measure not in ("paper", "danas"):
+        raise ValueError(f"stress_measure must be 'paper' or 'danas', got {stress_measure!r}")
+    # only the effects the load calls for: no magnetic keyword in any step, no magnetic solve
+    has_field = any(s.magnetic is not None for s in steps)
     _check_fully_prescribed(steps, materials, phase)
     if verbose and not logger.handlers:
         h = logging.StreamHandler()
@@ -168,7 +177,12 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
     precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
                                        lam0=lam0, gamma0=gamma0)
-    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed")
+    magnetic = mprecond = None
+    if has_field:
+        magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
+        mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
+    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
+                          magnetic=magnetic, magnetic_precond=mprecond)
     opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov)
 
     result = Result()
@@ -176,8 +190,10 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         "discretization": discretization, "grid": grid.shape, "size": grid.size, "threads": grid.threads,
         "fft_backend": grid.backend, "plan_time": grid.plan_time, "stress_scale": sigma0,
         "physics": ["mechanics"] + (["incompressibility"] if model.inc_vox.size else [])
-                   + ([f"viscosity ({viscous_update})"] if model.has_state else []),
+                   + ([f"viscosity ({viscous_update})"] if model.has_state else [])
+                   + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
     }
+    units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
     n_total = sum(s.increments for s in steps)
     k_restart = 0
     if restart is not None:
@@ -188,10 +204,12 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}; "
                     f"set-up {result.info['setup_time']:.2f} s (FFT plans {grid.plan_time:.2f} s)")
     t = float(restart["t"]) if restart is not None else 0.0
-    P0 = np.asarray(restart["P_mech"]) if restart is not None else info0["Pbar"] * sigma0
-    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0)))
+    P0 = np.asarray(restart["P_mech"]) if restart is not None else info0["Pmech"] * sigma0
+    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0)),
+            units, info0, np.asarray(restart["P"]) if restart is not None else info0["Pbar"] * sigma0)
     here = {"F_start": problem.Fbar.copy(), "P_start": P0.copy(), "k": k_restart}
-    result._fields_fn = lambda: _fields(problem, sigma0, phase)
+    result._fields_fn = lambda: _fields(problem, sigma0, phase, units)
+    mag_prev = None  # (kind, scaled end value) of the last magnetic control
     result._checkpoint_fn = lambda: _checkpoint(problem, model, result, here, n_total)
     k_inc = 0
     for n_step, step in enumerate(steps, 1):
@@ -199,6 +217,9 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         k_first = k_inc + 1
         if k_inc + step.increments <= k_restart:  # the whole step is already done
             k_inc += step.increments
+            if has_field and step.magnetic is not None:
+                kind, value = step.magnetic
+                mag_prev = (kind, value / (units[1] if kind == "H" else units[2]))
             continue
         if k_restart >= k_first:  # restarting inside this step: its start state is in the checkpoint
             F_start, P_start = np.asarray(restart["F_start"]), np.asarray(restart["P_start"]) / sigma0
@@ -212,6 +233,12 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         if restart is not None and k_restart >= k_first:
             t0 = float(restart["t_start"])
         here["t_start"] = t0
+        mag = None
+        if has_field:
+            mag, mag_prev = _magnetic_control(step, mag_prev, problem, units, result)
+            if restart is not None and k_restart >= k_first:
+                mag = (mag[0], np.asarray(restart["mag_start"]), mag[2])
+            here["mag_start"] = mag[1]
         dt_nom = dur / step.increments
         dt_sub = dt_nom
         successes = 0
@@ -226,14 +253,28 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 frac = (t_next - t0) / dur
                 F_t = F_start + (F_end - F_start) * frac
                 P_t = P_start + (P_end - P_start) * frac
-                problem.set_control(free, np.where(free, P_t, 0.0))
+                H_target = None
+                if mag is None:
+                    problem.set_control(free, np.where(free, P_t, 0.0), stress_measure=stress_measure)
+                else:
+                    kind, v0, v1 = mag
+                    v_t = v0 + (v1 - v0) * frac
+                    if kind == "H":
+                        problem.set_control(free, np.where(free, P_t, 0.0), np.zeros(3, bool), None,
+                                            stress_measure)
+                        H_target = v_t
+                    elif kind == "B":
+                        problem.set_control(free, np.where(free, P_t, 0.0), np.ones(3, bool), v_t, stress_measure)
+                    else:  # Eulerian b: <B> = det(Fbar) Fbar^-1 b, re-evaluated as Fbar moves
+                        problem.set_control(free, np.where(free, P_t, 0.0), np.ones(3, bool),
+                                            _lagrangian_induction(v_t), stress_measure)
                 F_target = np.where(step.F_given, F_t, problem.Fbar)
-                snapshot = (problem.u.copy(), problem.p.copy(), problem.Fbar.copy())
+                snapshot = _snapshot(problem)
                 model.begin_increment(t_next - t)
                 try:
-                    st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None)
+                    st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                 except NewtonFailure as fail:
-                    problem.u[...], problem.p[...], problem.Fbar = snapshot
+                    _restore(problem, snapshot)
                     agg["cutbacks"] += 1
                     successes = 0
                     dt_sub *= 0.5
@@ -256,12 +297,12 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 for key in ("newton", "krylov", "time"):
                     agg[key] += st[key]
                 agg["norms"] = st["norms"]
-                last_P = st["Pbar"]
+                last_st = st
                 successes += 1
                 if successes >= 2 and dt_sub < dt_nom:
                     dt_sub = min(2.0 * dt_sub, dt_nom)
                     successes = 0
-            _record(result, problem, t, last_P * sigma0, agg)
+            _record(result, problem, t, last_st["Pmech"] * sigma0, agg, units, last_st, last_st["Pbar"] * sigma0)
             here["k"] = k_inc
             if verbose:
                 logger.info(f"increment {k_inc}/{n_total} t = {t:.4g} s: {agg['newton']} Newton, "
@@ -270,7 +311,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
             if on_increment is not None:
                 on_increment(result, k_inc)
     if fields:
-        result.fields = _fields(problem, sigma0, phase)
+        result.fields = _fields(problem, sigma0, phase, units)
     if model.has_state:
         result.info["max_det_Fv_error"] = model.max_det_Fv_error()
     result.info["total_time"] = time.perf_counter() - t_setup
@@ -283,13 +324,15 @@ def _checkpoint(problem, model, result, here, n_total):
              "t": np.float64(result.time[-1]), "increment": np.int64(here["k"]), "n_total": np.int64(n_total),
              "P_mech": np.array(result.P_mech[-1]), "F_start": here["F_start"].copy(),
              "P_start": np.array(here["P_start"]),
-             "t_start": np.float64(here.get("t_start", 0.0))}
+             "t_start": np.float64(here.get("t_start", 0.0)), "P": np.array(result.P[-1])}
+    if problem.has_phi:
+        state.update(phi=problem.phi.copy(), Hbar=problem.Hbar.copy(), mag_start=np.array(here["mag_start"]))
     state.update(model.state())
     return state
 
 
 def _apply_restart(problem, model, restart, n_total):
-    need = ("u", "p", "Fbar", "t", "increment", "n_total", "P_mech", "F_start", "P_start", "t_start")
+    need = ("u", "p", "Fbar", "t", "increment", "n_total", "P_mech", "F_start", "P_start", "t_start", "P")
     missing = [k for k in need if k not in restart]
     if missing:
         raise ValueError(f"restart checkpoint lacks {missing}; pass the dict of Result.checkpoint()")
@@ -302,6 +345,11 @@ def _apply_restart(problem, model, restart, n_total):
     problem.u[...] = restart["u"]
     problem.p[...] = restart["p"]
     problem.Fbar = np.array(restart["Fbar"], dtype=float)
+    if problem.has_phi:
+        if "phi" not in restart:
+            raise ValueError("restart checkpoint has no magnetic state but this load applies a field")
+        problem.phi[...] = restart["phi"]
+        problem.Hbar = np.array(restart["Hbar"], dtype=float)
     model.set_state(restart)
     return int(restart["increment"])
 
@@ -313,13 +361,97 @@ def _reference_lambda(materials, present, sigma0):
     return max(bulk - 2.0 * soft.mu / 3.0, 0.0) / sigma0
 
 
-def _record(result, problem, t, Pbar, agg):
-    result.append(time=t, F=problem.Fbar.copy(), P=np.array(Pbar), P_mech=np.array(Pbar),
-                  newton_iterations=agg["newton"], krylov_iterations=agg["krylov"], cutbacks=agg["cutbacks"],
-                  wall_time=agg["time"], max_J_error=agg["norms"][1], residual=agg["norms"][0])
+def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
+    """Append the accepted state: Pmech (Pa) the controlled stress measure, Ptotal the total stress."""
+    sigma0, H0, B0 = units
+    row = dict(time=t, F=problem.Fbar.copy(), P=np.array(Pmech if Ptotal is None else Ptotal),
+               P_mech=np.array(Pmech), newton_iterations=agg["newton"], krylov_iterations=agg["krylov"],
+               cutbacks=agg["cutbacks"], wall_time=agg["time"], max_J_error=agg["norms"][1],
+               residual=agg["norms"][0])
+    if problem.has_phi and st is not None and "Bbar" in st:
+        Fb = problem.Fbar
+        J = np.linalg.det(Fb)
+        Hs, Bs = np.asarray(st["Hbar"]), np.asarray(st["Bbar"])
+        b = Fb @ Bs / J * B0
+        h = np.linalg.solve(Fb.T, Hs) * H0
+        row.update(H=Hs * H0, B=Bs * B0, b=b, h=h, m=b / MU0 - h)
+    else:
+        row.update(H=np.zeros(3), B=np.zeros(3), b=np.zeros(3), h=np.zeros(3), m=np.zeros(3))
+    result.append(**row)
 
 
-def _fields(problem, sigma0, phase):
+def _energy_density(problem):
+    """Free energy density (scaled) per quadrature point (nv, nq) of the current state: neo-Hookean
+    phases and their viscous branches, plus the magnetic energy under a field (NaN for SVK)."""
+    model = problem.model
+    Fp = problem.F.reshape(-1, 3, 3)
+    J = np.linalg.det(Fp)
+    I1 = np.einsum("mij,mij->m", Fp, Fp)
+    W = np.full(J.shape, np.nan)
+    for pid, mat, vox, pts in model.phases:
+        if mat.law == "svk":
+            continue
+        mu = mat.mu / model.scale
+        W[pts] = 0.5 * mu * (J[pts] ** (-2.0 / 3.0) * I1[pts] - 3.0)
+        if mat.kappa is not None:
+            W[pts] += 0.5 * mat.kappa / model.scale * np.log(J[pts]) ** 2
+    for br in model.branches:
+        pts = br["pts"]
+        Fh = Fp[pts] * (J[pts] ** (-1.0 / 3.0))[:, None, None]
+        Fe = Fh @ np.linalg.inv(br["Fv_old"])
+        W[pts] += 0.5 * br["mat"].mu_v / model.scale * (np.einsum("mij,mij->m", Fe, Fe) - 3.0)
+    if problem.has_phi:
+        from ..materials import magnetic as mk
+        for pts, chi, ms in problem.magnetic.groups:
+            W[pts] += mk.energy(Fp[pts], problem.H.reshape(-1, 3)[pts], chi, ms, 1.0)
+    return W.reshape(problem.nv, problem.nq)
+
+
+def _lagrangian_induction(b):
+    """B target of an Eulerian b control (scaled), a function of the current Fbar."""
+    b = np.array(b, dtype=float)
+    return lambda Fbar: np.linalg.det(Fbar) * np.linalg.solve(Fbar, b.astype(Fbar.dtype))
+
+
+def _magnetic_control(step, prev, problem, units, result):
+    """(kind, start, end) of this step's magnetic control in scaled units, and the new 'last control'.
+
+    A step without a magnetic keyword holds the last control; a change of kind starts from the
+    current value of the new quantity, so every target is reached continuously.
+    """
+    sigma0, H0, B0 = units
+    m = step.magnetic
+    if m is None:
+        if prev is None:  # no field yet: hold H = 0
+            m = ("H", np.zeros(3))
+        else:
+            kind, v = prev
+            return (kind, v, v), prev
+    kind, value = m
+    end = value / (H0 if kind == "H" else B0)
+    if prev is not None and prev[0] == kind:
+        start = prev[1]
+    else:
+        Hs = problem.Hbar.copy()
+        Bs = np.asarray(result.B[-1]) / B0
+        start = {"H": Hs, "B": Bs, "b": problem.Fbar @ Bs / np.linalg.det(problem.Fbar)}[kind]
+    return (kind, np.array(start, float), end), (kind, end)
+
+
+def _snapshot(problem):
+    snap = [problem.u.copy(), problem.p.copy(), problem.Fbar.copy()]
+    if problem.has_phi:
+        snap += [problem.phi.copy(), problem.Hbar.copy()]
+    return snap
+
+
+def _restore(problem, snap):
+    problem.u[...], problem.p[...], problem.Fbar = snap[0], snap[1], snap[2]
+    if problem.has_phi:
+        problem.phi[...], problem.Hbar = snap[3], snap[4]
+
+
+def _fields(problem, sigma0, phase, units):
     problem.model.begin_increment(0.0)  # the accepted state itself: no further viscous flow
     problem.evaluate(problem.u, problem.p, problem.Fbar)
     w = problem.w
@@ -336,7 +468,20 @@ def _fields(problem, sigma0, phase):
         mu[vox] = mat.mu / sigma0
     p_paper = problem.p + mu * ((Jq ** (-2.0 / 3.0) * I1 / 3.0) @ w)
     p_paper[~problem.model.incompressible_mask] = 0.0
-    return {
+    energy = _energy_density(problem) @ w * sigma0
+    out = {
         "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (p_paper * sigma0).reshape(sh),
         "J": J.reshape(sh), "phase": np.asarray(phase).copy(), "u": np.moveaxis(problem.u.copy(), 0, -1),
+        "energy": energy.reshape(sh),
     }
+    if problem.has_phi:
+        _, H0, B0 = units
+        Fp = problem.F.reshape(-1, 3, 3)
+        Hp = problem.H.reshape(-1, 3)
+        Bp = problem.magnetic.B
+        Jp = np.linalg.det(Fp)
+        hq = np.linalg.solve(np.swapaxes(Fp, 1, 2), Hp[..., None])[..., 0] * H0
+        bq = np.einsum("mij,mj->mi", Fp, Bp) / Jp[:, None] * B0
+        vox = lambda a: np.tensordot(a.reshape(problem.nv, problem.nq, 3), w, axes=(1, 0)).reshape(*sh, 3)  # noqa: E731
+        out.update(H=vox(Hp * H0), B=vox(Bp * B0), h=vox(hq), b=vox(bq), m=vox(bq / MU0 - hq))
+    return out

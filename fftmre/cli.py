@@ -1,0 +1,522 @@
+"""The ``fftmre`` command: run, check and look at simulations of soft MRE microstructures."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import traceback
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_NOT_CONVERGED = 1
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 3
+EXIT_INTERRUPTED = 130
+
+EPILOG = """\
+a first session:
+  fftmre example uniaxial_compression > comp.toml   # a ready-made scene to start from
+  fftmre validate comp.toml                          # check it; nothing is solved
+  fftmre run comp.toml --out comp.h5                 # solve, writing comp.h5 and comp.xdmf
+  fftmre info comp.h5                                # what the result holds
+  fftmre plot comp.h5                                # PNG figures next to the file
+  paraview comp.xdmf                                 # the local fields in 3-D
+
+scene files are TOML with sections [rve], [materials.matrix], [materials.particle],
+[[steps]] (one per load step), [solver] and [output]; `fftmre example NAME` prints a
+complete one and `fftmre run --help` lists the options of a run. All units are SI.
+
+exit codes (for scripts):
+  0    success
+  1    the solve did not converge; every converged increment is kept in the output file
+  2    bad input: scene file, option, missing or mismatched file (nothing was solved)
+  3    internal error (a bug: please report the traceback)
+  130  interrupted (Ctrl-C); the output file keeps every finished increment, continue it
+       with `fftmre run SCENE --out FILE --resume`
+"""
+
+
+def _err(msg):
+    print(f"fftmre: error: {msg}", file=sys.stderr)
+
+
+def _fmt_time(s):
+    if not math.isfinite(s):
+        return "?"
+    s = int(round(s))
+    h, rem = divmod(s, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{h}h{m:02d}m{sec:02d}s" if h else (f"{m}m{sec:02d}s" if m else f"{sec}s")
+
+
+class Progress:
+    """One status line per increment (increment, Newton / Krylov iterations, ETA), rewritten in place."""
+
+    def __init__(self, stream=None, width=20):
+        self.stream = stream or sys.stderr
+        self.width = width
+        self.t0 = time.monotonic()
+        self.k0 = None
+        self.shown = False
+
+    def __call__(self, result, k, n_total):
+        now = time.monotonic()
+        if self.k0 is None:
+            self.k0 = k - 1
+        done = k - self.k0
+        eta = (now - self.t0) / done * (n_total - k) if done > 0 else math.inf
+        fill = int(round(self.width * k / max(n_total, 1)))
+        t = float(result.time[-1])
+        line = (f"[{'#' * fill}{'.' * (self.width - fill)}] increment {k}/{n_total}  t = {t:.4g} s  "
+                f"Newton {int(result.newton_iterations[-1])}  Krylov {int(result.krylov_iterations[-1])}"
+                f"{'  cut-backs ' + str(int(result.cutbacks[-1])) if int(result.cutbacks[-1]) else ''}  "
+                f"elapsed {_fmt_time(now - self.t0)}  ETA {_fmt_time(eta)}")
+        self.stream.write("\r" + line + "\x1b[K")
+        self.stream.flush()
+        self.shown = True
+
+    def close(self):
+        if self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.shown = False
+
+
+def _overrides(pairs):
+    out = {}
+    for p in pairs or ():
+        if "=" not in p:
+            raise ValueError(f"--set {p!r}: write KEY=VALUE, e.g. --set rve.n=16")
+        k, v = p.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def _default_out(scene, scene_path):
+    if scene.output.get("file"):
+        p = Path(scene.output["file"])
+        return p if p.is_absolute() else Path(scene_path).parent / p
+    return Path(Path(scene_path).stem + ".h5")
+
+
+# ------------------------------------------------------------------------------------- run
+
+
+def cmd_run(args):
+    from .output import run_scene, xdmf_path
+    from .scene import load_scene
+    from .solver import ConvergenceError
+
+    scene = load_scene(args.scene, overrides=_overrides(args.set))
+    out = Path(args.out) if args.out else _default_out(scene, args.scene)
+    if args.scheduler:
+        return _run_on_scheduler(args, out)
+    quiet = args.quiet
+    echo = None if quiet else print
+    show = args.progress if args.progress is not None else sys.stderr.isatty()
+    progress = Progress() if (show and not quiet) else None
+    t0 = time.monotonic()
+    try:
+        res = run_scene(scene, out, resume=args.resume, overwrite=args.force, echo=echo, progress=progress,
+                        command=["fftmre"] + sys.argv[1:])
+    except FileExistsError as exc:
+        _err(str(exc))
+        return EXIT_BAD_INPUT
+    except ConvergenceError as exc:
+        if progress:
+            progress.close()
+        r = exc.result
+        kept = (len(r.time) - 1) if r is not None else 0
+        _err(f"the solve did not converge: {exc}")
+        print(f"results up to the last converged increment ({kept} in this run) are kept in {out}",
+              file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    except NotImplementedError as exc:
+        if progress:
+            progress.close()
+        _err(f"this version of fftmre cannot run this scene: {exc}")
+        return EXIT_BAD_INPUT
+    except ValueError as exc:  # the solver's own input checks (LoadError and SceneError included)
+        if progress:
+            progress.close()
+        if type(exc).__name__ == "SceneError":
+            print(str(exc), file=sys.stderr)
+        else:
+            _err(str(exc))
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        if progress:
+            progress.close()
+        _err(f"interrupted; {out} keeps every finished increment; continue with --resume")
+        return EXIT_INTERRUPTED
+    finally:
+        if progress:
+            progress.close()
+    if not quiet:
+        n = len(res.time) - 1
+        F, P = res.F[-1], res.P_mech[-1] if hasattr(res, "P_mech") else res.P[-1]
+        print(f"done: {n} increments in {_fmt_time(time.monotonic() - t0)}; Newton {int(sum(res.newton_iterations))}, "
+              f"Krylov {int(sum(res.krylov_iterations))}, cut-backs {int(sum(res.cutbacks))}")
+        print(f"final: F33 = {F[2, 2]:.6g}, P33 = {P[2, 2]:.6g} Pa, F23 = {F[1, 2]:.4g}, P23 = {P[1, 2]:.6g} Pa")
+        print(f"wrote {out} and {xdmf_path(out).name}; see `fftmre info {out}` and `fftmre plot {out}`")
+    return EXIT_OK
+
+
+def _remote_run(scene_path, scene_text, overrides, out, resume, force):
+    """Runs on a Dask worker: returns (exit code, message)."""
+    from .output import run_scene
+    from .scene import SceneError, load_scene
+    from .solver import ConvergenceError
+
+    try:
+        src = scene_path if scene_path and Path(scene_path).exists() else scene_text
+        scene = load_scene(src, overrides=overrides)
+        res = run_scene(scene, out, resume=resume, overwrite=force, echo=None)
+        return EXIT_OK, f"{len(res.time) - 1} increments written to {out}"
+    except (SceneError, FileExistsError, NotImplementedError, ValueError) as exc:
+        return EXIT_BAD_INPUT, str(exc)
+    except ConvergenceError as exc:
+        return EXIT_NOT_CONVERGED, f"did not converge: {exc}; converged increments kept in {out}"
+
+
+def _run_on_scheduler(args, out):
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        _err("--scheduler needs dask.distributed: pip install 'fftmre[cluster]'")
+        return EXIT_BAD_INPUT
+    text = Path(args.scene).read_text()
+    out = Path(out).resolve()
+    print(f"submitting {args.scene} to {args.scheduler}; the worker writes {out} (a shared file system is assumed)")
+    with Client(args.scheduler) as client:
+        fut = client.submit(_remote_run, str(Path(args.scene).resolve()), text, _overrides(args.set), str(out),
+                            args.resume, args.force, pure=False)
+        code, msg = fut.result()
+    (print if code == EXIT_OK else _err)(msg)
+    return code
+
+
+# --------------------------------------------------------------------------------- validate
+
+
+def cmd_validate(args):
+    from .scene import SceneError, load_scene
+
+    code = EXIT_OK
+    for path in args.scenes:
+        try:
+            scene = load_scene(path, overrides=_overrides(args.set))
+            physics = scene.active_physics()
+        except SceneError as exc:
+            print(str(exc), file=sys.stderr)
+            code = EXIT_BAD_INPUT
+            continue
+        if args.quiet:
+            continue
+        print(f"ok: {path}")
+        print(scene.summary())
+        for w in getattr(scene, "build_warnings", []):
+            print(f"  warning: {w}")
+        print(physics.report())
+    return code
+
+
+# ------------------------------------------------------------------------------------- info
+
+
+def cmd_info(args):
+    from .output import list_snapshots, read_attrs, read_history
+
+    path = Path(args.file)
+    if path.suffix == ".toml":
+        args.scenes, args.set, args.quiet = [str(path)], [], False
+        return cmd_validate(args)
+    if not path.exists():
+        _err(f"{path}: no such file")
+        return EXIT_BAD_INPUT
+    try:
+        attrs = read_attrs(path)
+    except (OSError, ValueError) as exc:
+        _err(f"{path}: not a readable fftmre result ({exc})")
+        return EXIT_BAD_INPUT
+    h = read_history(path)
+    if args.json:
+        print(json.dumps({k: v for k, v in attrs.items() if k != "scene"}, default=str, indent=1))
+        return EXIT_OK
+    n_rows = len(h.get("time", []))
+    status = attrs.get("status")
+    if status == "running":
+        status = "running, or stopped without a trace (killed): continue it with --resume"
+    print(f"{path}: fftmre {attrs.get('fftmre_version')} result, status: {status}")
+    if attrs.get("error"):
+        print(f"  error: {attrs['error']}")
+    print(f"  scene: {attrs.get('scene_name') or '(unnamed)'}"
+          + (f" from {attrs['scene_path']}" if attrs.get("scene_path") else ""))
+    shape = attrs.get("rve_shape")
+    print(f"  grid: {'x'.join(map(str, shape))} voxels, cell {' x '.join(f'{s:g}' for s in attrs['rve_size'])} m")
+    ph = attrs.get("physics") or {}
+    reasons = ph.get("reasons", {})
+    for k in ("pressure", "viscous", "magnetic"):
+        if k in reasons:
+            print(f"  {k:<9} {reasons[k]}")
+    n_total = attrs.get("n_total")
+    print(f"  increments: {max(n_rows - 1, 0)} of {n_total} written")
+    if n_rows:
+        t = h["time"]
+        F, P = h["F"][-1], h.get("P_mech", h["P"])[-1]
+        print(f"  time: {t[0]:.4g} .. {t[-1]:.4g} s")
+        print("  last F              last P (Pa)")
+        for a, b in zip(F, P):
+            print("   " + " ".join(f"{v:8.5f}" for v in a) + "   " + " ".join(f"{v:10.4g}" for v in b))
+        stats = [f"{k.split('_')[0]} {int(h[k].sum())}" for k in ("newton_iterations", "krylov_iterations", "cutbacks")
+                 if k in h]
+        if "wall_time" in h:
+            stats.append(f"solver time {_fmt_time(float(h['wall_time'].sum()))}")
+        print(f"  solver: {', '.join(stats)}")
+        extra = [k for k in h if k not in ("time", "F", "P", "P_mech", "newton_iterations", "krylov_iterations",
+                                           "cutbacks", "wall_time", "max_J_error", "residual", "step")]
+        if extra:
+            print(f"  other histories: {', '.join(extra)}")
+    snaps = list_snapshots(path)
+    if snaps:
+        incs = [s[0] for s in snaps]
+        shown = ", ".join(map(str, incs[:8])) + (", ..." if len(incs) > 8 else "")
+        print(f"  field snapshots: {len(snaps)} (increments {shown}): {', '.join(snaps[-1][2])}")
+    else:
+        print("  field snapshots: none")
+    if "checkpoint_increment" in attrs:
+        print(f"  checkpoint: after increment {attrs['checkpoint_increment']}")
+    if args.scene:
+        print("\n" + attrs.get("scene", ""))
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------------- plot
+
+
+def cmd_plot(args):
+    from . import plots
+
+    for f in args.files:
+        if not Path(f).exists():
+            _err(f"{f}: no such file")
+            return EXIT_BAD_INPUT
+    comp = None
+    if args.component:
+        try:
+            comp = tuple(int(c) - 1 for c in args.component.replace(",", ""))
+            assert len(comp) == 2 and all(0 <= c < 3 for c in comp)
+        except (ValueError, AssertionError):
+            _err(f"--component {args.component!r}: write two digits 1-3, e.g. 33 or 23")
+            return EXIT_BAD_INPUT
+    fc = None
+    if args.field_component:
+        fc = tuple(int(c) - 1 for c in args.field_component.replace(",", ""))
+        fc = fc[0] if len(fc) == 1 else fc
+    try:
+        written = []
+        for f in args.files:
+            written += plots.plot_file(f, args.out_dir, component=comp, field=args.field, field_component=fc,
+                                       axis=args.axis - 1, index=args.index, increment=args.increment,
+                                       fmt=args.format)
+        if len(args.files) > 1:
+            out = Path(args.out_dir or ".") / f"compare_stress_stretch.{args.format}"
+            written.append(plots.compare_files(args.files, out, component=comp))
+    except (ValueError, KeyError, OSError) as exc:
+        _err(str(exc))
+        return EXIT_BAD_INPUT
+    for w in written:
+        print(w)
+    return EXIT_OK
+
+
+# -------------------------------------------------------------------------------- calibrate
+
+
+def cmd_calibrate(args):
+    from .calibrate import CalibrationError, calibrate_matrix
+
+    for f in args.files:
+        if not Path(f).exists():
+            _err(f"{f}: no such file")
+            return EXIT_BAD_INPUT
+    try:
+        cal = calibrate_matrix(list(args.files), x0=args.x0, model=args.model, max_dt=args.max_dt)
+    except ValueError as exc:
+        _err(str(exc))
+        return EXIT_BAD_INPUT
+    except CalibrationError as exc:
+        _err(str(exc))
+        return EXIT_NOT_CONVERGED
+    if args.json:
+        print(json.dumps({"mu": cal.mu, "mu_v": cal.mu_v, "tau_v": cal.tau_v, "mu_se": cal.mu_se,
+                          "mu_v_se": cal.mu_v_se, "tau_v_se": cal.tau_v_se, "rms": cal.rms,
+                          "relaxation_time": cal.relaxation_time, "nfev": cal.nfev}))
+    else:
+        print(f"fitted to {len(args.files)} curve(s) ({args.model} model), RMS misfit {cal.rms:.4g} Pa:")
+        print(f"  mu    = {cal.mu:.5g} +- {cal.mu_se:.2g} Pa")
+        print(f"  mu_v  = {cal.mu_v:.5g} +- {cal.mu_v_se:.2g} Pa")
+        print(f"  tau_v = {cal.tau_v:.5g} +- {cal.tau_v_se:.2g} Pa s")
+        print(f"  relaxation time tau_v / (sqrt(2) mu_v) = {cal.relaxation_time:.4g} s")
+        print("for a scene file:\n  [materials.matrix]\n"
+              f"  mu = {cal.mu:.6g}\n  mu_v = {cal.mu_v:.6g}\n  tau_v = {cal.tau_v:.6g}")
+    if args.plot:
+        print(f"wrote {cal.plot(args.plot)}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- example
+
+
+def cmd_example(args):
+    from . import scenes
+
+    catalogue = scenes.all_scenes(full=args.full)
+    if not args.name:
+        print("ready-made scenes (fftmre example NAME [--full] > scene.toml):")
+        for name, s in catalogue.items():
+            print(f"  {name:<24} {s.description.splitlines()[0][:90]}")
+        return EXIT_OK
+    key = args.name + ("_full" if args.full and not args.name.endswith("_full") else "")
+    if key not in catalogue:
+        _err(f"no ready-made scene {args.name!r}; choose from {', '.join(scenes.all_scenes().keys())}")
+        return EXIT_BAD_INPUT
+    text = catalogue[key].to_toml()
+    if args.output:
+        Path(args.output).write_text(text)
+        print(f"wrote {args.output}")
+    else:
+        sys.stdout.write(text)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- parser
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog="fftmre",
+        description="FFT-based homogenization of soft magnetorheological elastomers (MREs): solve periodic "
+                    "voxel microstructures under mechanical, magnetic and time-dependent loads.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"fftmre {_version()}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser("run", help="solve a scene and write an HDF5 result (+ XDMF for ParaView)",
+                       description="Solve the scene file SCENE. Histories are written to the HDF5 file after "
+                                   "every increment, field snapshots and restart data as [output] asks, so a "
+                                   "stopped run keeps everything up to its last increment.",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  fftmre run examples/uniaxial_compression.toml --out comp.h5\n"
+                              "  fftmre run scene.toml --set rve.n=16 --set steps[1].increments=20\n"
+                              "  fftmre run scene.toml --out run.h5 --resume     # after a crash or Ctrl-C\n"
+                              "exit codes: 0 ok, 1 not converged (results kept), 2 bad input, 3 internal error, "
+                              "130 interrupted")
+    r.add_argument("scene", metavar="SCENE", help="scene file (.toml)")
+    r.add_argument("--out", "-o", metavar="FILE", help="HDF5 result file (default: [output] file, else SCENE "
+                                                       "name with .h5 in the current directory)")
+    r.add_argument("--resume", action="store_true", help="continue FILE from its last checkpoint (a fresh run "
+                                                         "if FILE does not exist)")
+    r.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    r.add_argument("--scheduler", metavar="ADDR", help="run on a Dask cluster (e.g. tcp://host:8786); the "
+                                                       "worker writes FILE, so it must see the same file system")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene value, e.g. rve.n=16, "
+                                                                       "solver.tol=1e-6 (repeatable)")
+    r.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress line per increment (default: only on a terminal)")
+    r.add_argument("--quiet", "-q", action="store_true", help="print errors only")
+    r.set_defaults(func=cmd_run)
+
+    v = sub.add_parser("validate", help="check scene files without solving",
+                       description="Check scene files: keys, shapes, values and the microstructure are "
+                                   "checked and the active physics is reported; nothing is solved. Errors "
+                                   "name the key and its line. Exit code 2 if any file is bad.")
+    v.add_argument("scenes", metavar="SCENE", nargs="+")
+    v.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene value")
+    v.add_argument("--quiet", "-q", action="store_true", help="print errors only")
+    v.set_defaults(func=cmd_validate)
+
+    i = sub.add_parser("info", help="summarize a result file (or a scene file)")
+    i.add_argument("file", metavar="FILE", help="HDF5 result (or .toml scene)")
+    i.add_argument("--scene", action="store_true", help="also print the scene the run was started from")
+    i.add_argument("--json", action="store_true", help="metadata as JSON")
+    i.set_defaults(func=cmd_info)
+
+    pl = sub.add_parser("plot", help="draw the standard figures of result files",
+                        description="Writes <stem>_history (stress and stretch against time, load steps "
+                                    "marked), <stem>_stress_stretch, and where the data allow "
+                                    "<stem>_magnetization, <stem>_shear_loop and <stem>_slice (a field slice of "
+                                    "the last snapshot). With several files, also compare_stress_stretch.")
+    pl.add_argument("files", metavar="FILE", nargs="+")
+    pl.add_argument("--out-dir", metavar="DIR", help="where to write (default: next to each file)")
+    pl.add_argument("--component", metavar="IJ", help="stress/stretch component, e.g. 33 (default: the loaded one)")
+    pl.add_argument("--field", help="field of the slice map (default: b if present, else P)")
+    pl.add_argument("--field-component", metavar="I[J]", help="component of the field, e.g. 3 or 33")
+    pl.add_argument("--axis", type=int, default=2, choices=(1, 2, 3), help="normal of the slice (default 2: "
+                                                                            "the x1-x3 plane)")
+    pl.add_argument("--index", type=int, help="voxel plane of the slice (default: middle)")
+    pl.add_argument("--increment", type=int, help="snapshot to slice (default: the last)")
+    pl.add_argument("--format", default="png", choices=("png", "pdf", "svg"))
+    pl.set_defaults(func=cmd_plot)
+
+    c = sub.add_parser("calibrate", help="fit the matrix parameters mu, mu_v, tau_v to uniaxial test curves",
+                       description="Fit mu, mu_v, tau_v of the viscoelastic matrix to uniaxial compression "
+                                   "curves (CSV files with a header naming time, stretch and stress columns; "
+                                   "several rates) with the homogeneous material-point model.")
+    c.add_argument("files", metavar="FILE", nargs="+", help="CSV tables: time [s], stretch [-], nominal stress [Pa]")
+    c.add_argument("--model", default="ode", choices=("ode", "backward_euler", "exponential"))
+    c.add_argument("--x0", nargs=3, type=float, metavar=("MU", "MU_V", "TAU_V"), help="starting point")
+    c.add_argument("--max-dt", type=float, help="refine stepped models to this time step (s)")
+    c.add_argument("--plot", metavar="PNG", help="write a figure of the fit against the data")
+    c.add_argument("--json", action="store_true", help="print the fit as JSON")
+    c.set_defaults(func=cmd_calibrate)
+
+    e = sub.add_parser("example", help="print a ready-made scene file (the paper's load cases)")
+    e.add_argument("name", nargs="?", help="scene name; none: list them")
+    e.add_argument("--full", action="store_true", help="the paper-scale variant")
+    e.add_argument("--output", "-o", metavar="FILE", help="write to FILE instead of the terminal")
+    e.set_defaults(func=cmd_example)
+    return p
+
+
+def _version():
+    try:
+        from importlib.metadata import version
+
+        return version("fftmre")
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    from .loading import LoadError
+    from .scene import SceneError
+
+    try:
+        return args.func(args)
+    except SceneError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except LoadError as exc:
+        _err(str(exc))
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        _err("interrupted")
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:  # e.g. `fftmre example x | head`
+        return EXIT_OK
+    except Exception:  # noqa: BLE001 - a bug: show it, but with a code scripts can tell apart
+        traceback.print_exc()
+        _err("internal error (exit code 3); please report the traceback above")
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1334 @@
+"""Scenes: what to simulate (an RVE, materials, a load history, what to record), from TOML or Python.
+
+A scene file has these sections (all SI units; ``fftmre validate FILE`` checks one)::
+
+    name = "uniaxial_compression"           # optional label
+    description = "..."                     # optional, free text
+
+    [rve]                                   # the microstructure
+    kind = "lattice"                        # lattice | single_sphere | random | laminate | chain
+    lattice = "sc"                          #   | bcc_offset | file
+    volume_fraction = 0.2
+    n = 12                                  # voxels per edge (or [n1, n2, n3])
+
+    [materials.matrix]                      # phase 0; paper Table 1 values unless set here
+    mu_v = 1520.0
+    [materials.particle]                    # phase 1
+    contrast = 1000                         # mu = contrast * matrix mu (or give mu itself)
+
+    [[steps]]                               # one table per load step, in order
+    F = [["x", "x", "x"], [0, "x", "x"], [0, 0, 0.8]]     # "x" = free component
+    P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]         # each component in exactly one of F, P
+    duration = 2.0                          # s; inf = quasi-static (fully relaxed)
+    increments = 10
+    label = "ramp"                          # optional, shown in plots
+    # b = [0, 0, 0.015]                     # at most one of H (A/m), B (T), b (T)
+    # waveform = "sine"; period = 1.0       # targets follow start + (end - start) sin(2 pi t / period)
+    # growth = 1.5                          # each increment 1.5 x longer than the one before
+
+    [solver]                                # any keyword option of fftmre.solve
+    tol = 1e-8
+
+    [output]
+    fields = "all"                          # or a list, e.g. ["F", "P", "J", "phase"]; [] for none
+    every = 0                               # field snapshot every N increments (0: final state only)
+    checkpoint_every = 1                    # restart data every N increments (0: never)
+
+Errors name the offending key and its line in the file (:class:`SceneError`); they are raised
+before any solve. :meth:`Scene.active_physics` decides which effects the run needs.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import inspect
+import json
+import math
+import os
+import re
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .loading import FREE_MARKS, LoadError, Step, validate_steps
+from .materials.material import LAWS, Material, paper_materials
+
+__all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "PHASE_NAMES",
+           "QUASI_STATIC_FACTOR"]
+
+PHASE_NAMES = ("matrix", "particle")
+TOP_KEYS = ("name", "description", "rve", "materials", "steps", "solver", "output")
+STEP_KEYS = ("F", "P", "duration", "increments", "H", "B", "b", "label", "waveform", "period", "growth")
+MATERIAL_KEYS = ("base", "mu", "mu_v", "tau_v", "chi", "mu0_ms", "kappa", "law", "K", "name", "contrast")
+OUTPUT_KEYS = ("fields", "every", "checkpoint_every", "file")
+FIELD_NAMES = ("F", "P", "P_mech", "pressure", "J", "phase", "u", "H", "B", "b", "h", "m", "Fv")
+WAVEFORMS = ("linear", "sine")
+# solve() options that only steer the numerics (a resumed run may change them)
+NUMERICAL_CONTROLS = ("tol", "tol_J", "max_newton", "max_krylov", "max_cutbacks", "threads", "fft_backend",
+                      "planner", "verbose", "penalty")
+# solve() options the scene layer sets itself
+MANAGED_OPTIONS = ("fields", "on_increment", "restart")
+# A quasi-static step (duration = inf) in a run with an active viscous branch is given this many
+# times the longest relaxation time tau_v / mu_v of the phases: the backward-Euler branch then
+# relaxes fully within each increment (1e9: relaxed to ~1e-9; much larger loses the time resolution
+# of later steps in floating point).
+QUASI_STATIC_FACTOR = 1e9
+
+# rve kind -> (required keys, optional keys with defaults)
+RVE_KINDS = {
+    "lattice": (("lattice", "volume_fraction", "n"), {"size": 1.0}),
+    "single_sphere": (("volume_fraction", "n"), {"size": 1.0}),
+    "random": (("volume_fraction", "n"),
+               {"particles": 20, "min_gap": 0.1, "seed": 0, "size": 1.0, "polydispersity": 0.0}),
+    "laminate": (("volume_fraction", "n"), {"normal": 2, "size": 1.0}),
+    "chain": (("volume_fraction", "n"), {"particles": 3, "tilt_deg": 0.0, "axis": 2, "gap": 0.1, "size": 1.0}),
+    "bcc_offset": (("volume_fraction", "n"), {"offset": [0.0, 0.0, 0.0], "size": 1.0}),
+    "file": (("path",), {"dataset": "", "size": 1.0}),
+}
+LATTICES = ("sc", "bcc", "fcc")
+
+
+# ---------------------------------------------------------------------------------------- errors
+
+
+class SceneError(ValueError):
+    """A scene that cannot be run. ``problems`` lists (key, line, message); ``line`` may be None."""
+
+    def __init__(self, problems, file=None):
+        self.problems = list(problems)
+        self.file = file
+        self.key = self.problems[0][0] if self.problems else None
+        self.line = self.problems[0][1] if self.problems else None
+        super().__init__("\n".join(self._format(p) for p in self.problems))
+
+    def _format(self, problem):
+        key, line, msg = problem
+        where = str(self.file) if self.file else "scene"
+        if line is not None:
+            where += f":{line}"
+        return f"{where}: {key}: {msg}" if key else f"{where}: {msg}"
+
+
+def _key_name(path):
+    """('steps', 1, 'F') -> 'steps[2].F' (1-based step numbers, as in the messages)."""
+    out = ""
+    for p in path:
+        if isinstance(p, int):
+            out += f"[{p + 1}]"
+        else:
+            out += ("." if out else "") + str(p)
+    return out
+
+
+class _Checker:
+    """Collects problems, each with the key path and the line of the key in the scene text."""
+
+    def __init__(self, lines=None, file=None, overridden=()):
+        self.lines = lines or {}
+        self.file = file
+        self.overridden = set(overridden)
+        self.problems = []
+
+    def line_of(self, path):
+        path = tuple(path)
+        while path:
+            if path in self.lines:
+                return self.lines[path]
+            path = path[:-1]
+        return None
+
+    def add(self, path, msg):
+        path = tuple(path)
+        name = _key_name(path)
+        if any(path[:len(o)] == o for o in self.overridden):
+            name += " (--set)"
+        self.problems.append((name, self.line_of(path), msg))
+
+    def check(self):
+        if self.problems:
+            raise SceneError(self.problems, self.file)
+
+
+# ------------------------------------------------------------------- where is a key in the text
+
+_BARE = r"[A-Za-z0-9_-]+"
+_QUOTED = r'"(?:[^"\\]|\\.)*"|\'[^\']*\''
+_KEY = rf"(?:{_BARE}|{_QUOTED})(?:\s*\.\s*(?:{_BARE}|{_QUOTED}))*"
+_AOT_RE = re.compile(rf"\s*\[\[\s*({_KEY})\s*\]\]")
+_TABLE_RE = re.compile(rf"\s*\[\s*({_KEY})\s*\]")
+_ASSIGN_RE = re.compile(rf"\s*({_KEY})\s*=")
+
+
+def _split_key(text):
+    parts = re.findall(rf"{_BARE}|{_QUOTED}", text)
+    return tuple(p[1:-1] if p[0] in "\"'" else p for p in parts)
+
+
+def key_lines(text):
+    """Map every key path of a TOML text to the 1-based line where it is defined.
+
+    tomllib gives no positions, so this is a small scan: table headers, ``key =`` at the start of
+    a line, keys inside inline tables, array elements (path index), multi-line arrays and strings.
+    """
+    lines = {}
+    table = ()
+    aot = {}
+    stack = []          # open brackets of the current value: [kind, path, element index]
+    string = None       # open multi-line string delimiter
+    for no, raw in enumerate(text.splitlines(), 1):
+        pos = 0
+        if string is None and not stack:
+            m = _AOT_RE.match(raw)
+            if m:
+                base = _split_key(m.group(1))
+                aot[base] = aot.get(base, -1) + 1
+                table = base + (aot[base],)
+                lines.setdefault(base, no)
+                lines.setdefault(table, no)
+                continue
+            m = _TABLE_RE.match(raw)
+            if m:
+                table = _split_key(m.group(1))
+                # a sub-table of the last element of an array of tables
+                for n in range(len(table), 0, -1):
+                    if table[:n] in aot:
+                        table = table[:n] + (aot[table[:n]],) + table[n:]
+                        break
+                for n in range(1, len(table) + 1):
+                    lines.setdefault(table[:n], no)
+                continue
+            m = _ASSIGN_RE.match(raw)
+            if not m:
+                continue
+            path = table + _split_key(m.group(1))
+            for n in range(len(table) + 1, len(path) + 1):
+                lines.setdefault(path[:n], no)
+            lines[path] = no
+            current = path
+            pos = m.end()
+        else:
+            current = stack[-1][1] if stack else None
+        string, current = _scan_value(raw, pos, no, string, stack, current, lines)
+    return lines
+
+
+def _scan_value(raw, i, no, string, stack, current, lines):
+    """Scan the rest of a line holding (part of) a value; update brackets, strings and key lines."""
+    n = len(raw)
+    expect_key = False
+    while i < n:
+        if string is not None:
+            j = raw.find(string, i)
+            if j < 0:
+                return string, current
+            i = j + len(string)
+            string = None
+            continue
+        c = raw[i]
+        if expect_key and stack and stack[-1][0] == "{":
+            m = _ASSIGN_RE.match(raw, i)
+            if m:
+                path = stack[-1][1] + _split_key(m.group(1))
+                lines.setdefault(path, no)
+                current = path
+                i = m.end()
+                expect_key = False
+                continue
+        expect_key = False
+        if c == "#":
+            break
+        if raw.startswith('"""', i) or raw.startswith("'''", i):
+            string = raw[i:i + 3]
+            i += 3
+            continue
+        if c in "\"'":
+            j = i + 1
+            while j < n and raw[j] != c:
+                j += 2 if (c == '"' and raw[j] == "\\") else 1
+            i = j + 1
+            continue
+        if c == "[":
+            base = current if not stack else (stack[-1][1] + (stack[-1][2],) if stack[-1][0] == "[" else current)
+            stack.append(["[", tuple(base) if base is not None else (), 0])
+        elif c == "{":
+            base = current if not stack else (stack[-1][1] + (stack[-1][2],) if stack[-1][0] == "[" else current)
+            base = tuple(base) if base is not None else ()
+            lines.setdefault(base, no)
+            stack.append(["{", base, 0])
+            expect_key = True
+        elif c in "]}":
+            if stack:
+                stack.pop()
+        elif c == ",":
+            if stack:
+                stack[-1][2] += 1
+                expect_key = stack[-1][0] == "{"
+        i += 1
+    return string, current
+
+
+# -------------------------------------------------------------------------------- load steps
+
+
+@dataclass
+class SceneStep(Step):
+    """A :class:`fftmre.Step` with what a scene adds: a label, a waveform, a quasi-static duration.
+
+    duration : float, s; ``math.inf`` is a quasi-static step (rate-independent, viscous branches
+        fully relaxed).
+    label : str, e.g. "ramp", "hold", "shear"; shown in plots.
+    waveform : "linear" (the Step's linear path to the end targets) or "sine": every prescribed
+        component follows ``start + (end - start) sin(2 pi t / period)``, t from the step start,
+        sampled at the step's increments.
+    period : float, s, for ``waveform = "sine"``.
+    growth : float, ratio of successive increment durations within the step (default 1: equal
+        increments); e.g. 1.5 for a hold whose relaxation is fast at first and slow later.
+    """
+
+    label: str = ""
+    waveform: str = "linear"
+    period: float | None = None
+    growth: float = 1.0
+
+    @property
+    def quasi_static(self):
+        return isinstance(self.duration, (int, float)) and math.isinf(self.duration) and self.duration > 0
+
+
+def _as_scene_step(s):
+    if isinstance(s, SceneStep):
+        return s
+    if isinstance(s, Step):
+        return SceneStep(F=s.F, P=s.P, duration=s.duration, increments=s.increments, H=s.H, B=s.B, b=s.b)
+    raise TypeError(f"a scene step must be a fftmre.Step, got {type(s).__name__}")
+
+
+_STEP_TOKEN = re.compile(r"\b(?:(F|P)(?:[1-3][1-3])?|(duration|increments|H|B|b))\b")
+
+
+def _step_key(message):
+    """The Step field a LoadError message is about (the first one it names)."""
+    body = re.sub(r"^step \d+:\s*", "", str(message))
+    m = _STEP_TOKEN.search(body)
+    if not m:
+        return None
+    return m.group(1) or m.group(2)
+
+
+def _validate_step(step, n):
+    """Step.validate (a quasi-static step is checked with a nominal duration). Raises LoadError."""
+    if isinstance(step, SceneStep) and step.quasi_static:
+        probe = dataclasses.replace(step, duration=1.0)
+        probe.validate(n)
+        step.F_value, step.F_given, step.P_value = probe.F_value, probe.F_given, probe.P_value
+    else:
+        step.validate(n)
+    return step
+
+
+# -------------------------------------------------------------------------------- physics
+
+
+@dataclass(frozen=True)
+class ActivePhysics:
+    """Which effects a scene needs (see :meth:`Scene.active_physics`)."""
+
+    magnetic: bool
+    viscous: bool
+    viscous_phases: tuple = ()
+    pressure_phases: tuple = ()
+    magnetizable_phases: tuple = ()
+    reasons: dict = field(default_factory=dict)
+
+    def as_dict(self):
+        return {"magnetic": self.magnetic, "viscous": self.viscous, "viscous_phases": list(self.viscous_phases),
+                "pressure_phases": list(self.pressure_phases),
+                "magnetizable_phases": list(self.magnetizable_phases), "reasons": dict(self.reasons)}
+
+    def report(self):
+        """Human-readable decision, one line per effect."""
+        rows = [("mechanics", "on"),
+                ("pressure", self.reasons["pressure"]),
+                ("viscous", self.reasons["viscous"]),
+                ("magnetic", self.reasons["magnetic"])]
+        return "active physics:\n" + "\n".join(f"  {k:<10} {v}" for k, v in rows)
+
+    def __str__(self):
+        return self.report()
+
+
+# -------------------------------------------------------------------------------- the scene
+
+
+def _default_materials():
+    return list(paper_materials())
+
+
+@dataclass
+class Scene:
+    """Everything a run needs: RVE, materials (indexed by phase id), steps, solver and output options.
+
+    Parameters
+    ----------
+    rve : dict or RVE
+        A spec like ``{"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 12}`` (see the
+        module docstring and :data:`RVE_KINDS`), or a ready :class:`fftmre.RVE` (not writable to TOML).
+    materials : list of Material (phase 0, 1, ...) or {"matrix": ..., "particle": ...}
+    steps : list of Step / SceneStep
+    solver : dict of keyword options of :func:`fftmre.solve`
+    output : dict with "fields", "every", "checkpoint_every", "file"
+    """
+
+    rve: object
+    materials: list = field(default_factory=_default_materials)
+    steps: list = field(default_factory=list)
+    solver: dict = field(default_factory=dict)
+    output: dict = field(default_factory=dict)
+    name: str = ""
+    description: str = ""
+    source: str | None = field(default=None, repr=False)   # the TOML text it was read from
+    path: str | None = None                                 # the file it was read from
+
+    def __post_init__(self):
+        if isinstance(self.materials, dict):
+            extra = set(self.materials) - set(PHASE_NAMES)
+            if extra:
+                raise SceneError([(f"materials.{sorted(extra)[0]}", None,
+                                   f"unknown phase; phases are {', '.join(PHASE_NAMES)}")])
+            base = _default_materials()
+            self.materials = [self.materials.get(nm, base[i]) for i, nm in enumerate(PHASE_NAMES)]
+        self.materials = list(self.materials)
+        if isinstance(self.steps, Step):
+            self.steps = [self.steps]
+        self.steps = [_as_scene_step(s) for s in self.steps]
+        self.solver = dict(self.solver)
+        self.output = dict(self.output)
+        self._rve_cache = None
+        self._checker = None
+
+    # ---- construction from files ------------------------------------------------------------
+
+    @classmethod
+    def from_toml(cls, source, *, overrides=None):
+        """Read a scene from a TOML file path or TOML text; ``overrides`` = {"rve.n": 16, ...}."""
+        return load_scene(source, overrides=overrides)
+
+    @classmethod
+    def from_dict(cls, data, *, lines=None, file=None, source=None, overridden=()):
+        """Build and validate a scene from parsed TOML data (a dict); raises SceneError."""
+        chk = _Checker(lines, file, overridden)
+        if not isinstance(data, dict):
+            raise SceneError([(None, None, "a scene is a table of sections")], file)
+        for k in data:
+            if k not in TOP_KEYS:
+                chk.add((k,), f"unknown key; a scene has {', '.join(TOP_KEYS)}")
+        for k in ("name", "description"):
+            if k in data and not isinstance(data[k], str):
+                chk.add((k,), f"must be a string, got {data[k]!r}")
+        rve = data.get("rve")
+        if rve is None:
+            chk.add(("rve",), "missing section [rve] (the microstructure)")
+        elif not isinstance(rve, dict):
+            chk.add(("rve",), "must be a table: [rve]")
+        materials = _materials_from_data(data.get("materials", {}), chk)
+        steps = _steps_from_data(data.get("steps"), chk)
+        for sec in ("solver", "output"):
+            if sec in data and not isinstance(data[sec], dict):
+                chk.add((sec,), f"must be a table: [{sec}]")
+        chk.check()
+        scene = cls(rve=dict(rve), materials=materials, steps=steps, solver=data.get("solver", {}),
+                    output=data.get("output", {}), name=data.get("name", ""),
+                    description=data.get("description", "").strip(), source=source,
+                    path=str(file) if file else None)
+        scene._validate(chk)
+        return scene
+
+    # ---- validation ---------------------------------------------------------------------------
+
+    def validate(self):
+        """Check everything that can be checked before solving (and build the RVE); returns self."""
+        self._validate(_Checker(file=self.path))
+        return self
+
+    def _validate(self, chk):
+        self._checker = chk
+        if isinstance(self.rve, dict):
+            self.rve = _check_rve(self.rve, chk)
+        elif not hasattr(self.rve, "phase"):
+            chk.add(("rve",), f"must be an rve spec (dict) or an fftmre.RVE, got {type(self.rve).__name__}")
+        for i, m in enumerate(self.materials):
+            if not isinstance(m, Material):
+                chk.add(("materials", PHASE_NAMES[i] if i < 2 else f"phase{i}"),
+                        f"must be a fftmre.Material, got {type(m).__name__}")
+        self._check_steps(chk)
+        self.solver = _check_solver(self.solver, chk)
+        self.output = _check_output(self.output, chk)
+        chk.check()
+        rve = self._build_rve(chk)
+        chk.check()
+        ids = np.unique(rve.phase)
+        if ids.max() >= len(self.materials):
+            chk.add(("rve",), f"the phase map uses ids {ids.tolist()} but the scene defines "
+                              f"{len(self.materials)} materials ({', '.join(PHASE_NAMES)})")
+            chk.check()
+        try:
+            steps = self.solver_steps()
+        except LoadError as exc:
+            chk.add(("steps",), str(exc))
+            chk.check()
+        try:  # the solver's own check of fully prescribed loads on incompressible RVEs
+            from .solver.stepping import _check_fully_prescribed
+        except ImportError:  # pragma: no cover
+            _check_fully_prescribed = None
+        if _check_fully_prescribed is not None:
+            try:
+                _check_fully_prescribed(validate_steps(steps), self.solver_materials(), rve.phase)
+            except LoadError as exc:  # its step numbers count the sampled steps: map them back
+                msg = str(exc)
+                m = re.match(r"step (\d+):", msg)
+                index = self._step_origin[int(m.group(1)) - 1] if m else None
+                if index is not None:
+                    msg = f"step {index + 1}:" + msg[m.end():]
+                self._add_step_error(chk, LoadError(msg), index)
+                chk.check()
+        return self
+
+    def _check_steps(self, chk):
+        if not self.steps:
+            chk.add(("steps",), "the load has no steps; add at least one [[steps]] table")
+            return
+        for i, s in enumerate(self.steps):
+            where = ("steps", i)
+            try:
+                _validate_step(s, i + 1)
+            except LoadError as exc:
+                self._add_step_error(chk, exc, i)
+                continue
+            if s.waveform not in WAVEFORMS:
+                chk.add(where + ("waveform",), f"unknown waveform {s.waveform!r}; use one of {WAVEFORMS}")
+                continue
+            if not isinstance(s.label, str):
+                chk.add(where + ("label",), f"must be a string, got {s.label!r}")
+            if s.waveform == "sine":
+                if not _is_number(s.period) or not (s.period > 0 and math.isfinite(s.period)):
+                    chk.add(where + ("period",), f"a sine step needs a period > 0 (s), got {s.period!r}")
+                elif s.quasi_static:
+                    chk.add(where + ("duration",), "a sine step needs a finite duration (s)")
+                elif s.increments < 4 * s.duration / s.period - 1e-9:
+                    chk.add(where + ("increments",),
+                            f"{s.increments} increments sample {s.duration / s.period:g} periods; "
+                            f"a sine step needs at least 4 per period "
+                            f"({math.ceil(4 * s.duration / s.period)})")
+            elif s.period is not None:
+                chk.add(where + ("period",), "period is only used with waveform = 'sine'")
+            if not (_is_number(s.growth) and 0 < s.growth < math.inf):
+                chk.add(where + ("growth",), f"must be a number > 0, got {s.growth!r}")
+            elif s.growth != 1 and s.quasi_static:
+                chk.add(where + ("growth",), "graded increments need a finite duration")
+
+    def _add_step_error(self, chk, exc, index=None):
+        msg = str(exc)
+        if index is None:
+            m = re.match(r"step (\d+):", msg)
+            index = int(m.group(1)) - 1 if m else None
+        key = _step_key(msg)
+        path = ("steps",) if index is None else ("steps", index) + ((key,) if key else ())
+        if index is not None and key in ("F", "P") and re.search(r"\bF[1-3][1-3]\b", msg) \
+                and re.search(r"\bP[1-3][1-3]\b", msg):
+            other = chk.line_of(("steps", index, "P" if key == "F" else "F"))
+            if other is not None and other != chk.line_of(path):
+                msg += f" ({'P' if key == 'F' else 'F'} is on line {other})"
+        chk.add(path, msg)
+
+    # ---- the microstructure -------------------------------------------------------------------
+
+    def build_rve(self):
+        """The RVE (built once and cached). Raises SceneError naming the rve key at fault."""
+        if self._rve_cache is None:
+            chk = self._checker or _Checker(file=self.path)
+            if isinstance(self.rve, dict):
+                self.rve = _check_rve(self.rve, chk)
+                chk.check()
+            self._build_rve(chk)
+            chk.check()
+        return self._rve_cache
+
+    def _build_rve(self, chk):
+        if self._rve_cache is not None:
+            return self._rve_cache
+        if not isinstance(self.rve, dict):
+            self._rve_cache = self.rve
+            return self.rve
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                rve = _make_rve(self.rve, self.path)
+            self.build_warnings = [str(w.message) for w in caught]
+        except (ValueError, RuntimeError, OSError, KeyError) as exc:
+            chk.add(("rve", _rve_error_key(self.rve, exc)), str(exc).strip("'\""))
+            return None
+        self._rve_cache = rve
+        return rve
+
+    # ---- physics ----------------------------------------------------------------------------
+
+    def phase_names(self):
+        return [m.name or (PHASE_NAMES[i] if i < len(PHASE_NAMES) else f"phase {i}")
+                for i, m in enumerate(self.materials)]
+
+    def active_physics(self):
+        """Decide which effects this scene needs; returns :class:`ActivePhysics`.
+
+        - magnetic solve only if some step applies a non-zero field (H, B or b);
+        - viscous update only in phases with mu_v > 0, and only if some step has a finite duration
+          (quasi-static steps, ``duration = inf``, see a fully relaxed branch);
+        - pressure only for incompressible phases (``kappa`` not given).
+        Only phases present in the RVE count.
+        """
+        rve = self.build_rve()
+        present = [int(i) for i in np.unique(rve.phase)]
+        names = self.phase_names()
+        mats = self.materials
+        fields = [s.magnetic for s in self.steps if s.magnetic is not None]
+        applied = [f for f in fields if np.any(np.asarray(f[1], float) != 0.0)]
+        magnetizable = tuple(names[i] for i in present if mats[i].magnetizable)
+        viscous_ph = tuple(names[i] for i in present if mats[i].viscous)
+        finite = [i + 1 for i, s in enumerate(self.steps) if not s.quasi_static]
+        pressure = tuple(names[i] for i in present if mats[i].incompressible)
+        magnetic = bool(applied)
+        viscous = bool(viscous_ph) and bool(finite)
+        reasons = {}
+        if magnetic:
+            kinds = sorted({f[0] for f in applied})
+            extra = "" if magnetizable else "; no phase is magnetizable (chi = 0), only the vacuum field acts"
+            reasons["magnetic"] = f"on: field applied ({', '.join(kinds)}){extra}"
+        else:
+            why = "zero field" if fields else "no field applied (no H, B or b in the steps)"
+            reasons["magnetic"] = f"off: {why}" + (f"; chi set to 0 in {', '.join(magnetizable)} for this run"
+                                                     if magnetizable else "")
+        if viscous:
+            mu_v = ", ".join(f"{names[i]} (mu_v = {mats[i].mu_v:g} Pa)" for i in present if mats[i].viscous)
+            reasons["viscous"] = f"on in {mu_v}"
+        elif viscous_ph:
+            reasons["viscous"] = (f"off: every step is quasi-static (duration = inf), the branch of "
+                                  f"{', '.join(viscous_ph)} is fully relaxed; mu_v set to 0 for this run")
+        else:
+            reasons["viscous"] = "off: no phase has mu_v > 0"
+        if pressure:
+            reasons["pressure"] = f"on in {', '.join(pressure)} (incompressible)"
+        else:
+            reasons["pressure"] = "off: every phase is compressible"
+        return ActivePhysics(magnetic=magnetic, viscous=viscous, viscous_phases=viscous_ph if viscous else (),
+                             pressure_phases=pressure, magnetizable_phases=magnetizable, reasons=reasons)
+
+    def solver_materials(self, physics=None):
+        """Materials as passed to solve: effects the scene does not need switched off."""
+        physics = physics or self.active_physics()
+        out = []
+        for m in self.materials:
+            changes = {}
+            if not physics.viscous and m.mu_v > 0:
+                changes["mu_v"] = 0.0
+            if not physics.magnetic and m.chi > 0:
+                changes["chi"] = 0.0
+            out.append(m.with_(**changes) if changes else m)
+        return out
+
+    def _quasi_static_duration(self, physics):
+        if not physics.viscous:
+            return 1.0
+        times = [m.tau_v / m.mu_v for m in self.materials if m.viscous]
+        return QUASI_STATIC_FACTOR * max(times)
+
+    def schedule(self, physics=None):
+        """One dict per scene step: step, label, waveform, t_start, t_end, first/last increment."""
+        physics = physics or self.active_physics()
+        qs = self._quasi_static_duration(physics)
+        rows, t, k = [], 0.0, 0
+        for i, s in enumerate(self.steps):
+            d = qs if s.quasi_static else float(s.duration)
+            rows.append({"step": i + 1, "label": s.label or "", "waveform": s.waveform,
+                         "quasi_static": bool(s.quasi_static), "t_start": t, "t_end": t + d,
+                         "first_increment": k + 1, "last_increment": k + s.increments,
+                         "increments": s.increments})
+            t += d
+            k += s.increments
+        return rows
+
+    @property
+    def total_increments(self):
+        return sum(s.increments for s in self.steps)
+
+    def solver_steps(self, physics=None):
+        """Plain Steps as passed to solve: quasi-static durations resolved, sine and graded steps
+        sampled increment by increment, zero magnetic loads dropped when the magnetic solve is off."""
+        physics = physics or self.active_physics()
+        qs = self._quasi_static_duration(physics)
+        out, origin = [], []
+        known_F, known_P = np.eye(3), np.zeros((3, 3))
+        known_mag = None
+        for i, s in enumerate(self.steps):
+            origin += [i] * (len(out) - len(origin))
+            _validate_step(s, i + 1)
+            dur = qs if s.quasi_static else float(s.duration)
+            mag = s.magnetic if physics.magnetic else None
+            given = s.F_given
+            end_F = np.where(given, s.F_value, np.nan)
+            end_P = np.where(~given, s.P_value, np.nan)
+            if s.waveform == "linear" and s.growth == 1:
+                kw = {mag[0]: np.asarray(mag[1], float).tolist()} if mag is not None else {}
+                out.append(Step(F=_with_free(end_F), P=_with_free(end_P), duration=dur,
+                                increments=s.increments, **kw))
+                known_F, known_P = end_F, end_P
+                known_mag = mag if mag is not None else known_mag
+                continue
+            # sampled increment by increment from the start values of the prescribed components
+            why = "a sine about its start value" if s.waveform == "sine" else "a graded (growth != 1) path"
+            F0 = np.where(given, known_F, np.nan)
+            P0 = np.where(~given, known_P, np.nan)
+            for name, start, mask in (("F", F0, given), ("P", P0, ~given)):
+                bad = np.argwhere(mask & np.isnan(start))
+                if bad.size:
+                    a, b = bad[0] + 1
+                    raise SceneError([(_key_name(("steps", i, name)), self._line(("steps", i, name)),
+                                       f"{name}{a}{b} is free at the end of step {i}, so {why} is undefined; "
+                                       f"prescribe {name}{a}{b} in step {i}")], self.path)
+            m0 = None
+            if mag is not None:
+                if known_mag is not None and known_mag[0] != mag[0]:
+                    raise SceneError([(_key_name(("steps", i, mag[0])), self._line(("steps", i, mag[0])),
+                                       f"a sine or graded step must keep the magnetic control of the step "
+                                       f"before ({known_mag[0]})")], self.path)
+                m0 = np.asarray(known_mag[1], float) if known_mag is not None else np.zeros(3)
+            times = _increment_ends(dur, s.increments, s.growth)
+            if s.waveform == "sine":
+                weight = [math.sin(2.0 * math.pi * tk / s.period) for tk in times]
+            else:
+                weight = [tk / dur for tk in times]
+            previous = 0.0
+            for tk, w in zip(times, weight):
+                kw = {mag[0]: (m0 + (mag[1] - m0) * w).tolist()} if mag is not None else {}
+                out.append(Step(F=_with_free(F0 + (end_F - F0) * w), P=_with_free(P0 + (end_P - P0) * w),
+                                duration=tk - previous, increments=1, **kw))
+                previous = tk
+            w = weight[-1]
+            known_F, known_P = F0 + (end_F - F0) * w, P0 + (end_P - P0) * w
+            if mag is not None:
+                known_mag = (mag[0], m0 + (mag[1] - m0) * w)
+        origin += [len(self.steps) - 1] * (len(out) - len(origin))
+        self._step_origin = origin
+        return out
+
+    def _line(self, path):
+        return self._checker.line_of(path) if self._checker else None
+
+    def solve_options(self, **overrides):
+        """The [solver] options merged with ``overrides``."""
+        opts = dict(self.solver)
+        opts.update(overrides)
+        return opts
+
+    # ---- running ------------------------------------------------------------------------------
+
+    def run(self, out=None, *, resume=False, overwrite=False, echo=print, progress=None, **options):
+        """Solve the scene; with ``out``, write the HDF5 result (and XDMF sidecar) as it goes.
+
+        resume : continue ``out`` from its last checkpoint (a fresh run if it has none).
+        overwrite : replace an existing ``out`` (otherwise an existing file is an error).
+        echo : callable for the start-of-run report (scene, active physics); None for silence.
+        progress : callable(result, k, n_total) after every increment.
+        options : override [solver] options.
+        Returns the Result; raises ConvergenceError (results kept in ``out``) when the solve stops.
+        """
+        from .output import run_scene
+        return run_scene(self, out, resume=resume, overwrite=overwrite, echo=echo, progress=progress,
+                         **options)
+
+    def summary(self):
+        """Short description of the scene (name, grid, phases, steps)."""
+        rve = self.build_rve()
+        spec = self.rve if isinstance(self.rve, dict) else {"kind": "RVE object"}
+        fr = rve.phase_fractions
+        names = self.phase_names()
+        phases = ", ".join(f"{names[i] if i < len(names) else i} {f:.3f}" for i, f in fr.items())
+        kind = spec.get("kind")
+        what = {"lattice": f"{spec.get('lattice', '')} lattice", "random": f"{spec.get('particles')} random spheres",
+                "chain": f"chain of {spec.get('particles')} spheres, tilt {spec.get('tilt_deg')} deg"}.get(kind, kind)
+        lines = [f"scene: {self.name or '(unnamed)'}" + (f" ({self.path})" if self.path else ""),
+                 f"  rve: {what}, {'x'.join(map(str, rve.shape))} voxels, volume fractions: {phases}",
+                 f"  load: {len(self.steps)} step(s), {self.total_increments} increments"]
+        for i, s in enumerate(self.steps, 1):
+            dur = "quasi-static" if s.quasi_static else f"{float(s.duration):g} s"
+            extra = f", sine period {s.period:g} s" if s.waveform == "sine" else ""
+            extra += f", increments growing x{s.growth:g}" if s.growth != 1 else ""
+            mag = f", {s.magnetic[0]} = {np.asarray(s.magnetic[1]).tolist()}" if s.magnetic else ""
+            if not s.magnetic and any(t.magnetic for t in self.steps[:i - 1]):
+                mag = ", holds the field of the step before"
+            lines.append(f"    {i}. {s.label or 'step'}: {dur}, {s.increments} increments{extra}{mag}")
+        return "\n".join(lines)
+
+    # ---- writing ------------------------------------------------------------------------------
+
+    def to_dict(self):
+        """Plain data (TOML-able) of the scene. Needs an rve spec, not an RVE object."""
+        if not isinstance(self.rve, dict):
+            raise SceneError([("rve", None, "an RVE object cannot be written to a scene file; save its phase "
+                                            "map (np.save) and use kind = 'file'")])
+        data = {}
+        if self.name:
+            data["name"] = self.name
+        if self.description:
+            data["description"] = self.description
+        data["rve"] = {k: _plain(v) for k, v in self.rve.items()}
+        data["materials"] = {}
+        base = paper_materials()
+        for i, m in enumerate(self.materials):
+            nm = PHASE_NAMES[i]
+            ref = base[i]
+            diff = {}
+            for f in dataclasses.fields(Material):
+                v, r = getattr(m, f.name), getattr(ref, f.name)
+                if v != r:
+                    diff[f.name] = "incompressible" if (f.name == "kappa" and v is None) else _plain(v)
+            data["materials"][nm] = diff
+        data["steps"] = []
+        for s in self.steps:
+            d = {"F": _plain_matrix(s.F), "P": _plain_matrix(s.P)}
+            if s.label:
+                d["label"] = s.label
+            d["duration"] = float(s.duration)
+            d["increments"] = int(s.increments)
+            for k in ("H", "B", "b"):
+                if getattr(s, k) is not None:
+                    d[k] = [float(x) for x in getattr(s, k)]
+            if s.waveform != "linear":
+                d["waveform"] = s.waveform
+                d["period"] = float(s.period)
+            if s.growth != 1:
+                d["growth"] = float(s.growth)
+            data["steps"].append({k: v for k, v in d.items() if v is not None})
+        if self.solver:
+            data["solver"] = {k: _plain(v) for k, v in self.solver.items()}
+        if self.output:
+            data["output"] = {k: _plain(v) for k, v in self.output.items()}
+        return data
+
+    def to_toml(self):
+        """The scene as TOML text (what ``fftmre validate`` / ``fftmre run`` read)."""
+        data = self.to_dict()
+        out = []
+        if "name" in data:
+            out.append(f"name = {_toml(data['name'])}")
+        if "description" in data:
+            out.append("description = '''\n" + data["description"].strip() + "\n'''")
+        out.append("")
+        out.append("[rve]")
+        for k, v in data["rve"].items():
+            out.append(f"{k} = {_toml(v)}")
+        for nm, d in data["materials"].items():
+            out.append("")
+            out.append(f"[materials.{nm}]" + ("  # paper Table 1 values" if not d else ""))
+            for k, v in d.items():
+                out.append(f"{k} = {_toml(v)}")
+        for d in data["steps"]:
+            out.append("")
+            out.append("[[steps]]")
+            for k, v in d.items():
+                if k in ("F", "P"):
+                    pad = " " * (len(k) + 4)
+                    rows = [_toml(r) for r in v]
+                    out.append(f"{k} = [" + f",\n{pad}".join(rows) + "]")
+                else:
+                    out.append(f"{k} = {_toml(v)}")
+        for sec in ("solver", "output"):
+            if sec in data:
+                out.append("")
+                out.append(f"[{sec}]")
+                for k, v in data[sec].items():
+                    out.append(f"{k} = {_toml(v)}")
+        return "\n".join(out) + "\n"
+
+    def digest(self):
+        """A hash of what determines the solution: RVE, materials, load and the solver options that
+        change the discrete problem (not tolerances, iteration limits or threads, which a resumed run
+        may change)."""
+        h = hashlib.sha256()
+        if isinstance(self.rve, dict):
+            h.update(json.dumps({k: _plain(v) for k, v in self.rve.items()}, sort_keys=True).encode())
+        else:
+            h.update(np.ascontiguousarray(self.rve.phase).tobytes())
+        h.update(repr([dataclasses.astuple(m) for m in self.materials]).encode())
+        for s in self.steps:
+            h.update(repr((_plain_matrix(s.F), _plain_matrix(s.P), float(s.duration), int(s.increments),
+                           s.H, s.B, s.b, s.waveform, s.period, s.growth)).encode())
+        opts = {k: _plain(v) for k, v in self.solver.items() if k not in NUMERICAL_CONTROLS}
+        h.update(json.dumps(opts, sort_keys=True, default=str).encode())
+        return h.hexdigest()
+
+    def with_(self, **changes):
+        """A copy with some attributes changed (the RVE is rebuilt)."""
+        new = dataclasses.replace(self, **changes)
+        new.rve = copy.deepcopy(new.rve) if isinstance(new.rve, dict) else new.rve
+        return new
+
+
+def load_scene(source, *, overrides=None):
+    """Read a scene from a TOML file (path) or TOML text; raises SceneError before any solve.
+
+    overrides : {"dotted.key": value} applied on top of the file, e.g. {"rve.n": 16,
+        "steps[1].increments": 4}; values may be TOML text ("[1, 2, 3]").
+    """
+    file = None
+    if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source
+                                           and source.strip().lower().endswith(".toml")):
+        file = Path(source)
+        try:
+            text = file.read_text()
+        except OSError as exc:
+            raise SceneError([(None, None, f"cannot read the scene file: {exc.strerror or exc}")], file) from None
+    else:
+        text = str(source)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        m = re.search(r"line (\d+)", str(exc))
+        raise SceneError([(None, int(m.group(1)) if m else None, f"not valid TOML: {exc}")], file) from None
+    overridden = []
+    for key, value in (overrides or {}).items():
+        path = _parse_override_key(key, file)
+        _set_path(data, path, _parse_override_value(value), file)
+        overridden.append(path)
+    return Scene.from_dict(data, lines=key_lines(text), file=file, source=text, overridden=overridden)
+
+
+def _parse_override_key(key, file):
+    path = []
+    for part in str(key).split("."):
+        m = re.fullmatch(r"([A-Za-z0-9_-]+)(?:\[(\d+)\])?", part)
+        if not m:
+            raise SceneError([(str(key), None, "cannot read this key; write it like rve.n or steps[2].increments")],
+                             file)
+        path.append(m.group(1))
+        if m.group(2) is not None:
+            if int(m.group(2)) < 1:
+                raise SceneError([(str(key), None, "step numbers start at 1")], file)
+            path.append(int(m.group(2)) - 1)
+    return tuple(path)
+
+
+def _parse_override_value(value):
+    if not isinstance(value, str):
+        return value
+    try:
+        return tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return value  # a bare word: a string
+
+
+def _set_path(data, path, value, file):
+    node = data
+    for i, p in enumerate(path[:-1]):
+        if isinstance(p, int):
+            if not isinstance(node, list) or p >= len(node):
+                raise SceneError([(_key_name(path), None, f"there is no step {p + 1}")], file)
+            node = node[p]
+        else:
+            if not isinstance(node, dict):
+                raise SceneError([(_key_name(path), None, "not a table")], file)
+            node = node.setdefault(p, [] if isinstance(path[i + 1], int) else {})
+    last = path[-1]
+    if isinstance(last, int):
+        raise SceneError([(_key_name(path), None, "cannot replace a whole step")], file)
+    if not isinstance(node, dict):
+        raise SceneError([(_key_name(path), None, "not a table")], file)
+    node[last] = value
+
+
+# --------------------------------------------------------------------------- section checkers
+
+
+def _is_number(v):
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_int(v):
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_rve(spec, chk):
+    where = ("rve",)
+    spec = dict(spec)
+    kind = spec.get("kind")
+    if kind is None:
+        chk.add(where + ("kind",), f"missing key kind; one of {', '.join(RVE_KINDS)}")
+        return spec
+    if kind not in RVE_KINDS:
+        hint = f" (for a {kind} lattice write kind = \"lattice\", lattice = \"{kind}\")" if kind in LATTICES else ""
+        chk.add(where + ("kind",), f"unknown rve kind {kind!r}; use one of {', '.join(RVE_KINDS)}{hint}")
+        return spec
+    required, optional = RVE_KINDS[kind]
+    allowed = ("kind",) + required + tuple(optional)
+    for k in spec:
+        if k not in allowed:
+            chk.add(where + (k,), f"unknown key for kind = {kind!r}; allowed: {', '.join(allowed)}")
+    for k in required:
+        if k not in spec:
+            chk.add(where + (k,), f"missing key {k} (needed by kind = {kind!r})")
+    out = {"kind": kind}
+    for k in required + tuple(optional):
+        if k not in spec:
+            out[k] = copy.deepcopy(optional[k])
+            continue
+        v = spec[k]
+        out[k] = v
+        p = where + (k,)
+        if k == "volume_fraction":
+            if not _is_number(v):
+                chk.add(p, f"must be a number, got {v!r}")
+            elif not 0.0 < v < 1.0:
+                chk.add(p, f"volume fraction must lie between 0 and 1 (exclusive), got {v}")
+        elif k == "n":
+            ok = (_is_int(v) and v >= 1) or (isinstance(v, list) and len(v) == 3
+                                             and all(_is_int(x) and x >= 1 for x in v))
+            if not ok:
+                chk.add(p, f"must be a positive integer (voxels per edge) or a list of 3, got {v!r}")
+        elif k == "lattice":
+            if not isinstance(v, str) or v.lower() not in LATTICES:
+                chk.add(p, f"unknown lattice {v!r}; use one of {', '.join(LATTICES)}")
+            else:
+                out[k] = v.lower()
+        elif k == "size":
+            ok = (_is_number(v) and v > 0 and math.isfinite(v))
+            if kind in ("laminate", "file"):
+                ok = ok or (isinstance(v, list) and len(v) == 3 and all(_is_number(x) and x > 0 for x in v))
+            if not ok:
+                chk.add(p, f"must be a positive cell edge (m){' or a list of 3' if kind in ('laminate', 'file') else ''}, "
+                           f"got {v!r}")
+        elif k == "particles":
+            if not (_is_int(v) and v >= 1):
+                chk.add(p, f"must be an integer >= 1, got {v!r}")
+        elif k in ("min_gap", "polydispersity"):
+            if not (_is_number(v) and v >= 0):
+                chk.add(p, f"must be a number >= 0, got {v!r}")
+        elif k == "gap":
+            if not (_is_number(v) and v > 0):
+                chk.add(p, f"must be a number > 0 (surface gap over the radius), got {v!r}")
+        elif k == "seed":
+            if not (_is_int(v) and v >= 0):
+                chk.add(p, f"must be an integer >= 0, got {v!r}")
+        elif k == "tilt_deg":
+            if not (_is_number(v) and math.isfinite(v)):
+                chk.add(p, f"must be a number (degrees), got {v!r}")
+        elif k in ("axis", "normal"):
+            if not (_is_int(v) and v in (0, 1, 2)):
+                chk.add(p, f"must be 0, 1 or 2 (x1, x2, x3), got {v!r}")
+        elif k == "offset":
+            if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)):
+                chk.add(p, f"must be a list of 3 numbers (m), got {v!r}")
+        elif k in ("path", "dataset"):
+            if not isinstance(v, str):
+                chk.add(p, f"must be a string, got {v!r}")
+    return out
+
+
+def _rve_error_key(spec, exc):
+    msg = str(exc).lower()
+    for key, words in (("volume_fraction", ("volume_fraction", "volume fraction", "touching")),
+                       ("n", ("grid", "voxel", "n >=")), ("lattice", ("lattice kind",)),
+                       ("min_gap", ("min_gap",)), ("gap", ("gap",)), ("particles", ("placed", "particles")),
+                       ("path", ("phase map", "file", "no such", "dataset", "unable")), ("tilt_deg", ("tilt",))):
+        if key in spec and any(w in msg for w in words):
+            return key
+    return "kind"
+
+
+def _make_rve(spec, scene_path=None):
+    from . import microstructure as ms
+
+    kind = spec["kind"]
+    n = spec.get("n")
+    n = tuple(n) if isinstance(n, list) else n
+    size = spec.get("size", 1.0)
+    if kind == "lattice":
+        return ms.lattice(spec["lattice"], spec["volume_fraction"], n, size=size)
+    if kind == "single_sphere":
+        return ms.single_sphere(spec["volume_fraction"], n, size=size)
+    if kind == "random":
+        return ms.random_spheres(n, spec["particles"], spec["volume_fraction"], min_gap=spec["min_gap"],
+                                 seed=spec["seed"], size=size, polydispersity=spec["polydispersity"])
+    if kind == "laminate":
+        return ms.laminate(spec["volume_fraction"], n, normal=spec["normal"],
+                           size=tuple(size) if isinstance(size, list) else size)
+    if kind == "chain":
+        return ms.particle_chain(n, spec["particles"], volume_fraction=spec["volume_fraction"],
+                                 tilt_deg=spec["tilt_deg"], axis=spec["axis"], gap=spec["gap"], size=size)
+    if kind == "bcc_offset":
+        return ms.bcc_offset(spec["volume_fraction"], n, offset=tuple(spec["offset"]), size=size)
+    if kind == "file":
+        return ms.RVE.from_phase_map(_read_phase_map(spec, scene_path),
+                                     size=tuple(size) if isinstance(size, list) else size)
+    raise ValueError(f"unknown rve kind {kind!r}")
+
+
+def _read_phase_map(spec, scene_path):
+    p = Path(spec["path"]).expanduser()
+    if not p.is_absolute() and scene_path:
+        p = Path(scene_path).parent / p
+    if not p.exists():
+        raise ValueError(f"phase map file {str(p)!r} not found")
+    if p.suffix == ".npy":
+        return np.load(p, allow_pickle=False)
+    if p.suffix in (".h5", ".hdf5", ".hdf"):
+        import h5py
+
+        with h5py.File(p, "r", locking=False) as f:
+            names = [spec["dataset"]] if spec.get("dataset") else ["phase", "rve/phase"]
+            for nm in names:
+                if nm in f and isinstance(f[nm], h5py.Dataset):
+                    return f[nm][()]
+            raise ValueError(f"phase map file {str(p)!r} has no dataset {' or '.join(map(repr, names))}")
+    raise ValueError(f"phase map file {str(p)!r}: use a .npy or HDF5 (.h5, .hdf5) file")
+
+
+def _materials_from_data(data, chk):
+    base = {"paper": paper_materials(True), "paper_unrounded": paper_materials(False)}
+    where = ("materials",)
+    if not isinstance(data, dict):
+        chk.add(where, "must be a table of phases: [materials.matrix], [materials.particle]")
+        return _default_materials()
+    for nm in data:
+        if nm not in PHASE_NAMES:
+            chk.add(where + (nm,), f"unknown phase; phases are {', '.join(PHASE_NAMES)} (phase ids 0, 1)")
+    out = []
+    for i, nm in enumerate(PHASE_NAMES):
+        d = data.get(nm, {})
+        p = where + (nm,)
+        if not isinstance(d, dict):
+            chk.add(p, f"must be a table of material parameters, got {d!r}")
+            out.append(paper_materials()[i])
+            continue
+        for k in d:
+            if k not in MATERIAL_KEYS:
+                chk.add(p + (k,), f"unknown material parameter; allowed: {', '.join(MATERIAL_KEYS)}")
+        b = d.get("base", "paper")
+        if b not in base:
+            chk.add(p + ("base",), f"unknown base {b!r}; use 'paper' or 'paper_unrounded'")
+            b = "paper"
+        mat = base[b][i]
+        changes = {}
+        for k, v in d.items():
+            if k in ("base",) or k not in MATERIAL_KEYS:
+                continue
+            if k in ("law", "name"):
+                if not isinstance(v, str) or (k == "law" and v not in LAWS):
+                    chk.add(p + (k,), f"must be one of {LAWS}, got {v!r}" if k == "law" else "must be a string")
+                    continue
+                changes[k] = v
+            elif k == "kappa" and v == "incompressible":
+                changes[k] = None
+            elif k == "contrast":
+                if i == 0:
+                    chk.add(p + (k,), "contrast (mu over the matrix's mu) is for the particle phase")
+                elif "mu" in d:
+                    chk.add(p + (k,), "give either mu or contrast, not both")
+                elif not (_is_number(v) and v > 0):
+                    chk.add(p + (k,), f"must be a number > 0, got {v!r}")
+                else:
+                    changes["mu"] = float(v) * (out[0].mu if out else mat.mu)
+            elif not _is_number(v):
+                alt = ' or "incompressible"' if k == "kappa" else ""
+                chk.add(p + (k,), f"must be a number{alt}, got {v!r}")
+            elif not math.isfinite(v):
+                chk.add(p + (k,), f"must be finite, got {v}")
+            else:
+                changes[k] = float(v)
+        try:
+            out.append(mat.with_(**changes))
+        except ValueError as exc:
+            msg = str(exc)
+            hits = [(m.start(), k) for k in MATERIAL_KEYS if (m := re.search(rf"\b{k}\b", msg))]
+            key = min(hits)[1] if hits else None
+            if key == "mu" and "contrast" in d:
+                key = "contrast"
+            chk.add(p + ((key,) if key else ()), msg)
+            out.append(mat)
+    return out
+
+
+def _steps_from_data(data, chk):
+    if data is None:
+        chk.add(("steps",), "missing load steps; add at least one [[steps]] table")
+        return []
+    if not isinstance(data, list):
+        chk.add(("steps",), "must be an array of tables: [[steps]]")
+        return []
+    out = []
+    for i, d in enumerate(data):
+        p = ("steps", i)
+        if not isinstance(d, dict):
+            chk.add(p, f"must be a table, got {d!r}")
+            continue
+        bad = False
+        for k in d:
+            if k not in STEP_KEYS:
+                chk.add(p + (k,), f"unknown key in a step; allowed: {', '.join(STEP_KEYS)}")
+                bad = True
+        if "duration" in d and not _is_number(d["duration"]):
+            chk.add(p + ("duration",), f"must be a number of seconds (inf: quasi-static), got {d['duration']!r}")
+            bad = True
+        if "period" in d and not _is_number(d["period"]):
+            chk.add(p + ("period",), f"must be a number of seconds, got {d['period']!r}")
+            bad = True
+        if "growth" in d and not (_is_number(d["growth"]) and 0 < d["growth"] < math.inf):
+            chk.add(p + ("growth",), f"must be a number > 0 (ratio of successive increments), got {d['growth']!r}")
+            bad = True
+        if bad:
+            continue
+        kw = {k: d[k] for k in STEP_KEYS if k in d}
+        if "duration" in kw:
+            kw["duration"] = float(kw["duration"])
+        out.append(SceneStep(**kw))
+    return out
+
+
+def _solve_parameters():
+    from .solver import solve
+
+    sig = inspect.signature(solve)
+    names = [n for n, p in sig.parameters.items()
+             if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and n not in ("rve", "materials", "steps")]
+    var_kw = any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values())
+    return names, var_kw
+
+
+_SOLVER_CHOICES = {"discretization": ("fe", "fourier"), "incompressibility": ("mixed", "penalty"),
+                   "viscous_update": ("backward_euler", "exponential"), "verbose": (0, 1, 2),
+                   "stress_measure": ("paper", "danas")}
+_SOLVER_POSITIVE = ("tol", "tol_J", "penalty")
+_SOLVER_INT = {"max_newton": 1, "max_krylov": 1, "max_cutbacks": 0, "threads": 1}
+
+
+def _check_solver(opts, chk):
+    names, var_kw = _solve_parameters()
+    out = {}
+    for k, v in opts.items():
+        p = ("solver", k)
+        if k in MANAGED_OPTIONS:
+            chk.add(p, "is set by the scene layer (see [output]); remove it")
+            continue
+        if k not in names and not var_kw:
+            chk.add(p, f"unknown solver option; fftmre.solve accepts "
+                       f"{', '.join(n for n in names if n not in MANAGED_OPTIONS)}")
+            continue
+        if k in _SOLVER_CHOICES and v not in _SOLVER_CHOICES[k]:
+            chk.add(p, f"must be one of {', '.join(map(repr, _SOLVER_CHOICES[k]))}, got {v!r}")
+        elif k in _SOLVER_POSITIVE and not (_is_number(v) and v > 0):
+            chk.add(p, f"must be a number > 0, got {v!r}")
+        elif k in _SOLVER_INT and not (_is_int(v) and v >= _SOLVER_INT[k]):
+            chk.add(p, f"must be an integer >= {_SOLVER_INT[k]}, got {v!r}")
+        out[k] = v
+    return out
+
+
+def _check_output(opts, chk):
+    out = {"fields": "all", "every": 0, "checkpoint_every": 1}
+    for k, v in opts.items():
+        p = ("output", k)
+        if k not in OUTPUT_KEYS:
+            chk.add(p, f"unknown output option; allowed: {', '.join(OUTPUT_KEYS)}")
+            continue
+        if k == "fields":
+            if v == "all":
+                pass
+            elif not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                chk.add(p, f"must be \"all\" or a list of field names, got {v!r}")
+            else:
+                bad = [x for x in v if x not in FIELD_NAMES]
+                if bad:
+                    chk.add(p, f"unknown field {bad[0]!r}; fields are {', '.join(FIELD_NAMES)}")
+        elif k in ("every", "checkpoint_every"):
+            if not (_is_int(v) and v >= 0):
+                chk.add(p, f"must be an integer >= 0 (0: {'final state only' if k == 'every' else 'never'}), "
+                           f"got {v!r}")
+        elif k == "file" and not isinstance(v, str):
+            chk.add(p, f"must be a file name, got {v!r}")
+        out[k] = v
+    return out
+
+
+# ------------------------------------------------------------------------------- TOML writing
+
+
+def _increment_ends(duration, n, growth):
+    """End times of n increments covering duration, each ``growth`` times the one before."""
+    if growth == 1:
+        return [duration * k / n for k in range(1, n + 1)]
+    d0 = duration * (growth - 1.0) / (growth ** n - 1.0)
+    ends, t = [], 0.0
+    for k in range(n):
+        t += d0 * growth ** k
+        ends.append(t)
+    ends[-1] = duration
+    return ends
+
+
+def graded_growth(duration, first, n):
+    """The growth ratio for which n increments starting with ``first`` cover ``duration`` (>= 1)."""
+    if n <= 1 or first * n >= duration:
+        return 1.0
+    lo, hi = 1.0, 2.0
+    while first * (hi ** n - 1.0) / (hi - 1.0) < duration:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if first * (mid ** n - 1.0) / (mid - 1.0) < duration:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _with_free(arr):
+    return [["x" if np.isnan(v) else float(v) for v in row] for row in np.asarray(arr, float)]
+
+
+def _plain(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain(x) for x in v]
+    return v
+
+
+def _plain_matrix(m):
+    if m is None:
+        return None
+    return [["x" if (isinstance(v, str) and v in FREE_MARKS) or v is None else _plain(v) for v in row]
+            for row in m]
+
+
+def _toml(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {v!r} to TOML")

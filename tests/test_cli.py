@@ -1,0 +1,245 @@
+"""The fftmre command line: runs, exit codes, bad input before any solve, info/plot/calibrate, kill + resume."""
+import importlib.util
+import inspect
+import json
+import os
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import fftmre
+from fftmre import cli, output
+from fftmre.scene import load_scene
+
+TINY = """\
+name = "tiny"
+[rve]
+kind = "lattice"
+lattice = "sc"
+volume_fraction = 0.2
+n = 8
+[materials.particle]
+contrast = 10
+[[steps]]
+F = [["x", "x", "x"], [0, "x", "x"], [0, 0, 0.95]]
+P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]
+label = "ramp"
+duration = 0.1
+increments = 2
+[[steps]]
+F = [["x", "x", "x"], [0, "x", "x"], [0, 0, 0.95]]
+P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]
+label = "hold"
+duration = 0.2
+increments = 2
+"""
+
+ENV = {**os.environ, "FFTMRE_FFT_PLANNER": "estimate"}
+
+
+def fftmre_cmd(*args, cwd, entry_point=False, prelude=None):
+    """Run the CLI in a fresh process (the installed entry point, or python -c with a prelude)."""
+    if entry_point:
+        cmd = ["fftmre", *args]
+    else:
+        code = (prelude or "") + "\nimport sys\nfrom fftmre.cli import main\nsys.exit(main(sys.argv[1:]))"
+        cmd = [sys.executable, "-c", code, *args]
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=ENV, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The tiny scene solved through the Python API (the run the CLI results are compared with)."""
+    d = tmp_path_factory.mktemp("ref")
+    (d / "tiny.toml").write_text(TINY)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = load_scene(d / "tiny.toml").run(echo=None)
+    return d, res
+
+
+def assert_same_histories(path, res, rtol=0.0):
+    h = output.read_history(path)
+    for name in ("time", "F", "P", "P_mech"):
+        a, b = h[name], np.asarray(getattr(res, name))
+        if rtol:
+            assert np.allclose(a, b, rtol=rtol, atol=rtol * np.abs(b).max()), name
+        else:
+            assert np.array_equal(a, b), name
+
+
+def test_run_through_the_entry_point(reference):
+    d, res = reference
+    r = fftmre_cmd("run", "tiny.toml", "--out", "cli.h5", cwd=d, entry_point=True)
+    assert r.returncode == 0, r.stderr
+    assert "active physics" in r.stdout and "viscous    on in matrix" in r.stdout
+    assert "increment" not in r.stderr          # no progress line when not on a terminal
+    assert_same_histories(d / "cli.h5", res)
+    h = output.read_history(d / "cli.h5")
+    assert np.array_equal(h["newton_iterations"], res.newton_iterations)
+    assert output.read_attrs(d / "cli.h5")["status"] == "completed"
+    assert (d / "cli.xdmf").exists()
+    # an existing result is not overwritten without --force
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "cli.h5"), "-q"]) == cli.EXIT_BAD_INPUT
+
+
+def test_bad_scene_exit_2_before_any_solve(tmp_path):
+    text = TINY.replace("volume_fraction = 0.2", "volume_fraction = 1.2")
+    (tmp_path / "bad.toml").write_text(text)
+    line = text.splitlines().index("volume_fraction = 1.2") + 1
+    r = fftmre_cmd("run", "bad.toml", "--out", "bad.h5", cwd=tmp_path)
+    assert r.returncode == 2
+    assert f"bad.toml:{line}: rve.volume_fraction" in r.stderr
+    assert not (tmp_path / "bad.h5").exists()
+    assert "scene:" not in r.stdout            # nothing was started
+
+
+@pytest.mark.parametrize("edit,key", [
+    (("increments = 2\n[[steps]]", "increments = 2\nincrement = 1\n[[steps]]"), "steps[1].increment"),
+    (('[0, 0, 0.95]]\nP = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]\nlabel = "hold"',
+      '[0, 0, 0.95]]\nP = [[0, 0, 0], ["x", 0, 0], ["x", "x", 0]]\nlabel = "hold"'), "steps[2].F"),
+    (("contrast = 10", "contrast = 10\nmu_v = -2"), "materials.particle.mu_v"),
+    (('lattice = "sc"', 'lattice = "diamond"'), "rve.lattice"),
+])
+def test_validate_bad_files(tmp_path, capsys, edit, key):
+    text = TINY.replace(*edit, 1)
+    assert text != TINY
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    assert cli.main(["validate", str(f)]) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert f"{f}:" in err and f": {key}:" in err
+
+
+def test_validate_examples_and_example_command(tmp_path, capsys):
+    ex = sorted(str(p) for p in (fftmre.scene.Path(__file__).resolve().parents[1] / "examples").glob("*.toml"))
+    assert ex and cli.main(["validate", "-q", *ex]) == 0
+    assert cli.main(["example"]) == 0
+    assert "cyclic_shear_1s" in capsys.readouterr().out
+    assert cli.main(["example", "magnetostriction", "-o", str(tmp_path / "m.toml")]) == 0
+    assert cli.main(["validate", str(tmp_path / "m.toml")]) == 0
+    assert "magnetic   on" in capsys.readouterr().out
+    assert cli.main(["example", "nonsense"]) == cli.EXIT_BAD_INPUT
+
+
+def test_help_for_newcomers(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for word in ("run", "validate", "info", "plot", "calibrate", "exit codes", "fftmre example"):
+        assert word in out
+    for sub in ("run", "validate", "info", "plot", "calibrate", "example"):
+        with pytest.raises(SystemExit) as e:
+            cli.main([sub, "--help"])
+        assert e.value.code == 0
+    assert "--resume" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run"])                     # missing argument: argparse's code 2, like bad input
+    assert e.value.code == 2
+    assert cli.main([]) == cli.EXIT_BAD_INPUT
+
+
+def test_not_converged_exit_1_keeps_results(reference, capsys):
+    d, _ = reference
+    out = d / "fail.h5"
+    code = cli.main(["run", str(d / "tiny.toml"), "--out", str(out), "-q", "--set", "solver.max_newton=1",
+                     "--set", "solver.max_cutbacks=0"])
+    assert code == cli.EXIT_NOT_CONVERGED
+    assert "did not converge" in capsys.readouterr().err
+    a = output.read_attrs(out)
+    assert a["status"] == "failed" and "did not converge" in a["error"]
+    assert len(output.read_history(out)["time"]) >= 1           # the initial state at least
+    assert cli.main(["info", str(out)]) == 0
+
+
+def test_info_and_plot(reference, capsys, tmp_path):
+    d, res = reference
+    out = d / "ip.h5"
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(out), "-q"]) == 0
+    assert cli.main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "status: completed" in text and "increments: 4 of 4" in text and "8x8x8" in text
+    assert cli.main(["info", str(out), "--json"]) == 0
+    meta = json.loads(capsys.readouterr().out)
+    assert meta["scene_name"] == "tiny"
+    assert cli.main(["plot", str(out), "--out-dir", str(tmp_path)]) == 0
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"ip_history.png", "ip_stress_stretch.png", "ip_slice.png"} <= names
+    assert cli.main(["plot", str(out), str(out), "--out-dir", str(tmp_path)]) == 0
+    assert (tmp_path / "compare_stress_stretch.png").exists()
+    assert cli.main(["info", str(d / "missing.h5")]) == cli.EXIT_BAD_INPUT
+    assert cli.main(["plot", str(out), "--component", "4"]) == cli.EXIT_BAD_INPUT
+
+
+def test_calibrate_command(tmp_path, capsys):
+    from fftmre.materialpoint import uniaxial_response
+
+    mu, mu_v, tau_v = 1.03e3, 1.52e3, 0.22e3
+    files = []
+    for k, rate in enumerate((0.1, 1.0, 10.0)):
+        t = np.linspace(0.0, 0.2 / rate, 41)
+        lam = 1.0 - rate * t
+        P = uniaxial_response(mu, mu_v, tau_v, t, lam)
+        f = tmp_path / f"rate{k}.csv"
+        np.savetxt(f, np.column_stack((t, lam, P)), delimiter=",", header="time,stretch,stress", comments="")
+        files.append(str(f))
+    assert cli.main(["calibrate", *files, "--model", "backward_euler", "--json",
+                     "--plot", str(tmp_path / "fit.png")]) == 0
+    fit = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert fit["mu"] == pytest.approx(mu, rel=1e-3) and fit["tau_v"] == pytest.approx(tau_v, rel=1e-3)
+    assert (tmp_path / "fit.png").exists()
+    (tmp_path / "bad.csv").write_text("time,stretch,stress\n0,1,0\n")
+    assert cli.main(["calibrate", str(tmp_path / "bad.csv")]) == cli.EXIT_BAD_INPUT
+
+
+KILLER = """
+import os, signal
+import fftmre.solver.stepping as stepping
+_orig, _calls = stepping.newton_solve, [0]
+def _killing(*a, **k):
+    _calls[0] += 1
+    if _calls[0] == {at}:  # in the middle of an increment: the process dies without any clean-up
+        os.kill(os.getpid(), signal.SIGKILL)
+    return _orig(*a, **k)
+stepping.newton_solve = _killing
+"""
+
+
+@pytest.mark.skipif("restart" not in inspect.signature(fftmre.solve).parameters,
+                    reason="fftmre.solve has no restart option yet")
+def test_killed_run_resumes_to_the_same_result(reference):
+    d, res = reference
+    # killed during increment 4 (one Newton solve per increment, none cut back): 3 increments kept
+    r = fftmre_cmd("run", "tiny.toml", "--out", "killed.h5", cwd=d, prelude=KILLER.format(at=4))
+    assert r.returncode == -9, r.stderr
+    a = output.read_attrs(d / "killed.h5")
+    assert a["status"] == "running" and a["checkpoint_increment"] == 3
+    assert len(output.read_history(d / "killed.h5")["time"]) == 4
+    assert cli.main(["info", str(d / "killed.h5")]) == 0          # the killed file is readable
+    r = fftmre_cmd("run", "tiny.toml", "--out", "killed.h5", "--resume", cwd=d)
+    assert r.returncode == 0, r.stderr
+    assert "resuming" in r.stdout
+    assert output.read_attrs(d / "killed.h5")["status"] == "completed"
+    assert_same_histories(d / "killed.h5", res, rtol=1e-8)
+    h = output.read_history(d / "killed.h5")
+    assert h["step"].tolist() == [0, 1, 1, 2, 2]
+    # resuming a complete file does nothing; a changed scene is refused
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "killed.h5"), "--resume", "-q"]) == 0
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "killed.h5"), "--resume", "-q",
+                     "--set", "steps[2].duration=0.3"]) == cli.EXIT_BAD_INPUT
+
+
+@pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="dask.distributed not installed")
+def test_run_on_a_dask_scheduler(reference):
+    from dask.distributed import LocalCluster
+
+    d, res = reference
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        code = cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "dask.h5"), "--scheduler",
+                         cluster.scheduler_address])
+    assert code == 0
+    assert_same_histories(d / "dask.h5", res)

@@ -1,0 +1,300 @@
+"""Tests of the Monte-Carlo ensemble runner fftmre.ensemble.
+
+Problems are tiny on purpose (8^3 voxels, 3 particles, contrast 10, Fourier discretization, one
+3 % compression increment: ~0.1 s a solve); most of the time goes into starting worker processes.
+"""
+import functools
+import math
+import os
+
+import h5py
+import numpy as np
+import pytest
+from scipy.stats import t as student_t
+
+import fftmre
+from fftmre.ensemble import (CONVERGED, CRASHED, FAILED, EnsembleResult, Realisation, default_seeds, ensemble,
+                             statistics)
+
+MATERIALS = [fftmre.Material(mu=1.0), fftmre.Material(mu=10.0)]
+STEPS = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                     duration=1.0, increments=1)]
+OPTIONS = dict(discretization="fourier", tol=1e-6)
+GENERATOR = functools.partial(fftmre.random_spheres, 8, 3, 0.2)
+K = 4
+
+# provenance that legitimately differs between runs: timing, host, pid
+def _is_provenance(name):
+    return name.startswith("run_") or name.endswith("/wall_time")
+
+
+def h5_contents(path):
+    """Every attribute and dataset of an HDF5 file, except run provenance and wall times."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        for k, v in f.attrs.items():
+            out[f"/@{k}"] = v
+
+        def visit(name, obj):
+            for k, v in obj.attrs.items():
+                if not _is_provenance(k):
+                    out[f"{name}@{k}"] = v
+            if isinstance(obj, h5py.Dataset) and not _is_provenance(name):
+                out[name] = obj[()]
+        f.visititems(visit)
+    return out
+
+
+def assert_same_contents(a, b):
+    ca, cb = h5_contents(a), h5_contents(b)
+    assert sorted(ca) == sorted(cb)
+    for k in ca:
+        va, vb = ca[k], cb[k]
+        if isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
+            assert np.array_equal(va, vb, equal_nan=True), k  # bit for bit
+        elif isinstance(va, float) and math.isnan(va):
+            assert math.isnan(vb), k
+        else:
+            assert va == vb, k
+
+
+def run(out=None, **kw):
+    kw.setdefault("realisations", K)
+    return ensemble(GENERATOR, MATERIALS, STEPS, out=out, solve_options=OPTIONS, **kw)
+
+
+def flaky_generator(seed):
+    """Seed 1: an exception in the generator; seed 2: the worker process dies."""
+    if seed == 1:
+        raise ValueError("no RVE for seed 1")
+    if seed == 2:
+        os._exit(3)
+    return fftmre.random_spheres(8, 3, 0.2, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted local run of K realisations: (result, file)."""
+    path = tmp_path_factory.mktemp("ensemble") / "reference.h5"
+    return run(path), path
+
+
+# ---- no solves ---------------------------------------------------------------------------------
+
+def test_default_seeds_are_deterministic_distinct_and_extendable():
+    s4 = default_seeds(4)
+    assert s4 == default_seeds(4)
+    assert default_seeds(7)[:4] == s4  # growing an ensemble keeps the first seeds: resumable
+    assert len(set(default_seeds(100))) == 100
+    assert all(0 <= s < 2 ** 63 for s in default_seeds(100))
+    assert default_seeds(4, base_seed=1) != s4
+
+
+def test_statistics_equal_numpy_and_student_t():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(5, 4, 3, 3))
+    mean, std, ci = statistics(x)
+    half = student_t.ppf(0.975, 4) * np.std(x, axis=0, ddof=1) / math.sqrt(5)
+    np.testing.assert_array_equal(mean, np.mean(x, axis=0))
+    np.testing.assert_array_equal(std, np.std(x, axis=0, ddof=1))
+    np.testing.assert_allclose(ci, np.stack([mean - half, mean + half]), rtol=1e-15, atol=1e-15)
+    # one realisation: no spread estimate
+    mean1, std1, ci1 = statistics(x[:1])
+    np.testing.assert_array_equal(mean1, x[0])
+    assert np.all(np.isnan(std1)) and np.all(np.isnan(ci1))
+
+
+def test_representative_is_closest_in_relative_rms_of_p33():
+    base = np.linspace(0.0, -1.0, 4)
+    recs = []
+    for seed, scale in zip((10, 11, 12, 13), (1.3, 0.98, 0.7, 1.05)):
+        P = np.zeros((4, 3, 3))
+        P[:, 2, 2] = scale * base
+        recs.append(Realisation(seed=seed, index=seed - 10, histories={"P": P}))
+    recs.append(Realisation(seed=99, index=4, status=FAILED, reason="stagnation"))
+    res = EnsembleResult(recs)
+    mean = np.mean([1.3, 0.98, 0.7, 1.05]) * base
+    expect = [math.sqrt(np.mean((s * base[1:] - mean[1:]) ** 2)) / math.sqrt(np.mean(mean[1:] ** 2))
+              for s in (1.3, 0.98, 0.7, 1.05)]
+    np.testing.assert_allclose(res.distance, expect)
+    assert res.representative_seed == 11 and res.representative_index == 1
+    assert res.histories["P"].shape == (4, 4, 3, 3)  # the failed one is not stacked
+    assert res.failures == [(99, FAILED, "stagnation", "")]
+
+
+def test_bad_arguments_are_refused_before_running(tmp_path):
+    with pytest.raises(ValueError, match="distinct"):
+        run(seeds=[1, 1], realisations=None)
+    with pytest.raises(ValueError, match="threads_per_worker"):
+        ensemble(GENERATOR, MATERIALS, STEPS, realisations=1, solve_options={"threads": 2})
+    with pytest.raises(TypeError, match="executor"):
+        run(executor=object())
+    with pytest.raises(fftmre.LoadError, match="prescribed twice"):
+        ensemble(GENERATOR, MATERIALS, [fftmre.Step(F=[[1, 0, 0], [0, 1, 0], [0, 0, 0.9]], P=[[0, 0, 0]] * 3)],
+                 realisations=1, out=tmp_path / "never.h5")
+    assert not (tmp_path / "never.h5").exists()
+    with pytest.raises(TypeError, match="picklable"):
+        ensemble(GENERATOR, MATERIALS, STEPS, realisations=1, solve_options={"on_increment": (x for x in [])})
+
+
+# ---- local process pool ------------------------------------------------------------------------
+
+def test_statistics_equal_numpy_on_the_stored_data(reference):
+    res, path = reference
+    assert res.status == [CONVERGED] * K
+    assert list(res.seeds) == default_seeds(K)
+    with h5py.File(path, "r") as f:
+        groups = [f["realisations"][f"seed_{s}"] for s in default_seeds(K)]
+        P = np.stack([g["histories/P"][()] for g in groups])
+        F = np.stack([g["histories/F"][()] for g in groups])
+        assert all(g.attrs["status"] == CONVERGED and g.attrs["complete"] for g in groups)
+        vf = [g.attrs["volume_fraction"] for g in groups]
+        centres = [g["centres"][()] for g in groups]
+        names = set(groups[0]["histories"])
+    # every numeric history of Result is stored, generically
+    assert names == {n for n in fftmre.Result._HISTORY}
+    assert P.shape == (K, 2, 3, 3)
+    for name, stack in (("P", P), ("F", F)):
+        np.testing.assert_array_equal(res.histories[name], stack)
+        np.testing.assert_array_equal(res.mean[name], np.mean(stack, axis=0))
+        np.testing.assert_array_equal(res.std[name], np.std(stack, axis=0, ddof=1))
+        half = student_t.ppf(0.975, K - 1) * np.std(stack, axis=0, ddof=1) / math.sqrt(K)
+        np.testing.assert_allclose(res.ci95[name][0], np.mean(stack, axis=0) - half, rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(res.ci95[name][1], np.mean(stack, axis=0) + half, rtol=1e-14, atol=1e-15)
+    # representative: smallest RMS over increments of P33 - mean P33, relative to the mean's RMS
+    p33 = P[:, 1:, 2, 2]
+    d = np.sqrt(np.mean((p33 - p33.mean(axis=0)) ** 2, axis=1)) / np.sqrt(np.mean(p33.mean(axis=0) ** 2))
+    assert res.representative_seed == default_seeds(K)[int(np.argmin(d))]
+    np.testing.assert_allclose(res.distance, d, rtol=1e-12)
+    assert res.cv() == pytest.approx(np.std(P[:, -1, 2, 2], ddof=1) / abs(np.mean(P[:, -1, 2, 2])))
+    # geometry as the generator made it
+    rve = GENERATOR(seed=default_seeds(K)[0])
+    assert vf[0] == rve.volume_fraction and np.array_equal(centres[0], rve.centres)
+    # the loader gives the same thing
+    loaded = EnsembleResult.from_file(path)
+    assert list(loaded.seeds) == list(res.seeds)
+    for name in res.histories:
+        np.testing.assert_array_equal(loaded.mean[name], res.mean[name])
+    assert loaded.representative_seed == res.representative_seed
+
+
+def test_resume_gives_the_same_file_as_an_uninterrupted_run(reference, tmp_path):
+    _, ref_path = reference
+    # grown in two runs: the second one only runs the two new seeds
+    # (one process here: fewer start-ups, and the answer must not depend on the process count)
+    grown = tmp_path / "grown.h5"
+    run(grown, realisations=2, workers=1)
+    ran = []
+    res = run(grown, on_result=ran.append, workers=1)
+    assert len(ran) == 2 and {r.seed for r in ran} == set(default_seeds(4)[2:])
+    assert res.status == [CONVERGED] * K
+    assert_same_contents(grown, ref_path)
+
+    # the driver dies after the first realisation was written, and again in the middle of writing
+    # a group (left without its "complete" mark)
+    class Interrupt(Exception):
+        pass
+
+    def stop(rec):
+        raise Interrupt
+
+    broken = tmp_path / "broken.h5"
+    with pytest.raises(Interrupt):
+        run(broken, on_result=stop, workers=1)
+    with h5py.File(broken, "a") as f:
+        assert len(f["realisations"]) == 1
+        half = f["realisations"].create_group(f"seed_{default_seeds(K)[3]}")
+        half.attrs["seed"] = np.int64(default_seeds(K)[3])
+    ran = []
+    run(broken, on_result=ran.append, workers=1)
+    assert len(ran) == K - 1
+    assert_same_contents(broken, ref_path)
+
+
+def test_a_different_ensemble_is_not_mixed_into_a_file(reference):
+    _, path = reference
+    with pytest.raises(ValueError, match="different materials"):
+        ensemble(GENERATOR, [MATERIALS[0], fftmre.Material(mu=20.0)], STEPS, realisations=K, out=path,
+                 solve_options=OPTIONS)
+
+
+def test_failures_and_worker_death_are_recorded_and_the_others_finish(tmp_path):
+    path = tmp_path / "flaky.h5"
+    seeds = [0, 1, 2, 3]
+    res = ensemble(flaky_generator, MATERIALS, STEPS, seeds=seeds, out=path, solve_options=OPTIONS)
+    assert res.status == [CONVERGED, CRASHED, CRASHED, CONVERGED]
+    by_seed = {r.seed: r for r in res.realisations}
+    assert by_seed[1].reason == "ValueError" and "no RVE for seed 1" in by_seed[1].message
+    assert by_seed[2].reason == "worker_died"
+    assert list(res.converged_seeds) == [0, 3] and res.histories["P"].shape[0] == 2
+    loaded = EnsembleResult.from_file(path)
+    assert [(r.seed, r.status, r.reason) for r in loaded.realisations] == \
+        [(r.seed, r.status, r.reason) for r in res.realisations]
+    # a rerun keeps the recorded failures instead of retrying them
+    ran = []
+    ensemble(flaky_generator, MATERIALS, STEPS, seeds=seeds, out=path, solve_options=OPTIONS, on_result=ran.append)
+    assert ran == []
+
+
+def test_non_convergence_is_recorded_with_the_reason_and_retried_on_request(tmp_path):
+    path = tmp_path / "stuck.h5"
+    opts = dict(OPTIONS, max_newton=0)
+    res = ensemble(GENERATOR, MATERIALS, STEPS, realisations=2, out=path, solve_options=opts, workers=1)
+    assert res.status == [FAILED, FAILED]
+    assert {r.reason for r in res.realisations} == {"max_iterations"}
+    assert res.representative is None and res.histories == {}
+    # the converged part (the initial state) is kept
+    assert res.realisations[0].histories["P"].shape == (1, 3, 3)
+    ran = []
+    ensemble(GENERATOR, MATERIALS, STEPS, realisations=2, out=path, solve_options=opts, retry_failed=True,
+             on_result=ran.append, workers=1)
+    assert len(ran) == 2
+
+
+# ---- Dask ----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def dask_cluster():
+    pytest.importorskip("distributed")
+    import dask
+    from distributed import Client, LocalCluster
+
+    # a task whose worker dies is not retried (the crash test stays quick), and a worker holds only
+    # the task it runs, so that no innocent task dies with it
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": 1.0}):
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None)
+        client = Client(cluster)
+        try:
+            yield cluster, client
+        finally:
+            client.close()
+            cluster.close()
+
+
+def test_dask_is_bit_identical_to_the_local_pool(reference, dask_cluster, tmp_path):
+    local, ref_path = reference
+    cluster, client = dask_cluster
+    on_client = run(tmp_path / "client.h5", executor=client)
+    on_address = run(tmp_path / "address.h5", executor=cluster.scheduler_address)
+    for res in (on_client, on_address):
+        assert list(res.seeds) == list(local.seeds)
+        for name in local.histories:
+            if name != "wall_time":
+                assert np.array_equal(res.histories[name], local.histories[name]), name
+        assert res.representative_seed == local.representative_seed
+    # it really ran on the cluster's worker processes
+    worker_pids = set(client.run(os.getpid).values())
+    assert {r.run["pid"] for r in on_client.realisations} <= worker_pids
+    assert_same_contents(tmp_path / "client.h5", ref_path)
+    assert_same_contents(tmp_path / "address.h5", ref_path)
+
+
+def test_dask_records_failures_and_worker_death(dask_cluster, tmp_path):
+    _, client = dask_cluster
+    res = ensemble(flaky_generator, MATERIALS, STEPS, seeds=[0, 1, 2], out=tmp_path / "flaky.h5",
+                   solve_options=OPTIONS, executor=client)
+    assert res.status == [CONVERGED, CRASHED, CRASHED]
+    assert res.realisations[1].reason == "ValueError"
+    assert res.realisations[2].reason == "KilledWorker"

@@ -1,0 +1,322 @@
+"""Scenes: TOML schema with key + line in every error, ready-made scenes, the active-physics decision."""
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fftmre
+from fftmre import scenes
+from fftmre.microstructure import RVE
+from fftmre.scene import Scene, SceneError, SceneStep, key_lines, load_scene
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+BASE = """\
+name = "tiny"
+[rve]
+kind = "lattice"
+lattice = "sc"
+volume_fraction = 0.2
+n = 8
+
+[materials.matrix]
+mu_v = 0.0
+[materials.particle]
+contrast = 10
+
+[[steps]]
+F = [["x", "x", "x"],
+     [0, "x", "x"],
+     [0, 0, 0.9]]
+P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]
+duration = 1.0
+increments = 1
+"""
+
+
+def line_of(text, start):
+    return next(i for i, ln in enumerate(text.splitlines(), 1) if ln.startswith(start))
+
+
+def sub(old, new):
+    assert old in BASE
+    return BASE.replace(old, new, 1)
+
+
+@pytest.fixture(autouse=True)
+def _quiet():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+# ------------------------------------------------------------------------------- examples
+
+
+def test_every_example_validates_and_matches_its_function():
+    files = sorted(EXAMPLES.glob("*.toml"))
+    made = {**scenes.all_scenes(False), **scenes.all_scenes(True)}
+    assert {f.stem for f in files} == set(made), "examples/*.toml and fftmre.scenes are out of step"
+    for f in files:
+        s = load_scene(f)
+        s.active_physics()
+        ref = made[f.stem].validate()
+        assert s.to_dict() == ref.to_dict(), f.name
+        assert s.digest() == ref.digest(), f.name
+
+
+def test_ready_made_scenes_follow_the_paper():
+    uc = scenes.uniaxial_compression(strain=0.2, rate=0.1)
+    st = uc.steps[0]
+    assert st.F[2][2] == pytest.approx(0.8) and st.duration == pytest.approx(2.0)
+    assert st.P[0] == [0, 0, 0] and st.P[1][1:] == [0, 0]          # eq. 34: stress-free lateral faces
+    assert not uc.active_physics().magnetic and uc.active_physics().viscous
+
+    ms = scenes.magnetostriction(b=15e-3, ramp_time=0.15)
+    assert ms.steps[0].b == [0.0, 0.0, 15e-3] and sum(s.duration for s in ms.steps[1:]) == pytest.approx(15.0)
+    assert ms.steps[0].F[2][2] == "x" and ms.steps[0].P[2][2] == 0       # eq. 35: all stresses free of load
+    assert ms.active_physics().magnetic
+
+    mr = scenes.magnetic_relaxation()
+    assert mr.steps[0].F == [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+
+    cr = scenes.compression_relaxation(strain=0.05, ramp_time=0.1, hold_time=2.0)
+    ends = [r["t_end"] for r in cr.schedule()]
+    assert ends == pytest.approx([0.1, 2.1])
+    hold = cr.solver_steps()[1:]
+    d = [s.duration for s in hold]
+    assert sum(d) == pytest.approx(2.0) and d[0] == pytest.approx(0.025, rel=1e-3) and d[-1] > 5 * d[0]
+
+    for period in (1.0, 0.1):
+        cs = scenes.cyclic_shear(period=period, F_max=0.1, cycles=2, increments_per_period=8)
+        steps = cs.solver_steps()
+        shear = steps[len(steps) - 16:]
+        t = np.cumsum([s.duration for s in shear])
+        F23 = np.array([s.F[1][2] for s in shear])
+        assert F23 == pytest.approx(0.1 * np.sin(2 * np.pi * t / period), abs=1e-12)
+        assert all(s.b == [0.0, 0.0, 0.05] for s in steps)               # 50 mT held during the shear
+    assert scenes.cyclic_shear(microstructure="random").steps[0].b[2] == pytest.approx(15e-3)
+
+    ch = scenes.chain_alignment(tilt_deg=20)
+    rve = ch.build_rve()
+    c = rve.centres
+    tilt = math.degrees(math.atan2(abs(c[-1, 0] - c[0, 0]), abs(c[-1, 2] - c[0, 2])))
+    assert len(rve.radii) == 3 and tilt == pytest.approx(20, abs=1e-6)
+
+    full = scenes.uniaxial_compression(full=True)
+    assert full.materials[1].mu == fftmre.paper_materials()[1].mu and full.build_rve().shape[0] > 12
+
+
+def test_digest_ignores_numerical_controls_only():
+    s = scenes.uniaxial_compression().validate()
+    assert s.with_(solver={"tol": 1e-6, "max_cutbacks": 9}).digest() == s.digest()
+    assert s.with_(solver={"discretization": "fourier"}).digest() != s.digest()
+    assert scenes.uniaxial_compression(rate=0.2).digest() != s.digest()
+
+
+def test_toml_round_trip():
+    for s in list(scenes.all_scenes().values())[:3]:
+        s.validate()
+        back = load_scene(s.to_toml())
+        assert back.digest() == s.digest()
+
+
+# --------------------------------------------------------------------------------- errors
+
+
+BAD = [
+    # (scene text, key, line marker, message fragment)
+    (sub("increments = 1", "increments = 1\nincrement = 3"), "steps[1].increment", "increment = 3", "unknown key"),
+    (BASE + "\n[solvr]\ntol = 1e-6\n", "solvr", "[solvr]", "unknown key"),
+    (sub('["x", 0, 0], ["x", "x", "x"]]', '["x", 0], ["x", "x", "x"]]'), "steps[1].P", "P = ", "row 2 must have 3"),
+    (sub('["x", 0, 0], ["x", "x", "x"]]', '["x", 0, 0], ["x", "x", 0]]'), "steps[1].F", "F = ",
+     "prescribed twice"),
+    (sub('[0, 0, 0.9]]', '[0, 0, "x"]]'), "steps[1].F", "F = ", "prescribed neither"),
+    (sub("mu_v = 0.0", "mu_v = 0.0\nmu = -5"), "materials.matrix.mu", "mu = -5", "must be > 0"),
+    (sub("mu_v = 0.0", "mu_v = -1.0"), "materials.matrix.mu_v", "mu_v = -1", "must be >= 0"),
+    (sub("volume_fraction = 0.2", "volume_fraction = 1.3"), "rve.volume_fraction", "volume_fraction", "between 0 and 1"),
+    (sub('lattice = "sc"', 'lattice = "hcp"'), "rve.lattice", "lattice = ", "unknown lattice"),
+    (sub('kind = "lattice"', 'kind = "honeycomb"'), "rve.kind", "kind = ", "unknown rve kind"),
+    (sub("volume_fraction = 0.2", "volume_fraction = 0.6"), "rve.volume_fraction", "volume_fraction", "touching"),
+    (sub("n = 8", "n = 8\nnormal = 1"), "rve.normal", "normal = ", "unknown key for kind"),
+    (sub("increments = 1", "increments = 0"), "steps[1].increments", "increments = 0", "increments"),
+    (sub("duration = 1.0", 'duration = "long"'), "steps[1].duration", "duration = ", "number of seconds"),
+    (sub("duration = 1.0", "duration = 1.0\nb = [0, 0.01]"), "steps[1].b", "b = ", "3-vector"),
+    (sub("[materials.matrix]\nmu_v = 0.0\n[materials.particle]\ncontrast = 10",
+         "[materials]\nmatrix = {mu_v = 0.0, kappa = -3}\nparticle = {contrast = 10}"),
+     "materials.matrix.kappa", "matrix = {", "kappa must be > 0"),
+    (sub("[materials.particle]", "[materials.filler]"), "materials.filler", "[materials.filler]", "unknown phase"),
+    (BASE + "\n[solver]\ntol = -1\n", "solver.tol", "tol = -1", "> 0"),
+    (BASE + "\n[solver]\nmagic = 2\n", "solver.magic", "magic = ", "unknown solver option"),
+    (BASE + "\n[output]\nfields = ['F', 'Q']\n", "output.fields", "fields = ", "unknown field"),
+    (sub("duration = 1.0", "duration = 1.0\nwaveform = 'sine'"), "steps[1].period", "[[steps]]", "period"),
+]
+
+
+@pytest.mark.parametrize("text,key,marker,fragment", BAD, ids=[b[1] + ":" + b[3] for b in BAD])
+def test_bad_scene_names_key_and_line(text, key, marker, fragment, tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(SceneError) as e:
+        load_scene(f)
+    err = e.value
+    assert err.key == key
+    assert err.line == line_of(text, marker)
+    assert fragment in str(err)
+    assert str(err).startswith(f"{f}:{err.line}: {key}")
+
+
+def test_syntax_error_has_the_line():
+    text = sub("n = 8", "n = = 8")
+    with pytest.raises(SceneError) as e:
+        load_scene(text)
+    assert e.value.line == line_of(text, "n = = 8") and "not valid TOML" in str(e.value)
+
+
+def test_several_problems_reported_together():
+    text = sub("mu_v = 0.0", "mu_v = -1.0").replace("increments = 1", "increments = 1\nfoo = 1")
+    with pytest.raises(SceneError) as e:
+        load_scene(text)
+    keys = [p[0] for p in e.value.problems]
+    assert "materials.matrix.mu_v" in keys and "steps[1].foo" in keys
+
+
+def test_errors_come_before_any_solve(monkeypatch):
+    import fftmre.solver
+
+    def boom(*a, **k):
+        raise AssertionError("solve must not be called")
+
+    monkeypatch.setattr(fftmre.solver, "solve", boom)
+    with pytest.raises(SceneError):
+        load_scene(sub("volume_fraction = 0.2", "volume_fraction = 1.3")).run(echo=None)
+    # a fully prescribed F with det != 1 on an incompressible RVE: caught by validation
+    bad = BASE.replace('[["x", "x", "x"],\n     [0, "x", "x"],\n     [0, 0, 0.9]]',
+                       "[[1, 0, 0], [0, 1, 0], [0, 0, 0.9]]").replace(
+        'P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]', 'P = [["x", "x", "x"], ["x", "x", "x"], ["x", "x", "x"]]')
+    with pytest.raises(SceneError, match="det F"):
+        load_scene(bad)
+
+
+def test_overrides():
+    s = load_scene(BASE, overrides={"rve.n": "10", "steps[1].increments": 3, "materials.particle.contrast": 20})
+    assert s.build_rve().shape == (10, 10, 10) and s.steps[0].increments == 3
+    assert s.materials[1].mu == pytest.approx(20 * s.materials[0].mu)
+    with pytest.raises(SceneError) as e:
+        load_scene(BASE, overrides={"rve.volume_fraction": 2})
+    assert "(--set)" in str(e.value)
+
+
+def test_key_lines_scan():
+    text = '''a = 1  # comment with = and [brackets]
+s = "text with # and = and ["
+ml = """first
+x = 2
+"""
+[t]
+arr = [
+  1, 2,
+  3]
+inl = {p = 1, q = {r = 2}}
+after = "y"
+[[steps]]
+F = 1
+[[steps]]
+F = 2
+"dotted.key" = 3
+d.e = 4
+'''
+    lines = key_lines(text)
+    assert lines[("a",)] == 1 and lines[("s",)] == 2 and lines[("ml",)] == 3
+    assert ("x",) not in lines                                 # inside a multi-line string
+    assert lines[("t", "arr")] == 7 and lines[("t", "after")] == 11
+    assert lines[("t", "inl", "p")] == 10 and lines[("t", "inl", "q", "r")] == 10
+    assert lines[("steps", 0, "F")] == 13 and lines[("steps", 1, "F")] == 15
+    assert lines[("steps", 1, "dotted.key")] == 16 and lines[("steps", 1, "d", "e")] == 17
+
+
+# ---------------------------------------------------------------------------------- physics
+
+
+def test_active_physics_decision():
+    m, p = fftmre.paper_materials()
+    F, P = scenes.uniaxial_F(0.9)
+    rve = {"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 8}
+    mech = Scene(rve=rve, materials=[m, p], steps=[SceneStep(F=F, P=P, duration=1.0)]).validate()
+    ph = mech.active_physics()
+    assert not ph.magnetic and ph.viscous and ph.viscous_phases == ("matrix",)
+    assert ph.pressure_phases == ("matrix", "particle")
+    assert "off" in ph.reasons["magnetic"] and "active physics" in ph.report()
+    # effects the scene does not need are switched off in what solve receives
+    assert mech.solver_materials()[1].chi == 0 and mech.solver_materials()[0].mu_v == m.mu_v
+
+    qs = mech.with_(steps=[SceneStep(F=F, P=P, duration=math.inf, increments=2)]).validate()
+    ph = qs.active_physics()
+    assert not ph.viscous and "quasi-static" in ph.reasons["viscous"]
+    assert qs.solver_materials()[0].mu_v == 0 and qs.solver_steps()[0].duration == 1.0
+
+    zero = mech.with_(steps=[SceneStep(F=F, P=P, b=[0, 0, 0])]).validate()
+    assert not zero.active_physics().magnetic and zero.solver_steps()[0].b is None
+
+    field = mech.with_(steps=[SceneStep(F=F, P=P, b=[0, 0, 0.01])]).validate()
+    assert field.active_physics().magnetic and field.solver_steps()[0].b == [0.0, 0.0, 0.01]
+    assert field.solver_materials()[1].chi == p.chi                     # passed through unchanged
+
+    comp = mech.with_(materials=[m.with_(kappa=1e6, mu_v=0.0), p.with_(kappa=1e9)]).validate()
+    ph = comp.active_physics()
+    assert ph.pressure_phases == () and not ph.viscous and "compressible" in ph.reasons["pressure"]
+
+
+def test_sine_needs_known_start():
+    F = [["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]]
+    P = [[0, 0, 0], ["x", 0, 0], ["x", "x", 0]]
+    F2, P2 = scenes.simple_shear(0.1)
+    text = Scene(rve={"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 8},
+                 steps=[SceneStep(F=F, P=P), SceneStep(F=F2, P=P2, waveform="sine", period=1.0, increments=8,
+                                                       duration=1.0)]).to_toml()
+    with pytest.raises(SceneError, match="F13 is free at the end of step 1") as e:
+        load_scene(text)
+    assert e.value.line == text.splitlines().index("[[steps]]", text.splitlines().index("[[steps]]") + 1) + 2
+
+
+def test_rve_kinds_and_phase_map_files(tmp_path):
+    base = {"volume_fraction": 0.2, "n": 12}
+    for spec in ({"kind": "single_sphere"}, {"kind": "laminate", "normal": 0},
+                 {"kind": "random", "particles": 4, "seed": 3}, {"kind": "bcc_offset", "offset": [0.02, 0, 0]},
+                 {"kind": "chain", "particles": 2, "volume_fraction": 0.05, "tilt_deg": 10}):
+        s = Scene(rve={**base, **spec}, steps=[SceneStep(F=scenes.uniaxial_F(0.9)[0], P=scenes.uniaxial_F(0.9)[1])])
+        assert s.validate().build_rve().shape == (12, 12, 12)
+    phase = np.zeros((6, 6, 6), np.int8)
+    phase[2:4, 2:4, 2:4] = 1
+    np.save(tmp_path / "ph.npy", phase)
+    text = sub('kind = "lattice"\nlattice = "sc"\nvolume_fraction = 0.2\nn = 8', 'kind = "file"\npath = "ph.npy"')
+    (tmp_path / "s.toml").write_text(text)
+    assert np.array_equal(load_scene(tmp_path / "s.toml").build_rve().phase, phase)
+    (tmp_path / "t.toml").write_text(text.replace("ph.npy", "missing.npy"))
+    with pytest.raises(SceneError) as e:
+        load_scene(tmp_path / "t.toml")
+    assert e.value.key == "rve.path" and e.value.line == line_of(text, "path = ")
+    # a ready RVE object works from Python (not writable to TOML)
+    s = Scene(rve=RVE(phase=phase), steps=[SceneStep(F=scenes.uniaxial_F(0.9)[0], P=scenes.uniaxial_F(0.9)[1])])
+    assert s.validate().active_physics().pressure_phases == ("matrix", "particle")
+    with pytest.raises(SceneError, match="kind = 'file'"):
+        s.to_toml()
+
+
+def test_switching_off_an_unneeded_effect_keeps_the_answer():
+    """Quasi-static scene: the run drops the viscous branch; keeping it (fully relaxed) agrees."""
+    F, P = scenes.uniaxial_F(0.95)
+    m, p = fftmre.paper_materials()
+    scene = Scene(rve={"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 8},
+                  materials=[m, p.with_(mu=10 * m.mu)],
+                  steps=[SceneStep(F=F, P=P, duration=math.inf, increments=2)]).validate()
+    assert not scene.active_physics().viscous
+    off = scene.run(echo=None)
+    assert off.info["physics"] == ["mechanics", "incompressibility"]
+    relaxed = 1e9 * m.tau_v / m.mu_v
+    on = fftmre.solve(scene.build_rve(), [m, p.with_(mu=10 * m.mu, chi=0.0)],
+                      [fftmre.Step(F=F, P=P, duration=relaxed, increments=2)])
+    assert any("viscosity" in x for x in on.info["physics"])
+    assert np.allclose(on.P, off.P, rtol=1e-7, atol=1e-7 * abs(off.P[-1, 2, 2]))
