@@ -42,3 +42,13 @@ def test_stopping_test_guarantees_the_requested_tolerance():
         r = b - A @ x
         rel = np.sqrt(r @ D @ r) / info.initial
         assert rel <= rtol * (1 + 1e-9)
+
+
+def test_truncated_cg_returns_a_descent_direction_on_negative_curvature():
+    """Truncated Newton: on negative curvature CG stops with the iterate so far, along which the
+    quadratic model q(x) = x.Ax/2 - b.x still decreases."""
+    A, D, b = _system(True)
+    x, info = cg(lambda v: A @ v, b, lambda r: D @ r, rtol=1e-12, maxiter=500, truncate=True)
+    assert info.negative_curvature and not info.breakdown and not info.converged
+    assert np.linalg.norm(x) > 0 and b @ x > 0
+    assert 0.5 * x @ A @ x - b @ x < 0.0

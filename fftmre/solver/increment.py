@@ -267,7 +267,7 @@ class NewtonOptions:
     """Tolerances and bounds of the Newton-Krylov solve (all dimensionless)."""
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
-                 line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0):
+                 line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
@@ -277,6 +277,7 @@ class NewtonOptions:
         self.stagnation = int(stagnation)
         self.forcing_power = float(forcing_power)
         self.forcing_power_coef = float(forcing_power_coef)
+        self.uzawa_ratio = float(uzawa_ratio)
 
 
 def _worst_voxel(problem, values):
@@ -324,7 +325,10 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         if log:
             log(f"  newton {it}: equilibrium {eu:.3e}  |J-1| {ej:.3e}  stress {ef:.3e}"
                 + ("  (applying load)" if has_jump else ""))
-        if (not has_jump and eu <= tol and ef <= tol and ej > opts.tol_J
+        # equilibrium good enough for the current multipliers: exact (uzawa_ratio = 0) or relative
+        # to the constraint error, so that multipliers and displacements converge together
+        eq_ok = max(tol, opts.uzawa_ratio * ej)
+        if (not has_jump and eu <= eq_ok and ef <= eq_ok and ej > opts.tol_J
                 and problem.has_constraint and not problem.has_p):
             # equilibrium for the current multipliers: augmented-Lagrangian (Uzawa) update
             inc = problem.inc
@@ -358,8 +362,11 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         else:
             stalled += 1
             if stalled >= opts.stagnation:
+                nc = stats.get("negative_curvature", 0)
                 raise NewtonFailure("stagnation", f"Newton stagnated at equilibrium residual {eu:.2e} "
-                                    f"(tolerance {tol:.1e})", it)
+                                    f"(tolerance {tol:.1e})"
+                                    + (f"; the tangent had negative curvature in {nc} Newton steps (a loss of "
+                                       "stability: buckling, or an increment too large)" if nc else ""), it)
         # right-hand side: -R minus the linear response to the remaining prescribed jump
         b = -R
         if has_jump:
@@ -376,11 +383,15 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         target = max(0.1 * tol, min(opts.krylov_tol_max * e_ref, opts.forcing_power_coef * e_ref ** opts.forcing_power))
         eta = min(0.5, target / max(eb, 1e-300))
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
-        dx, kinfo = krylov(problem.apply, b, problem.apply_preconditioner, rtol=eta, maxiter=opts.max_krylov)
+        kw = {"truncate": True} if krylov is cg else {}
+        dx, kinfo = krylov(problem.apply, b, problem.apply_preconditioner, rtol=eta, maxiter=opts.max_krylov, **kw)
+        if kinfo.negative_curvature:
+            stats["negative_curvature"] = stats.get("negative_curvature", 0) + 1
         stats["krylov"] += kinfo.iterations
         if log:
             log(f"    krylov: {kinfo.iterations} iterations, rtol {eta:.1e}, "
-                f"{'converged' if kinfo.converged else 'NOT converged'} ({kinfo.residual / max(kinfo.initial, 1e-300):.1e})")
+                f"{'converged' if kinfo.converged else 'NOT converged'} ({kinfo.residual / max(kinfo.initial, 1e-300):.1e})"
+                + (" - negative curvature, truncated" if kinfo.negative_curvature else ""))
         stats["linear_rtol"].append(eta)
         if kinfo.breakdown:
             raise NewtonFailure("krylov", f"Krylov solver broke down: {kinfo.breakdown}", it)

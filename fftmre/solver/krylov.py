@@ -13,7 +13,7 @@ import numpy as np
 
 
 class KrylovInfo:
-    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown")
+    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown", "negative_curvature")
 
     def __init__(self):
         self.iterations = 0
@@ -21,6 +21,7 @@ class KrylovInfo:
         self.residual = math.nan
         self.initial = math.nan
         self.breakdown = ""
+        self.negative_curvature = False
 
 
 def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
@@ -95,11 +96,14 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
     return x, info
 
 
-def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None):
+def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
     """Preconditioned conjugate gradients for SPD A; stops on the M-norm of the residual.
 
     Returns (x, KrylovInfo). A negative curvature p.Ap <= 0 (the tangent lost definiteness,
-    e.g. at a buckling point) stops the iteration with ``breakdown`` set.
+    e.g. at a buckling point, or far from the solution) stops the iteration: with ``breakdown`` set,
+    or, with ``truncate=True`` (truncated Newton, Steihaug), with ``negative_curvature`` set and the
+    iterate reached so far (the first direction scaled by rho/|p.Ap| if there is none), which is
+    still a descent direction for the line search.
     """
     info = KrylovInfo()
     x = np.zeros(b.size) if x0 is None else x0.copy()
@@ -119,6 +123,11 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None):
         q = A(p)
         pq = float(p @ q)
         if not pq > 0.0:
+            if truncate and pq <= 0.0:
+                info.negative_curvature = True
+                if k == 1:
+                    x += (rho / max(abs(pq), 1e-300 * rho)) * p
+                break
             info.breakdown = "negative curvature of the tangent (loss of stability)" if pq <= 0 else \
                 "non-finite operator"
             break
