@@ -127,3 +127,13 @@ def test_field_result_histories_and_eulerian_maps():
     bz = res.fields["b"][..., 2]
     ph = res.fields["phase"]
     assert bz[ph == 1].mean() > bz[ph == 0].mean()
+
+
+def test_staggered_coupling_reaches_the_monolithic_answer():
+    rve = fftmre.lattice("sc", 0.2, 6)
+    step = [Step(b=[0, 0, 0.015], increments=1, **STRESS_FREE)]
+    mono = fftmre.solve(rve, [MATRIX, PARTICLE], step)
+    stag = fftmre.solve(rve, [MATRIX, PARTICLE], step, coupling="staggered", max_newton=60)
+    assert stag.F[-1, 2, 2] == pytest.approx(mono.F[-1, 2, 2], abs=1e-7)
+    assert np.allclose(stag.H[-1], mono.H[-1], rtol=1e-6)
+    assert stag.newton_iterations[-1] > mono.newton_iterations[-1]

@@ -248,6 +248,22 @@ class CellProblem:
         return z
 
 
+def _block_mask(problem, magnetic_block):
+    s = problem.slices
+    keep = np.zeros(problem.size, bool)
+    for k in ((3, 4) if magnetic_block else (0, 1, 2)):
+        keep[s[k]] = True
+    return keep
+
+
+def _masked(op, keep):
+    """The operator restricted to the unknowns kept, identity on the others."""
+    def apply(x):
+        y = op(np.where(keep, x, 0.0))
+        return np.where(keep, y, x)
+    return apply
+
+
 def _vacuum_maxwell(Fbar, Bbar):
     """J sigma_M Fbar^-T: the Maxwell stress of bbar = Fbar <B> / J in vacuum, as a nominal stress (mu0 = 1)."""
     J = np.linalg.det(Fbar)
@@ -267,7 +283,8 @@ class NewtonOptions:
     """Tolerances and bounds of the Newton-Krylov solve (all dimensionless)."""
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
-                 line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0):
+                 line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
+                 coupling="monolithic"):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
@@ -278,6 +295,11 @@ class NewtonOptions:
         self.forcing_power = float(forcing_power)
         self.forcing_power_coef = float(forcing_power_coef)
         self.uzawa_ratio = float(uzawa_ratio)
+        if coupling not in ("monolithic", "staggered"):
+            raise ValueError(f"coupling must be 'monolithic' or 'staggered', got {coupling!r}")
+        self.coupling = coupling
+        if coupling == "staggered":
+            self.stagnation = max(self.stagnation, 8)  # each block's merit moves every other step
 
 
 def _worst_voxel(problem, values):
@@ -384,7 +406,15 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         eta = min(0.5, target / max(eb, 1e-300))
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
         kw = {"truncate": True} if krylov is cg else {}
-        dx, kinfo = krylov(problem.apply, b, problem.apply_preconditioner, rtol=eta, maxiter=opts.max_krylov, **kw)
+        A_op, M_op = problem.apply, problem.apply_preconditioner
+        if magnetic and opts.coupling == "staggered":
+            # block Gauss-Seidel Newton: alternate the mechanical (u, p, Fbar) and the magnetic
+            # (phi, Hbar) unknowns, each step solving its own block with the other frozen
+            keep = _block_mask(problem, magnetic_block=bool(it % 2))
+            b = np.where(keep, b, 0.0)
+            A_op = _masked(problem.apply, keep)
+            M_op = _masked(problem.apply_preconditioner, keep)
+        dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.max_krylov, **kw)
         if kinfo.negative_curvature:
             stats["negative_curvature"] = stats.get("negative_curvature", 0) + 1
         stats["krylov"] += kinfo.iterations

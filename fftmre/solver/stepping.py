@@ -76,7 +76,7 @@ def _check_fully_prescribed(steps, materials, phase):
 def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, max_newton=30,
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
-          viscous_update="backward_euler", restart=None, stress_measure="paper"):
+          viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -116,6 +116,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         section 5); "danas", the total average stress minus the Maxwell stress of bbar in the
         surrounding vacuum, J (bbar (x) bbar - |bbar|^2 I / 2) / mu0 Fbar^-T. Without a field both
         equal the total average stress.
+    coupling : "monolithic" (default) | "staggered"
+        Under a field: one Newton-Krylov solve of the coupled (u, p, phi) system, or Newton steps
+        alternating between the mechanical and the magnetic unknowns (for comparison).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -136,14 +139,14 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
-                      stress_measure=stress_measure)
+                      stress_measure=stress_measure, coupling=coupling)
     finally:
         numba.set_num_threads(previous)
 
 
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
-           viscous_update, restart, stress_measure):
+           viscous_update, restart, stress_measure, coupling):
     t_setup = time.perf_counter()
     materials = _check_materials(materials, phase)
     if stress_measure not in ("paper", "danas"):
@@ -183,7 +186,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
                           magnetic=magnetic, magnetic_precond=mprecond)
-    opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov)
+    opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling)
 
     result = Result()
     result.info = {
