@@ -4,7 +4,8 @@ import sys
 from . import core
 
 # benchmarks with their own command line, run as ``python -m bench NAME [options]``
-EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast": "linear_contrast"}
+EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast": "linear_contrast",
+         "physics_switch": "physics_switch"}
 
 
 def main(argv=None):
