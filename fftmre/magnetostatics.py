@@ -83,7 +83,7 @@ from numba import njit, prange
 
 from .discretization import make_discretization
 from .grid import Grid
-from .materials.magnetic import magnetic_tangents, saturation_scalars
+from .materials.magnetic import _inverse3, magnetic_tangents, saturation_scalars
 from .materials.material import MU0, Material
 from .preconditioner import MagneticPreconditioner  # noqa: F401 - part of this module's API
 from .solver.krylov import cg
@@ -104,35 +104,6 @@ _CHUNK = 2048
 # ---------------------------------------------------------------------------------------------
 # pointwise kernels: B and dB/dH only (the magnetic-only solve needs neither P nor dP/dF)
 # ---------------------------------------------------------------------------------------------
-
-@njit(cache=True)
-def _inverse3(F, f, Fi):
-    """Fi = F[f]^-1 (same arithmetic as fftmre.materials.magnetic._kinematics); returns det F[f]."""
-    f00 = F[f, 0, 0]
-    f01 = F[f, 0, 1]
-    f02 = F[f, 0, 2]
-    f10 = F[f, 1, 0]
-    f11 = F[f, 1, 1]
-    f12 = F[f, 1, 2]
-    f20 = F[f, 2, 0]
-    f21 = F[f, 2, 1]
-    f22 = F[f, 2, 2]
-    c00 = f11 * f22 - f12 * f21
-    c01 = f12 * f20 - f10 * f22
-    c02 = f10 * f21 - f11 * f20
-    J = f00 * c00 + f01 * c01 + f02 * c02
-    iJ = 1.0 / J
-    Fi[0, 0] = c00 * iJ
-    Fi[1, 0] = c01 * iJ
-    Fi[2, 0] = c02 * iJ
-    Fi[0, 1] = (f02 * f21 - f01 * f22) * iJ
-    Fi[1, 1] = (f00 * f22 - f02 * f20) * iJ
-    Fi[2, 1] = (f01 * f20 - f00 * f21) * iJ
-    Fi[0, 2] = (f01 * f12 - f02 * f11) * iJ
-    Fi[1, 2] = (f02 * f10 - f00 * f12) * iJ
-    Fi[2, 2] = (f00 * f11 - f01 * f10) * iJ
-    return J
-
 
 @njit(cache=True, parallel=True)
 def _induction_kernel(F, H, pts, chi, ms, mu0, B, dBdH, mode, psi):

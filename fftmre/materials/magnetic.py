@@ -186,23 +186,22 @@ def saturation_scalars(s2, chi, ms, mu0):
 
 
 @njit(cache=True)
-def _kinematics(F, H, m, Fi, h, k):
-    """Fill Fi = F^-1, h = F^-T H, k = F^-1 h at point m; return J = det F."""
-    f00 = F[m, 0, 0]
-    f01 = F[m, 0, 1]
-    f02 = F[m, 0, 2]
-    f10 = F[m, 1, 0]
-    f11 = F[m, 1, 1]
-    f12 = F[m, 1, 2]
-    f20 = F[m, 2, 0]
-    f21 = F[m, 2, 1]
-    f22 = F[m, 2, 2]
+def _inverse3(F, f, Fi):
+    """Fi = F[f]^-1 = cof(F)^T / J; returns J = det F[f]."""
+    f00 = F[f, 0, 0]
+    f01 = F[f, 0, 1]
+    f02 = F[f, 0, 2]
+    f10 = F[f, 1, 0]
+    f11 = F[f, 1, 1]
+    f12 = F[f, 1, 2]
+    f20 = F[f, 2, 0]
+    f21 = F[f, 2, 1]
+    f22 = F[f, 2, 2]
     c00 = f11 * f22 - f12 * f21
     c01 = f12 * f20 - f10 * f22
     c02 = f10 * f21 - f11 * f20
     J = f00 * c00 + f01 * c01 + f02 * c02
     iJ = 1.0 / J
-    # Fi = cof(F)^T / J
     Fi[0, 0] = c00 * iJ
     Fi[1, 0] = c01 * iJ
     Fi[2, 0] = c02 * iJ
@@ -212,6 +211,13 @@ def _kinematics(F, H, m, Fi, h, k):
     Fi[0, 2] = (f01 * f12 - f02 * f11) * iJ
     Fi[1, 2] = (f02 * f10 - f00 * f12) * iJ
     Fi[2, 2] = (f00 * f11 - f01 * f10) * iJ
+    return J
+
+
+@njit(cache=True)
+def _kinematics(F, H, m, Fi, h, k):
+    """Fill Fi = F^-1, h = F^-T H, k = F^-1 h at point m; return J = det F."""
+    J = _inverse3(F, m, Fi)
     H0 = H[m, 0]
     H1 = H[m, 1]
     H2 = H[m, 2]
