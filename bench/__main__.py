@@ -5,14 +5,16 @@ from . import core
 
 # benchmarks with their own command line, run as ``python -m bench NAME [options]``
 EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast": "linear_contrast",
-         "physics_switch": "physics_switch"}
+         "physics_switch": "physics_switch", "coupling": "coupling", "accuracy": "accuracy", "goose": "goose",
+         "timing": "timing", "report": "report", "hard_cases": "hard_cases", "magnetostriction": "magnetostriction",
+         "viscous_study": "viscous_study"}
 
 
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: python -m bench core [--quick] [--parts iteration,compile,contrast,memory] "
-              "[--sizes 32,64] [--report-only]\n       python -m bench {magnetic,ensemble,linear_contrast} [--help]")
+              "[--sizes 32,64] [--report-only]\n       python -m bench NAME [--quick] [--help]   (NAME: " + ", ".join(EXTRA) + ")")
         return 0
     if argv[0] == "core":
         return core.main(argv[1:])
