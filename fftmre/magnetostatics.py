@@ -264,6 +264,20 @@ def _aligned_empty(grid, n):
     return np.empty(n)
 
 
+def _single_blas(fn):
+    """Run with one BLAS thread: Krylov dot products are memory-bound and BLAS threads only compete
+    with numba's and FFTW's (see fftmre.solve)."""
+    import functools
+
+    from threadpoolctl import threadpool_limits
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return wrapper
+
+
 # ---------------------------------------------------------------------------------------------
 # the cell problem
 # ---------------------------------------------------------------------------------------------
@@ -715,6 +729,7 @@ def newton_magnetic(problem, tol=1e-8, max_newton=30, max_cg=2000, krylov_tol_ma
     raise AssertionError("unreachable")  # pragma: no cover
 
 
+@_single_blas
 def solve_magnetic(rve, materials, H=None, B=None, F=None, *, discretization="fe", tol=1e-8,
                    max_newton=30, max_cg=2000, mu_ref="vacuum", linear=False, stress_scale=None,
                    fields=False, threads=None, fft_backend="auto", planner=None, verbose=0):

@@ -13,6 +13,7 @@ import time
 
 import numba
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..discretization import make_discretization
 from ..grid import Grid
@@ -133,6 +134,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     previous = numba.get_num_threads()
     # small grids: one thread; a parallel region costs more to synchronise than it saves there
     numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
+    # the Krylov dot products are memory-bound: BLAS threads only compete with numba's and FFTW's
+    # (measured 2-11x slower with multithreaded OpenBLAS) and make the last bits thread dependent
+    blas = threadpool_limits(limits=1, user_api="blas")
     try:
         return _solve(phase, size, materials, steps, discretization=discretization, tol=tol, tol_J=tol_J,
                       max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
@@ -141,6 +145,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
                       stress_measure=stress_measure, coupling=coupling)
     finally:
+        blas.restore_original_limits()
         numba.set_num_threads(previous)
 
 

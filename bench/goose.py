@@ -1,0 +1,243 @@
+"""The shared comparison problem of de Geus et al. (GooseFFT, muSpectre): issue #8 item 4.
+
+    python -m bench.goose --quick       # reference transcription + fftmre, F12 = 1 and 0.5 (~5 min)
+    python -m bench.goose               # full mode: also the load path F12 = 0.1 .. 1 and more loads
+
+Problem: 32^3 grid, a 9^3-voxel cubic inclusion at a corner (phase[-9:, :9, -9:] = 1), Saint-Venant-
+Kirchhoff phases, matrix K = 0.833, mu = 0.386, inclusion 10x both; Fbar = I + e1 (x) e2 (F12 = 1)
+applied in one increment with every component prescribed; Newton to ~1e-5. Published reference
+<P>_12 = 1.12770 (32^3, their even-grid variant).
+
+Parts
+-----
+reference  a vectorised numpy transcription of GooseFFT's even-grid Fourier-Galerkin Newton-CG
+           (projection with the Nyquist planes removed, CG tol 1e-8, stop when |dF|/|F| < 1e-5), run
+           here: <P>_12, Newton and CG iterations, wall time, and min det F of its solution.
+fftmre     fftmre.solve with discretization "fourier" (Moulinec-Suquet collocation: the same
+           discretization as GooseFFT's) and "fe" (trilinear voxel elements: a different
+           discretization, so its <P>_12 differs by discretization error), tol 1e-5, on 1 and 2
+           threads: <P>_12, Newton / Krylov iterations, set-up (incl. FFT plans) and solve times.
+           fftmre's line search keeps det F > 0 at every quadrature point, so a load whose GooseFFT
+           solution inverts points is reported as a failure with its reason, and the same problem at
+           F12 = 0.5 (no inversion in the reference) is compared as well.
+
+Results: bench/results/goose.json; `python -m bench.report` writes the table into bench/REPORT.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from .accuracy import emit, run_case, save_part, say
+
+import os
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results", "goose.json")
+PUBLISHED_P12 = 1.12770
+MATRIX = dict(K=0.833, mu=0.386)
+PARTS = ("reference", "fftmre")
+MODES = {
+    "quick": dict(n=32, ref_loads=[1.0, 0.5], loads=[1.0, 0.5], threads=[1, 2], fail_threads=[2], max_cutbacks=0,
+                  path_increments=None, cap=600.0),
+    "full": dict(n=32, ref_loads=[1.0, 0.8, 0.7, 0.6, 0.5], loads=[1.0, 0.7, 0.5], threads=[1, 2], fail_threads=[1, 2],
+                 max_cutbacks=6, path_increments=10, cap=1800.0),
+}
+
+
+def phase_map(n=32, size=9):
+    import numpy as np
+    ph = np.zeros((n, n, n), dtype=np.int64)
+    ph[-size:, :size, -size:] = 1
+    return ph
+
+
+# ----------------------------------------------------------------------------------------------
+# reference: GooseFFT's scheme, transcribed (vectorised), in fftmre's index convention
+# F_ij = delta_ij + du_i/dX_j, P = F S, div P = 0 (the published <P>_12 = 1.12770 is reproduced)
+# ----------------------------------------------------------------------------------------------
+
+def goose_reference(n=32, F12=1.0, newton_tol=1e-5, cg_tol=1e-8, workers=1, max_newton=50, nyquist="vector"):
+    """nyquist="vector": GooseFFT's even-grid variant (a frequency with any Nyquist component is dropped);
+    "axis": only the Nyquist component of the wave vector is zeroed (fftmre's "fourier" symbols)."""
+    import numpy as np
+    import scipy.fft as sfft
+    import scipy.sparse.linalg as sla
+    M = n ** 3
+    ph = phase_map(n).ravel() > 0
+    K = np.where(ph, 10 * MATRIX["K"], MATRIX["K"])
+    mu = np.where(ph, 10 * MATRIX["mu"], MATRIX["mu"])
+    lam = K - 2.0 * mu / 3.0
+    m = np.fft.fftfreq(n) * n
+    mr = np.fft.rfftfreq(n) * n
+    q = np.stack(np.meshgrid(m, m, mr, indexing="ij"))
+    q2 = (q ** 2).sum(0)
+    # even grid: the Nyquist planes carry no compatible gradient (GooseFFT's "_even" variant)
+    if nyquist == "axis" and n % 2 == 0:
+        q = np.where(np.abs(q) == n / 2, 0.0, q)
+        q2 = (q ** 2).sum(0)
+        keep = q2 > 0
+    else:
+        keep = (q2 > 0) & ~((np.abs(q) == n / 2).any(0) if n % 2 == 0 else np.zeros(q2.shape, bool))
+    inv = np.where(keep, 1.0 / np.where(q2 > 0, q2, 1.0), 0.0)
+    qf = np.moveaxis(q, 0, -1)  # (.., 3)
+    I = np.eye(3)
+
+    def G(A):
+        """Compatible projection: Gamma(A)_ij = q_j q_l A_il / |q|^2 (A as (M, 3, 3))."""
+        Ah = sfft.rfftn(A.reshape(n, n, n, 9), axes=(0, 1, 2), workers=workers).reshape(q2.shape + (3, 3))
+        v = np.einsum("...il,...l->...i", Ah, qf) * inv[..., None]
+        Gh = v[..., :, None] * qf[..., None, :]
+        return sfft.irfftn(Gh.reshape(q2.shape + (9,)), s=(n, n, n), axes=(0, 1, 2), workers=workers).reshape(M, 3, 3)
+
+    def constitutive(F):
+        E = 0.5 * (np.einsum("mki,mkj->mij", F, F) - I)
+        S = lam[:, None, None] * np.trace(E, axis1=1, axis2=2)[:, None, None] * I + 2.0 * mu[:, None, None] * E
+        P = F @ S
+        # dP_ij/dF_kl = delta_ik S_lj + lam F_ij F_kl + mu (F_il F_kj + (F F^T)_ik delta_jl)
+        FFt = F @ np.swapaxes(F, 1, 2)
+        K4 = (np.einsum("ik,mlj->mijkl", I, S) + lam[:, None, None, None, None] * np.einsum("mij,mkl->mijkl", F, F)
+              + mu[:, None, None, None, None] * (np.einsum("mil,mkj->mijkl", F, F) + np.einsum("mik,jl->mijkl", FFt, I)))
+        return P, K4.reshape(M, 9, 9)
+
+    t0 = time.perf_counter()
+    F = np.broadcast_to(I, (M, 3, 3)).copy()
+    P, K4 = constitutive(F)
+    ncg = [0]
+
+    def A(x):
+        ncg[0] += 1
+        return G((K4 @ x.reshape(M, 9, 1)).reshape(M, 3, 3)).ravel()
+
+    op = sla.LinearOperator((9 * M, 9 * M), matvec=A, dtype=float)
+    D = np.zeros((M, 3, 3))
+    D[:, 0, 1] = F12
+    b = -A(D.ravel())
+    F += D
+    Fn = np.linalg.norm(F)
+    hist = []
+    it = 0
+    while True:
+        dF, _ = sla.cg(op, b, rtol=cg_tol, maxiter=5000)
+        F += dF.reshape(M, 3, 3)
+        P, K4 = constitutive(F)
+        b = -G(P).ravel()
+        hist.append(float(np.linalg.norm(dF) / Fn))
+        it += 1
+        if (hist[-1] < newton_tol and it > 1) or it >= max_newton:
+            break
+    wall = time.perf_counter() - t0
+    detF = np.linalg.det(F)
+    Pbar = P.mean(axis=0)
+    return {"n": n, "F12": F12, "P12": float(Pbar[0, 1]), "P21": float(Pbar[1, 0]), "Pbar": Pbar.tolist(),
+            "newton": it, "cg_matvecs": ncg[0], "newton_history": hist, "detF_min": float(detF.min()),
+            "inverted_points": int((detF <= 0).sum()), "wall": wall, "workers": workers, "nyquist": nyquist,
+            "converged": hist[-1] < newton_tol}
+
+
+def case_reference(spec):
+    for F12 in spec["loads"]:
+        emit(goose_reference(spec["n"], F12, workers=spec.get("workers", 1)))
+    for F12 in spec.get("axis_loads", []):  # fftmre's Nyquist treatment, to separate it from solver differences
+        emit(goose_reference(spec["n"], F12, workers=spec.get("workers", 1), nyquist="axis"))
+
+
+def case_fftmre(spec):
+    import warnings
+    import fftmre
+    from .accuracy import _timed_solve
+    warnings.simplefilter("ignore")
+    n, disc, threads = spec["n"], spec["disc"], spec["threads"]
+    mats = [fftmre.Material(law="svk", mu=MATRIX["mu"], K=MATRIX["K"], name="matrix"),
+            fftmre.Material(law="svk", mu=10 * MATRIX["mu"], K=10 * MATRIX["K"], name="inclusion")]
+    # warm-up (kernels loaded), not timed
+    fftmre.solve(phase_map(8, 2), mats, fftmre.Step(F=[[1, 0.1, 0], [0, 1, 0], [0, 0, 1]], P=[["x"] * 3] * 3),
+                 discretization=disc, tol=1e-5)
+    for F12, incs, cut in spec["runs"]:
+        step = fftmre.Step(F=[[1, F12, 0], [0, 1, 0], [0, 0, 1]], P=[["x"] * 3] * 3, increments=incs)
+        res, rec = _timed_solve(phase_map(n), mats, step, discretization=disc, tol=spec["tol"], threads=threads,
+                                max_cutbacks=cut, max_krylov=5000, fields=True)
+        rec.update(disc=disc, n=n, F12_target=F12, increments=incs, max_cutbacks=cut, threads_requested=threads,
+                   F12_reached=float(res.F[-1][0, 1]) if len(res.F) else None,
+                   P12=float(res.P[-1][0, 1]) if rec["converged"] else None,
+                   P21=float(res.P[-1][1, 0]) if rec["converged"] else None,
+                   increment_wall=[float(x) for x in res.wall_time[1:]],
+                   newton_per_increment=[int(x) for x in res.newton_iterations[1:]],
+                   krylov_per_increment=[int(x) for x in res.krylov_iterations[1:]],
+                   J_min=float(res.fields["J"].min()) if rec["converged"] and res.fields else None)
+        emit(rec)
+
+
+CASES = {"reference": case_reference, "fftmre": case_fftmre}
+
+
+def run_reference(cfg):
+    say(f"[reference] GooseFFT transcription {cfg['n']}^3, F12 = {cfg['ref_loads']} ...")
+    res, status, err, el = run_case("bench.goose", "reference", {"n": cfg["n"], "loads": cfg["ref_loads"],
+                                                                 "axis_loads": [0.5]}, cfg["cap"])
+    for r in res:
+        say(f"   F12 {r['F12']} (Nyquist {r['nyquist']}): <P>_12 {r['P12']:.6f}, Newton {r['newton']}, CG {r['cg_matvecs']}, "
+            f"{r['wall']:.1f} s, min det F {r['detF_min']:.3f}")
+    if status != "ok":
+        say(f"   {status}: {err[-400:]}")
+    return {"rows": res, "status": status, "elapsed": el, "published_P12": PUBLISHED_P12}
+
+
+def run_fftmre(cfg):
+    rows, notes = [], []
+    for disc in ("fourier", "fe"):
+        for threads in cfg["threads"]:
+            runs = []
+            for F12 in cfg["loads"]:
+                if F12 == 1.0 and threads not in cfg["fail_threads"]:
+                    continue
+                runs.append((F12, 1, cfg["max_cutbacks"] if F12 == 1.0 else 2))
+            if cfg.get("path_increments") and threads == cfg["threads"][-1]:
+                runs.append((1.0, cfg["path_increments"], 6))
+            spec = {"n": cfg["n"], "disc": disc, "threads": threads, "tol": 1e-5, "runs": runs}
+            say(f"[fftmre] {disc}, {threads} thread(s): {runs} ...")
+            res, status, err, el = run_case("bench.goose", "fftmre", spec, cfg["cap"])
+            for r in res:
+                say(f"   F12 {r['F12_target']} in {r['increments']}: {'ok' if r['converged'] else 'FAILED'} "
+                    f"<P>_12 {r.get('P12')}, Newton {r['newton']}, Krylov {r['krylov']}, solve {r['solve_time']:.1f} s"
+                    + ("" if r["converged"] else f" ({r['error'][:160]})"))
+            rows += res
+            if status != "ok":
+                notes.append(f"{disc} threads {threads}: {status}: {err[-300:]}")
+                say(f"   {status}")
+    return {"rows": rows, "notes": notes}
+
+
+RUNNERS = {"reference": run_reference, "fftmre": run_fftmre}
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "_case":
+        CASES[argv[1]](json.loads(argv[2]))
+        return 0
+    ap = argparse.ArgumentParser(prog="python -m bench.goose", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--parts", default=",".join(PARTS))
+    args = ap.parse_args(argv)
+    mode = "quick" if args.quick else "full"
+    cfg = MODES[mode]
+    for p in [p.strip() for p in args.parts.split(",") if p.strip()]:
+        if p not in RUNNERS:
+            ap.error(f"unknown part {p!r}; use {', '.join(PARTS)}")
+        t0 = time.perf_counter()
+        out = RUNNERS[p](cfg)
+        out["elapsed"] = time.perf_counter() - t0
+        out["command"] = f"python -m bench.goose{' --quick' if args.quick else ''} --parts {p}"
+        from .accuracy import BENCH_ENV
+        out["env"] = dict(BENCH_ENV)
+        save_part(RESULTS, mode, p, out)
+        say(f"[{p}] done in {out['elapsed']:.0f} s -> {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
