@@ -1,0 +1,492 @@
+"""Stability report of the hard cases (issue #6): every named case of fftmre.hardcases, each in its
+own subprocess under a wall-clock cap.
+
+    python -m bench.hard_cases --quick                 # quick size, 50 s cap per case (< 15 min)
+    python -m bench.hard_cases                         # paper size (issue #6 item 1), 2 h cap per case
+    python -m bench.hard_cases --size ci               # the CI cases of tests/hard
+    python -m bench.hard_cases --quick --cases sc_buckling,tilted_chain --cap 120
+    python -m bench.hard_cases --list [--size paper]   # build every case and say what it is, no solve
+    python -m bench.hard_cases --report-only           # rewrite bench/STABILITY.md from the json
+
+For each case: converged or not, increments done, cut-backs, Newton and Krylov iterations,
+max |J - 1|, the largest equilibrium residual of the accepted increments (Result.residual), wall
+time; for a failure, the ConvergenceError's reason, where it stopped and the evidence the Newton
+log gives cheaply (negative curvature of the tangent in CG, Krylov solves that hit max_krylov, a
+|J - 1| that does not move, a growing residual). A case still running at the cap is killed and
+recorded as "did not finish within X s" with the increments and Krylov iterations it had reached
+(accepted increments via on_increment; the increment in flight from the Newton log and, inside a
+Krylov solve, from a count of its operator applications).
+
+Workers run with OMP_WAIT_POLICY=PASSIVE (unless set): with the OpenMP threading layer's default
+spinning, multi-threaded solves on a machine whose cores are shared are many times slower.
+
+Results go to bench/results/hard_cases.json (one section per size, merged) and bench/STABILITY.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+RESULTS = os.path.join(HERE, "results", "hard_cases.json")
+REPORT = os.path.join(HERE, "STABILITY.md")
+CAPS = {"ci": 120.0, "quick": 50.0, "paper": 7200.0}
+
+_NEWTON = re.compile(r"newton (\d+): equilibrium (\S+)\s+\|J-1\| (\S+)\s+stress (\S+)")
+_KRYLOV = re.compile(r"krylov: (\d+) iterations, rtol (\S+), (converged|NOT converged) \((\S+)\)(.*)")
+
+
+def _say(msg):
+    print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# worker: one case in this process, events as JSON lines to a file
+# ----------------------------------------------------------------------------------------------
+
+def worker(name, size, path, threads=None):
+    import numpy as np
+
+    import fftmre
+    from fftmre import hardcases as hc
+
+    fh = open(path, "a", buffering=1)
+    t0 = time.perf_counter()
+
+    def emit(**ev):
+        ev["t"] = round(time.perf_counter() - t0, 3)
+        fh.write(json.dumps(ev) + "\n")
+
+    built = hc.case(name, size)
+    rve, materials, steps, opts = built
+    if threads:
+        opts["threads"] = threads
+    P13 = max((abs(float(s.P_value[0, 2])) for s in steps if not s.F_given[0, 2]), default=0.0)
+    emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
+         increments=sum(s.increments for s in steps), voxels=int(np.prod(rve.shape)), P13_target=P13)
+
+    class Relay(logging.Handler):
+        def emit(self, record):
+            msg = record.getMessage()
+            m = _NEWTON.search(msg)
+            if m:
+                emit(event="newton", it=int(m.group(1)), eq=float(m.group(2)), J=float(m.group(3)),
+                     stress=float(m.group(4)), loading="applying load" in msg)
+                return
+            m = _KRYLOV.search(msg)
+            if m:
+                emit(event="krylov", iterations=int(m.group(1)), converged=m.group(3) == "converged",
+                     ratio=float(m.group(4)), negative_curvature="negative curvature" in m.group(5))
+                return
+            if "cutting back" in msg:
+                emit(event="cutback", message=msg.strip())
+            elif "multiplier update" in msg:
+                emit(event="uzawa")
+
+    # progress inside a Krylov solve (the solver logs one only when it ends): count the operator
+    # applications of the Krylov methods the Newton loop calls, an event every 100
+    try:
+        from fftmre.solver import increment as _inc
+
+        def counting(fn):
+            def run(A, b, M, *a, **k):
+                n = [0]
+
+                def A_counted(x):
+                    n[0] += 1
+                    if n[0] % 100 == 0:
+                        emit(event="kprogress", applied=n[0])
+                    return A(x)
+                return fn(A_counted, b, M, *a, **k)
+            return run
+
+        for nm in ("cg", "minres", "gmres"):
+            if callable(getattr(_inc, nm, None)):
+                setattr(_inc, nm, counting(getattr(_inc, nm)))
+    except ImportError:  # pragma: no cover - solver layout changed: no in-solve progress, nothing else lost
+        pass
+
+    log = logging.getLogger("fftmre")
+    log.addHandler(Relay())  # present before solve, so the solver adds no stream handler of its own
+    log.setLevel(logging.INFO)
+    log.propagate = False
+
+    def on_increment(res, k):
+        emit(event="increment", k=k, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
+             cutbacks=int(res.cutbacks[-1]), wall=float(res.wall_time[-1]), residual=float(res.residual[-1]),
+             J=float(res.max_J_error[-1]), F=np.asarray(res.F[-1]).tolist(), P=np.asarray(res.P[-1]).tolist())
+
+    err = None
+    try:
+        res = fftmre.solve(rve, materials, steps, on_increment=on_increment, verbose=2, **opts)
+    except fftmre.ConvergenceError as e:
+        res, err = e.result, e
+    bounds = hc.check_bounds(res, steps, opts) if res is not None else []
+    summary = dict(event="done", converged=err is None, solve_time=(res.info.get("total_time") if res else None),
+                   bounds=bounds)
+    if err is not None:
+        summary.update(reason=err.reason, increment=err.increment, iteration=err.iteration,
+                       voxel=list(err.voxel) if err.voxel is not None else None, message=str(err))
+    emit(**summary)
+    fh.close()
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# driver
+# ----------------------------------------------------------------------------------------------
+
+def run_case(name, size, cap, threads=None):
+    """Run one case in a subprocess, kill it at ``cap`` seconds; returns the record of the case."""
+    fd, path = tempfile.mkstemp(prefix=f"hardcase-{name}-", suffix=".jsonl")
+    os.close(fd)
+    env = dict(os.environ)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    env["PYTHONPATH"] = os.pathsep.join([ROOT] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    cmd = [sys.executable, "-m", "bench.hard_cases", "_worker", name, size, path] + ([str(threads)] if threads else [])
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    timed_out = False
+    try:
+        _, err = proc.communicate(timeout=cap)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        proc.kill()  # the worker this function started, by its handle
+        _, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    events = []
+    with open(path) as fh:
+        for line in fh:
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass  # a line cut by the kill
+    os.unlink(path)
+    return summarize(name, size, events, wall, cap, timed_out, proc.returncode, err)
+
+
+def summarize(name, size, events, wall, cap, timed_out, returncode, stderr):
+    start = next((e for e in events if e["event"] == "start"), {})
+    done = next((e for e in events if e["event"] == "done"), None)
+    incs = [e for e in events if e["event"] == "increment"]
+    last_k = incs[-1]["t"] if incs else -1.0
+    tail = [e for e in events if e["t"] > last_k] if not (done and done["converged"]) else []
+    rec = {
+        "case": name, "size": size, "what": start.get("what", ""), "options": start.get("options", {}),
+        "P13_target": start.get("P13_target", 0.0),
+        "increments_total": start.get("increments"), "increments_done": len(incs),
+        "cutbacks": sum(e["cutbacks"] for e in incs),
+        "failed_attempts": sum(1 for e in tail if e["event"] == "cutback"),
+        "newton": sum(e["newton"] for e in incs), "krylov": sum(e["krylov"] for e in incs),
+        "newton_not_accepted": sum(1 for e in tail if e["event"] == "newton" and not e["loading"]),
+        "krylov_not_accepted": sum(e["iterations"] for e in tail if e["event"] == "krylov") + _running(tail),
+        "max_J_error": max((e["J"] for e in incs), default=None),
+        "max_residual": max((e["residual"] for e in incs), default=None),
+        "wall": wall, "solve_time": done.get("solve_time") if done else None,
+        "converged": bool(done and done["converged"]),
+        "bounds": done.get("bounds", []) if done else [],
+        "final_F": incs[-1]["F"] if incs else None, "final_P": incs[-1]["P"] if incs else None,
+    }
+    if done and not done["converged"]:
+        rec.update(status="ConvergenceError", reason=done["reason"], at_increment=done["increment"],
+                   at_iteration=done["iteration"], voxel=done["voxel"], message=done["message"])
+    elif timed_out:
+        rec.update(status="timeout", reason=f"did not finish within {cap:g} s",
+                   at_increment=len(incs) + 1, message="")
+    elif not done:
+        rec.update(status="crashed", reason=f"worker exited with code {returncode}", message=(stderr or "")[-1500:])
+    else:
+        rec.update(status="converged", reason="")
+    rec["evidence"] = evidence(rec, events, last_k)
+    return rec
+
+
+def _running(tail):
+    """Operator applications of a Krylov solve still running when the worker was killed."""
+    n = 0
+    for e in tail:
+        if e["event"] == "kprogress":
+            n = e["applied"]
+        elif e["event"] == "krylov":
+            n = 0
+    return n
+
+
+def _last_attempt(events, last_k):
+    """Events of the last Newton attempt after the last accepted increment (the solver logs
+    "cutting back" after each failed attempt, the final one included)."""
+    segments, cur = [], []
+    for e in events:
+        if e["t"] <= last_k:
+            continue
+        if e["event"] == "cutback":
+            segments.append(cur)
+            cur = []
+        else:
+            cur.append(e)
+    segments.append(cur)
+    with_newton = [seg for seg in segments if any(e["event"] == "newton" for e in seg)]
+    return with_newton[-1] if with_newton else []
+
+
+def evidence(rec, events, last_k):
+    """What the Newton log of the failing (or unfinished) increment says, in a sentence or two."""
+    notes = []
+    if rec["status"] == "converged":
+        nc = sum(1 for e in events if e["event"] == "krylov" and e["negative_curvature"])
+        if nc:
+            notes.append(f"negative curvature met in {nc} CG solves on the way (truncated, then converged)")
+        return "; ".join(notes + _shear_compliance(events, rec))
+    last = _last_attempt(events, last_k)
+    newton = [e for e in last if e["event"] == "newton" and not e["loading"]]
+    kry = [e for e in last if e["event"] == "krylov"]
+    nc = sum(1 for e in kry if e["negative_curvature"])
+    if nc:
+        notes.append(f"negative curvature of the tangent in {nc} of {len(kry)} CG solves of the last attempt "
+                     f"(the tangent is not positive definite: a loss of stability, or an increment past one)")
+    stalled = [e for e in kry if not e["converged"] and not e["negative_curvature"]]
+    if stalled:
+        worst = max(e["ratio"] for e in stalled)
+        notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt stopped at max_krylov "
+                     + (f"(linear residual down only to {worst:.2g} of its start at worst)" if worst < 1 else
+                        f"(linear residual {worst:.2g} x its start at worst)"))
+    tol = rec["options"].get("tol", 1e-8)
+    tol_J = rec["options"].get("tol_J", 1e-6)
+    if len(newton) >= 4:
+        J = [e["J"] for e in newton[-4:]]
+        eq = [e["eq"] for e in newton[-4:]]
+        if min(J) > tol_J and max(J) < 1.05 * min(J) and max(eq) < 100 * tol:
+            notes.append(f"|J-1| stuck at {J[-1]:.2g} over the last 4 Newton iterations while equilibrium holds "
+                         f"({eq[-1]:.1e}): the incompressibility constraint cannot be met (locking of Q1-P0 "
+                         f"voxels squeezed between near-rigid particles)")
+        if all(y > x for x, y in zip(eq, eq[1:])) and eq[-1] > 1e-3:
+            notes.append(f"equilibrium residual grew over the last 4 Newton iterations, {eq[0]:.1e} to {eq[-1]:.1e}")
+    if newton:
+        e = newton[-1]
+        notes.append(f"last Newton iterate: equilibrium {e['eq']:.1e}, |J-1| {e['J']:.1e}, stress {e['stress']:.1e}")
+    if rec["status"] == "timeout":
+        notes.append(f"reached {rec['increments_done']} of {rec['increments_total']} increments and "
+                     f"{rec['krylov'] + rec['krylov_not_accepted']} Krylov iterations "
+                     f"({rec['krylov_not_accepted']} of them in the unfinished increment)")
+    return "; ".join(notes + _shear_compliance(events, rec))
+
+
+def _shear_compliance(events, rec):
+    """With a shear-stress imperfection P13 != 0 prescribed: where F13 / P13 changes sign (the
+    homogenized shear stiffness through zero, a macroscopic buckling point)."""
+    if not rec.get("P13_target"):
+        return []
+    rows = [(e["k"], e["F"][2][2], e["F"][0][2], e["P"][0][2]) for e in events if e["event"] == "increment"]
+    for i in range(1, len(rows)):
+        if (rows[i][2] * rows[i][3] > 0) != (rows[i - 1][2] * rows[i - 1][3] > 0):
+            return [f"shear compliance F13/P13 changes sign between increments {rows[i - 1][0]} (F33 = "
+                    f"{rows[i - 1][1]:.3f}, F13 = {rows[i - 1][2]:.2e}) and {rows[i][0]} (F33 = {rows[i][1]:.3f}, "
+                    f"F13 = {rows[i][2]:.2e}) under P13 = {rows[i][3]:.3g} Pa: the homogenized shear stiffness "
+                    f"went through zero (macroscopic buckling of the particle columns)"]
+    return [f"F13/P13 kept its sign up to F33 = {rows[-1][1]:.3f}"] if rows else []
+
+
+# ----------------------------------------------------------------------------------------------
+# results and report
+# ----------------------------------------------------------------------------------------------
+
+def _load(path=RESULTS):
+    if os.path.exists(path):
+        with open(path) as fh:
+            return json.load(fh)
+    return {}
+
+
+def _save(data, path=RESULTS):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(data, fh, indent=1)
+    os.replace(tmp, path)
+
+
+def _machine():
+    import numba
+    import numpy
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((l.split(":", 1)[1].strip() for l in fh if l.startswith("model name")), "")
+    except OSError:
+        pass
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                text=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "fftmre"], cwd=ROOT, capture_output=True,
+                                    text=True).stdout.strip())
+    except OSError:
+        commit, dirty = "", None
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "load_average_at_start": load, "python": platform.python_version(),
+            "numpy": numpy.__version__, "numba": numba.__version__, "commit": commit, "fftmre_dirty": dirty,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def _f(x, fmt=".2g"):
+    if x is None:
+        return "-"
+    return format(x, fmt)
+
+
+def _md(s):
+    return str(s).replace("|", "\\|").replace("\n", " ")
+
+
+def write_report(data, path=REPORT):
+    out = ["# Stability of the hard cases", "",
+           "Issue #6: the hard cases of the reference study, each a named scene of `fftmre/hardcases.py` "
+           "(`fftmre.hardcases.case(name, size)`), run by `bench/hard_cases.py`, each case in its own process "
+           "under a wall-clock cap. CI runs the `ci` size of every case in `tests/hard` (converges or stops "
+           "with a documented `ConvergenceError`; no NaN; no counter past its bound; thread-count "
+           "independence).", "",
+           "Columns: **increments** done / total; **cut-backs**, **Newton** and **Krylov** iterations summed over "
+           "the accepted increments (`Result` histories), and in parentheses those spent in attempts that were "
+           "not accepted (failed attempts of the failing increment, or the increment unfinished at the cap; read "
+           "from the Newton log, which `Result` does not keep); "
+           "**max abs(J-1)** over the accepted increments (incompressible voxels); **residual**: the largest "
+           "`Result.residual` of the accepted increments, the solver's dimensionless equilibrium norm (the rms "
+           "strain a reference medium needs to remove the residual, in the preconditioner's metric). It is the "
+           "one norm of the div P residual and, under a field, the div B residual together: the solver does not "
+           "report them separately, so one column stands for both max abs(div P) and abs(div B); **wall**: process "
+           "time of the case including start-up (imports, numba cache, FFT plans). For a failure: the "
+           "ConvergenceError's reason and where it stopped, and the evidence read from the Newton log.", ""]
+    order = [s for s in ("quick", "ci", "paper") if s in data.get("runs", {})]
+    for size in order:
+        run = data["runs"][size]
+        m = run.get("machine", {})
+        cases = run["cases"]
+        green = sum(1 for c in cases.values() if c["converged"])
+        out += [f"## Size `{size}`", "",
+                f"Command: `{run['command']}` - cap {run['cap']:g} s per case; {green} of {len(cases)} cases "
+                f"converged; {run.get('elapsed', 0):.0f} s in all. Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} "
+                f"cores (load average {_f(m.get('load_average_at_start'), '.1f')} at the start: shared with other "
+                f"jobs, wall times are upper bounds), commit {m.get('commit', '?')}"
+                f"{' + local changes' if m.get('fftmre_dirty') else ''}, {m.get('date', '')}.", "",
+                "| case | converged | increments | cut-backs | Newton | Krylov | max abs(J-1) | residual (div P, div B) "
+                "| wall (s) | reason, where |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, c in cases.items():
+            kr = f"{c['krylov']}" + (f" (+{c['krylov_not_accepted']})" if c.get("krylov_not_accepted") else "")
+            nw = f"{c['newton']}" + (f" (+{c['newton_not_accepted']})" if c.get("newton_not_accepted") else "")
+            where = ""
+            if c["status"] == "ConvergenceError":
+                where = (f"{c['reason']} at increment {c['at_increment']}, Newton iteration {c['at_iteration']}"
+                         + (f", voxel {tuple(c['voxel'])}" if c.get("voxel") else "")
+                         + f", after {c['failed_attempts']} failed attempt{'s' if c['failed_attempts'] != 1 else ''}")
+            elif c["status"] != "converged":
+                where = f"{c['reason']} (in increment {c.get('at_increment', '?')})"
+            if c.get("bounds"):
+                where += f"; BOUNDS VIOLATED: {'; '.join(c['bounds'])}"
+            out.append(f"| {name} | {'yes' if c['converged'] else '**no**'} | {c['increments_done']} / "
+                       f"{c['increments_total']} | {c['cutbacks']} | {nw} | {kr} | {_f(c['max_J_error'])} | "
+                       f"{_f(c['max_residual'])} | {c['wall']:.0f} | {_md(where)} |")
+        out += ["", "Cases (this size):", ""]
+        for name, c in cases.items():
+            out.append(f"- **{name}**: {_md(c['what'])}.")
+        ev = [(n, c) for n, c in cases.items() if c.get("evidence")]
+        if ev:
+            out += ["", "Evidence:", ""]
+            for name, c in ev:
+                msg = f" Solver message: \"{_md(c['message'][:400])}\"" if c.get("message") else ""
+                out.append(f"- **{name}**: {_md(c['evidence'])}.{msg}")
+        out.append("")
+    with open(path, "w") as fh:
+        fh.write("\n".join(out))
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+# ----------------------------------------------------------------------------------------------
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "_worker":
+        name, size, path = argv[1:4]
+        return worker(name, size, path, int(argv[4]) if len(argv) > 4 else None)
+    ap = argparse.ArgumentParser(prog="python -m bench.hard_cases", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="the quick size (8^3-12^3, paper loads), 50 s cap per case")
+    ap.add_argument("--size", choices=("ci", "quick", "paper"), default=None,
+                    help="case size (default: paper, or quick with --quick)")
+    ap.add_argument("--cases", default=None, help="comma list of case names (default: every case of the size)")
+    ap.add_argument("--cap", type=float, default=None, help="wall-clock cap per case (s)")
+    ap.add_argument("--threads", type=int, default=None, help="threads per solve (default: fftmre's)")
+    ap.add_argument("--list", action="store_true", help="build every case of the size and describe it; no solve")
+    ap.add_argument("--report-only", action="store_true", help="only rewrite bench/STABILITY.md from the json")
+    ap.add_argument("--json", default=RESULTS, help=argparse.SUPPRESS)
+    ap.add_argument("--report", default=REPORT, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.report_only:
+        write_report(_load(args.json), args.report)
+        _say(f"wrote {args.report}")
+        return 0
+    size = args.size or ("quick" if args.quick else "paper")
+    from fftmre import hardcases as hc
+    names = hc.names(size)
+    if args.cases:
+        want = [c.strip() for c in args.cases.split(",") if c.strip()]
+        unknown = [c for c in want if c not in hc.CASES]
+        if unknown:
+            ap.error(f"unknown case(s) {unknown}; known: {', '.join(hc.CASES)}")
+        names = [n for n in want]
+    if args.list:
+        for n in names:
+            t0 = time.perf_counter()
+            line = hc.describe(n, size)
+            _say(f"{n}: {line} [built in {time.perf_counter() - t0:.1f} s]")
+        return 0
+    cap = args.cap or CAPS[size]
+    cmd = "python -m bench.hard_cases" + (" --quick" if args.quick and size == "quick" else f" --size {size}")
+    if args.cases:
+        cmd += f" --cases {args.cases}"
+    if args.cap:
+        cmd += f" --cap {args.cap:g}"
+    if args.threads:
+        cmd += f" --threads {args.threads}"
+    machine = _machine()
+    if args.cases:  # a partial rerun: keep the other cases of this size and say which command made what
+        prev = _load(args.json).get("runs", {}).get(size)
+        if prev:
+            cmd = prev.get("command", "?") + "; then " + cmd
+    _say(f"hard cases, size {size}: {len(names)} cases, cap {cap:g} s each")
+    t0 = time.perf_counter()
+    cases = {}
+    for n in names:
+        rec = run_case(n, size, cap, args.threads)
+        cases[n] = rec
+        kr = rec["krylov"] + rec.get("krylov_not_accepted", 0)
+        _say(f"  {n:28s} {'ok  ' if rec['converged'] else 'FAIL'} {rec['increments_done']}/{rec['increments_total']} "
+             f"inc, {rec['newton']} Newton, {kr} Krylov, {rec['cutbacks']} cut-backs, {rec['wall']:.0f} s"
+             + (f" - {rec['reason']}" if not rec["converged"] else ""))
+        data = _load(args.json)
+        data.setdefault("runs", {})
+        prev = data["runs"].get(size, {}) if args.cases else {}
+        merged = dict(prev.get("cases", {}))
+        merged.update(cases)
+        data["runs"][size] = {"command": cmd, "cap": cap, "machine": machine, "elapsed": time.perf_counter() - t0,
+                              "cases": merged}
+        _save(data, args.json)
+        write_report(data, args.report)
+    _say(f"done in {time.perf_counter() - t0:.0f} s -> {args.json}, {args.report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
