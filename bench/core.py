@@ -542,9 +542,13 @@ def _machine():
                                     text=True).stdout.strip())
     except OSError:
         commit, dirty = "", None
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "numpy": numpy.__version__,
-            "numba": numba.__version__, "pyfftw": fftw, "commit": commit, "fftmre_dirty": dirty,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "load_average_at_start": load, "python": platform.python_version(),
+            "numpy": numpy.__version__, "numba": numba.__version__, "pyfftw": fftw, "commit": commit,
+            "fftmre_dirty": dirty, "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def run_iteration(mode, cfg, command):

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import fftmre
-from fftmre import Material, Step
+from fftmre import Step
 
 OUT = Path(__file__).parent / "results" / "coupling.json"
 MD = Path(__file__).parent / "COUPLING.md"

@@ -27,7 +27,6 @@ import functools
 import json
 import math
 import os
-import platform
 import resource
 import sys
 import tempfile
@@ -42,6 +41,7 @@ if ROOT not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, ROOT)
 
 import numpy as np  # noqa: E402
+from bench.core import _machine
 
 MU = 1.0  # matrix shear modulus (Pa); the study is linear in it
 
@@ -346,18 +346,6 @@ def write_report(data):
     with open(REPORT, "w") as fh:
         fh.write("\n".join(out))
 
-
-def _machine():
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def main(argv=None):

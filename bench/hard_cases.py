@@ -28,12 +28,12 @@ import argparse
 import json
 import logging
 import os
-import platform
 import re
 import subprocess
 import sys
 import tempfile
 import time
+from bench.core import _machine
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -313,30 +313,6 @@ def _save(data, path=RESULTS):
         json.dump(data, fh, indent=1)
     os.replace(tmp, path)
 
-
-def _machine():
-    import numba
-    import numpy
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((l.split(":", 1)[1].strip() for l in fh if l.startswith("model name")), "")
-    except OSError:
-        pass
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                                text=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "fftmre"], cwd=ROOT, capture_output=True,
-                                    text=True).stdout.strip())
-    except OSError:
-        commit, dirty = "", None
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "load_average_at_start": load, "python": platform.python_version(),
-            "numpy": numpy.__version__, "numba": numba.__version__, "commit": commit, "fftmre_dirty": dirty,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def _f(x, fmt=".2g"):

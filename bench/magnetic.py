@@ -29,12 +29,11 @@ import argparse
 import json
 import math
 import os
-import platform
-import subprocess
 import time
 import warnings
 
 import numpy as np
+from bench.core import _machine
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results", "magnetic.json")
@@ -148,27 +147,6 @@ def part_tolerance(n, threads):
 # ---------------------------------------------------------------------------------------------
 # report
 # ---------------------------------------------------------------------------------------------
-
-def _machine():
-    import numba
-    import scipy
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
-                                text=True, timeout=10).stdout.strip()
-    except Exception:
-        commit = "?"
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return dict(cpu=cpu, cores=os.cpu_count(), python=platform.python_version(), numpy=np.__version__,
-                numba=numba.__version__, scipy=scipy.__version__, commit=commit,
-                date=time.strftime("%Y-%m-%d %H:%M:%S"), load=os.getloadavg()[0])
 
 
 def write_report(data):

@@ -29,14 +29,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 import warnings
 
 import numpy as np
+from bench.core import _machine
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -87,28 +86,6 @@ def magnetostriction_steps(cfg):
     return sc, sc.solver_steps()
 
 
-def _machine():
-    import numba
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "")
-    except OSError:
-        pass
-    commit, dirty = "", None
-    try:  # read-only git queries
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                                text=True).stdout.strip()
-        dirty = subprocess.run(["git", "diff-index", "--quiet", "HEAD", "--", "fftmre"], cwd=ROOT,
-                               capture_output=True).returncode != 0
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-            "numba": numba.__version__, "commit": commit, "fftmre_dirty": dirty,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
-
-
-# ------------------------------------------------------------------------------------ the parts
 
 def part_magnetostriction(cfg):
     import fftmre

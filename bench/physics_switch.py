@@ -52,7 +52,7 @@ def main(argv=None):
     OUT.parent.mkdir(exist_ok=True)
     OUT.write_text(json.dumps({"n": n, "repeats": reps, "median_s": med, "iterations": iters, "ratios": ratios},
                               indent=2))
-    lines = [f"# Only the effects a load needs\n", f"`python -m bench physics_switch{' --quick' if a.quick else ''}`: "
+    lines = ["# Only the effects a load needs\n", f"`python -m bench physics_switch{' --quick' if a.quick else ''}`: "
              f"SC 20 %, {n}^3, 3 % compression in 2 increments, particle contrast 100, median of {reps} "
              "interleaved repeats on this machine (shared, noisy: read the ratios).\n",
              "| case | Newton | Krylov | median time (s) |", "|---|---|---|---|"]
