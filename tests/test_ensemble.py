@@ -295,6 +295,9 @@ def test_dask_records_failures_and_worker_death(dask_cluster, tmp_path):
     _, client = dask_cluster
     res = ensemble(flaky_generator, MATERIALS, STEPS, seeds=[0, 1, 2], out=tmp_path / "flaky.h5",
                    solve_options=OPTIONS, executor=client)
-    assert res.status == [CONVERGED, CRASHED, CRASHED]
+    assert res.status[1:] == [CRASHED, CRASHED]
     assert res.realisations[1].reason == "ValueError"
     assert res.realisations[2].reason == "KilledWorker"
+    # a healthy task queued on the dying worker can be killed with it (Dask reschedules it a bounded
+    # number of times): it is then recorded the same way, never lost or left running
+    assert res.status[0] == CONVERGED or res.realisations[0].reason == "KilledWorker"
