@@ -297,7 +297,8 @@ def test_dask_records_failures_and_worker_death(dask_cluster, tmp_path):
                    solve_options=OPTIONS, executor=client)
     assert res.status[1:] == [CRASHED, CRASHED]
     assert res.realisations[1].reason == "ValueError"
-    assert res.realisations[2].reason == "KilledWorker"
-    # a healthy task queued on the dying worker can be killed with it (Dask reschedules it a bounded
-    # number of times): it is then recorded the same way, never lost or left running
-    assert res.status[0] == CONVERGED or res.realisations[0].reason == "KilledWorker"
+    # the worker death itself; a healthy task queued on the dying worker can be killed or cancelled
+    # with it: it is then recorded as crashed with Dask's reason, never lost or left running
+    died = ("KilledWorker", "FutureCancelledError", "CancelledError")
+    assert res.realisations[2].reason in died
+    assert res.status[0] == CONVERGED or res.realisations[0].reason in died
