@@ -47,9 +47,9 @@ MEASURES = ("paper", "danas")
 MODES = {
     # hold: hold_factor * ramp_time in hold_increments increments growing from ramp_time / 5
     "quick": dict(n=8, contrast=1e2, b=15e-3, ramp_time=0.15, ramp_increments=5, hold_factor=20.0,
-                  hold_increments=8, mech_n=8, mech_strain=0.02, mech_increments=2, repeats=5),
+                  hold_increments=8, mech_n=8, mech_strain=0.02, mech_increments=2, repeats=7),
     "full": dict(n=12, contrast=1e3, b=15e-3, ramp_time=0.15, ramp_increments=10, hold_factor=100.0,
-                 hold_increments=14, mech_n=12, mech_strain=0.02, mech_increments=2, repeats=7),
+                 hold_increments=14, mech_n=12, mech_strain=0.02, mech_increments=2, repeats=9),
 }
 
 
@@ -291,7 +291,8 @@ def write_report(data):
                     ["F11 = F22 final", f"{Fp[0, 0]:.6f}", f"{Fd[0, 0]:.6f}", f"{Fd[0, 0] - Fp[0, 0]:+.6f}"],
                     ["strain F33 - 1 final", f"{Fp[2, 2] - 1:+.3e}", f"{Fd[2, 2] - 1:+.3e}",
                      f"ratio {(Fd[2, 2] - 1) / (Fp[2, 2] - 1):+.2f}" if Fp[2, 2] != 1 else "-"],
-                    ["<P_mech>_33 final (Pa)", f"{P['P_mech_final'][2][2]:.4g}", f"{D['P_mech_final'][2][2]:.4g}", ""],
+                    ["controlled stress_33 final (Pa, Result.P_mech)", f"{P['P_mech_final'][2][2]:.3g}",
+                     f"{D['P_mech_final'][2][2]:.3g}", ""],
                     ["total <P>_33 final (Pa)", f"{P['P_final'][2][2]:.4g}", f"{D['P_final'][2][2]:.4g}", ""],
                     ["b3 final (mT)", f"{P['b_final'][2] * 1e3:.4f}", f"{D['b_final'][2] * 1e3:.4f}", ""],
                     ["m3 final (A/m)", f"{P['m_final'][2]:.5g}", f"{D['m_final'][2]:.5g}", ""],
@@ -306,7 +307,9 @@ def write_report(data):
                           f"The vacuum Maxwell stress of bbar = {b * 1e3:g} mT is |b|^2 / (2 mu0) = {maxwell:.1f} Pa "
                           f"(tension along b, compression across it), {maxwell / 1.03e3:.1%} of the matrix shear "
                           "modulus: of the order of the magnetostrictive stresses themselves, so the choice of the "
-                          "controlled measure changes the answer at first order, here even its sign (see summary).",
+                          "controlled measure changes the answer at first order"
+                          + (", here even its sign: `paper` contracts along the field, `danas` expands."
+                             if (Fp[2, 2] - 1) * (Fd[2, 2] - 1) < 0 else "."),
                           ""]
         mech = entry.get("mechanical")
         if mech:

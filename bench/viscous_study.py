@@ -450,8 +450,9 @@ def write_report(data):
             for r in rows_:
                 g1 = (r["t_relax"] / base["t_relax"] - 1.0) if "t_relax" in r and "t_relax" in base else None
                 g2 = (r["tau"] / base["tau"] - 1.0) if "tau" in r and "tau" in base else None
+                k_ramp = cfg["ramp_increments"]
                 rows.append([r["micro"], f"{r['vf_nominal']:.0%}", f"{r['vf_voxel']:.3f}",
-                             _f(r.get("s0"), ".1f"), _f(r.get("s_inf"), ".1f"),
+                             _f(r["P33"][k_ramp] if len(r["P33"]) > k_ramp else None, ".1f"), _f(r.get("s_inf"), ".1f"),
                              _f((r["s0"] - r["s_inf"]) / r["s_inf"] if "s0" in r else None, ".3f"),
                              _f(r.get("t_relax"), ".4f"), _f(g1, "+.1%"), _f(r.get("tau"), ".4f"), _f(g2, "+.1%"),
                              r["newton"], r["krylov"], f"{r['wall']:.0f}",
@@ -469,7 +470,7 @@ def write_report(data):
                       "Maxwell branch at fixed strain: tau_v / (sqrt(2) mu_v) = "
                       f"{0.22e3 / (math.sqrt(2) * 1.52e3):.4f} s.", "",
                       _table(["RVE", "vf", "vf voxel", "P33 end of ramp (Pa)", "P33 steady (Pa)",
-                              "(P0 - Pinf) / Pinf", "t_relax (s)", "growth", "tau (s)", "growth", "Newton", "Krylov",
+                              "(P0 - Pinf) / Pinf (fit)", "t_relax (s)", "growth", "tau (s)", "growth", "Newton", "Krylov",
                               "wall (s)", "status"], rows), "",
                       f"Plot: `bench/results/{os.path.basename(PLOT)}` (left: change of tau and t_relax relative to "
                       "the matrix alone vs voxel fraction; right: normalized P33 during the hold).", "",
@@ -512,7 +513,7 @@ def write_report(data):
             lines += ["### 3. det Fv drift: backward Euler vs exponential update", "",
                       f"Command: `python -m bench.viscous_study{flag} --parts detfv`", "",
                       "Homogeneous matrix cell (2^3 voxels, every point identical), F33 to 0.95 in 0.1 s, hold 2 s, "
-                      "uniform increments dt; max over points of |det Fv - 1| at the end of the run:", "",
+                      "uniform increments dt; max over points of abs(det Fv - 1) at the end of the run:", "",
                       _table(["dt (s)", "backward Euler", "observed order", "exponential", "P33 final BE (Pa)",
                               "P33 final exp (Pa)", "tau BE (s)", "tau exp (s)", "t_relax BE (s)"], rows), "",
                       "The last three columns show the time-step bias of the measured relaxation time: a first-order "
@@ -539,7 +540,7 @@ def write_report(data):
                     diff = (f" Largest difference of the P33 histories between the two updates: {dP:.3g} Pa "
                             f"({dP / max(abs(min(be['P33'])), 1e-30):.2e} of the peak stress).")
                 lines += [f"SC 20 % compression relaxation of section 2 ({cfg['n']}^3, graded hold):", "",
-                          _table(["update", "|det Fv - 1| end of ramp", "|det Fv - 1| end of hold",
+                          _table(["update", "max abs(det Fv - 1) end of ramp", "... end of hold",
                                   "P33 end of ramp (Pa)", "P33 final (Pa)", "t_relax (s)", "tau (s)", "Newton",
                                   "Krylov", "wall (s)"], rows), "", diff.strip(), ""]
     with open(REPORT, "w") as fh:
