@@ -7,7 +7,8 @@ from . import core
 EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast": "linear_contrast",
          "physics_switch": "physics_switch", "coupling": "coupling", "accuracy": "accuracy", "goose": "goose",
          "timing": "timing", "report": "report", "hard_cases": "hard_cases", "magnetostriction": "magnetostriction",
-         "viscous_study": "viscous_study"}
+         "viscous_study": "viscous_study", "partial_volume": "partial_volume",
+         "deformed_krylov": "deformed_krylov"}
 
 
 def main(argv=None):

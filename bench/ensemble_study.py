@@ -1,20 +1,24 @@
 """Monte-Carlo ensemble study: scatter between random RVEs and ensemble throughput.
 
-    python bench/ensemble_study.py --quick        # small grids, few realisations (a few CPU minutes)
-    python bench/ensemble_study.py                # full mode (hours on 2 cores)
+    python bench/ensemble_study.py --quick --parts scatter,resolution   # 24^3, 8 realisations (~10 min)
+    python bench/ensemble_study.py --quick --parts throughput           # 64^3, 1 and 2 processes
+    python bench/ensemble_study.py                # full mode (32^3, 20 % compression; about an hour)
     python bench/ensemble_study.py --report-only  # rewrite bench/ENSEMBLE.md from the JSON
 
 Parts
 -----
 scatter     coefficient of variation (std / |mean| over realisations) of the final uniaxial nominal
-            stress P33 versus particles per RVE (5, 10, 20, 40) at a fixed volume fraction, with
+            stress P33, and of the magnetization at a fixed field (solve_magnetic on the undeformed
+            RVE), versus particles per RVE (5, 10, 20, 40) at a fixed volume fraction, with
             the number of realisations (and wall time) a 1 % 95 %-confidence interval of the mean
             would need; the mean small-strain shear modulus against mu (1 - c)^(-5/2)
             (Lopez-Pamies, Goudarzi & Danas 2013, rigid particles in an incompressible
             neo-Hookean matrix).
-resolution  the same at 20 particles versus voxels per axis (full mode only).
-throughput  realisations per hour of fftmre.ensemble on this machine with 1 and 2 processes,
-            process start-up included.
+resolution  the same at 20 particles versus voxels per axis; the same seeds at every n, so the
+            paired difference to the finest grid is the discretisation bias.
+throughput  realisations per hour of fftmre.ensemble at 64^3 with 1 and 2 processes (one
+            small-strain increment), with and without process start-up; set-up and FFT planning
+            time per realisation reported apart.
 
 Every ensemble goes through :func:`fftmre.ensemble.ensemble` (local process pool) and is written
 to an HDF5 file (a temporary folder unless ``--h5-dir`` is given; with it, a rerun resumes).
@@ -46,17 +50,32 @@ from bench.core import _machine
 MU = 1.0  # matrix shear modulus (Pa); the study is linear in it
 
 MODES = {
-    # quick: a coarse grid that still gives 40 particles > 2 voxels across (2.5 at 12^3), the
-    # Fourier discretization (about 10x cheaper than fe at this size), 5 % compression
-    "quick": dict(n=12, particles=[5, 10, 20, 40], realisations=8, volume_fraction=0.2, contrast=1e2,
+    # quick: 24^3 gives 40 particles 5 voxels across (20 particles 6.4), where 12^3 (the first
+    # version of this study) gave 2.5 and the voxelised particles touched; the Fourier
+    # discretization (about 10-20x cheaper than fe at this size), 5 % compression; the resolution
+    # rows reuse the 24^3 ensemble of the scatter rows (same seeds, same file)
+    "quick": dict(n=24, particles=[5, 10, 20, 40], realisations=8, volume_fraction=0.2, contrast=1e2,
                   discretization="fourier", tol=1e-5, final_stretch=0.95, increments=1,
-                  resolutions=[], throughput_n=12, throughput_realisations=4),
-    "full": dict(n=32, particles=[5, 10, 20, 40], realisations=16, volume_fraction=0.2, contrast=1e2,
-                 discretization="fe", tol=1e-6, final_stretch=0.8, increments=4,
+                  resolutions=[16, 24, 32], throughput_n=64, throughput_realisations=2),
+    # full: 20 % compression at 32^3; estimated ~5600 CPU s (~50 min on 2 idle cores) from the quick
+    # timings, not run yet
+    "full": dict(n=32, particles=[5, 10, 20, 40], realisations=10, volume_fraction=0.2, contrast=1e2,
+                 discretization="fourier", tol=1e-5, final_stretch=0.8, increments=4,
                  resolutions=[16, 24, 32], throughput_n=64, throughput_realisations=4),
 }
 
+# magnetization of every realisation: solve_magnetic on the undeformed RVE with the paper's
+# particle (chi = 30, mu0 ms = 2.5 T) at mu0 H = 0.25 T, where the composite magnetization is
+# 30-40 % of its saturation c ms (inside the particles, near the poles, the nonlinear range matters)
+MAG_H = 2.0e5  # A/m
+MAG_TOL = 1e-6
+
 SMALL_STRETCH = 0.99  # first step: 1 % compression, where the small-strain modulus is read
+
+
+def throughput_steps():
+    """The throughput load: one small-strain increment (F33 = 0.99, lateral faces stress free)."""
+    return uniaxial_steps(0.99, 1)[:1]
 
 
 def uniaxial_steps(final_stretch, increments):
@@ -73,13 +92,41 @@ def uniaxial_steps(final_stretch, increments):
                  increments=increments)]
 
 
-def materials(contrast):
+def materials(contrast, pv=None, chi=0.0):
+    """[matrix, particle] (plain), or the partial-volume list [matrix, particle, mixed bins...]."""
     from fftmre import Material
 
-    return [Material(mu=MU, name="matrix"), Material(mu=contrast * MU, name="particle")]
+    mats = [Material(mu=MU, name="matrix"),
+            Material(mu=contrast * MU, name="particle", **(dict(chi=chi, mu0_ms=2.5) if chi else {}))]
+    if pv is None:
+        return mats
+    from fftmre.microstructure import PartialVolume
+
+    # "midpoint" bins: the mixed materials depend on bins and rule only, so one list serves every
+    # realisation of the ensemble (fftmre.ensemble takes one materials list)
+    edges = np.linspace(0.0, 1.0, PV_BINS + 1)
+    frac = np.concatenate([[0.0, 1.0], 0.5 * (edges[:-1] + edges[1:])])
+    stub = PartialVolume(rve=None, fractions=None, bins=PV_BINS, rule=pv, bin_edges=edges, phase_fraction=frac,
+                         counts=None)
+    return stub.materials(*mats)
 
 
-def run_ensemble(cfg, n, particles, realisations, h5_dir, tag, workers=None, base_seed=0, fresh=False):
+PV_BINS = 4  # interface bins of the partial-volume rows (bench/partial_volume.py uses the same)
+
+
+def partial_volume_spheres(n, particles, volume_fraction, seed, rule="reuss"):
+    """random_spheres re-voxelised with partial-volume interface phases (midpoint bins).
+
+    Module level so that fftmre.ensemble can pickle it to the worker processes.
+    """
+    import fftmre
+
+    rve = fftmre.random_spheres(n, particles, volume_fraction, seed=seed)
+    return rve.with_partial_volume(bins=PV_BINS, rule=rule, fraction="midpoint").rve
+
+
+def run_ensemble(cfg, n, particles, realisations, h5_dir, tag, workers=None, base_seed=0, fresh=False,
+                 steps=None, pv=None):
     """One ensemble through fftmre.ensemble.
 
     Returns (EnsembleResult, wall time s, load averages at start and end, realisations run now);
@@ -88,14 +135,16 @@ def run_ensemble(cfg, n, particles, realisations, h5_dir, tag, workers=None, bas
     import fftmre
     from fftmre.ensemble import default_seeds, ensemble
 
-    gen = functools.partial(fftmre.random_spheres, n, particles, cfg["volume_fraction"])
+    gen = (functools.partial(fftmre.random_spheres, n, particles, cfg["volume_fraction"]) if pv is None else
+           functools.partial(partial_volume_spheres, n, particles, cfg["volume_fraction"], rule=pv))
     out = os.path.join(h5_dir, f"{tag}.h5")
     if fresh and os.path.exists(out):
         os.remove(out)
     ran = []
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    res = ensemble(gen, materials(cfg["contrast"]), uniaxial_steps(cfg["final_stretch"], cfg["increments"]),
+    steps = steps or uniaxial_steps(cfg["final_stretch"], cfg["increments"])
+    res = ensemble(gen, materials(cfg["contrast"], pv), steps,
                    seeds=default_seeds(realisations, base_seed=base_seed), out=out, workers=workers,
                    solve_options=dict(discretization=cfg["discretization"], tol=cfg["tol"]), on_result=ran.append)
     wall = time.perf_counter() - t0
@@ -122,7 +171,7 @@ def periodic_clusters(phase):
     return len({root(i) for i in range(1, n + 1)})
 
 
-def geometry_diagnostics(res, n, particles, volume_fraction):
+def geometry_diagnostics(res, n, particles, volume_fraction, pv=None):
     """Smallest surface gap in voxels and voxel clusters per realisation (regenerated from the seed).
 
     random_spheres keeps a surface gap of 0.1 r, which is below one voxel on coarse grids: there
@@ -130,9 +179,23 @@ def geometry_diagnostics(res, n, particles, volume_fraction):
     """
     import fftmre
 
-    gaps, clusters = [], []
+    gaps, clusters, mags = [], [], []
+    pm = materials(1e2, pv, chi=30.0)
+    fracs = []
     for r in res.realisations:
         rve = fftmre.random_spheres(n, particles, volume_fraction, seed=r.seed)
+        if pv is not None:
+            pvol = rve.with_partial_volume(bins=PV_BINS, rule=pv, fraction="midpoint")
+            fracs.append(pvol.volume_fraction)
+            mag_rve = pvol.rve
+        else:
+            fracs.append(rve.volume_fraction)
+            mag_rve = rve
+        # magnetization m3 = b3 / mu0 - h3 (undeformed: B3 / mu0 - H3), solved here in the driver:
+        # it is cheap next to the mechanics (see the wall-time column)
+        t0 = time.perf_counter()
+        mr = fftmre.solve_magnetic(mag_rve, pm, H=[0.0, 0.0, MAG_H], discretization="fourier", tol=MAG_TOL, threads=1)
+        mags.append((float(mr.b[2] / fftmre.MU0 - mr.h[2]), time.perf_counter() - t0, bool(mr.converged)))
         c = rve.centres / np.asarray(rve.size)
         d = c[:, None, :] - c[None, :, :]
         d -= np.round(d)
@@ -141,25 +204,37 @@ def geometry_diagnostics(res, n, particles, volume_fraction):
         need = rve.radii[:, None] + rve.radii[None, :]
         gaps.append(float((dist - need).min() / rve.voxel_size[0]) if particles > 1 else math.nan)
         clusters.append(periodic_clusters(rve.phase))
-    return gaps, clusters
+    return gaps, clusters, mags, fracs
 
 
-def summarise(res, wall, loads, ran, n, particles, volume_fraction):
+def summarise(res, wall, loads, ran, n, particles, volume_fraction, pv=None):
     """Scatter statistics of one ensemble (stresses in units of the matrix mu)."""
-    gaps, clusters = geometry_diagnostics(res, n, particles, volume_fraction)
-    row = {"n": n, "particles": particles, "realisations": len(res), "converged": int(res.converged.sum()),
+    gaps, clusters, mags, fracs = geometry_diagnostics(res, n, particles, volume_fraction, pv)
+    m3 = np.array([m for m, _, ok in mags if ok])
+    row = {"n": n, "particles": particles, "partial_volume": pv, "realisations": len(res), "converged": int(res.converged.sum()),
            "failures": [list(f[:3]) for f in res.failures], "wall_time_s": wall, "load_avg": list(loads),
            "ran_now": ran, "min_gap_voxels": float(np.nanmin(gaps)) if particles > 1 else None,
            "clusters_mean": float(np.mean(clusters)),
            "P33_final_by_seed": {str(r.seed): float(r.histories["P"][-1, 2, 2]) for r in res.realisations
                                  if r.converged},
-           "clusters_by_seed": {str(r.seed): k for r, k in zip(res.realisations, clusters)}}
+           "clusters_by_seed": {str(r.seed): k for r, k in zip(res.realisations, clusters)},
+           "M3_by_seed": {str(r.seed): m[0] for r, m in zip(res.realisations, mags)},
+           "M3_over_H_mean": float(m3.mean() / MAG_H) if len(m3) else None,
+           "cv_M3": float(m3.std(ddof=1) / abs(m3.mean())) if len(m3) > 1 else None,
+           "magnetic_wall_per_realisation_s": float(np.mean([t for _, t, _ in mags])),
+           "magnetic_converged": int(sum(ok for _, _, ok in mags))}
+    if row["cv_M3"] is not None:
+        k1 = math.ceil((1.96 * row["cv_M3"] / 0.01) ** 2)
+        row["realisations_for_1pct_M3"] = k1
+        row["cpu_hours_for_1pct_M3"] = k1 * row["magnetic_wall_per_realisation_s"] / 3600.0
     if row["converged"] == 0:
         return row
     P = res.histories["P"]
     F = res.histories["F"]
     p33 = P[:, -1, 2, 2]
-    c = res.volume_fraction[res.converged]
+    # plain: the voxel count; partial volume: the fraction-weighted volume (the ensemble's own
+    # count of non-zero voxels would count every interface voxel as particle)
+    c = np.array(fracs)[res.converged]
     lam1 = F[:, 1, 2, 2]
     # incompressible neo-Hookean under uniaxial stress: P33 = mu (lambda - lambda^-2)
     mu_eff = P[:, 1, 2, 2] / (lam1 - lam1 ** -2.0)
@@ -198,7 +273,7 @@ def part_scatter(cfg, h5_dir, log, previous=()):
     rows = []
     for p in cfg["particles"]:
         res, wall, loads, ran = run_ensemble(cfg, cfg["n"], p, cfg["realisations"], h5_dir,
-                                             f"scatter_n{cfg['n']}_p{p}")
+                                             f"n{cfg['n']}_p{p}")
         rows.append(_keep_timing(summarise(res, wall, loads, ran, cfg["n"], p, cfg["volume_fraction"]), previous))
         log(f"scatter n={cfg['n']} particles={p}: cv {rows[-1].get('cv_P33_final')}, {wall:.1f} s ({ran} run now)")
     return rows
@@ -207,27 +282,71 @@ def part_scatter(cfg, h5_dir, log, previous=()):
 def part_resolution(cfg, h5_dir, log, previous=()):
     rows = []
     for n in cfg["resolutions"]:
-        res, wall, loads, ran = run_ensemble(cfg, n, 20, cfg["realisations"], h5_dir, f"resolution_n{n}_p20")
+        res, wall, loads, ran = run_ensemble(cfg, n, 20, cfg["realisations"], h5_dir, f"n{n}_p20")
         rows.append(_keep_timing(summarise(res, wall, loads, ran, n, 20, cfg["volume_fraction"]), previous))
         log(f"resolution n={n}: cv {rows[-1].get('cv_P33_final')}, {wall:.1f} s ({ran} run now)")
     return rows
 
 
+def fresh_process_startup():
+    """Seconds for a fresh Python process to import fftmre and solve an 8^3 cell once.
+
+    That is what every worker pays before its first realisation: interpreter start, imports and
+    loading the cached numba kernels (cache=True, so no compilation once the cache is warm).
+    """
+    import subprocess
+
+    code = ("import os, time; t = time.perf_counter(); import fftmre; "
+            "from bench.ensemble_study import materials, throughput_steps; "
+            "fftmre.solve(fftmre.lattice('sc', 0.2, 8), materials(1e2), throughput_steps(), "
+            "discretization='fourier', threads=1); print(time.perf_counter() - t)")
+    env = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE", NUMBA_NUM_THREADS="1")
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0, float(out.stdout.strip().splitlines()[-1])
+
+
+def part_pv_resolution(cfg, h5_dir, log, previous=()):
+    """The resolution rows again with partial-volume voxelisation (Reuss rule, 4 midpoint bins)."""
+    rows = []
+    for n in cfg["resolutions"]:
+        res, wall, loads, ran = run_ensemble(cfg, n, 20, cfg["realisations"], h5_dir, f"pvreuss_n{n}_p20", pv="reuss")
+        rows.append(_keep_timing(summarise(res, wall, loads, ran, n, 20, cfg["volume_fraction"], pv="reuss"),
+                                 previous))
+        log(f"partial-volume resolution n={n}: cv {rows[-1].get('cv_P33_final')}, {wall:.1f} s ({ran} run now)")
+    return rows
+
+
 def part_throughput(cfg, h5_dir, log, previous=()):
+    """Realisations per hour through fftmre.ensemble (local pool, 1 thread per process).
+
+    Load: one small-strain increment (throughput_steps); every process count gets
+    ``throughput_realisations`` realisations per process, so the two rows do the same work per
+    process. Never resumed: a timing of realisations loaded from a file would be meaningless.
+    """
     rows = []
     m = cfg["throughput_realisations"]
+    startup_total, startup_inside = fresh_process_startup()
     for workers in (1, 2):
-        # never resumed: a timing of realisations loaded from a file would be meaningless
-        res, wall, loads, _ = run_ensemble(cfg, cfg["throughput_n"], 20, m, h5_dir,
+        k = m * workers
+        res, wall, loads, _ = run_ensemble(cfg, cfg["throughput_n"], 20, k, h5_dir,
                                            f"throughput_n{cfg['throughput_n']}_w{workers}", workers=workers,
-                                           base_seed=1 + workers, fresh=True)
-        rows.append({"n": cfg["throughput_n"], "particles": 20, "processes": workers, "realisations": m,
+                                           base_seed=1 + workers, fresh=True, steps=throughput_steps())
+        runs = [r.run for r in res.realisations]
+        per = float(np.mean([r.get("wall_time", math.nan) for r in runs]))
+        setup = float(np.mean([r.get("setup_time", math.nan) for r in runs]))
+        plan = float(np.mean([r.get("plan_time", math.nan) for r in runs]))
+        rows.append({"n": cfg["throughput_n"], "particles": 20, "processes": workers, "realisations": k,
                      "converged": int(res.converged.sum()), "wall_time_s": wall,
-                     "realisations_per_hour": 3600.0 * m / wall,
-                     "solve_time_per_realisation_s": float(np.mean([r.run.get("wall_time", math.nan)
-                                                                     for r in res.realisations])),
+                     "realisations_per_hour": 3600.0 * k / wall,
+                     "solve_time_per_realisation_s": per, "setup_time_per_realisation_s": setup,
+                     "plan_time_per_realisation_s": plan,
+                     "steady_realisations_per_hour": 3600.0 * workers / per,
+                     "krylov_per_realisation": float(res.histories["krylov_iterations"].sum(axis=1).mean()),
+                     "startup_fresh_process_s": startup_total, "startup_import_and_first_solve_s": startup_inside,
                      "load_avg": list(loads)})
-        log(f"throughput n={cfg['throughput_n']} processes={workers}: {rows[-1]['realisations_per_hour']:.0f} /h")
+        log(f"throughput n={cfg['throughput_n']} processes={workers}: {rows[-1]['realisations_per_hour']:.0f} /h "
+            f"({per:.1f} s per realisation)")
     return rows
 
 
@@ -242,7 +361,8 @@ def _f(v, fmt="{:.3g}"):
 def _scatter_table(rows, key):
     head = (f"| {key} | realisations (converged) | achieved c | P33 at end / mu, mean | std | cv | 95 % CI of mean | "
             "mu_eff / mu (1 % strain) | mu (1-c)^-5/2 / mu | wall per realisation (s) | Krylov per realisation | "
-            "realisations for 1 % | CPU h for 1 % | min gap (voxels) | voxel clusters (mean) | load avg |")
+            "realisations for 1 % | CPU h for 1 % | M3 / H, mean | cv M3 | realisations for 1 % (M3) | "
+            "magnetic wall per realisation (s) | min gap (voxels) | voxel clusters (mean) | load avg |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         ci = r.get("P33_final_ci95")
@@ -254,7 +374,10 @@ def _scatter_table(rows, key):
             _f(r.get("mu_eff_mean"), "{:.3f}") + ("" if r.get("mu_eff_std") is None else f" ± {r['mu_eff_std']:.3f}"),
             _f(r.get("mu_lopez_pamies"), "{:.3f}"), _f(r.get("wall_per_realisation_s"), "{:.1f}"),
             _f(r.get("krylov_per_realisation"), "{:.0f}"), _f(r.get("realisations_for_1pct"), "{:d}"),
-            _f(r.get("cpu_hours_for_1pct"), "{:.2g}"), _f(r.get("min_gap_voxels"), "{:.2f}"),
+            _f(r.get("cpu_hours_for_1pct"), "{:.2g}"), _f(r.get("M3_over_H_mean"), "{:.4f}"),
+            _f(None if r.get("cv_M3") is None else 100 * r["cv_M3"], "{:.2f} %"),
+            _f(r.get("realisations_for_1pct_M3"), "{:d}"), _f(r.get("magnetic_wall_per_realisation_s"), "{:.2f}"),
+            _f(r.get("min_gap_voxels"), "{:.2f}"),
             _f(r.get("clusters_mean"), "{:.1f}"), "/".join(f"{v:.1f}" for v in r["load_avg"]),
         ]) + " |")
         if r["failures"]:
@@ -262,9 +385,78 @@ def _scatter_table(rows, key):
     return lines
 
 
+def _bias_notes(res_rows, what):
+    """Paired (same seeds) relative difference of P33 and M3 to the finest grid of ``res_rows``."""
+    notes = []
+    if len(res_rows) < 2:
+        return notes
+    fine = res_rows[-1]
+    for key, label in (("P33_final_by_seed", "final P33"), ("M3_by_seed", "M3")):
+        parts = []
+        for r in res_rows[:-1]:
+            common = [s for s in r.get(key, {}) if s in fine.get(key, {})]
+            if len(common) < 2:
+                continue
+            rel = np.array([r[key][s] / fine[key][s] - 1.0 for s in common])
+            parts.append(f"n = {r['n']}: {100 * rel.mean():+.2f} % ± "
+                         f"{100 * rel.std(ddof=1) / np.sqrt(len(rel)):.2f} %")
+        if parts:
+            notes.append(f"Resolution bias of the {label}, {what} (paired over the same seeds, relative to "
+                         f"n = {fine['n']}, mean ± standard error): " + "; ".join(parts) + ". The same centres are "
+                         "voxelised at every n, so this difference is the discretisation error alone, free of the "
+                         "scatter.")
+    return notes
+
+
+def _extrapolation_notes(d):
+    """First-order (p = 1) Richardson estimate of the means from the two finest grids of both voxelisations.
+
+    Plain voxelisation converges from above and partial volume (Reuss) from below in this study, so
+    the two extrapolations bracket-check each other; their difference is the honest uncertainty.
+    """
+    rows = {part: sorted(d.get(part, []), key=lambda r: r["n"]) for part in ("resolution", "pv_resolution")}
+    if any(len(v) < 2 for v in rows.values()):
+        return []
+    out, est = [], {}
+    for key, label in (("mu_eff_mean", "mu_eff / mu"), ("P33_final_mean", "final P33 / mu"),
+                       ("M3_over_H_mean", "M3 / H")):
+        parts = []
+        for part, what in (("resolution", "plain"), ("pv_resolution", "partial volume")):
+            a, b = rows[part][-2], rows[part][-1]
+            if a.get(key) is None or b.get(key) is None:
+                continue
+            # Q(h) = Q* + C h: Q* = (n_b Q_b - n_a Q_a) / (n_b - n_a)
+            q = (b["n"] * b[key] - a["n"] * a[key]) / (b["n"] - a["n"])
+            est.setdefault(key, []).append(q)
+            parts.append(f"{what} {a[key]:.4f} (n = {a['n']}) -> {b[key]:.4f} (n = {b['n']}) -> {q:.4f}")
+        if len(est.get(key, [])) == 2:
+            lo, hi = sorted(est[key])
+            parts.append(f"the two extrapolations differ by {100 * (hi - lo) / abs(0.5 * (hi + lo)):.1f} %")
+        out.append(f"Continuum estimate of the mean {label} (20 particles, p = 1 Richardson on the two finest grids): "
+                   + "; ".join(parts) + ".")
+    if len(est.get("mu_eff_mean", [])) == 2:
+        c = d["config"]["volume_fraction"]
+        lp = MU * (1.0 - c) ** -2.5
+        lo, hi = sorted(est["mu_eff_mean"])
+        out.append(f"Against mu (1-c)^-5/2 = {lp:.3f} at the continuum c = {c}: the extrapolated mean small-strain "
+                   f"modulus lies in [{lo:.3f}, {hi:.3f}] ({100 * (lo / lp - 1):+.1f} % .. {100 * (hi / lp - 1):+.1f} %); "
+                   "the excess of the raw plain-voxel values in the scatter table over the estimate is mostly "
+                   "voxelisation error.")
+    pl = {r["n"]: r for r in rows["resolution"]}
+    cmp = [f"n = {r['n']}: {100 * pl[r['n']]['cv_P33_final']:.1f} % plain vs {100 * r['cv_P33_final']:.1f} % "
+           f"partial volume (M3: {100 * pl[r['n']]['cv_M3']:.1f} % vs {100 * r['cv_M3']:.1f} %)"
+           for r in rows["pv_resolution"] if r["n"] in pl and r.get("cv_P33_final") and pl[r["n"]].get("cv_P33_final")
+           and r.get("cv_M3") and pl[r["n"]].get("cv_M3")]
+    if cmp:
+        out.append("Scatter (cv of the final P33) of the same 8 arrangements, plain vs partial-volume voxelisation: "
+                   + "; ".join(cmp) + ". The extra plain-voxel scatter is consistent with voxel bridges between "
+                   "close particles (the outliers above), which interface phases make softer; this was not isolated.")
+    return out
+
+
 def _auto_notes(d):
     notes = []
-    rows = list(d.get("scatter", [])) + list(d.get("resolution", []))
+    rows = list(d.get("scatter", [])) + list(d.get("resolution", [])) + list(d.get("pv_resolution", []))
     for r in rows:
         by_seed = r.get("P33_final_by_seed", {})
         if len(by_seed) < 4:
@@ -289,9 +481,57 @@ def _auto_notes(d):
                        "measure the voxelisation as much as the arrangement.")
     tp = {r["processes"]: r for r in d.get("throughput", [])}
     if 1 in tp and 2 in tp:
-        notes.append(f"Throughput with 2 processes is {tp[2]['realisations_per_hour'] / tp[1]['realisations_per_hour']:.2f}x "
-                     f"that with 1 at load average {tp[2]['load_avg'][0]:.1f} on 2 cores: on a loaded machine a second "
-                     "process gains nothing; ideal scaling would be 2x.")
+        ratio = tp[2]["realisations_per_hour"] / tp[1]["realisations_per_hour"]
+        notes.append(f"Throughput with 2 processes is {ratio:.2f}x that with 1 (ideal 2x) at load average "
+                     f"{tp[2]['load_avg'][0]:.1f} / {tp[1]['load_avg'][0]:.1f} on 2 cores; the solve time of one "
+                     f"realisation went from {tp[1]['solve_time_per_realisation_s']:.0f} s to "
+                     f"{tp[2]['solve_time_per_realisation_s']:.0f} s"
+                     + (" (the two processes compete for memory bandwidth and for cores used by other work)"
+                        if tp[2]["solve_time_per_realisation_s"] > 1.2 * tp[1]["solve_time_per_realisation_s"] else ""))
+        if all(tp[k].get("krylov_per_realisation") for k in (1, 2)):
+            it1 = tp[1]["solve_time_per_realisation_s"] / tp[1]["krylov_per_realisation"]
+            it2 = tp[2]["solve_time_per_realisation_s"] / tp[2]["krylov_per_realisation"]
+            notes[-1] += (f"; per Krylov iteration {1e3 * it1:.0f} ms with 1 process and {1e3 * it2:.0f} ms with 2 "
+                          f"({it2 / it1:.2f}x): iterations per second of 2 processes together = "
+                          f"{2 * it1 / it2:.2f}x those of 1, seed-independent; with the load average above the "
+                          "core count, the second process found no idle core (an idle-machine scaling was not "
+                          "measured)")
+        notes[-1] += "."
+    for part, what in (("resolution", "plain voxelisation"), ("pv_resolution", "partial volume")):
+        notes += _bias_notes(sorted(d.get(part, []), key=lambda r: r["n"]), what)
+    notes += _extrapolation_notes(d)
+    sc = [r for r in d.get("scatter", []) if r.get("mu_eff_mean") is not None]
+    if sc:
+        notes.append("Mean small-strain modulus against mu (1-c)^-5/2 (rigid particles, Lopez-Pamies et al. 2013): "
+                     + "; ".join(f"{r['particles']} particles {r['mu_eff_mean']:.3f} vs {r['mu_lopez_pamies']:.3f} "
+                                 f"({100 * (r['mu_eff_mean'] / r['mu_lopez_pamies'] - 1):+.1f} %)" for r in sc)
+                     + f". Finite contrast ({d['config']['contrast']:.0e}) alone would put the FFT result below the "
+                       f"rigid estimate; an excess of these raw n = {d['config']['n']} values measures the "
+                       "coarse voxelisation (stair-cased, face-touching particles stiffen; in the partial-volume study "
+                       "below plain voxelisation of the SC lattice overestimates the modulus by several % at 24-32 "
+                       "voxels per cell); see the extrapolated comparison above.")
+        best = [(r.get("cpu_hours_for_1pct"), r["particles"]) for r in sc if r.get("cpu_hours_for_1pct") is not None]
+        bestm = [(r.get("cpu_hours_for_1pct_M3"), r["particles"]) for r in sc
+                 if r.get("cpu_hours_for_1pct_M3") is not None]
+        if best and bestm:
+            b, bm = min(best), min(bestm)
+            rb = next(r for r in sc if r["particles"] == b[1])
+            rm = next(r for r in sc if r["particles"] == bm[1])
+            notes.append(f"A 1 % (95 % CI half-width) answer for the mean stress is cheapest with {b[1]} particles: "
+                         f"{rb['realisations_for_1pct']} realisations of {rb['n']}^3 voxels, {b[0]:.2g} CPU h; for the "
+                         f"magnetization with {bm[1]} particles: {rm['realisations_for_1pct_M3']} realisations, "
+                         f"{bm[0]:.2g} CPU h (statistical error only; the resolution bias above adds to it).")
+    for part, what in (("resolution", "plain"), ("pv_resolution", "partial-volume")):
+        rr = sorted(d.get(part, []), key=lambda r: r["n"])
+        if len(rr) >= 2 and rr[-1].get("P33_final_mean") and rr[-2].get("P33_final_mean"):
+            step = rr[-2]["P33_final_mean"] / rr[-1]["P33_final_mean"] - 1.0
+            notes.append(f"Voxels for a 1 % answer ({what} voxelisation, 20 particles): the mean final P33 still moves "
+                         f"by {100 * step:+.2f} % from n = {rr[-2]['n']} to n = {rr[-1]['n']} "
+                         + ("(more than 1 %: the finest grid here does not yet give a 1 % answer, whatever the "
+                            "number of realisations)" if abs(step) > 0.01 else
+                            "(within 1 %, though a single step does not prove convergence)")
+                         + f"; one realisation at n = {rr[-1]['n']} costs {rr[-1]['wall_per_realisation_s']:.0f} s "
+                           f"and {rr[-1].get('realisations_for_1pct', '-')} of them give a 1 % CI there.")
     return notes
 
 
@@ -323,26 +563,60 @@ def write_report(data):
                 "(1.96 cv / 0.01)^2, CPU h for 1 % = that times the solve time of one realisation; min gap = "
                 "smallest particle surface gap over the ensemble in voxels; voxel clusters = face-connected "
                 "particle clusters of the periodic phase map (equal to the particle count when no voxelised "
-                "particles touch).", ""]
+                "particles touch). Magnetization: M3 = b3 / mu0 - h3 of the undeformed RVE from "
+                f"`solve_magnetic` at H = ({MAG_H:.0e} A/m along 3) with particles chi = 30, mu0 ms = 2.5 T (the "
+                "paper's; M3 is then 30-40 % of the composite saturation c ms), Fourier discretization, tol "
+                f"{MAG_TOL:g}, in the driver process; cv M3 and realisations for 1 % (M3) as for P33, the CPU h for "
+                "it counts the magnetic solves only.", ""]
         if d.get("scatter"):
             out += [f"### Scatter versus particles per RVE ({c['n']}^3 voxels)", ""]
             out += _scatter_table(d["scatter"], "particles") + [""]
         if d.get("resolution"):
             out += ["### Scatter versus resolution (20 particles)", ""]
             out += _scatter_table(d["resolution"], "n") + [""]
+        if d.get("pv_resolution"):
+            out += ["### Scatter versus resolution, partial-volume voxelisation (20 particles, Reuss, "
+                    f"{PV_BINS} midpoint bins)", "",
+                    "Same seeds and load as the table above; interface voxels are mixed phases "
+                    "(`RVE.with_partial_volume(bins=4, rule='reuss', fraction='midpoint')`, see the partial-volume "
+                    "section); achieved c is the fraction-weighted volume; min gap and voxel clusters refer to the "
+                    "plain map of the same centres.", ""]
+            out += _scatter_table(d["pv_resolution"], "n") + [""]
         if d.get("throughput"):
             out += [f"### Throughput ({c['throughput_n']}^3 voxels, 20 particles, fftmre.ensemble local pool)", "",
-                    "| processes | realisations | wall (s, incl. start-up) | realisations / hour | solve time per "
-                    "realisation (s) | load avg |", "|---|---|---|---|---|---|"]
+                    "| processes | realisations | wall (s, incl. start-up) | realisations / hour (incl. start-up) | "
+                    "realisations / hour (steady) | wall per realisation (s) | of which set-up (s) | of which FFT "
+                    "plans (s) | Krylov per realisation | fresh-process start-up (s) | load avg |",
+                    "|---|---|---|---|---|---|---|---|---|---|---|"]
             for r in d["throughput"]:
                 out.append(f"| {r['processes']} | {r['realisations']} ({r['converged']} converged) | "
                            f"{r['wall_time_s']:.1f} | {r['realisations_per_hour']:.0f} | "
+                           f"{_f(r.get('steady_realisations_per_hour'), '{:.0f}')} | "
                            f"{r['solve_time_per_realisation_s']:.1f} | "
+                           f"{_f(r.get('setup_time_per_realisation_s'), '{:.2f}')} | "
+                           f"{_f(r.get('plan_time_per_realisation_s'), '{:.3f}')} | "
+                           f"{_f(r.get('krylov_per_realisation'), '{:.0f}')} | "
+                           f"{_f(r.get('startup_fresh_process_s'), '{:.1f}')} | "
                            + "/".join(f"{v:.1f}" for v in r["load_avg"]) + " |")
+            out += ["", "Load of a throughput realisation: one increment of 1 % uniaxial compression (F33 = 0.99, "
+                    "lateral faces stress free), 20 particles at c = 0.2, contrast capped as above; steady = "
+                    "3600 x processes / wall per realisation (start-up excluded); set-up = grid, FFTW plans "
+                    "(estimate planner) and material model before the first increment; fresh-process start-up = "
+                    "a new interpreter importing fftmre, loading the cached numba kernels and solving one 8^3 "
+                    "increment (what each worker pays once). Environment per worker: fftmre.ensemble gives each "
+                    "1 FFT/numba thread and OMP/OpenBLAS/MKL threads = 1; this script adds OMP_WAIT_POLICY = "
+                    "PASSIVE. The two rows use different seeds (the Krylov column differs), so compare the time per "
+                    "Krylov iteration in the observations."]
             out.append("")
         notes = _auto_notes(d)
         if notes:
             out += ["Observations (derived from the data above):", ""] + [f"- {n}" for n in notes] + [""]
+    pv_json = os.path.join(HERE, "results", "ensemble_partial_volume.json")
+    if os.path.exists(pv_json):
+        from bench import partial_volume
+
+        with open(pv_json) as fh:
+            out += partial_volume.report_lines(json.load(fh))
     with open(REPORT, "w") as fh:
         fh.write("\n".join(out))
 
@@ -351,7 +625,7 @@ def write_report(data):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small grids and few realisations")
-    ap.add_argument("--parts", default="scatter,resolution,throughput", help="comma list of parts to run")
+    ap.add_argument("--parts", default="scatter,resolution,pv_resolution,throughput", help="comma list of parts to run")
     ap.add_argument("--h5-dir", default=None, help="keep the ensemble HDF5 files here (a rerun resumes them)")
     ap.add_argument("--report-only", action="store_true", help="rewrite ENSEMBLE.md from the JSON")
     args = ap.parse_args(argv)
@@ -365,6 +639,8 @@ def main(argv=None):
         return 0
 
     os.environ.setdefault("FFTMRE_FFT_PLANNER", "estimate")
+    # worker processes inherit it: idle OpenMP threads sleep instead of spinning on a shared machine
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import fftmre
 
     mode = "quick" if args.quick else "full"
@@ -385,11 +661,13 @@ def main(argv=None):
     cpu0 = time.process_time()
     t0 = time.perf_counter()
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
-    funcs = {"scatter": part_scatter, "resolution": part_resolution, "throughput": part_throughput}
+    funcs = {"scatter": part_scatter, "resolution": part_resolution, "pv_resolution": part_pv_resolution,
+             "throughput": part_throughput}
     for p in parts:
         if p not in funcs:
             ap.error(f"unknown part {p!r}; choose from {sorted(funcs)}")
-        entry[p] = funcs[p](cfg, h5_dir, log, data.get(mode, {}).get(p, []))
+        previous = list(data.get(mode, {}).get(p, [])) + (list(entry.get("scatter", [])) if p == "resolution" else [])
+        entry[p] = funcs[p](cfg, h5_dir, log, previous)
     entry["wall_time_s"] = time.perf_counter() - t0
     # the solves run in child processes: count their CPU time too
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)

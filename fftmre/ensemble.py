@@ -218,6 +218,11 @@ def _realise(payload, index, seed, threads):
         rec.histories = _numeric_histories(result)
         info = getattr(result, "info", {}) or {}
         rec.run["fft_backend"] = str(info.get("fft_backend", ""))
+        # set-up (grid, FFT plans, model) apart from the increments: throughput studies report
+        # the one-off cost separately from the per-increment solve time
+        for key in ("setup_time", "plan_time"):
+            if key in info:
+                rec.run[key] = float(info[key])
     rec.run["wall_time"] = time.perf_counter() - t0
     return rec
 

@@ -463,3 +463,110 @@ def test_bcc_offset():
         bcc_offset(0.3, 24, offset=(0.3, 0.3, 0.3))
     with pytest.raises(ValueError, match="offset"):
         bcc_offset(0.3, 24, offset=(0.1, 0.1))
+
+
+# ---------------------------------------------------------------------------
+# partial-volume voxelisation (interface voxels as extra mixed phases)
+# ---------------------------------------------------------------------------
+
+
+def test_partial_volume_weighted_volume_beats_voxel_count():
+    # one random packing re-voxelised on a sweep of grids: a single grid can make the plain count
+    # lucky, so compare the worst and the mean error over the sweep
+    from fftmre.microstructure import random_spheres
+
+    base = random_spheres(16, 6, 0.15, seed=3)
+    exact = float(np.sum(4.0 / 3.0 * np.pi * base.radii**3))
+    e_pv, e_plain = [], []
+    for n in range(16, 34, 3):
+        phase = voxelize_spheres(n, base.size, base.centres, base.radii)
+        rve = RVE(phase=phase, size=base.size, centres=base.centres, radii=base.radii)
+        pv = rve.with_partial_volume(bins=4, rule="geometric", subvoxel=4)
+        e_pv.append(abs(pv.particle_volume - exact) / exact)
+        e_plain.append(abs(rve.volume_fraction * rve.volume - exact) / exact)
+        # "mean" bins reproduce the sub-sampled volume to round-off
+        assert pv.particle_volume == pytest.approx(float(pv.fractions.sum()) * np.prod(rve.voxel_size),
+                                                   rel=1e-12)
+    assert max(e_pv) < max(e_plain)
+    assert np.mean(e_pv) < 0.5 * np.mean(e_plain)
+    assert max(e_pv) < 0.01
+
+
+def test_partial_volume_lattice_volume_and_phase_ids():
+    rve = lattice("sc", 0.2, 12)
+    for fraction in ("mean", "midpoint"):
+        pv = rve.with_partial_volume(bins=5, rule="reuss", fraction=fraction)
+        assert pv.n_phases == 7
+        assert set(np.unique(pv.rve.phase)) <= set(range(7))
+        assert abs(pv.volume_fraction - 0.2) < abs(rve.volume_fraction - 0.2)
+        # pure phases untouched: ids 0/1 exactly where the fractions are 0/1
+        assert np.array_equal(pv.rve.phase == 0, pv.fractions == 0.0)
+        assert np.array_equal(pv.rve.phase == 1, pv.fractions == 1.0)
+        assert pv.rve.centres.shape == rve.centres.shape
+
+
+@pytest.mark.parametrize("bins", [1, 3, 8])
+def test_partial_volume_bins_cover_unit_interval(bins):
+    rve = lattice("bcc", 0.3, 10)
+    pv = rve.with_partial_volume(bins=bins, fraction="mean")
+    assert pv.bin_edges[0] == 0.0 and pv.bin_edges[-1] == 1.0
+    assert np.all(np.diff(pv.bin_edges) > 0) and len(pv.bin_edges) == bins + 1
+    # every voxel is in exactly one id, and its fraction lies in the interval of that id
+    assert pv.counts.sum() == rve.n_voxels
+    f, ph = pv.fractions, pv.rve.phase
+    for k in range(bins):
+        sel = ph == 2 + k
+        lo, hi = pv.bin_edges[k], pv.bin_edges[k + 1]
+        assert np.all((f[sel] > 0) & (f[sel] < 1) & (f[sel] >= lo) & ((f[sel] < hi) | (k == bins - 1)))
+        if sel.any():
+            assert lo <= pv.phase_fraction[2 + k] <= hi
+    assert np.all(pv.phase_fraction[2:] > 0) and np.all(pv.phase_fraction[2:] < 1)
+
+
+def test_partial_volume_materials_follow_the_rule():
+    from fftmre import Material
+
+    pv = lattice("sc", 0.2, 10).with_partial_volume(bins=3, rule="voigt", fraction="midpoint")
+    m, p = Material(mu=1.0, mu_v=2.0, tau_v=4.0), Material(mu=1e3, chi=30.0, mu0_ms=2.5)
+    mats = pv.materials(m, p)
+    assert len(mats) == 5 and mats[0] is m and mats[1] is p
+    f = np.array([1, 3, 5]) / 6.0
+    assert [x.mu for x in mats[2:]] == pytest.approx((1 - f) * 1.0 + f * 1e3)
+    assert [x.chi for x in mats[2:]] == pytest.approx(f * 30.0)
+    assert [x.mu0_ms for x in mats[2:]] == pytest.approx(f * 2.5)
+    # viscous branch in parallel: same relaxation time tau_v / mu_v as the matrix
+    assert [x.tau_v / x.mu_v for x in mats[2:]] == pytest.approx([2.0] * 3)
+    assert all(x.incompressible for x in mats)
+    for rule, ref in (("reuss", 1.0 / ((1 - f) + f / 1e3)), ("geometric", 1e3 ** f)):
+        pr = lattice("sc", 0.2, 10).with_partial_volume(bins=3, rule=rule, fraction="midpoint")
+        assert [x.mu for x in pr.materials(m, p)[2:]] == pytest.approx(ref)
+    with pytest.raises(ValueError, match="rule"):
+        lattice("sc", 0.2, 10).with_partial_volume(rule="harmonic")
+    with pytest.raises(ValueError, match="bins"):
+        lattice("sc", 0.2, 10).with_partial_volume(bins=0)
+    with pytest.raises(ValueError, match="spheres"):
+        laminate(0.25, 8).with_partial_volume()
+    with pytest.raises(ValueError, match="incompressible"):
+        pv.materials(m, p.with_(kappa=1e4))
+
+
+def test_partial_volume_solves_and_lies_between_reuss_and_voigt():
+    import fftmre
+    from fftmre import Material, Step
+
+    with pytest.warns(VoxelFractionWarning):  # 8^3 misses 20 %: the coarse case partial volume is for
+        rve = lattice("sc", 0.2, 8)
+    m, p = Material(mu=1.0), Material(mu=100.0, chi=30.0, mu0_ms=2.5)
+    free_p = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]
+    steps = [Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.99]], P=free_p, duration=1.0, increments=1)]
+    mu = {}
+    for rule in ("reuss", "geometric", "voigt"):
+        pv = rve.with_partial_volume(bins=4, rule=rule)
+        res = fftmre.solve(pv.rve, pv.materials(m, p), steps, discretization="fourier", tol=1e-6, threads=1)
+        lam = res.F[-1, 2, 2]
+        mu[rule] = res.P[-1, 2, 2] / (lam - lam**-2)
+        mag = fftmre.solve_magnetic(pv.rve, pv.materials(m, p), H=[0, 0, 1e3], linear=True,
+                                    discretization="fourier", threads=1)
+        assert mag.converged and 1.0 < mag.B[2] / (fftmre.MU0 * 1e3) < 31.0
+    # the interface moduli are ordered reuss <= geometric <= voigt, so are the composites
+    assert 1.0 < mu["reuss"] < mu["geometric"] < mu["voigt"] < 100.0

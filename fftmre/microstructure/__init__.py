@@ -8,16 +8,21 @@ h2, (k + .5) h3)`` with ``h = size / shape``; all cells are periodic.
 
 from .chains import bcc_offset, particle_chain
 from .lattices import laminate, lattice, single_sphere
+from .partial_volume import MIXING_RULES, PartialVolume, mix_modulus, partial_volume
 from .random import random_spheres
 from .rve import RVE, VoxelFractionWarning, rotation90_matrix
 from .voxelize import sphere_volume_fractions, voxelize_spheres
 
 __all__ = [
+    "MIXING_RULES",
+    "PartialVolume",
     "RVE",
     "VoxelFractionWarning",
     "bcc_offset",
     "laminate",
     "lattice",
+    "mix_modulus",
+    "partial_volume",
     "particle_chain",
     "random_spheres",
     "rotation90_matrix",

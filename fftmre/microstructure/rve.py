@@ -353,6 +353,19 @@ class RVE:
         info["rotations"] = list(info.get("rotations", [])) + [(axis, int(k))]
         return RVE(phase=phase, size=new_size, centres=centres, radii=self.radii.copy(), info=info)
 
+    def with_partial_volume(self, bins: int = 4, rule: str = "geometric", subvoxel: int = 4,
+                            fraction: str = "mean"):
+        """Partial-volume voxelisation of this sphere RVE: interface voxels get mixed phases.
+
+        Returns a :class:`fftmre.microstructure.partial_volume.PartialVolume` whose ``rve`` is
+        the phase map (ids 0 matrix, 1 particle, 2 .. bins + 1 interface bins) and whose
+        ``materials(matrix, particle)`` builds the matching materials list. See
+        :func:`fftmre.microstructure.partial_volume.partial_volume` for the rules.
+        """
+        from .partial_volume import partial_volume  # the module imports this one
+
+        return partial_volume(self, bins=bins, rule=rule, subvoxel=subvoxel, fraction=fraction)
+
     def __repr__(self) -> str:
         return (
             f"RVE(shape={self.shape}, size={self.size}, particles={len(self.radii)}, "
