@@ -12,7 +12,8 @@ iteration  time of one MINRES iteration (A x + M r + vector updates) over the ti
            preconditioner kernels and vector work; FFT planning time (cold wisdom).
 compile    numba compile time: first call vs second call, with an empty and with the normal cache.
 contrast   Newton/Krylov iterations, wall time and P33 versus particle/matrix stiffness contrast.
-memory     peak RSS increase of a solve per voxel (fresh subprocess per case).
+memory     peak RSS increase of a solve per voxel (fresh subprocess per case): mechanics, + magnetics,
+           + viscosity, and both (the fully coupled viscous problem).
 
 Every heavy case runs in its own subprocess (one at a time) so that memory, FFTW wisdom and numba
 caches can be controlled and a per-case wall-time cap can be enforced. Results are merged into
@@ -126,6 +127,9 @@ class _Profiler:
         self._stack = []
 
     def wrap(self, cat, fn):
+        import functools
+
+        @functools.wraps(fn)  # keeps the signature visible (the Krylov solvers look for an ``out`` keyword)
         def wrapped(*a, **k):
             self._stack.append(0.0)
             t0 = time.perf_counter()
@@ -234,12 +238,17 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     minres(A, b, M, rtol=0.0, maxiter=2)
     _fft_floor(g, log, 1)
     it_times, floor_times, raw_times, ratios, n_its = [], [], [], [], []
+    cpu_ratios = []  # the same ratio in process CPU time: robust to other load on one thread
     finite = True
     for _ in range(rounds):  # interleaved so that both see the same machine load
         t0 = time.perf_counter()
+        c0 = time.process_time()
         x, kinfo = minres(A, b, M, rtol=0.0, maxiter=iters)
+        c_it = time.process_time() - c0
         t_it = (time.perf_counter() - t0) / max(kinfo.iterations, 1)
+        c0 = time.process_time()
         t_fl, fin = _fft_floor(g, log, kinfo.iterations)
+        cpu_ratios.append(c_it / max(time.process_time() - c0, 1e-9))
         t_fl /= max(kinfo.iterations, 1)
         t_raw, _ = _fft_floor(g, log, kinfo.iterations, raw=True)
         t_raw /= max(kinfo.iterations, 1)
@@ -255,7 +264,9 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     targets = [(g, "rfft", "fft"), (g, "irfft", "fft"),
                (problem.disc, "gradient", "grad_div"), (problem.disc, "divergence", "grad_div"),
                (problem.disc, "mean", "mean"), (problem.model, "tangent_apply", "constitutive"),
+               (problem.disc, "fused_apply", "fused"),
                (problem.precond, "apply_u", "precond_kernel"), (problem.precond, "apply_p", "precond_kernel")]
+    targets = [t for t in targets if hasattr(t[0], t[1])]
     for obj, name, cat in targets:
         saved[(id(obj), name)] = obj
         setattr(obj, name, prof.wrap(cat, getattr(obj, name)))
@@ -278,12 +289,14 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
         "iterations_per_round": n_its, "rounds": rounds,
         "t_iteration": med(it_times), "t_fft_floor": med(floor_times), "t_fft_raw": med(raw_times),
         "ratio": med(ratios), "ratio_all": ratios, "ratio_raw": med(it_times) / med(raw_times),
+        "ratio_cpu": med(cpu_ratios), "ratio_cpu_all": cpu_ratios,
         "t_iteration_all": it_times, "t_fft_floor_all": floor_times,
         "fft_components_per_iteration": count, "fft_calls": [list(x[:3]) for x in log],
         "fft_misaligned_calls": [list(x) for x in log if not (x[3] and x[4])],
         "floor_buffers_finite": finite,
         "split": split, "t_iteration_instrumented": t_prof / k, "split_calls_per_iteration":
             {c: v / k for c, v in prof.calls.items()},
+        "fused": bool(getattr(problem, "fused", False)), "planner": g.planner,
         "plan_time": plan_time, "build_time": t_build, "first_evaluate_time": t_eval,
         "vector_bytes": nbytes_vec, "fft_in_iteration_over_floor": split.get("fft", 0.0) / med(floor_times)
         / (prof.calls.get("fft", 0) / k / max(len(log), 1)),
@@ -390,18 +403,44 @@ def _vmrss_kb():
     return 0
 
 
-def memory_case(n, discretization, incompressibility="mixed", strain=0.05, max_newton=1, max_krylov=20):
+MEMORY_PHYSICS = ("mechanics", "magnetics", "viscous", "coupled")
+
+
+def _memory_problem(physics, strain):
+    """Materials and steps of the memory part: mechanics = the 5 % compression at contrast 1e3; magnetics adds
+    the paper's particle magnetization under b = 15 mT (stress free); viscous gives the matrix the paper's
+    Maxwell branch; coupled is both (the fully coupled viscous problem)."""
+    import fftmre
+    mag = physics in ("magnetics", "coupled")
+    visc = physics in ("viscous", "coupled")
+    matrix = fftmre.Material(mu=MATRIX_MU, mu_v=1.52e3 if visc else 0.0, tau_v=0.22e3, name="matrix")
+    particle = fftmre.Material(mu=1e3 * MATRIX_MU, chi=30.0 if mag else 0.0, mu0_ms=2.5, name="particle")
+    if mag:
+        steps = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]],
+                             P=[[0, 0, 0], ["x", 0, 0], ["x", "x", 0]], b=[0, 0, 0.015], duration=0.02,
+                             increments=1)]
+    else:
+        steps = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 1.0 - strain]],
+                             P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]], duration=0.02 if visc else 1.0,
+                             increments=1)]
+    return [matrix, particle], steps
+
+
+def memory_case(n, discretization, incompressibility="mixed", strain=0.05, max_newton=1, max_krylov=20,
+                physics="mechanics"):
     """Worker: peak RSS increase of a (bounded) solve over the RSS before it, in a fresh process."""
     import gc
     import resource
     import tracemalloc
     import numpy as np
     import fftmre
-    mats = materials_for(1e3)
-    steps = uniaxial_steps(strain, 1)
+    mats, steps = _memory_problem(physics, strain)
     # warm-up on a tiny grid: numba kernels loaded/compiled, FFTW imported, before the baseline
-    fftmre.solve(fftmre.lattice("sc", 0.2, 8), mats, steps, discretization=discretization,
-                 incompressibility=incompressibility, tol=1e-6)
+    try:
+        fftmre.solve(fftmre.lattice("sc", 0.2, 8), mats, steps, discretization=discretization,
+                     incompressibility=incompressibility, tol=1e-6)
+    except fftmre.ConvergenceError:
+        pass
     rve = fftmre.lattice("sc", 0.2, n)
     phase_bytes = np.asarray(rve.phase).nbytes
     gc.collect()
@@ -422,7 +461,8 @@ def memory_case(n, discretization, incompressibility="mixed", strain=0.05, max_n
     tracemalloc.stop()
     hwm1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     nv = n ** 3
-    return {"n": n, "discretization": discretization, "incompressibility": incompressibility, "voxels": nv,
+    return {"n": n, "discretization": discretization, "physics": physics, "incompressibility": incompressibility,
+            "voxels": nv,
             "rss_before_kb": rss0, "hwm_before_kb": hwm0, "hwm_after_kb": hwm1,
             "rss_increase_bytes": (hwm1 - rss0) * 1024, "bytes_per_voxel_rss": (hwm1 - rss0) * 1024 / nv,
             "tracemalloc_peak_bytes": tpeak, "bytes_per_voxel_tracemalloc": tpeak / nv,
@@ -563,7 +603,10 @@ def run_iteration(mode, cfg, command):
                 spec = {"n": n, "discretization": disc}
                 if threads:
                     spec["threads"] = threads
-                res, status, err = _run_worker("iteration", spec, env={"FFTMRE_CACHE": cache}, timeout=900)
+                env = {"FFTMRE_CACHE": cache}
+                if threads:  # numpy's BLAS (the Krylov dot products) on the same thread count
+                    env["OPENBLAS_NUM_THREADS"] = str(threads)
+                res, status, err = _run_worker("iteration", spec, env=env, timeout=900)
                 if res:
                     r = res[0]
                     r["plan_cold"] = disc == "fe"  # first grid of this size with an empty wisdom cache
@@ -639,17 +682,19 @@ def run_contrast(mode, cfg, command):
 def run_memory(mode, cfg, command):
     rows = []
     for n in cfg["memory_sizes"]:
-        for disc in ("fe", "fourier"):
-            _say(f"[memory] {n}^3 {disc} ...")
-            res, status, err = _run_worker("memory", {"n": n, "discretization": disc}, timeout=1200)
-            if res:
-                r = res[0]
-                rows.append(r)
-                _say(f"  {r['bytes_per_voxel_rss']:.0f} B/voxel (RSS), {r['bytes_per_voxel_tracemalloc']:.0f} "
-                     f"B/voxel (tracemalloc), {r['wall']:.0f} s")
-            else:
-                rows.append({"n": n, "discretization": disc, "error": status + ": " + err})
-                _say(f"  failed: {status}\n{err}")
+        for physics in cfg.get("memory_physics", MEMORY_PHYSICS):
+            for disc in ("fe", "fourier"):
+                _say(f"[memory] {n}^3 {disc} {physics} ...")
+                res, status, err = _run_worker("memory", {"n": n, "discretization": disc, "physics": physics},
+                                               timeout=1200)
+                if res:
+                    r = res[0]
+                    rows.append(r)
+                    _say(f"  {r['bytes_per_voxel_rss']:.0f} B/voxel (RSS), {r['bytes_per_voxel_tracemalloc']:.0f} "
+                         f"B/voxel (tracemalloc), {r['wall']:.0f} s")
+                else:
+                    rows.append({"n": n, "discretization": disc, "physics": physics, "error": status + ": " + err})
+                    _say(f"  failed: {status}\n{err}")
     return {"command": command, "rows": rows}
 
 
@@ -691,6 +736,8 @@ def main(argv=None):
     data["machine"][mode] = _machine()
     for p in parts:
         cmd = "python -m bench core" + (" --quick" if args.quick else "") + f" --parts {p}"
+        if os.environ.get("FFTMRE_FFT_PLANNER"):
+            cmd = f"FFTMRE_FFT_PLANNER={os.environ['FFTMRE_FFT_PLANNER']} " + cmd
         if p == "iteration" and args.sizes:
             cmd += f" --sizes {args.sizes}"
         if p == "iteration" and args.threads:
@@ -720,7 +767,8 @@ def main(argv=None):
             out["command"] = "see the command column"
         if p == "memory" and mode in data and "memory" in data[mode] and args.memory_sizes:
             old = [r for r in data[mode]["memory"].get("rows", []) if r.get("n") not in cfg["memory_sizes"]]
-            out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("discretization", "")))
+            out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("physics", "mechanics"),
+                                                                   r.get("discretization", "")))
             out["command"] = cmd + (" (other sizes from an earlier run)" if old else "")
         data[mode][p] = out
         _save(data)
@@ -764,7 +812,8 @@ def _report_iteration(sec):
         rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
                      r["fft_components_per_iteration"],
                      _f(r["t_iteration"] * 1e3, ".1f"), _f(r["t_fft_floor"] * 1e3, ".1f"),
-                     _f(r["ratio"], ".2f"), " / ".join(_f(x, ".2f") for x in r["ratio_all"]), met,
+                     _f(r["ratio"], ".2f"), " / ".join(_f(x, ".2f") for x in r["ratio_all"]),
+                     _f(r.get("ratio_cpu"), ".2f"), met,
                      _f(r["t_fft_raw"] * 1e3, ".1f"), _f(r["ratio_raw"], ".2f"),
                      _f(r.get("fft_in_iteration_over_floor"), ".2f"), len(r["fft_misaligned_calls"]),
                      f"{r['fft_threads']}/{r['numba_threads']}", _f(r.get("loadavg", [None])[0], ".1f")])
@@ -773,23 +822,30 @@ def _report_iteration(sec):
         pc = lambda k: f"{s.get(k, 0.0) * 1e3:.1f} ({100 * s.get(k, 0.0) / tot:.0f} %)"  # noqa: E731
         split_rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
                            _f(tot * 1e3, ".1f"), pc("fft"), pc("grad_div"),
-                           pc("constitutive"), pc("precond_kernel"), pc("mean"), pc("vector_work"),
+                           pc("constitutive"), pc("fused"), pc("precond_kernel"), pc("mean"), pc("vector_work"),
                            f"{s.get('operator_glue', 0) * 1e3:.1f} / {s.get('minres_updates', 0) * 1e3:.1f}"])
     L.append(_table(["grid", "disc.", "threads", "FFT comps/it", "t_it (ms)", "FFT floor (ms)", "ratio", "ratio per round",
-                     "<= 1.5 met", "raw FFTW (ms)", "ratio vs raw", "FFT in iteration / floor", "misaligned FFT calls",
+                     "ratio (CPU time)", "<= 1.5 met", "raw FFTW (ms)", "ratio vs raw", "FFT in iteration / floor", "misaligned FFT calls",
                      "threads FFT/numba", "load avg"],
                     rows))
     L += ["", "Split of one instrumented iteration (ms, share of the instrumented iteration time; "
           "exclusive times, FFT time taken out of the calls that contain it):", ""]
     L.append(_table(["grid", "disc.", "threads", "t_it instr. (ms)", "FFTs", "gradient/divergence", "constitutive (tangent)",
-                     "preconditioner kernels", "mean <dP>", "vector work", "glue / MINRES updates"], split_rows))
+                     "fused operator (non-FFT)", "preconditioner kernels", "mean <dP>", "vector work",
+                     "glue / MINRES updates"], split_rows))
+    L += ["", "`fused operator`: the one-pass tangent action (`fused_apply`: gradient, tangent and divergence "
+          "per voxel for fe; the pointwise tangent between the transforms for fourier), which replaces the "
+          "separate gradient / tangent / divergence passes when `CellProblem.fused` is set (mechanics; the "
+          "unfused path is kept as the reference and for magnetic problems)."]
     plan = [[f"{r['n']}^3", r["discretization"] + f" (threads {r.get('threads_setting', 'default')})",
-             _f(r["plan_time"], ".2f"),
+             r.get("planner", "measure"), _f(r["plan_time"], ".2f"),
              "cold (empty wisdom)" if r.get("plan_cold") else "wisdom from the previous row",
              _f(r["build_time"], ".2f"), _f(r["first_evaluate_time"], ".2f")]
             for r in sec["rows"] if "error" not in r]
-    L += ["", "FFT planning (FFTW_MEASURE, plans for 1, 3 and 9 components), set-up and first evaluate (s):", ""]
-    L.append(_table(["grid", "disc.", "plan time", "wisdom", "problem build (incl. plans)", "first evaluate"], plan))
+    L += ["", "FFT planning (plans for 1, 3 and 9 components; FFTW_MEASURE unless the planner column says "
+          "otherwise), set-up and first evaluate (s):", ""]
+    L.append(_table(["grid", "disc.", "planner", "plan time", "wisdom", "problem build (incl. plans)", "first evaluate"],
+                    plan))
     big = [r for r in sec["rows"] if "error" not in r and r["n"] >= 64]
     if big:
         L += ["", "Target ratio <= 1.5 at 64^3 and 128^3: " + "; ".join(
@@ -864,19 +920,23 @@ def _report_contrast(sec):
 def _report_memory(sec):
     L = [f"Command: `{sec['command']}`", "",
          "Peak RSS (getrusage ru_maxrss) after the solve minus VmRSS before it, in a fresh process after a tiny "
-         "warm-up solve (kernels loaded); tracemalloc peak counts numpy/pyFFTW arrays only. The solve is the 5 % "
-         "uniaxial compression at contrast 1e3, bounded to one Newton iteration (MINRES capped at 20 iterations, line search included) and then stopped "
-         "(every work array of a solve is allocated in its first Newton iteration).", ""]
+         "warm-up solve (kernels loaded); tracemalloc peak counts numpy/pyFFTW arrays only. mechanics: the 5 % "
+         "uniaxial compression at contrast 1e3; magnetics: the particles magnetizable (chi = 30, mu0 ms = 2.5 T), "
+         "b = 15 mT, stress free; viscous: the paper's Maxwell branch in the matrix (dt = 0.02 s); coupled: both "
+         "(the fully coupled viscous problem). Each solve is bounded to one Newton iteration (Krylov capped at 20 "
+         "iterations, line search included) and then stopped (every work array of a solve is allocated in its "
+         "first Newton iteration). Target (issue #8): <= 1.5 kB per voxel for the fully coupled viscous problem.", ""]
     rows = []
     for r in sec["rows"]:
+        phys = r.get("physics", "mechanics")
         if "error" in r:
-            rows.append([f"{r['n']}^3", r["discretization"], "error", r["error"][:200], "", "", ""])
+            rows.append([f"{r['n']}^3", r["discretization"], phys, "error", r["error"][:200], "", "", ""])
             continue
-        rows.append([f"{r['n']}^3", r["discretization"], _f(r["rss_increase_bytes"] / 2 ** 20, ".0f"),
+        rows.append([f"{r['n']}^3", r["discretization"], phys, _f(r["rss_increase_bytes"] / 2 ** 20, ".0f"),
                      _f(r["bytes_per_voxel_rss"], ".0f"), _f(r["bytes_per_voxel_tracemalloc"], ".0f"),
                      _f(r["wall"], ".0f"), "completed" if r["solve_completed"] else "stopped at the bound"])
-    L.append(_table(["grid", "disc.", "RSS increase (MiB)", "bytes/voxel (RSS)", "bytes/voxel (tracemalloc)",
-                     "solve wall (s)", "solve"], rows))
+    L.append(_table(["grid", "disc.", "physics", "RSS increase (MiB)", "bytes/voxel (RSS)",
+                     "bytes/voxel (tracemalloc)", "solve wall (s)", "solve"], rows))
     return L
 
 
@@ -903,7 +963,10 @@ def write_report(data):
                   "updates; plus one extra preconditioner application per call). FFT floor = the same sequence "
                   "of `grid.rfft`/`irfft` calls (recorded during one iteration, same component counts) on "
                   "aligned buffers; raw FFTW = the same plans' `execute()` without pyFFTW's call overhead and "
-                  "inverse normalisation. Median of 3 interleaved rounds. Target: ratio <= 1.5 at 64^3 and 128^3.",
+                  "inverse normalisation. Median of 3 interleaved rounds. Target: ratio <= 1.5 at 64^3 and 128^3. "
+                  "`ratio (CPU time)`: the same two runs timed in process CPU time, which other jobs on the "
+                  "machine do not inflate: the reliable figure on one thread (with 2 threads it also counts the "
+                  "time a thread spins waiting for the other).",
                   ""]
             L += _report_iteration(sec["iteration"]) + [""]
         if "compile" in sec:

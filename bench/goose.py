@@ -17,9 +17,9 @@ fftmre     fftmre.solve with discretization "fourier" (Moulinec-Suquet collocati
            discretization as GooseFFT's) and "fe" (trilinear voxel elements: a different
            discretization, so its <P>_12 differs by discretization error), tol 1e-5, on 1 and 2
            threads: <P>_12, Newton / Krylov iterations, set-up (incl. FFT plans) and solve times.
-           fftmre's line search keeps det F > 0 at every quadrature point, so a load whose GooseFFT
-           solution inverts points is reported as a failure with its reason, and the same problem at
-           F12 = 0.5 (no inversion in the reference) is compared as well.
+           fftmre's line search accepts inverted points (det F <= 0) only when every phase's energy
+           is defined there, as Saint-Venant-Kirchhoff's is; the GooseFFT solution at F12 = 1 has
+           such points. The same problem at F12 = 0.5 (no inversion) is compared as well.
 
 Results: bench/results/goose.json; `python -m bench.report` writes the table into bench/REPORT.md.
 """
@@ -176,7 +176,7 @@ CASES = {"reference": case_reference, "fftmre": case_fftmre}
 def run_reference(cfg):
     say(f"[reference] GooseFFT transcription {cfg['n']}^3, F12 = {cfg['ref_loads']} ...")
     res, status, err, el = run_case("bench.goose", "reference", {"n": cfg["n"], "loads": cfg["ref_loads"],
-                                                                 "axis_loads": [0.5]}, cfg["cap"])
+                                                                 "axis_loads": [1.0, 0.5]}, cfg["cap"])
     for r in res:
         say(f"   F12 {r['F12']} (Nyquist {r['nyquist']}): <P>_12 {r['P12']:.6f}, Newton {r['newton']}, CG {r['cg_matvecs']}, "
             f"{r['wall']:.1f} s, min det F {r['detF_min']:.3f}")

@@ -6,6 +6,7 @@ preconditioner norm, 'fe' discretization. Compares the incompressible saddle poi
 matrices (CG) at nu = 0.49 and 0.3, each with the reference medium matched to the matrix.
 
     python -m bench.linear_contrast [--n 16] [--penalty 50] [--contrasts 1e1 1e2 1e3 1e4 1e6]
+                                    [--pressure-block diagonal spectral] [--mixed-only]
 """
 import argparse
 
@@ -21,12 +22,12 @@ from fftmre.solver.increment import CellProblem
 from fftmre.solver.krylov import cg, minres
 
 
-def iterations(rve, disc, mats, mixed, beta):
+def iterations(rve, disc, mats, mixed, beta, pressure_block="diagonal"):
     model = MechanicsModel(mats, rve.phase, disc.nq, disc.weights, 1.0, penalty=beta)
     inc = model.inc_vox.size > 0
     lam0 = -2.0 / 3.0 if inc else mats[0].kappa - 2.0 / 3.0
     pre = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
-                                   lam0=lam0, gamma0=beta if inc else 0.0)
+                                   lam0=lam0, gamma0=beta if inc else 0.0, pressure_block=pressure_block)
     pb = CellProblem(disc, model, pre, mixed=mixed)
     pb.set_control(np.array([[1, 1, 1], [0, 1, 1], [0, 0, 0]], bool), np.zeros((3, 3)))
     pb.evaluate(pb.u, pb.p, np.eye(3))
@@ -42,6 +43,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=16)
     ap.add_argument("--penalty", type=float, default=50.0)
     ap.add_argument("--contrasts", type=float, nargs="+", default=[1e1, 1e2, 1e3, 1e4, 1e6])
+    ap.add_argument("--pressure-block", nargs="+", default=["diagonal"], choices=["diagonal", "spectral"])
+    ap.add_argument("--mixed-only", action="store_true", help="only the saddle-point (MINRES) case")
     args = ap.parse_args(argv)
     rve = fftmre.lattice("sc", 0.2, args.n)
     disc = make_discretization("fe", Grid((args.n,) * 3, planner="estimate"))
@@ -51,12 +54,17 @@ def main(argv=None):
              ("compressible nu=0.3 (CG)", lambda c: [Material(mu=1.0, kappa=2.17), Material(mu=c, kappa=2.17 * c)], False)]
     print("| case | " + " | ".join(f"{c:.0e}" for c in args.contrasts) + " |")
     print("|---|" + "---|" * len(args.contrasts))
+    if args.mixed_only:
+        cases = cases[:1]
     for label, mats, mixed in cases:
-        row = []
-        for c in args.contrasts:
-            it, ok = iterations(rve, disc, mats(c), mixed, args.penalty)
-            row.append(f"{it}" + ("" if ok else " (not converged)"))
-        print(f"| {label} | " + " | ".join(row) + " |", flush=True)
+        # the pressure block only exists in the saddle point: the CG cases run once
+        for pblock in args.pressure_block if mixed else args.pressure_block[:1]:
+            row = []
+            for c in args.contrasts:
+                it, ok = iterations(rve, disc, mats(c), mixed, args.penalty, pblock)
+                row.append(f"{it}" + ("" if ok else " (not converged)"))
+            name = f"{label}, {pblock} pressure block" if mixed else label
+            print(f"| {name} | " + " | ".join(row) + " |", flush=True)
 
 
 if __name__ == "__main__":

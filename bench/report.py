@@ -385,11 +385,11 @@ def report_goose(g, L):
                          _f(r.get("solve_time"), ".1f"), _f(r.get("J_min"), ".3f"),
                          (r.get("error") or "")[:140].replace("|", "/")])
         notes = ["A failed one-increment run records no Newton/Krylov counts (the increment was not accepted). "
-                 "fftmre's line search keeps det F > 0 at every quadrature point; the GooseFFT solution at F12 = 1 "
-                 "has points with det F <= 0 (SVK allows inversion), so fftmre cannot reach it by design. With the "
-                 "default 6 cut-backs (full mode runs the load path in 10 increments) both schemes stopped near "
-                 "F12 = 0.7 in the runs made while writing this benchmark, every line search then inverting an "
-                 "element at the inclusion's edge."]
+                 "fftmre's line search rejects inverted points (det F <= 0) only where some phase's energy is "
+                 "undefined there (neo-Hookean, viscous, magnetic); Saint-Venant-Kirchhoff is defined for any F, "
+                 "and the GooseFFT solution at F12 = 1 has such points (min J in the table). `fourier` solves "
+                 "the discrete problem of the GooseFFT scheme with fftmre's axis Nyquist treatment: compare it "
+                 "with the axis column."]
         L += _table(["disc.", "threads", "F12", "increments", "converged", "<P>_12", "vs GooseFFT (vector)",
                      "vs GooseFFT scheme, axis Nyquist", "Newton",
                      "Krylov", "set-up (s)", "FFT plans (s)", "solve (s)", "min J", "failure"], rows)

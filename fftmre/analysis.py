@@ -283,9 +283,13 @@ def relaxation_time(t, s, hold_start=None, tolerance=0.01, *, prescribed=None, b
         steady = "fit"
     width = band if band is not None else tolerance * abs(s_inf)
     if band is None and not width > max(3.0 * s_inf_std, 1e-9 * scale):
-        raise ValueError(f"the steady value ({s_inf:.3g}) is zero to within its uncertainty "
-                         f"({max(s_inf_std, 1e-9 * scale):.3g}), so a band relative to it is meaningless; "
-                         f"pass an absolute band")
+        if abs(s_inf) <= 3.0 * max(s_inf_std, 1e-9 * scale):
+            raise ValueError(f"the steady value ({s_inf:.3g}) is zero to within its uncertainty "
+                             f"({max(s_inf_std, 1e-9 * scale):.3g}), so a band relative to it is meaningless; "
+                             f"pass an absolute band")
+        raise ValueError(f"the {tolerance:.0%} band around the steady value {s_inf:.4g} (+-{width:.3g}) is narrower "
+                         f"than three standard deviations of the fitted steady value ({s_inf_std:.3g}): record "
+                         f"a longer or denser hold, or pass a wider tolerance or an absolute band")
 
     d = sh - s_inf
     outside = np.flatnonzero(np.abs(d) > width)

@@ -3,10 +3,13 @@
 For a homogeneous isotropic reference (shear modulus mu0, lambda0 = 0) the
 discrete operator G^T C0 G of any discretization is a 3x3 Hermitian matrix per
 frequency, K0(k) = sum_q w_q D_q^H C0 D_q, whose inverse is exact for that
-discretization (Ladecky et al. 2023). The pressure block uses the exact
-reference Schur complement S0(k) = B(k) K0(k)^-1 B(k)^H, scaled per voxel by the
-local stiffness so that stiff particles and the soft matrix see the same
-conditioning.
+discretization (Ladecky et al. 2023). The pressure block is, by default, the
+augmented-Lagrangian Schur complement approximation S^-1 ~ (gamma + 4/3 mu) per
+voxel ("diagonal"), or the exact reference Schur complement
+S0(k) = B(k) K0(k)^-1 B(k)^H scaled per voxel by the local stiffness ("spectral");
+both give stiff particles and the soft matrix the same conditioning, and they
+differ only on the Q1-P0 spurious pressure modes (see _build). The reference
+medium can be rebuilt from the deformed state (update_reference).
 """
 from __future__ import annotations
 
@@ -54,6 +57,26 @@ def reference_stiffness(D, weights, mu0, lam0=0.0, gamma0=0.0):
     return K
 
 
+def anisotropic_reference_stiffness(D, weights, C0, G0):
+    """K0[i, k, freq] of an anisotropic reference medium: sum_q w_q D_q^H C0 D_q + B^H G0 B.
+
+    C0, G0: (3, 3, 3, 3) major-symmetric tangents (dP_ij / dF_kl): C0 acts at every quadrature point,
+    G0 on the voxel-mean gradient B = sum_q w_q D_q (the augmented-Lagrangian term gamma cof (x) cof,
+    which the constraint sees only through the voxel-mean dilatation). With the isotropic C0 and
+    G0 = gamma0 I (x) I this is :func:`reference_stiffness`.
+    """
+    cs = D.shape[2:]
+    # O[j, l] = sum_q w_q conj(D_qj) D_ql: C0 is the same at every point, so the quadrature sum
+    # factors out and the build costs 9 + 81 array operations whatever the number of points
+    O = np.einsum("q,qj...,ql...->jl...", weights, np.conj(D), D)
+    B = np.tensordot(weights, D, axes=(0, 0))
+    OB = np.conj(B)[:, None] * B[None, :]
+    K = np.einsum("ijkl,jl...->ik...", np.asarray(C0, dtype=np.complex128), O)
+    K += np.einsum("ijkl,jl...->ik...", np.asarray(G0, dtype=np.complex128), OB)
+    assert K.shape == (3, 3) + cs
+    return K
+
+
 def invert_hermitian3(K):
     """Batched inverse of 3x3 matrices K[:, :, ...]; singular frequencies (all-zero rows) give 0."""
     A = np.moveaxis(K.reshape(3, 3, -1), 2, 0)  # (n, 3, 3)
@@ -74,37 +97,117 @@ class MechanicalPreconditioner:
     local_modulus : (n_voxels,) local stiffness for the pressure block (0 where no pressure)
     """
 
-    def __init__(self, disc, mu0, local_modulus, lam0=0.0, gamma0=0.0):
+    def __init__(self, disc, mu0, local_modulus, lam0=0.0, gamma0=0.0, pressure_block="diagonal"):
+        if pressure_block not in ("diagonal", "spectral"):
+            raise ValueError(f"pressure_block must be 'diagonal' or 'spectral', got {pressure_block!r}")
+        self.pressure_block = pressure_block
         grid = disc.grid
         self.grid = grid
+        self.disc = disc
         self.mu0 = float(mu0)
-        D = disc.symbols()
         self.lam0 = float(lam0)
         self.gamma0 = float(gamma0)
-        K0 = reference_stiffness(D, disc.weights, self.mu0, self.lam0, self.gamma0)
+        I = np.eye(3)
+        # the reference tangents (dP/dF at the points, and on the voxel-mean gradient): isotropic
+        # until update_reference() replaces them by the deformed matrix's
+        self.C0 = (self.mu0 * (np.einsum("ik,jl->ijkl", I, I) + np.einsum("il,jk->ijkl", I, I))
+                   + self.lam0 * np.einsum("ij,kl->ijkl", I, I))
+        self.G0 = self.gamma0 * np.einsum("ij,kl->ijkl", I, I)
+        self.cbar = I.copy()  # direction of the constraint row: dJ = cbar : grad du
+        self.reference = "isotropic"
+        self.s = np.sqrt(np.asarray(local_modulus, dtype=np.float64) / self.mu0).reshape(grid.shape)
+        self._build(isotropic=True)
+        self._uh = grid.empty_complex(3)
+        self._vh = grid.empty_complex(3)
+        self._pr = grid.empty_real()
+        self._ph = grid.empty_complex()
+
+    def _build(self, isotropic=False):
+        """Kinv and the pressure Schur complement from C0, G0 and cbar."""
+        grid, disc = self.grid, self.disc
+        D = disc.symbols()
+        if isotropic:
+            K0 = reference_stiffness(D, disc.weights, self.mu0, self.lam0, self.gamma0)
+        else:
+            K0 = anisotropic_reference_stiffness(D, disc.weights, self.C0, self.G0)
         Kinv = invert_hermitian3(K0)
         Kinv[:, :, 0, 0, 0] = 0.0  # the mean of a fluctuation is zero
         self.Kinv = Kinv.reshape(3, 3, -1)
         B = np.tensordot(disc.weights, D, axes=(0, 0))  # (3, *cshape)
-        Bf = B.reshape(3, -1)
+        # the constraint row of the reference: dJ = cbar_ij d_j u_i
+        Bf = np.tensordot(self.cbar, B, axes=(1, 0)).reshape(3, -1) if not isotropic else B.reshape(3, -1)
         S0 = np.einsum("if,ikf,kf->f", Bf, self.Kinv, np.conj(Bf)).real.reshape(grid.cshape)
         # modes the voxel-mean divergence cannot see (k = 0, Q1-P0 checkerboards, Nyquist)
         # are floored: they are (near-)null modes of the system and only need a finite weight
         Smax = S0.max() if S0.size > 1 else 1.0
         S0[0, 0, 0] = Smax  # the mean pressure is set by the macroscopic stress rows
         self.Sinv = 1.0 / np.maximum(S0, 1e-2 * Smax)
-        self.s = np.sqrt(np.asarray(local_modulus, dtype=np.float64) / self.mu0).reshape(grid.shape)
-        self._uh = grid.empty_complex(3)
-        self._vh = grid.empty_complex(3)
-        self._pr = grid.empty_real()
-        self._ph = grid.empty_complex()
+        # "diagonal": the augmented-Lagrangian Schur complement approximation S^-1 ~ (gamma + 4/3 mu)
+        # per voxel (Fortin-Glowinski; Benzi-Olshanskii). With gamma = 50 mu the reference S0(k) is
+        # flat at 1/Smax except near the Q1-P0 spurious pressure modes (B(k) ~ 0), which "spectral"
+        # weights up to 100x. At F = I those modes are null and the weight is harmless; once the
+        # matrix deforms they couple weakly (cof F != I) and the 100x weight turns them into a
+        # cluster of tiny eigenvalues of the preconditioned operator: measured at 8^3, SC 20 %,
+        # contrast 1e3, MINRES to 1e-6 at 20 % compression 869 (spectral) vs 485 (diagonal) iterations.
+        # It is also two FFTs cheaper per iteration.
+        self.pdiag = (self.s * self.s / Smax).ravel()
         del D, K0
+
+    def update_reference(self, problem):
+        """Replace the isotropic reference by the tangent of the soft phase at the current state.
+
+        The isotropic reference is the exact rest tangent of the matrix; at finite strain the
+        matrix tangent is anisotropic and, above all, the augmented-Lagrangian term gamma
+        (cof F : grad du)^2 penalises a different direction than gamma (div du)^2: with gamma = 50 mu
+        a 10 % stretch makes a mismatch of ~5 mu in the bulk of the matrix. This averages, over the
+        points of the softest phase(s), dP/dF (material + pressure geometric stiffness) and
+        gamma cof (x) cof, and rebuilds the 3x3 inverse per frequency (same cost as the first build).
+        Exact for a homogeneously deformed cell (tests/test_preconditioner.py); on the SC lattice it
+        is worse than the rest tangent (bench/DEFORMED_KRYLOV.md: the bulk-dominated average misfits
+        the gaps further), hence an option. Must follow problem.evaluate() at the state (it uses
+        problem.F, p, Jbar), and problem.set_control() after it (the macro block follows C0 + G0).
+        """
+        model = problem.model
+        nq, w = problem.nq, problem.w
+        F = problem.F.reshape(-1, 3, 3)
+        rm = model.ref_modulus
+        sel_v = np.flatnonzero(rm <= rm.min() * (1.0 + 1e-9))
+        npts = F.shape[0]
+        dF = np.zeros((npts, 3, 3))
+        dP = np.empty((npts, 3, 3))
+        dc = np.zeros(problem.nv)
+        dp = np.zeros(problem.nv)
+        wv = np.tile(w, sel_v.size) / sel_v.size  # point weights of the selected voxels, summing to 1
+        pts = (sel_v[:, None] * nq + np.arange(nq)[None, :]).ravel()
+        cof = np.empty((npts, 3, 3))
+        from .materials.neohooke import cofactors
+        cofactors(F, cof)
+        cof_v = np.tensordot(cof.reshape(problem.nv, nq, 3, 3), w, axes=(1, 0))  # voxel means (nv, 3, 3)
+        gam = model.gamma
+        Cavg = np.zeros((3, 3, 3, 3))
+        for k in range(3):
+            for l in range(3):
+                dF[...] = 0.0
+                dF[:, k, l] = 1.0
+                dP[...] = 0.0
+                model.tangent_apply(F, problem.p, problem.Jbar, dF, dp, dP, dc)
+                Cavg[:, :, k, l] = np.tensordot(wv, dP[pts], axes=(0, 0))
+        # the uniform dF also excited the augmented term gamma cof_q (cbar_e : dF); move it to G0
+        gq = np.repeat(gam[sel_v], nq) * wv
+        Cq = np.einsum("m,mij,mkl->ijkl", gq, cof[pts], np.repeat(cof_v[sel_v], nq, axis=0))
+        G0 = np.einsum("e,eij,ekl->ijkl", gam[sel_v] / sel_v.size, cof_v[sel_v], cof_v[sel_v])
+        C0 = Cavg - Cq
+        # major symmetry (the tangent of an energy; averaging keeps it, round-off aside)
+        C0 = 0.5 * (C0 + C0.transpose(2, 3, 0, 1))
+        G0 = 0.5 * (G0 + G0.transpose(2, 3, 0, 1))
+        self.C0, self.G0 = C0, G0
+        self.cbar = cof_v[sel_v].mean(axis=0)
+        self.reference = "tangent"
+        self._build(isotropic=False)
 
     def macro_inverse(self, free_idx):
         """Inverse of the reference stiffness restricted to the free components of Fbar (9x9 Voigt-free)."""
-        I = np.eye(3)
-        C0 = (self.mu0 * (np.einsum("ik,jl->ijkl", I, I) + np.einsum("il,jk->ijkl", I, I))
-              + (self.lam0 + self.gamma0) * np.einsum("ij,kl->ijkl", I, I)).reshape(9, 9)
+        C0 = (self.C0 + self.G0).reshape(9, 9)
         sub = C0[np.ix_(free_idx, free_idx)]
         return np.linalg.inv(sub) if sub.size else sub
 
@@ -116,7 +219,13 @@ class MechanicalPreconditioner:
         return out
 
     def apply_p(self, r, out):
-        """out = s * IFFT(FFT(s * r) / Sn): the locally scaled inverse reference Schur complement."""
+        """out = s * IFFT(FFT(s * r) / Sn): the locally scaled inverse reference Schur complement.
+
+        With pressure_block="diagonal": out = s^2 r / max_k S0(k), the local augmented-Lagrangian scaling.
+        """
+        if self.pressure_block == "diagonal":
+            np.multiply(self.pdiag, r.ravel(), out=out.reshape(-1))
+            return out
         np.multiply(self.s, r.reshape(self.grid.shape), out=self._pr)
         self.grid.rfft(self._pr, self._ph)
         self._ph *= self.Sinv

@@ -135,5 +135,31 @@ def test_staggered_coupling_reaches_the_monolithic_answer():
     mono = fftmre.solve(rve, [MATRIX, PARTICLE], step)
     stag = fftmre.solve(rve, [MATRIX, PARTICLE], step, coupling="staggered", max_newton=60)
     assert stag.F[-1, 2, 2] == pytest.approx(mono.F[-1, 2, 2], abs=1e-7)
-    assert np.allclose(stag.H[-1], mono.H[-1], rtol=1e-6)
+    # the transverse components vanish by symmetry: compare them on the scale of |H|
+    assert np.allclose(stag.H[-1], mono.H[-1], rtol=1e-6, atol=1e-8 * np.abs(mono.H[-1]).max())
     assert stag.newton_iterations[-1] > mono.newton_iterations[-1]
+
+
+def test_viscous_shear_under_strong_field_converges():
+    """FCC 30 % at 6^3, b3 = 50 mT ramped in 2 s, then a first shear increment F23 = 0.0707 in 0.125 s
+    (viscous matrix, stress-free lateral faces: the nonsymmetric GMRES path). With GMRES(40) the
+    linear solves stalled at 1e-1 after 2000 iterations, and with the loose forcing cap Newton
+    stagnated near 4e-3 at every cut-back; the unrestarted basis and the tighter linear solves of a
+    retry converge it."""
+    from fftmre import scenes
+    from fftmre.scene import SceneStep
+    from fftmre.solver.increment import NewtonOptions
+
+    sc = scenes.cyclic_shear(period=1.0, F_max=0.1, b=50e-3, cycles=1, microstructure="fcc", volume_fraction=0.3,
+                             n=6, increments_per_period=8, contrast=1e2)
+    ramp, shear = sc.steps
+    sc.steps[0] = SceneStep(F=ramp.F, P=ramp.P, duration=ramp.duration, increments=2, b=ramp.b)
+    sc.steps[1] = SceneStep(F=shear.F, P=shear.P, duration=0.125, increments=1, waveform="sine", period=1.0,
+                            b=shear.b)
+    physics = sc.active_physics()
+    assert physics.magnetic and physics.viscous
+    res = fftmre.solve(sc.build_rve(), sc.solver_materials(physics), sc.solver_steps(physics), max_cutbacks=2)
+    assert res.converged and res.n_increments == 3
+    assert res.F[-1, 1, 2] == pytest.approx(0.1 * np.sin(2 * np.pi * 0.125), rel=1e-12)
+    # the basis length the solve used at this size: the whole Krylov budget, not 40
+    assert NewtonOptions().restart(6 ** 3 * 5 + 9) == 2000

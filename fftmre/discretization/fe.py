@@ -11,6 +11,7 @@ import numba
 import numpy as np
 
 from .base import Discretization
+from .fe_fused import q1_fused_apply
 
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
 _CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)
@@ -91,6 +92,8 @@ class TrilinearFE(Discretization):
     def __init__(self, grid):
         super().__init__(grid)
         self.dN = shape_gradients(grid.voxel_size)
+        self._ih = np.array([1.0 / h for h in grid.voxel_size])
+        self._dPsum = None
 
     def symbols(self):
         ks, _ = self.grid.index_frequencies()
@@ -110,3 +113,20 @@ class TrilinearFE(Discretization):
     def divergence(self, P, out):
         q1_divergence(P, self.dN, self.weights, out)
         return out
+
+    fused = True  # has :meth:`fused_apply`
+
+    def fused_apply(self, u, Fbar, nhc, du, dFbar, laws, dp, out, dc):
+        """out = G^T w dP and dc in one pass, dP the tangent action at F = Fbar + G u.
+
+        ``nhc``: mu J^-2/3 per point (:func:`fftmre.materials.neohooke.isochoric_factor`); ``laws``:
+        :meth:`fftmre.materials.model.MechanicsModel.voxel_laws`. Returns the cell average of dP (3, 3).
+        Same result as gradient -> tangent_apply -> divergence, without per-point dF, dP fields.
+        """
+        mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym = laws
+        if self._dPsum is None:
+            self._dPsum = np.empty((self.grid.shape[0], 9))
+        q1_fused_apply(u, np.ascontiguousarray(Fbar, dtype=np.float64), du,
+                       np.ascontiguousarray(dFbar, dtype=np.float64), self._ih, float(self.weights[0]), nhc, inc, p,
+                       gamma, Jbar, dp, A_el, el_off, A_v, v_off, v_sym, out, dc, self._dPsum)
+        return self._dPsum.sum(axis=0).reshape(3, 3) / self.grid.n_voxels

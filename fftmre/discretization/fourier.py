@@ -4,6 +4,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ..materials import neohooke as nh
 from .base import Discretization
 
 
@@ -31,6 +32,57 @@ def _spectral_divergence(Fh, x1, x2, x3, uh):
                 for c in range(nc):
                     uh[c, a, b, k] = -1j * (x1[a] * Fh[3 * c, a, b, k] + x2[b] * Fh[3 * c + 1, a, b, k]
                                             + x3[k] * Fh[3 * c + 2, a, b, k])
+
+
+_CHUNK = 2048  # points per parallel task of the fused tangent (a multiple of nh.TILE)
+
+
+@numba.njit(cache=True, parallel=True)
+def _fused_points(F, d, dFbar, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, dc):
+    """d <- dP/dF : (d + dFbar) + pressure terms at every point, d[3 i + j, e] (one point per voxel e).
+
+    F[e, 3 i + j] the state; per point: neo-Hookean matrix-free with nhc = mu J^-2/3, stored rows
+    el_off[e] of Ael and v_off[e] of Av (flat, packed symmetric if v_sym; -1: none), inc[e]: pressure terms, writing dc[e]. The points
+    go through tile blocks of :data:`fftmre.materials.neohooke.TILE` (SIMD loops).
+    """
+    T = nh.TILE
+    N = d.shape[1]
+    nchunk = (N + _CHUNK - 1) // _CHUNK
+    for ch in numba.prange(nchunk):
+        ws = np.empty(nh.TILE_ROWS * T)
+        for k0 in range(ch * _CHUNK, min(N, (ch + 1) * _CHUNK), T):
+            L = min(T, N - k0)
+            for k in range(L):
+                for r in range(9):
+                    ws[r * T + k] = F[k0 + k, r]
+            # row by row: the 9 rows of d are a power of two apart (cache sets)
+            for r in range(9):
+                b = dFbar[r // 3, r % 3]
+                for k in range(L):
+                    ws[(9 + r) * T + k] = d[r, k0 + k] + b
+            for k in range(L):
+                ws[27 * T + k] = nhc[k0 + k]
+            nh.tile_cof_dot(ws, 0, L)
+            for k in range(L):
+                e = k0 + k
+                s = ws[30 * T + k]
+                dc[e] = s
+                if inc[e]:
+                    ws[28 * T + k] = gamma[e] * s - dp[e]
+                    ws[29 * T + k] = p[e] - gamma[e] * (Jbar[e] - 1.0)
+                else:
+                    ws[28 * T + k] = 0.0
+                    ws[29 * T + k] = 0.0
+            nh.tile_neohooke_pressure_tangent(ws, 0, L)
+            for k in range(L):
+                e = k0 + k
+                if el_off[e] >= 0:
+                    nh.tile_stored_add(Ael, el_off[e], ws, 0, k)
+                if v_off[e] >= 0:
+                    nh.tile_flat_add(Av, v_off[e], ws, 0, k, v_sym)
+            for r in range(9):
+                for k in range(L):
+                    d[r, k0 + k] = ws[(18 + r) * T + k]
 
 
 class FourierCollocation(Discretization):
@@ -84,3 +136,25 @@ class FourierCollocation(Discretization):
         _spectral_divergence(Fh, *self._xi, uh)
         self.grid.irfft(uh, out)
         return out
+
+    fused = True  # has :meth:`fused_apply`
+
+    def fused_apply(self, F, nhc, du, dFbar, laws, dp, out, dc):
+        """out = divergence of dP and dc, dP the tangent action at the state F (N, 1, 3, 3), in 24 FFTs.
+
+        The gradient stays in the component-major layout of the transforms (no transposes, no per-point
+        dF, dP arrays); the cell average of dP (returned, 3 x 3) is its zero Fourier coefficient.
+        """
+        mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym = laws
+        uh, Fh, Freal = self._buffers(3)
+        self.grid.rfft(du, uh)
+        _spectral_gradient(uh, *self._xi, Fh)
+        self.grid.irfft(Fh, Freal)
+        d = Freal.reshape(9, -1)
+        _fused_points(F.reshape(-1, 9), d, np.ascontiguousarray(dFbar, dtype=np.float64), nhc, inc, p, gamma,
+                      Jbar, dp, A_el, el_off, A_v, v_off, v_sym, dc)
+        self.grid.rfft(Freal, Fh)
+        dPbar = Fh[:, 0, 0, 0].real.reshape(3, 3) / self.grid.n_voxels
+        _spectral_divergence(Fh, *self._xi, uh)
+        self.grid.irfft(uh, out)
+        return dPbar

@@ -44,6 +44,104 @@ def coupled_tangent_apply(dPdF, dPdH, dBdH, dF, dH, dP, dB):
                 dP[m, i, j] += s
 
 
+@numba.njit(cache=True, parallel=True)
+def magnetic_state(F, H, pts, chi, ms, P, B, S):
+    """P, B of the magnetic energy at the points pts and the scalars S = (mu0 J (1+g), mu0 J g'/s, J psi_m).
+
+    Physics: P = cc h (x) F^-1 h - J psi_m F^-T, B = cc F^-1 h (mu0 = 1), as magnetic_tangents; the
+    three scalars are all the Hessian needs beyond F and H (see :func:`magnetic_tangent_action`).
+    """
+    n = pts.size
+    nchunk = (n + 1023) // 1024
+    for c in numba.prange(nchunk):
+        Fi = np.empty((3, 3))
+        h = np.empty(3)
+        k = np.empty(3)
+        for r in range(c * n // nchunk, (c + 1) * n // nchunk):
+            m = pts[r]
+            J = mk._kinematics(F, H, m, Fi, h, k)
+            s2 = h[0] * h[0] + h[1] * h[1] + h[2] * h[2]
+            a, gam, psi = mk.saturation_scalars(s2, chi, ms, 1.0)
+            cc = J * a
+            Jpsi = J * psi
+            for i in range(3):
+                for j in range(3):
+                    P[m, i, j] = cc * (h[i] * k[j]) - Jpsi * Fi[j, i]
+                B[m, i] = cc * k[i]
+            S[m, 0] = cc
+            S[m, 1] = J * gam
+            S[m, 2] = Jpsi
+
+
+@numba.njit(cache=True, parallel=True)
+def magnetic_tangent_action(F, H, S, dF, dH, dP, dB):
+    """dP += d2Psi/dF2 : dF + d2Psi/dFdH . dH and dB = linearized induction, matrix-free, at every point.
+
+    Physics: the Hessian of magnetic_tangents contracted analytically (h = F^-T H, k = F^-1 h,
+    Ci = F^-1 F^-T, t = h (x) k; S = (cc, cg, J psi) of :func:`magnetic_state`)::
+
+        dP = cc [t tr(F^-1 dF) + F^-T (h.dF k) - (F^-T dF^T h) (x) k - h (x) F^-1 dF k - h (x) Ci dF^T h]
+             - cg t (h.dF k) + J psi [(F^-1 dF F^-1)^T - F^-T tr(F^-1 dF)]
+             + cg t (k.dH) + cc [(F^-T dH) (x) k + h (x) Ci dH - (k.dH) F^-T]
+        dB = cc Ci dH + cg k (k.dH) - cg (h.dF k) k - cc [F^-1 dF k + Ci dF^T h - k tr(F^-1 dF)]
+    """
+    M = F.shape[0]
+    nchunk = (M + 1023) // 1024
+    for c in numba.prange(nchunk):
+        Fi = np.empty((3, 3))
+        h = np.empty(3)
+        k = np.empty(3)
+        X = np.empty((3, 3))
+        for m in range(c * M // nchunk, (c + 1) * M // nchunk):
+            mk._kinematics(F, H, m, Fi, h, k)
+            cc = S[m, 0]
+            cg = S[m, 1]
+            Jpsi = S[m, 2]
+            D = dF[m]
+            e = dH[m]
+            trFD = 0.0  # tr(F^-1 dF)
+            tD = 0.0  # h . dF k
+            for a in range(3):
+                for b in range(3):
+                    trFD += Fi[b, a] * D[a, b]
+                    tD += h[a] * D[a, b] * k[b]
+            ke = k[0] * e[0] + k[1] * e[1] + k[2] * e[2]
+            # X = dF F^-1; av = F^-T dF^T h = X^T h; bv = F^-1 dF k; w = dF^T h; cv = Ci w
+            for a in range(3):
+                for b in range(3):
+                    X[a, b] = D[a, 0] * Fi[0, b] + D[a, 1] * Fi[1, b] + D[a, 2] * Fi[2, b]
+            av0 = X[0, 0] * h[0] + X[1, 0] * h[1] + X[2, 0] * h[2]
+            av1 = X[0, 1] * h[0] + X[1, 1] * h[1] + X[2, 1] * h[2]
+            av2 = X[0, 2] * h[0] + X[1, 2] * h[1] + X[2, 2] * h[2]
+            Dk0 = D[0, 0] * k[0] + D[0, 1] * k[1] + D[0, 2] * k[2]
+            Dk1 = D[1, 0] * k[0] + D[1, 1] * k[1] + D[1, 2] * k[2]
+            Dk2 = D[2, 0] * k[0] + D[2, 1] * k[1] + D[2, 2] * k[2]
+            w0 = D[0, 0] * h[0] + D[1, 0] * h[1] + D[2, 0] * h[2]
+            w1 = D[0, 1] * h[0] + D[1, 1] * h[1] + D[2, 1] * h[2]
+            w2 = D[0, 2] * h[0] + D[1, 2] * h[1] + D[2, 2] * h[2]
+            # F^-T w and F^-T e, then Ci (.) = F^-1 (F^-T .)
+            g0 = Fi[0, 0] * w0 + Fi[1, 0] * w1 + Fi[2, 0] * w2
+            g1 = Fi[0, 1] * w0 + Fi[1, 1] * w1 + Fi[2, 1] * w2
+            g2 = Fi[0, 2] * w0 + Fi[1, 2] * w1 + Fi[2, 2] * w2
+            fe0 = Fi[0, 0] * e[0] + Fi[1, 0] * e[1] + Fi[2, 0] * e[2]
+            fe1 = Fi[0, 1] * e[0] + Fi[1, 1] * e[1] + Fi[2, 1] * e[2]
+            fe2 = Fi[0, 2] * e[0] + Fi[1, 2] * e[1] + Fi[2, 2] * e[2]
+            av = (av0, av1, av2)
+            fe = (fe0, fe1, fe2)
+            for j in range(3):
+                bj = Fi[j, 0] * Dk0 + Fi[j, 1] * Dk1 + Fi[j, 2] * Dk2
+                cj = Fi[j, 0] * g0 + Fi[j, 1] * g1 + Fi[j, 2] * g2
+                Cej = Fi[j, 0] * fe0 + Fi[j, 1] * fe1 + Fi[j, 2] * fe2
+                dB[m, j] = cc * Cej + cg * k[j] * ke - cg * tD * k[j] - cc * (bj + cj - k[j] * trFD)
+                for i in range(3):
+                    tij = h[i] * k[j]
+                    # (F^-1 dF F^-1)_ji = sum_a Fi[j, a] X[a, i]
+                    FXji = Fi[j, 0] * X[0, i] + Fi[j, 1] * X[1, i] + Fi[j, 2] * X[2, i]
+                    dP[m, i, j] += (cc * (tij * trFD + Fi[j, i] * tD - av[i] * k[j] - h[i] * bj - h[i] * cj)
+                                    - cg * tij * tD + Jpsi * (FXji - Fi[j, i] * trFD)
+                                    + cg * tij * ke + cc * (fe[i] * k[j] + h[i] * Cej - ke * Fi[j, i]))
+
+
 class MagneticModel:
     """Magnetic stress, induction and tangents at all quadrature points (scaled units).
 
@@ -66,35 +164,41 @@ class MagneticModel:
         M = int(n_points)
         self.P = np.zeros((M, 3, 3))
         self.B = np.zeros((M, 3))
-        self.dPdF = np.zeros((M, 3, 3, 3, 3))
-        self.dPdH = np.zeros((M, 3, 3, 3))
-        self.dBdH = np.zeros((M, 3, 3))
+        # the Hessian is applied matrix-free from (F, H) and three scalars per point: 24 bytes a point
+        # instead of the 936 of stored dP/dF, dP/dH, dB/dH, and faster than reading those back
+        self.S = np.zeros((M, 3))
+        self._F = self._H = None
 
     def evaluate(self, F, H, P):
-        """P += P_mag(F, H); self.B = B(F, H); tangents stored for :meth:`tangent_apply`.
+        """P += P_mag(F, H); self.B = B(F, H); the state is kept for :meth:`tangent_apply`.
 
-        F (M, 3, 3), H (M, 3) at all points; returns the magnetic part of the stress (M, 3, 3).
+        F (M, 3, 3), H (M, 3) at all points (held by reference: they must not change before the
+        tangent is applied); returns the magnetic part of the stress (M, 3, 3).
         """
         for pts, chi, ms in self.groups:
-            Fp = np.ascontiguousarray(F[pts])
-            Hp = np.ascontiguousarray(H[pts])
-            Pm = np.empty_like(Fp)
-            Bm = np.empty_like(Hp)
-            dPdF = np.empty((pts.size, 3, 3, 3, 3))
-            dPdH = np.empty((pts.size, 3, 3, 3))
-            dBdH = np.empty((pts.size, 3, 3))
-            mk.magnetic_tangents(Fp, Hp, chi, ms, 1.0, Pm, Bm, dPdF, dPdH, dBdH)
-            self.P[pts] = Pm
-            self.B[pts] = Bm
-            self.dPdF[pts] = dPdF
-            self.dPdH[pts] = dPdH
-            self.dBdH[pts] = dBdH
+            magnetic_state(F, H, pts, chi, ms, self.P, self.B, self.S)
+        self._F, self._H = F, H
         P += self.P
         return self.P
 
+    def stored_tangents(self):
+        """dP/dF, dP/dH, dB/dH at every point of the last state (reference and tests; allocates ~1 kB a point)."""
+        M = self.P.shape[0]
+        dPdF = np.empty((M, 3, 3, 3, 3))
+        dPdH = np.empty((M, 3, 3, 3))
+        dBdH = np.empty((M, 3, 3))
+        for pts, chi, ms in self.groups:
+            Fp = np.ascontiguousarray(self._F[pts])
+            Hp = np.ascontiguousarray(self._H[pts])
+            n = pts.size
+            a, b, c = np.empty((n, 3, 3, 3, 3)), np.empty((n, 3, 3, 3)), np.empty((n, 3, 3))
+            mk.magnetic_tangents(Fp, Hp, chi, ms, 1.0, np.empty_like(Fp), np.empty_like(Hp), a, b, c)
+            dPdF[pts], dPdH[pts], dBdH[pts] = a, b, c
+        return dPdF, dPdH, dBdH
+
     def tangent_apply(self, dF, dH, dP, dB):
-        """dP += magnetic part of dP; dB = linearized induction (all points)."""
-        coupled_tangent_apply(self.dPdF, self.dPdH, self.dBdH, dF, dH, dP, dB)
+        """dP += magnetic part of dP; dB = linearized induction (all points, state of the last evaluate)."""
+        magnetic_tangent_action(self._F, self._H, self.S, dF, dH, dP, dB)
         return dB
 
     def reference_permeability(self):

@@ -12,6 +12,9 @@ from . import neohooke as nh
 from . import viscous as vb
 
 
+_VISCOUS_CHUNK = 16384  # points of the full viscous tangent held at once (10.6 MB) before packing
+
+
 class MechanicsModel:
     """Stress and tangent action of all phases at all quadrature points.
 
@@ -56,19 +59,47 @@ class MechanicsModel:
             self.ref_modulus[vox] = mat.rest_modulus / self.scale
             if mat.incompressible:
                 self.gamma[vox] = self.penalty * mat.rest_modulus / self.scale
+        # stored tangents (laws without a matrix-free kernel, viscous branches): one array per kind,
+        # each phase owning a contiguous block of rows (voxel-major, as its points), so that a fused
+        # operator can find the rows of voxel e from one offset per voxel
+        self._el_off = np.full(self.n_voxels, -1, np.int64)
+        self._v_off = np.full(self.n_voxels, -1, np.int64)
+        stored = [(pid, vox) for pid, mat, vox, pts in self.phases if mat.law == "svk" or mat.kappa is not None]
+        self._A_el = np.empty((sum(v.size for _, v in stored) * self.nq, 3, 3, 3, 3))
         self._stored = {}
+        r = 0
+        for pid, vox in stored:
+            self._stored[pid] = self._A_el[r:r + vox.size * self.nq]
+            self._el_off[vox] = r + self.nq * np.arange(vox.size)
+            r += vox.size * self.nq
         # Maxwell branches: state only at the points of phases with mu_v > 0
         self.viscous_method = vb.method_code(viscous_update)
         self.dt = 0.0
         self.branches = []
+        visc = [(pid, mat, vox, pts) for pid, mat, vox, pts in self.phases if mat.viscous]
+        r = 0
+        for pid, mat, vox, pts in visc:
+            n = pts.size
+            Fv = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+            self.branches.append({"pid": pid, "mat": mat, "pts": pts, "Fv_old": Fv, "Fv": Fv.copy(),
+                                  "A": None, "flags": np.zeros(n, np.int32)})
+            self._v_off[vox] = r + self.nq * np.arange(vox.size)
+            r += n
+        # the branch tangents as flat rows, allocated by the first stress(): packed symmetric (45 of 81
+        # entries) when only the symmetric part is used, else in full
+        self._A_v = np.empty((0, 81))
+        self._v_sym = False
+        self._A_scratch = None
+        # matrix-free incompressible neo-Hookean modulus per voxel (0: the law is stored)
+        self._nh_mu = np.zeros(self.n_voxels)
         for pid, mat, vox, pts in self.phases:
-            if mat.viscous:
-                n = pts.size
-                Fv = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-                self.branches.append({"pid": pid, "mat": mat, "pts": pts, "Fv_old": Fv, "Fv": Fv.copy(),
-                                      "A": np.empty((n, 3, 3, 3, 3)), "flags": np.zeros(n, np.int32)})
+            if not (mat.law == "svk" or mat.kappa is not None):
+                self._nh_mu[vox] = mat.mu / self.scale
         self.failed_points = 0
         self.multiplier_geometry = False
+        # the backward-Euler viscous tangent is nonsymmetric: its symmetric part for MINRES / CG,
+        # the exact one when the Newton system is solved by GMRES anyway (set by CellProblem)
+        self.symmetric_tangent = True
 
     # -- internal state (viscous branches) ----------------------------------
     @property
@@ -102,6 +133,12 @@ class MechanicsModel:
         return err
 
     @property
+    def requires_positive_J(self) -> bool:
+        """Whether some phase's energy is undefined at det F <= 0 (neo-Hookean: ln J, J^-2/3; the
+        viscous branch). Saint-Venant-Kirchhoff is a polynomial in F and defined for any F."""
+        return any(mat.law != "svk" for _, mat, _, _ in self.phases)
+
+    @property
     def all_incompressible(self) -> bool:
         return self.inc_vox.size == self.n_voxels
 
@@ -127,19 +164,30 @@ class MechanicsModel:
             else:
                 nh.neohooke_stress(F, pts, mu, P)
         self.failed_points = 0
+        # the paper's update derives from no incremental potential: its exact tangent is slightly
+        # nonsymmetric (1e-7 .. 1e-2 of its size, growing with strain and dt). Its symmetric part keeps
+        # the symmetric Krylov solvers valid at the price of a linear Newton tail of that relative size;
+        # it is stored packed, the full tangent passing through a scratch block of _VISCOUS_CHUNK points.
+        sym = self.viscous_method == vb.BACKWARD_EULER and self.symmetric_tangent
+        if self.branches:
+            self._viscous_storage(sym)
         for b in self.branches:
             m = b["mat"]
-            vb.isochoric_branch(F, b["pts"], b["Fv_old"], m.mu_v / self.scale, m.tau_v / self.scale, self.dt,
-                                self.viscous_method, b["Fv"], P, b["A"], b["flags"])
+            args = (m.mu_v / self.scale, m.tau_v / self.scale, self.dt, self.viscous_method)
+            if not sym:
+                vb.isochoric_branch(F, b["pts"], b["Fv_old"], *args, b["Fv"], P, b["A"].reshape(-1, 3, 3, 3, 3),
+                                    b["flags"])
+            else:
+                n = b["pts"].size
+                for s in range(0, n, _VISCOUS_CHUNK):
+                    e = min(n, s + _VISCOUS_CHUNK)
+                    if self._A_scratch is None or self._A_scratch.shape[0] < e - s:
+                        self._A_scratch = np.empty((e - s, 3, 3, 3, 3))
+                    At = self._A_scratch[:e - s]
+                    vb.isochoric_branch(F, b["pts"][s:e], b["Fv_old"][s:e], *args, b["Fv"][s:e], P, At,
+                                        b["flags"][s:e])
+                    nh.pack_symmetric(At, b["A"][s:e])
             self.failed_points += int(np.count_nonzero(b["flags"]))
-            if self.viscous_method == vb.BACKWARD_EULER:
-                # the paper's update derives from no incremental potential: its exact tangent is
-                # slightly nonsymmetric (1e-7 .. 1e-2 of its size, growing with strain and dt). Its
-                # symmetric part keeps the symmetric Krylov solvers valid at the price of a linear
-                # Newton tail of that relative size.
-                A = b["A"].reshape(-1, 9, 9)
-                A += np.swapaxes(A, 1, 2)
-                A *= 0.5
         if self.inc_vox.size:
             nh.pressure_stress(F, self.inc_vox, self.nq, self.w, p, self.gamma, P, Jbar)
         return P
@@ -155,7 +203,7 @@ class MechanicsModel:
             else:
                 nh.neohooke_tangent_apply(F, pts, mat.mu / self.scale, dF, dP)
         for b in self.branches:
-            nh.stored_tangent_apply(b["A"], b["pts"], dF, dP, True)
+            nh.flat_tangent_apply(b["A"], b["pts"], dF, dP, True, self._v_sym)
         if self.inc_vox.size:
             if self.multiplier_geometry:
                 # geometric stiffness of the multiplier p alone: the penalty's share gamma (Jbar - 1) is
@@ -167,8 +215,37 @@ class MechanicsModel:
         return dP
 
     def _tangent_store(self, pid, n):
-        A = self._stored.get(pid)
-        if A is None or A.shape[0] != n:
-            A = np.empty((n, 3, 3, 3, 3))
-            self._stored[pid] = A
+        A = self._stored[pid]
+        assert A.shape[0] == n
         return A
+
+    @property
+    def nh_modulus(self):
+        """(n_voxels,) modulus of the matrix-free incompressible neo-Hookean tangent (0: stored tangent)."""
+        return self._nh_mu
+
+    def _viscous_storage(self, sym):
+        """(Re)allocate the flat viscous tangent rows: 45 (packed symmetric) or 81 entries per point."""
+        width = 45 if sym else 81
+        if self._A_v.shape[1] != width or self._A_v.shape[0] == 0:
+            self._A_v = np.empty((sum(b["pts"].size for b in self.branches), width))
+            r = 0
+            for b in self.branches:
+                n = b["pts"].size
+                b["A"] = self._A_v[r:r + n]
+                r += n
+        self._v_sym = sym
+
+    def voxel_laws(self, Jbar, p):
+        """Per-voxel description of the tangent for a fused operator (state of the last :meth:`stress`).
+
+        Returns (mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym): matrix-free neo-Hookean
+        modulus (0 where the tangent is stored), incompressible flag, the pressure the tangent sees (p,
+        or p + gamma (Jbar - 1) with ``multiplier_geometry``), gamma, Jbar, the stored elastic tangents
+        (n, 3, 3, 3, 3) and the viscous ones as flat rows (n, 45) packed symmetric if v_sym, else (n, 81),
+        with the first row of each voxel (-1: none). See :meth:`tangent_apply`.
+        """
+        if self.multiplier_geometry and self.inc_vox.size:
+            p = p + self.gamma * (Jbar - 1.0)
+        return (self._nh_mu, self.incompressible_mask, p, self.gamma, Jbar, self._A_el, self._el_off,
+                self._A_v, self._v_off, self._v_sym)

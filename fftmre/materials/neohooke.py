@@ -120,6 +120,135 @@ def neohooke_tangent_apply(F, idx, mu, dF, dP):
                                        + 2.0 / 9.0 * I1 * a_tr * Fit[i, j] + I1 / 3.0 * T[i, j])
 
 
+# -- kernels of the fused operators (fftmre.discretization.fe_fused, fourier): points in tiles --
+
+@numba.njit(cache=True, parallel=True)
+def isochoric_factor(F, mu_vox, nq, out):
+    """out[m] = mu_e J^-2/3 at every point m of voxel e (the neo-Hookean prefactor; 0 where mu_e = 0)."""
+    for m in numba.prange(F.shape[0]):
+        mu = mu_vox[m // nq]
+        out[m] = mu * det3(F[m]) ** (-2.0 / 3.0) if mu != 0.0 else 0.0
+
+
+# Tiles: ``ws`` is a flat work array of blocks of 31 rows of TILE points each (row r of the block at
+# offset q0 is ws[q0 + r * TILE : ... + TILE]): F_ij in rows 3 i + j, dF in 9 + (3 i + j), the output
+# dP in 18 + (3 i + j), mu J^-2/3 in 27, a in 28, pt in 29, cof : dF in 30. With the row stride a
+# compile-time constant every access is a constant distance from every other, so the loops below
+# compile to SIMD without runtime alias checks (error_model="numpy": 1/J needs no zero test, which
+# would also stop it). About 2x faster per point than the same code on separate 2-D arrays.
+TILE = 32  # fe_fused and fourier compile it in as a constant: clear the numba cache after changing it
+TILE_ROWS = 31
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+def tile_cof_dot(ws, q0, L):
+    """Row 30 = cof(F_k) : dF_k of the tile block at q0 (the linearized volume change of point k)."""
+    w = ws[q0:q0 + TILE_ROWS * TILE]  # a view: constant offsets from its start (SIMD)
+    for k in range(L):
+        f00 = w[0 * TILE + k]
+        f01 = w[1 * TILE + k]
+        f02 = w[2 * TILE + k]
+        f10 = w[3 * TILE + k]
+        f11 = w[4 * TILE + k]
+        f12 = w[5 * TILE + k]
+        f20 = w[6 * TILE + k]
+        f21 = w[7 * TILE + k]
+        f22 = w[8 * TILE + k]
+        w[30 * TILE + k] = ((f11 * f22 - f12 * f21) * w[9 * TILE + k]
+                                  + (f12 * f20 - f10 * f22) * w[10 * TILE + k]
+                                  + (f10 * f21 - f11 * f20) * w[11 * TILE + k]
+                                  + (f02 * f21 - f01 * f22) * w[12 * TILE + k]
+                                  + (f00 * f22 - f02 * f20) * w[13 * TILE + k]
+                                  + (f01 * f20 - f00 * f21) * w[14 * TILE + k]
+                                  + (f01 * f12 - f02 * f11) * w[15 * TILE + k]
+                                  + (f02 * f10 - f00 * f12) * w[16 * TILE + k]
+                                  + (f00 * f11 - f01 * f10) * w[17 * TILE + k])
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+def tile_neohooke_pressure_tangent(ws, q0, L):
+    """Rows 18-26 = c (isochoric neo-Hookean tangent / (mu J^-2/3)) : dF + a cof - pt dcof[dF] per point k.
+
+    Same terms as neohooke_tangent_apply (c = mu J^-2/3) plus pressure_tangent_apply (a = gamma dc - dp,
+    pt = p - gamma (Jbar - 1)), on a tile block of ``ws`` at q0 (see TILE).
+    """
+    w = ws[q0:q0 + TILE_ROWS * TILE]  # a view: constant offsets from its start (SIMD)
+    for k in range(L):
+        f00 = w[0 * TILE + k]
+        f01 = w[1 * TILE + k]
+        f02 = w[2 * TILE + k]
+        f10 = w[3 * TILE + k]
+        f11 = w[4 * TILE + k]
+        f12 = w[5 * TILE + k]
+        f20 = w[6 * TILE + k]
+        f21 = w[7 * TILE + k]
+        f22 = w[8 * TILE + k]
+        d00 = w[9 * TILE + k]
+        d01 = w[10 * TILE + k]
+        d02 = w[11 * TILE + k]
+        d10 = w[12 * TILE + k]
+        d11 = w[13 * TILE + k]
+        d12 = w[14 * TILE + k]
+        d20 = w[15 * TILE + k]
+        d21 = w[16 * TILE + k]
+        d22 = w[17 * TILE + k]
+        C00 = f11 * f22 - f12 * f21
+        C01 = f12 * f20 - f10 * f22
+        C02 = f10 * f21 - f11 * f20
+        C10 = f02 * f21 - f01 * f22
+        C11 = f00 * f22 - f02 * f20
+        C12 = f01 * f20 - f00 * f21
+        C20 = f01 * f12 - f02 * f11
+        C21 = f02 * f10 - f00 * f12
+        C22 = f00 * f11 - f01 * f10
+        J = f00 * C00 + f01 * C01 + f02 * C02
+        iJ = 1.0 / J
+        I1 = (f00 * f00 + f01 * f01 + f02 * f02 + f10 * f10 + f11 * f11 + f12 * f12
+              + f20 * f20 + f21 * f21 + f22 * f22)
+        atr = (C00 * d00 + C01 * d01 + C02 * d02 + C10 * d10 + C11 * d11 + C12 * d12
+               + C20 * d20 + C21 * d21 + C22 * d22) * iJ  # F^-T : dF
+        fd = (f00 * d00 + f01 * d01 + f02 * d02 + f10 * d10 + f11 * d11 + f12 * d12
+              + f20 * d20 + f21 * d21 + f22 * d22)
+        # M = cof dF^T; F^-T dF^T F^-T = M cof / J^2
+        M00 = C00 * d00 + C01 * d01 + C02 * d02
+        M01 = C00 * d10 + C01 * d11 + C02 * d12
+        M02 = C00 * d20 + C01 * d21 + C02 * d22
+        M10 = C10 * d00 + C11 * d01 + C12 * d02
+        M11 = C10 * d10 + C11 * d11 + C12 * d12
+        M12 = C10 * d20 + C11 * d21 + C12 * d22
+        M20 = C20 * d00 + C21 * d01 + C22 * d02
+        M21 = C20 * d10 + C21 * d11 + C22 * d12
+        M22 = C20 * d20 + C21 * d21 + C22 * d22
+        # dcof[dF] = atr cof - (M cof) / J, so that the pressure terms join the neo-Hookean ones:
+        # dP = c dF + kf F + kc cof + kt (M cof)
+        cc = w[27 * TILE + k]
+        pk = w[29 * TILE + k]
+        kf = -2.0 / 3.0 * atr * cc
+        kc = (2.0 / 9.0 * I1 * atr - 2.0 / 3.0 * fd) * iJ * cc + w[28 * TILE + k] - pk * atr
+        kt = (I1 / 3.0 * iJ * cc + pk) * iJ
+        w[18 * TILE + k] = cc * d00 + kf * f00 + kc * C00 + kt * (M00 * C00 + M01 * C10 + M02 * C20)
+        w[19 * TILE + k] = cc * d01 + kf * f01 + kc * C01 + kt * (M00 * C01 + M01 * C11 + M02 * C21)
+        w[20 * TILE + k] = cc * d02 + kf * f02 + kc * C02 + kt * (M00 * C02 + M01 * C12 + M02 * C22)
+        w[21 * TILE + k] = cc * d10 + kf * f10 + kc * C10 + kt * (M10 * C00 + M11 * C10 + M12 * C20)
+        w[22 * TILE + k] = cc * d11 + kf * f11 + kc * C11 + kt * (M10 * C01 + M11 * C11 + M12 * C21)
+        w[23 * TILE + k] = cc * d12 + kf * f12 + kc * C12 + kt * (M10 * C02 + M11 * C12 + M12 * C22)
+        w[24 * TILE + k] = cc * d20 + kf * f20 + kc * C20 + kt * (M20 * C00 + M21 * C10 + M22 * C20)
+        w[25 * TILE + k] = cc * d21 + kf * f21 + kc * C21 + kt * (M20 * C01 + M21 * C11 + M22 * C21)
+        w[26 * TILE + k] = cc * d22 + kf * f22 + kc * C22 + kt * (M20 * C02 + M21 * C12 + M22 * C22)
+
+
+@numba.njit(cache=True)
+def tile_stored_add(A, r, ws, q0, k):
+    """dP rows of point k of the tile block at q0 += A[r] : dF (laws without a matrix-free kernel)."""
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for a in range(3):
+                for b in range(3):
+                    s += A[r, i, j, a, b] * ws[q0 + (9 + 3 * a + b) * TILE + k]
+            ws[q0 + (18 + 3 * i + j) * TILE + k] += s
+
+
 # -- per-voxel incompressibility: Lagrangian -p (Jbar - 1) + gamma/2 (Jbar - 1)^2 --
 
 @numba.njit(cache=True, parallel=True)
@@ -287,3 +416,62 @@ def stored_tangent_apply(A, idx, dF, dP, accumulate):
                     dP[m, i, j] += s
                 else:
                     dP[m, i, j] = s
+
+
+# -- stored tangents as flat rows: full (81 entries, A[3 i + j, 3 k + l] row-major) or, for a symmetric
+# tangent, its upper triangle (45 entries: 45 % less memory, the same action) --
+
+def _sym_index():
+    S = np.zeros((9, 9), np.int64)
+    r = 0
+    for a in range(9):
+        for b in range(a, 9):
+            S[a, b] = S[b, a] = r
+            r += 1
+    return S
+
+
+SYM9 = _sym_index()  # entry of (3 i + j, 3 k + l) in a packed symmetric row
+
+
+@numba.njit(cache=True, parallel=True)
+def pack_symmetric(A, out):
+    """out[n] = upper triangle of (A[n] + A[n]^T) / 2 (A (n, 3, 3, 3, 3) read as 9 x 9), the symmetric part."""
+    for n in numba.prange(A.shape[0]):
+        r = 0
+        for a in range(9):
+            for b in range(a, 9):
+                out[n, r] = (A[n, a // 3, a % 3, b // 3, b % 3] + A[n, b // 3, b % 3, a // 3, a % 3]) * 0.5
+                r += 1
+
+
+@numba.njit(cache=True, inline="always")
+def _flat_entry(A, n, a, b, sym):
+    return A[n, SYM9[a, b]] if sym else A[n, 9 * a + b]
+
+
+@numba.njit(cache=True, parallel=True)
+def flat_tangent_apply(A, idx, dF, dP, accumulate, sym):
+    """dP[idx[n]] (+)= A[n] : dF[idx[n]] for flat stored rows (sym: packed upper triangles)."""
+    for n in numba.prange(idx.size):
+        m = idx[n]
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for k in range(3):
+                    for l in range(3):
+                        s += _flat_entry(A, n, 3 * i + j, 3 * k + l, sym) * dF[m, k, l]
+                if accumulate:
+                    dP[m, i, j] += s
+                else:
+                    dP[m, i, j] = s
+
+
+@numba.njit(cache=True)
+def tile_flat_add(A, r, ws, q0, k, sym):
+    """dP rows of point k of the tile block at q0 += A[r] : dF for a flat stored row (see flat_tangent_apply)."""
+    for a in range(9):
+        s = 0.0
+        for b in range(9):
+            s += _flat_entry(A, r, a, b, sym) * ws[q0 + (9 + b) * TILE + k]
+        ws[q0 + (18 + a) * TILE + k] += s

@@ -53,8 +53,7 @@ class CellProblem:
         # work arrays (allocated once)
         self.F = np.empty((nv, nq, 3, 3))
         self.P = np.empty_like(self.F)
-        self.dF = np.empty_like(self.F)
-        self.dP = np.empty_like(self.F)
+        self._dF = self._dP = None  # per-point increments of the unfused operator, allocated on first use
         self.Jbar = np.ones(nv)
         self.dc = np.zeros(nv)
         self.zu = g.empty_real(3)
@@ -77,7 +76,35 @@ class CellProblem:
             self.dB = np.empty((nv * nq, 3))
             self.zphi = g.empty_real(1)
         self.P_offset = np.zeros((3, 3))  # <P> - <P_mech> of the last evaluation (lagged in the Jacobian)
+        # fused operator (Q1 mechanics): one pass over the voxels, no per-point dF, dP fields; the
+        # unfused path stays as the reference (self.fused = False)
+        self._fusable = bool(getattr(disc, "fused", False)) and not self.has_phi
+        self.fused = self._fusable
+        self._nhc = np.zeros(nv * nq) if self._fusable else None  # mu J^-2/3 per point at the state
+        # linearization point of the fused Q1 operator, which recomputes F from it
+        self._u_lin = g.empty_real(3) if self._fusable and disc.name == "fe" else None
+        self._Fbar_lin = np.eye(3)
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
+
+    @property
+    def dF(self):
+        if self._dF is None:
+            self._dF = np.empty_like(self.F)
+        return self._dF
+
+    @dF.setter
+    def dF(self, value):
+        self._dF = value
+
+    @property
+    def dP(self):
+        if self._dP is None:
+            self._dP = np.empty_like(self.F)
+        return self._dP
+
+    @dP.setter
+    def dP(self, value):
+        self._dP = value
 
     # -- control -----------------------------------------------------------
     def set_control(self, free, P_target, H_free=None, B_target=None, stress_measure="paper"):
@@ -97,6 +124,7 @@ class CellProblem:
         # under a field the controlled averages (<P_mech>, a b-control target) are not derivatives of
         # the energy: their exact rows make the Newton system nonsymmetric (GMRES)
         self.nonsymmetric = self.has_phi and (self.nf > 0 or callable(B_target))
+        self.model.symmetric_tangent = not self.nonsymmetric
         nv = self.nv
         sizes = [3 * nv, nv if self.has_p else 0, self.nf, nv if self.has_phi else 0, self.nh]
         ends = np.cumsum(sizes)
@@ -125,6 +153,11 @@ class CellProblem:
         Fp = F.reshape(-1, 3, 3)
         P = self.P.reshape(-1, 3, 3)
         self.model.stress(Fp, p, P, self.Jbar)
+        if self._u_lin is not None:
+            self._u_lin[...] = u
+            self._Fbar_lin = np.array(Fbar, dtype=float)
+        if self._fusable:
+            nh.isochoric_factor(Fp, self.model.nh_modulus, self.nq, self._nhc)
         R = np.zeros(self.size)
         s = self.slices
         info = {}
@@ -186,8 +219,8 @@ class CellProblem:
         return eu, ej, ef, merit
 
     # -- linear operator ---------------------------------------------------
-    def apply(self, x, dFbar_given=None, dHbar_given=None):
-        """A x: the linearized residual (state of the last :meth:`evaluate`)."""
+    def apply(self, x, dFbar_given=None, dHbar_given=None, out=None):
+        """A x: the linearized residual (state of the last :meth:`evaluate`); into ``out`` if given."""
         s = self.slices
         du = x[s[0]].reshape(3, *self.grid.shape)
         dp = x[s[1]] if self.has_p else self._zero_p
@@ -196,11 +229,17 @@ class CellProblem:
         dFbar = dFbar.reshape(3, 3)
         if dFbar_given is not None:
             dFbar = dFbar + dFbar_given
+        if self.fused:
+            return self._apply_fused(x, du, dp, dFbar, out)
         self.disc.gradient(du, self.dF)
         self.dF += dFbar
         self.model.tangent_apply(self.F.reshape(-1, 3, 3), self.p, self.Jbar, self.dF.reshape(-1, 3, 3),
                                  dp, self.dP.reshape(-1, 3, 3), self.dc)
-        y = np.zeros(self.size)
+        if out is None:
+            y = np.zeros(self.size)
+        else:
+            y = out
+            y[...] = 0.0
         if self.has_phi:
             dPmech_bar = self.disc.mean(self.dP)
             dHbar = np.zeros(3)
@@ -231,11 +270,34 @@ class CellProblem:
             y[s[2]] = self.nv * dPc.ravel()[self.free_idx]
         return y
 
-    def apply_preconditioner(self, r):
+    def _apply_fused(self, x, du, dp, dFbar, out=None):
+        """:meth:`apply` for mechanics on a discretization with a fused operator (same result)."""
         s = self.slices
-        z = np.empty_like(r)
-        self.precond.apply_u(r[s[0]].reshape(3, *self.grid.shape), self.zu)
-        z[s[0]] = self.zu.ravel()
+        y = np.empty(self.size) if out is None else out
+        laws = self.model.voxel_laws(self.Jbar, self.p)
+        yu = y[s[0]].reshape(3, *self.grid.shape)
+        if self._u_lin is not None:  # Q1: F recomputed from the nodal u
+            dPbar = self.disc.fused_apply(self._u_lin, self._Fbar_lin, self._nhc, du, dFbar, laws, dp, yu, self.dc)
+        else:
+            dPbar = self.disc.fused_apply(self.F, self._nhc, du, dFbar, laws, dp, yu, self.dc)
+        if self.has_p:
+            yp = y[s[1]]
+            yp[...] = 0.0
+            yp[self.inc] = -self.dc[self.inc]
+        if self.nf:
+            y[s[2]] = self.nv * dPbar.ravel()[self.free_idx]
+        return y
+
+    def apply_preconditioner(self, r, out=None):
+        """M r (into ``out`` if given, which must not be ``r``)."""
+        s = self.slices
+        z = np.empty_like(r) if out is None else out
+        zu = z[s[0]].reshape(3, *self.grid.shape)
+        if zu.ctypes.data % 64 == 0:  # the inverse FFT writes the block in place (aligned like its plan)
+            self.precond.apply_u(r[s[0]].reshape(3, *self.grid.shape), zu)
+        else:
+            self.precond.apply_u(r[s[0]].reshape(3, *self.grid.shape), self.zu)
+            zu[...] = self.zu
         if self.has_p:
             self.precond.apply_p(r[s[1]], z[s[1]])
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure
@@ -284,11 +346,13 @@ class NewtonOptions:
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
-                 coupling="monolithic"):
+                 coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
         self.krylov_tol_max = float(krylov_tol_max)
+        self.retry_krylov_tol_max = float(retry_krylov_tol_max)
+        self.retry = False  # set by the stepping between a failed attempt and the end of its increment
         self.max_krylov = int(max_krylov)
         self.line_search = int(line_search)
         self.stagnation = int(stagnation)
@@ -298,8 +362,18 @@ class NewtonOptions:
         if coupling not in ("monolithic", "staggered"):
             raise ValueError(f"coupling must be 'monolithic' or 'staggered', got {coupling!r}")
         self.coupling = coupling
+        self.gmres_memory = float(gmres_memory)
         if coupling == "staggered":
             self.stagnation = max(self.stagnation, 8)  # each block's merit moves every other step
+
+
+    def restart(self, n):
+        """GMRES restart length for n unknowns: as long as the basis (2 vectors per iteration) fits in
+        ``gmres_memory`` bytes, at least 40. The nonsymmetric part of the Newton systems is a few
+        macroscopic rows, so unrestarted GMRES converges like MINRES; a short restart loses that
+        (FCC under 50 mT at 6^3: GMRES(40) stalled at 1e-1 after 2000 iterations, GMRES(2000)
+        converged in about 100)."""
+        return int(min(self.max_krylov, max(40, self.gmres_memory // (16.0 * n))))
 
 
 def _worst_voxel(problem, values):
@@ -402,10 +476,15 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         # inexact Newton forcing on an absolute scale: the rhs of a load jump is dominated by the
         # stiff particles' response, so a relative tolerance would mean nothing there
         e_ref = max(float(np.abs(jump).max()), float(np.abs(hjump).max()) if magnetic else 0.0) if has_jump else eu
-        target = max(0.1 * tol, min(opts.krylov_tol_max * e_ref, opts.forcing_power_coef * e_ref ** opts.forcing_power))
+        # a retry after a failed attempt solves its linear systems tighter: near a singular tangent
+        # (magnetic attraction against the matrix) a loose step can leave Newton's basin (FCC 30 %,
+        # 50 mT, viscous shear: stagnation at every cut-back with a cap of 1e-2, 11 Newton steps with
+        # 1e-4), while elsewhere the loose cap is cheaper (SC, same load: 7 vs 13 Newton steps)
+        cap = min(opts.krylov_tol_max, opts.retry_krylov_tol_max) if opts.retry else opts.krylov_tol_max
+        target = max(0.1 * tol, min(cap * e_ref, opts.forcing_power_coef * e_ref ** opts.forcing_power))
         eta = min(0.5, target / max(eb, 1e-300))
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
-        kw = {"truncate": True} if krylov is cg else {}
+        kw = {"truncate": True} if krylov is cg else {"restart": opts.restart(problem.size)} if krylov is gmres else {}
         A_op, M_op = problem.apply, problem.apply_preconditioner
         if magnetic and opts.coupling == "staggered":
             # block Gauss-Seidel Newton: alternate the mechanical (u, p, Fbar) and the magnetic
@@ -452,7 +531,9 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             J = np.empty(problem.F.shape[0] * problem.nq)
             nh.jacobians(problem.F.reshape(-1, 3, 3), J)
             Jmin_seen = float(J.min())
-            ok = np.all(np.isfinite(Rt)) and Jmin_seen > 0.0 and not problem.model.failed_points
+            # inverted points are rejected unless every phase's energy is defined there (SVK)
+            J_ok = Jmin_seen > 0.0 or not (problem.model.requires_positive_J or magnetic)
+            ok = np.all(np.isfinite(Rt)) and J_ok and not problem.model.failed_points
             if ok:
                 if has_jump:
                     accepted = True
@@ -463,7 +544,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                     break
             alpha *= 0.5
         if not accepted:
-            if Jmin_seen is not None and Jmin_seen <= 0.0:
+            if Jmin_seen is not None and Jmin_seen <= 0.0 and (problem.model.requires_positive_J or magnetic):
                 Jall = np.empty(problem.F.shape[0] * problem.nq)
                 nh.jacobians(problem.F.reshape(-1, 3, 3), Jall)
                 vox = _worst_voxel(problem, -Jall.reshape(problem.nv, problem.nq).min(axis=1))
@@ -488,7 +569,7 @@ def _apply_gauge(problem, Fbar, Pbar):
 
     Pbar: average mechanical stress of the last evaluation, which is the accepted line-search state.
     """
-    cof = np.empty_like(problem.dF)  # scratch: <J F^-T> is the response of <P> to a uniform pressure
+    cof = np.empty_like(problem.F)  # scratch: <J F^-T> is the response of <P> to a uniform pressure
     nh.cofactors(problem.F.reshape(-1, 3, 3), cof.reshape(-1, 3, 3))
     cbar = problem.disc.mean(cof)
     c = np.trace(Pbar @ Fbar.T) / np.trace(cbar @ Fbar.T)

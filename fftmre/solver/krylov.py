@@ -7,9 +7,88 @@ residual that stiff particles dominate.
 """
 from __future__ import annotations
 
+import inspect
 import math
 
+import numba
 import numpy as np
+
+
+# -- vector work: in place, one pass per update; the same elementwise arithmetic (and so the same
+# rounding) as the numpy expressions they replace, without full-size temporaries. Serial: these
+# loops are memory bound, one core streams nearly the full bandwidth, and a thread pool's barrier
+# costs more than the loop whenever the other core is busy (measured 12 ms vs 0.8 ms per axpy of
+# 1M doubles on the shared 2-core machine) --
+
+@numba.njit(cache=True)
+def _axpy(y, a, x):
+    """y -= a x (in place)."""
+    for i in range(y.size):
+        y[i] -= a * x[i]
+
+
+@numba.njit(cache=True)
+def _scale(out, x, a):
+    """out = x * a."""
+    for i in range(x.size):
+        out[i] = x[i] * a
+
+
+@numba.njit(cache=True)
+def _xpay(p, a, z):
+    """p = p a + z (the CG direction update)."""
+    for i in range(p.size):
+        p[i] = p[i] * a + z[i]
+
+
+@numba.njit(cache=True)
+def _minres_step(w, w1, w2, v, oldeps, delta, igamma, x, phi):
+    """w = (v - oldeps w1 - delta w2) / gamma, then x += phi w: MINRES's direction and solution update."""
+    for i in range(w.size):
+        t = ((w1[i] * -oldeps + v[i]) - delta * w2[i]) * igamma
+        w[i] = t
+        x[i] += phi * t
+
+
+def _empty(*shape):
+    """An uninitialised float64 array whose rows start on 64-byte boundaries.
+
+    FFT plans (pyFFTW) read and write the operator's blocks in place only when they are as aligned
+    as the arrays they were planned on; otherwise they go through a copy.
+    """
+    n = shape[-1]
+    npad = -(-n // 8) * 8
+    rows = int(np.prod(shape[:-1], dtype=np.int64))
+    buf = np.empty(rows * npad + 8)
+    off = (-buf.ctypes.data % 64) // 8
+    return buf[off:off + rows * npad].reshape(shape[:-1] + (npad,))[..., :n]
+
+
+def _zeros(n):
+    z = _empty(n)
+    z[...] = 0.0
+    return z
+
+
+def _copy(a):
+    c = _empty(a.size)
+    c[...] = a
+    return c
+
+
+def _with_out(op):
+    """op(x, out): in place when ``op`` takes an ``out`` keyword, else a copy of its result into out."""
+    try:
+        takes = "out" in inspect.signature(op).parameters
+    except (TypeError, ValueError):  # pragma: no cover - builtins
+        takes = False
+    if takes:
+        return lambda x, out: op(x, out=out)
+
+    def call(x, out):
+        out[...] = op(x)
+        return out
+    return call
 
 
 class KrylovInfo:
@@ -32,9 +111,15 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
     """
     n = b.size
     info = KrylovInfo()
-    x = np.zeros(n) if x0 is None else x0.copy()
-    r1 = b - A(x) if x0 is not None else b.copy()
-    y = M(r1)
+    A, M = _with_out(A), _with_out(M)
+    x = _zeros(n) if x0 is None else _copy(x0)
+    r1 = _empty(n)
+    if x0 is not None:
+        A(x, r1)
+        np.subtract(b, r1, out=r1)
+    else:
+        r1[...] = b
+    y = M(r1, _empty(n))
     beta1 = float(r1 @ y)
     if beta1 < 0:
         info.breakdown = "preconditioner is not positive definite"
@@ -46,20 +131,20 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
         return x, info
     oldb, beta, dbar, epsln, phibar = 0.0, beta1, 0.0, 0.0, beta1
     cs, sn = -1.0, 0.0
-    w = np.zeros(n)
-    w1 = np.zeros(n)
-    w2 = np.zeros(n)
-    r2 = r1.copy()
-    v = np.empty(n)
+    w = _zeros(n)
+    w1 = _zeros(n)
+    w2 = _zeros(n)
+    r2 = _copy(r1)
+    v = _empty(n)
     for k in range(1, maxiter + 1):
-        np.multiply(y, 1.0 / beta, out=v)
-        y = A(v)
+        _scale(v, y, 1.0 / beta)
+        A(v, y)  # y's content is in v now: its buffer takes A v
         if k >= 2:
-            y -= (beta / oldb) * r1
+            _axpy(y, beta / oldb, r1)
         alfa = float(v @ y)
-        y -= (alfa / beta) * r2
-        r1, r2 = r2, y
-        y = M(r2)
+        _axpy(y, alfa / beta, r2)
+        r1, r2, y = r2, y, r1  # the old r1 buffer receives M r2
+        M(r2, y)
         oldb = beta
         beta2 = float(r2 @ y)
         if beta2 < 0:
@@ -77,11 +162,7 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
         phibar = sn * phibar
         # w_new = (v - oldeps w1 - delta w2) / gamma, rotating the three buffers in place
         w1, w2, w = w2, w, w1
-        np.multiply(w1, -oldeps, out=w)
-        w += v
-        w -= delta * w2
-        w *= 1.0 / gamma
-        x += phi * w
+        _minres_step(w, w1, w2, v, oldeps, delta, 1.0 / gamma, x, phi)
         info.iterations = k
         info.residual = phibar
         if not math.isfinite(phibar):
@@ -106,9 +187,16 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
     still a descent direction for the line search.
     """
     info = KrylovInfo()
-    x = np.zeros(b.size) if x0 is None else x0.copy()
-    r = b - A(x) if x0 is not None else b.copy()
-    z = M(r)
+    A, M = _with_out(A), _with_out(M)
+    n = b.size
+    x = _zeros(n) if x0 is None else _copy(x0)
+    r = _empty(n)
+    if x0 is not None:
+        A(x, r)
+        np.subtract(b, r, out=r)
+    else:
+        r[...] = b
+    z = M(r, _empty(n))
     rho = float(r @ z)
     if rho < 0:
         info.breakdown = "preconditioner is not positive definite"
@@ -118,9 +206,10 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
     if rho == 0.0:
         info.converged, info.residual = True, 0.0
         return x, info
-    p = z.copy()
+    p = _copy(z)
+    q = _empty(n)
     for k in range(1, maxiter + 1):
-        q = A(p)
+        A(p, q)
         pq = float(p @ q)
         if not pq > 0.0:
             if truncate and pq <= 0.0:
@@ -132,9 +221,9 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
                 "non-finite operator"
             break
         alpha = rho / pq
-        x += alpha * p
-        r -= alpha * q
-        z = M(r)
+        _axpy(x, -alpha, p)
+        _axpy(r, alpha, q)
+        M(r, z)
         rho_new = float(r @ z)
         info.iterations = k
         info.residual = math.sqrt(max(rho_new, 0.0))
@@ -144,8 +233,7 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
         if info.residual <= target:
             info.converged = True
             break
-        p *= rho_new / rho
-        p += z
+        _xpay(p, rho_new / rho, z)
         rho = rho_new
     return x, info
 
@@ -161,14 +249,22 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
     """
     n = b.size
     info = KrylovInfo()
-    x = np.zeros(n) if x0 is None else x0.copy()
+    A, M = _with_out(A), _with_out(M)
+    x = _zeros(n) if x0 is None else _copy(x0)
     m = max(1, int(restart))
-    V = np.empty((m + 1, n))
-    Z = np.empty((m + 1, n))
+    V = _empty(m + 1, n)
+    Z = _empty(m + 1, n)
+    w = _empty(n)
+    pw = _empty(n)
     b_norm = None
     while True:
-        r = b - A(x) if (x0 is not None or info.iterations) else b.copy()
-        z = M(r)
+        r, z = w, pw
+        if x0 is not None or info.iterations:
+            A(x, r)
+            np.subtract(b, r, out=r)
+        else:
+            r[...] = b
+        M(r, z)
         beta = float(r @ z)
         if beta < 0:
             info.breakdown = "preconditioner is not positive definite"
@@ -183,8 +279,8 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
             return x, info
         if info.iterations >= maxiter:
             return x, info
-        V[0] = r / beta
-        Z[0] = z / beta
+        np.divide(r, beta, out=V[0])
+        np.divide(z, beta, out=Z[0])
         H = np.zeros((m + 1, m))
         cs = np.zeros(m)
         sn = np.zeros(m)
@@ -192,8 +288,8 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
         g[0] = beta
         k = 0
         for j in range(m):
-            w = A(Z[j])
-            pw = M(w)
+            A(Z[j], w)
+            M(w, pw)
             for _ in range(2):  # CGS2
                 h = Z[: j + 1] @ w
                 w -= h @ V[: j + 1]
@@ -219,8 +315,8 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
             info.residual = abs(g[j + 1])
             if info.residual <= rtol * b_norm or info.iterations >= maxiter or hn == 0.0:
                 break
-            V[j + 1] = w / hn
-            Z[j + 1] = pw / hn
+            np.divide(w, hn, out=V[j + 1])
+            np.divide(pw, hn, out=Z[j + 1])
         if k:
             y = np.linalg.solve(np.triu(H[:k, :k]), g[:k])
             x += y @ Z[:k]

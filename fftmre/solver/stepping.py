@@ -77,7 +77,8 @@ def _check_fully_prescribed(steps, materials, phase):
 def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, max_newton=30,
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
-          viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic"):
+          viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
+          pressure_block="diagonal", reference_medium="isotropic"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -120,6 +121,17 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     coupling : "monolithic" (default) | "staggered"
         Under a field: one Newton-Krylov solve of the coupled (u, p, phi) system, or Newton steps
         alternating between the mechanical and the magnetic unknowns (for comparison).
+    pressure_block : "diagonal" (default) | "spectral"
+        Pressure block of the preconditioner: the local augmented-Lagrangian scaling
+        (gamma + 4/3 mu per voxel), or the FFT inverse of the reference Schur complement scaled per
+        voxel. They agree except on the Q1-P0 spurious pressure modes, which "spectral" weights up to
+        100x; at finite strain those modes couple weakly and the diagonal block needs about half the
+        Krylov iterations (SC 20 %, 20 % compression; bench/DEFORMED_KRYLOV.md), and no more at F = I.
+    reference_medium : "isotropic" (default) | "tangent"
+        Reference medium of the displacement block: the matrix's rest tangent, or the tangent of the
+        softest phase averaged at the start of every increment (exact for a homogeneously deformed
+        cell; on particle lattices it did not help, see bench/DEFORMED_KRYLOV.md). Mechanics only:
+        ignored under a field.
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -143,7 +155,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
-                      stress_measure=stress_measure, coupling=coupling)
+                      stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
+                      reference_medium=reference_medium)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -151,7 +164,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
-           viscous_update, restart, stress_measure, coupling):
+           viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
+           reference_medium="isotropic"):
     t_setup = time.perf_counter()
     materials = _check_materials(materials, phase)
     if stress_measure not in ("paper", "danas"):
@@ -170,7 +184,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     sigma0 = min(materials[i].rest_modulus for i in present)  # stress unit: the softest phase
     grid = Grid(phase.shape, size, threads=threads, backend=fft_backend, planner=planner)
     if grid.backend == "pyfftw":
-        grid.prepare(1, 3, 9)
+        grid.prepare(*((1, 3) if discretization == "fe" else (1, 3, 9)))  # fe never transforms 9 components
     disc = make_discretization(discretization, grid)
     if incompressibility not in ("mixed", "penalty"):
         raise ValueError(f"incompressibility must be 'mixed' or 'penalty', got {incompressibility!r}")
@@ -183,8 +197,10 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         lam0, gamma0 = -2.0 / 3.0, beta
     else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
         lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
+    if reference_medium not in ("isotropic", "tangent"):
+        raise ValueError(f"reference_medium must be 'isotropic' or 'tangent', got {reference_medium!r}")
     precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
-                                       lam0=lam0, gamma0=gamma0)
+                                       lam0=lam0, gamma0=gamma0, pressure_block=pressure_block)
     magnetic = mprecond = None
     if has_field:
         magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
@@ -262,6 +278,11 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 F_t = F_start + (F_end - F_start) * frac
                 P_t = P_start + (P_end - P_start) * frac
                 H_target = None
+                if reference_medium == "tangent" and not has_field:
+                    # the accepted state's tangent (problem.F, p are those of its last evaluation;
+                    # after a cut-back the restored start state is re-evaluated first)
+                    problem.evaluate(problem.u, problem.p, problem.Fbar)
+                    precond.update_reference(problem)
                 if mag is None:
                     problem.set_control(free, np.where(free, P_t, 0.0), stress_measure=stress_measure)
                 else:
@@ -283,6 +304,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                 except NewtonFailure as fail:
                     _restore(problem, snapshot)
+                    opts.retry = True
                     agg["cutbacks"] += 1
                     successes = 0
                     dt_sub *= 0.5
@@ -302,6 +324,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     continue
                 t = t_next
                 model.accept()
+                if t >= t_goal - 1e-12 * dur:
+                    opts.retry = False
                 for key in ("newton", "krylov", "time"):
                     agg[key] += st[key]
                 agg["norms"] = st["norms"]

@@ -1,0 +1,114 @@
+"""The mechanical preconditioner: SPD, the tangent reference medium, the diagonal pressure block."""
+import numpy as np
+import pytest
+
+import fftmre
+from fftmre import Material
+from fftmre.discretization import make_discretization
+from fftmre.grid import Grid
+from fftmre.materials.model import MechanicsModel
+from fftmre.preconditioner import MechanicalPreconditioner
+from fftmre.solver.increment import CellProblem
+from fftmre.solver.krylov import minres
+
+UNIAXIAL_FREE = ~np.array([[False, False, False], [True, False, False], [True, True, True]])
+
+
+def _problem(phase, materials, pressure_block="diagonal", penalty=50.0):
+    disc = make_discretization("fe", Grid(phase.shape, planner="estimate"))
+    model = MechanicsModel(materials, phase, disc.nq, disc.weights, 1.0, penalty=penalty)
+    pre = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask, lam0=-2.0 / 3.0,
+                                   gamma0=penalty, pressure_block=pressure_block)
+    pb = CellProblem(disc, model, pre, mixed=True)
+    pb.set_control(UNIAXIAL_FREE, np.zeros((3, 3)))
+    return pb
+
+
+def _deform_homogeneous(pb):
+    lam = 0.8
+    pb.Fbar = np.array([[lam ** -0.5, 0.07, 0.0], [0.0, lam ** -0.5, 0.0], [0.0, 0.0, lam]])
+    pb.p[:] = 0.7
+    pb.evaluate(pb.u, pb.p, pb.Fbar)
+
+
+def _iterations(pb, seed=0):
+    rng = np.random.default_rng(seed)
+    b = pb.apply(rng.standard_normal(pb.size))  # in the range of the operator
+    _, info = minres(pb.apply, b, pb.apply_preconditioner, rtol=1e-10, maxiter=3000)
+    assert info.converged
+    return info.iterations
+
+
+@pytest.mark.parametrize("pressure_block", ["diagonal", "spectral"])
+def test_tangent_reference_is_exact_for_a_homogeneously_deformed_cell(pressure_block):
+    """Homogeneous matrix at a finite, sheared Fbar with a pressure: the rebuilt reference is the exact
+    tangent, so MINRES needs a handful of iterations (with the exact reference Schur complement;
+    the diagonal pressure block is exact only up to the near-null Q1-P0 modes); the rest-state
+    reference needs many more."""
+    pb = _problem(np.zeros((6, 6, 6), int), [Material(mu=1.0)], pressure_block)
+    _deform_homogeneous(pb)
+    n_iso = _iterations(pb)
+    pb.precond.update_reference(pb)
+    pb.set_control(UNIAXIAL_FREE, np.zeros((3, 3)))  # the macro block follows the reference
+    n_tan = _iterations(pb)
+    limit = 8 if pressure_block == "spectral" else 20
+    assert n_tan <= limit < 30 <= n_iso, (n_tan, n_iso)
+
+
+def test_tangent_reference_at_rest_is_the_isotropic_one():
+    pb = _problem(fftmre.lattice("sc", 0.2, 8).phase, [Material(mu=1.0), Material(mu=1e3)])
+    pb.evaluate(pb.u, pb.p, pb.Fbar)
+    iso = pb.precond.Kinv.copy(), pb.precond.pdiag.copy(), pb.precond.Sinv.copy()
+    pb.precond.update_reference(pb)
+    np.testing.assert_allclose(pb.precond.Kinv, iso[0], rtol=1e-10, atol=1e-12 * np.abs(iso[0]).max())
+    np.testing.assert_allclose(pb.precond.pdiag, iso[1], rtol=1e-10)
+    np.testing.assert_allclose(pb.precond.Sinv, iso[2], rtol=1e-10)
+
+
+@pytest.mark.parametrize("pressure_block", ["diagonal", "spectral"])
+def test_preconditioner_is_spd_on_a_deformed_lattice(pressure_block):
+    pb = _problem(fftmre.lattice("sc", 0.2, 6).phase, [Material(mu=1.0), Material(mu=1e4)], pressure_block)
+    rng = np.random.default_rng(3)
+    pb.u[...] = 0.02 * rng.standard_normal(pb.u.shape)
+    pb.Fbar = np.diag([1.1, 1.1, 1 / 1.21])
+    pb.p[:] = rng.standard_normal(pb.nv)
+    pb.evaluate(pb.u, pb.p, pb.Fbar)
+    pb.precond.update_reference(pb)
+    pb.set_control(UNIAXIAL_FREE, np.zeros((3, 3)))
+    M = np.array([pb.apply_preconditioner(e) for e in np.eye(pb.size)])
+    np.testing.assert_allclose(M, M.T, atol=1e-12 * np.abs(M).max())
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    # positive except the three rigid translations (zero mean of the fluctuation)
+    assert np.sum(ev <= 1e-12 * ev.max()) == 3
+    assert np.all(ev > -1e-12 * ev.max())
+
+
+def test_diagonal_pressure_block_is_the_augmented_lagrangian_scaling():
+    """pdiag = s^2 / max S0 = (gamma + 4/3 mu)-like local weight, and apply_p applies it."""
+    pb = _problem(fftmre.lattice("sc", 0.2, 8).phase, [Material(mu=1.0), Material(mu=1e3)])
+    pre = pb.precond
+    s2 = (pre.s ** 2).ravel()
+    ratio = pre.pdiag / s2
+    assert np.allclose(ratio, ratio[0]) and 45.0 < ratio[0] < 60.0  # ~ penalty + 4/3 at penalty 50
+    r = np.random.default_rng(0).standard_normal(pb.nv)
+    out = np.empty(pb.nv)
+    np.testing.assert_allclose(pre.apply_p(r, out), pre.pdiag * r)
+    with pytest.raises(ValueError, match="pressure_block"):
+        MechanicalPreconditioner(pb.disc, 1.0, np.ones(pb.nv), pressure_block="nope")
+
+
+def test_solver_options_give_the_same_answer():
+    """The preconditioner changes the iterations, never the converged state."""
+    rve = fftmre.lattice("sc", 0.2, 6)
+    mats = [Material(mu=1.0e3), Material(mu=1.0e4)]
+    step = fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                       duration=1.0, increments=2)
+    runs = {kw: fftmre.solve(rve, mats, [step], planner="estimate", tol=1e-10, **dict(kw))
+            for kw in [(("pressure_block", "diagonal"),), (("pressure_block", "spectral"),),
+                       (("reference_medium", "tangent"),)]}
+    ref = next(iter(runs.values()))
+    for r in runs.values():
+        np.testing.assert_allclose(r.P[-1], ref.P[-1], rtol=1e-6, atol=1e-6 * abs(ref.P[-1][2, 2]))
+        np.testing.assert_allclose(r.F[-1], ref.F[-1], atol=1e-8)
+    with pytest.raises(ValueError, match="reference_medium"):
+        fftmre.solve(rve, mats, [step], reference_medium="bogus")
