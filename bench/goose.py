@@ -40,7 +40,7 @@ PUBLISHED_P12 = 1.12770
 MATRIX = dict(K=0.833, mu=0.386)
 PARTS = ("reference", "fftmre")
 MODES = {
-    "quick": dict(n=32, ref_loads=[1.0, 0.5], loads=[1.0, 0.5], threads=[1, 2], fail_threads=[2], max_cutbacks=0,
+    "quick": dict(n=32, ref_loads=[1.0, 0.5], loads=[1.0, 0.5], threads=[1, 2], fail_threads=[1, 2], max_cutbacks=0,
                   path_increments=None, cap=600.0),
     "full": dict(n=32, ref_loads=[1.0, 0.8, 0.7, 0.6, 0.5], loads=[1.0, 0.7, 0.5], threads=[1, 2], fail_threads=[1, 2],
                  max_cutbacks=6, path_increments=10, cap=1800.0),

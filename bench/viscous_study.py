@@ -434,7 +434,9 @@ def write_report(data):
                       f"{cost['repeats']} interleaved repeats (medians). The return map is "
                       "`viscous.isochoric_branch` (local Newton for Fv and the algorithmic tangent, once per global "
                       "Newton iteration); 'viscous tangent' is the application of that stored 3x3x3x3 tangent in "
-                      "every Krylov iteration.", "",
+                      "every Krylov iteration when it is a separate call (the unfused operator). In the fused "
+                      "`fe` operator it is applied inside the per-voxel pass and cannot be timed apart: the "
+                      "column then reads 0 and its cost is part of the Krylov time.", "",
                       _table(["matrix", "Newton", "Krylov", "wall (s)", "ms / Krylov it.", "return map (ms)",
                               "share", "viscous tangent (ms)", "share", "viscous total share", "P33 (Pa)"], rows), "",
                       f"Median time ratio viscous / elastic: {cost['median_ratio']:.2f}; per Krylov iteration "
