@@ -167,8 +167,8 @@ def _random(n, k, c, g, seeds=(1, 6)):
 
 def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=None):
     """The paper's particle modulus (81.78 GPa, contrast 7.9e7) in the incompressible elastic
-    matrix (mu_v = 0: quasi-static), uniaxial compression with stress-free lateral faces, penalty
-    formulation (CG) below paper size.
+    matrix (mu_v = 0: quasi-static), uniaxial compression with stress-free lateral faces, the
+    default mixed formulation (MINRES; the CI-size non-SC cases fail fast in penalty form).
 
     paper: 32^3 lattices / 64^3 random (30 spheres, min gap 0.1 r), 20 % in 20 increments.
     quick: 8^3 lattices / 12^3 random (5 spheres), 20 % in 4 increments.
@@ -184,11 +184,12 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
     contrast = PAPER_CONTRAST if contrast is None else contrast
     steps = [_pick(size, _uniaxial(0.95, 1.0, 1), _uniaxial(0.8, 1.0, 4), _uniaxial(0.8, 1.0, 20))]
     if size == "ci" and m == "sc":
-        opts = _options(size, incompressibility="penalty", max_newton=20, max_krylov=1500)
+        opts = _options(size, max_newton=20, max_krylov=1500)
     elif size == "ci":  # not expected to converge at 8^3 (see describe): fail fast
         opts = _options(size, incompressibility="penalty", max_cutbacks=0)
     elif size == "quick":
-        opts = _options(size, incompressibility="penalty", max_newton=40)
+        # mixed with the per-voxel pressure block: SC 20 % converges in 16 s where penalty CG stagnated
+        opts = _options(size, max_newton=40)
     else:
         opts = _options(size)
     return rve, _materials(contrast, viscous=False), steps, opts

@@ -76,6 +76,19 @@ def _copy(a):
     return c
 
 
+def _start(A, b, x0):
+    """Initial iterate and residual b - A x0 (x0 = 0 when not given), in fresh aligned vectors."""
+    n = b.size
+    x = _zeros(n) if x0 is None else _copy(x0)
+    r = _empty(n)
+    if x0 is not None:
+        A(x, r)
+        np.subtract(b, r, out=r)
+    else:
+        r[...] = b
+    return x, r
+
+
 def _with_out(op):
     """op(x, out): in place when ``op`` takes an ``out`` keyword, else a copy of its result into out."""
     try:
@@ -112,13 +125,7 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
     n = b.size
     info = KrylovInfo()
     A, M = _with_out(A), _with_out(M)
-    x = _zeros(n) if x0 is None else _copy(x0)
-    r1 = _empty(n)
-    if x0 is not None:
-        A(x, r1)
-        np.subtract(b, r1, out=r1)
-    else:
-        r1[...] = b
+    x, r1 = _start(A, b, x0)
     y = M(r1, _empty(n))
     beta1 = float(r1 @ y)
     if beta1 < 0:
@@ -189,13 +196,7 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
     info = KrylovInfo()
     A, M = _with_out(A), _with_out(M)
     n = b.size
-    x = _zeros(n) if x0 is None else _copy(x0)
-    r = _empty(n)
-    if x0 is not None:
-        A(x, r)
-        np.subtract(b, r, out=r)
-    else:
-        r[...] = b
+    x, r = _start(A, b, x0)
     z = M(r, _empty(n))
     rho = float(r @ z)
     if rho < 0:
