@@ -628,6 +628,9 @@ def main(argv=None):
     ap.add_argument("--parts", default="scatter,resolution,pv_resolution,throughput", help="comma list of parts to run")
     ap.add_argument("--h5-dir", default=None, help="keep the ensemble HDF5 files here (a rerun resumes them)")
     ap.add_argument("--report-only", action="store_true", help="rewrite ENSEMBLE.md from the JSON")
+    ap.add_argument("--realisations", type=int, default=None,
+                    help="realisations per ensemble instead of the mode's (the first seeds are the same for any "
+                         "count, so a rerun with --h5-dir reuses finished ones)")
     args = ap.parse_args(argv)
 
     data = {}
@@ -644,7 +647,9 @@ def main(argv=None):
     import fftmre
 
     mode = "quick" if args.quick else "full"
-    cfg = MODES[mode]
+    cfg = dict(MODES[mode])
+    if args.realisations:
+        cfg["realisations"] = int(args.realisations)
     h5_dir = args.h5_dir or tempfile.mkdtemp(prefix="fftmre-ensemble-")
     os.makedirs(h5_dir, exist_ok=True)
 
@@ -653,6 +658,7 @@ def main(argv=None):
 
     command = ("python bench/ensemble_study.py" + (" --quick" if args.quick else "")
                + ("" if args.parts == ap.get_default("parts") else f" --parts {args.parts}")
+               + (f" --realisations {args.realisations}" if args.realisations else "")
                + (f" --h5-dir {args.h5_dir}" if args.h5_dir else ""))
     entry = {"commands": {**data.get(mode, {}).get("commands", {}),
                           **{p.strip(): command for p in args.parts.split(",") if p.strip()}},
