@@ -546,19 +546,36 @@ def _say(msg):
 # orchestration
 # ----------------------------------------------------------------------------------------------
 
-def _load():
-    if os.path.exists(RESULTS):
-        with open(RESULTS) as fh:
+def load_json(path):
+    """A benchmark's results file ({} when it does not exist yet)."""
+    if os.path.exists(path):
+        with open(path) as fh:
             return json.load(fh)
     return {}
 
 
-def _save(data):
-    os.makedirs(os.path.dirname(RESULTS), exist_ok=True)
-    tmp = RESULTS + ".tmp"
+def store_json(data, path):
+    """Write a results file atomically, so that an interrupted run never leaves half a file."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(data, fh, indent=1)
-    os.replace(tmp, RESULTS)
+    os.replace(tmp, path)
+
+
+def md_table(header, rows):
+    """A markdown table (one string) from a header and rows of printable cells."""
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _load():
+    return load_json(RESULTS)
+
+
+def _save(data):
+    store_json(data, RESULTS)
 
 
 def _machine():
@@ -790,10 +807,7 @@ def _f(x, fmt=".3g", none="-"):
         return str(x)
 
 
-def _table(header, rows):
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
+_table = md_table
 
 
 def _report_iteration(sec):

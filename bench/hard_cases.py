@@ -33,7 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from bench.core import _machine
+from bench.core import _machine, load_json, store_json
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -300,18 +300,11 @@ def _shear_compliance(events, rec):
 # ----------------------------------------------------------------------------------------------
 
 def _load(path=RESULTS):
-    if os.path.exists(path):
-        with open(path) as fh:
-            return json.load(fh)
-    return {}
+    return load_json(path)
 
 
 def _save(data, path=RESULTS):
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1)
-    os.replace(tmp, path)
+    store_json(data, path)
 
 
 

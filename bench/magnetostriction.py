@@ -35,7 +35,7 @@ import time
 import warnings
 
 import numpy as np
-from bench.core import _machine
+from bench.core import _machine, load_json, md_table, store_json
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -188,24 +188,14 @@ def part_mechanical(cfg, repeats):
 # ---------------------------------------------------------------------------------------- report
 
 def _load():
-    if os.path.exists(RESULTS):
-        with open(RESULTS) as fh:
-            return json.load(fh)
-    return {}
+    return load_json(RESULTS)
 
 
 def _store(data):
-    os.makedirs(os.path.dirname(RESULTS), exist_ok=True)
-    tmp = RESULTS + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1)
-    os.replace(tmp, RESULTS)
+    store_json(data, RESULTS)
 
 
-def _table(header, rows):
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
+_table = md_table
 
 
 def _cfg_line(cfg):

@@ -41,6 +41,8 @@ import sys
 import time
 import warnings
 
+from bench.core import load_json, md_table, store_json
+
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -310,24 +312,14 @@ def part_detfv(cfg, relaxation_rows=None):
 # ---------------------------------------------------------------------------------------- report
 
 def _load():
-    if os.path.exists(RESULTS):
-        with open(RESULTS) as fh:
-            return json.load(fh)
-    return {}
+    return load_json(RESULTS)
 
 
 def _store(data):
-    os.makedirs(os.path.dirname(RESULTS), exist_ok=True)
-    tmp = RESULTS + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1)
-    os.replace(tmp, RESULTS)
+    store_json(data, RESULTS)
 
 
-def _table(header, rows):
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
+_table = md_table
 
 
 def _f(v, fmt):
