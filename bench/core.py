@@ -513,7 +513,6 @@ def _run_series(spec, cap, env=None):
     results = []
     t_case = time.perf_counter()
     killed = None
-    buf = ""
     while True:
         left = cap + 30.0 - (time.perf_counter() - t_case)  # +30 s: process start, imports, set-up
         if left <= 0:

@@ -27,7 +27,6 @@ bench/MAGNETOSTRICTION.md. Wall times come from a shared machine (load average r
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys

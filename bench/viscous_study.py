@@ -31,7 +31,6 @@ bench/VISCOUS_STUDY.md.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
