@@ -152,6 +152,27 @@ def save_part(path, mode, part, out, machine=True):
     os.replace(tmp, path)
 
 
+def run_parts(ap, args, bench, path, runners, parts_all, cfg, env=None):
+    """Run the requested parts of a benchmark in order, saving each as it finishes.
+
+    ``env(part)`` gives the environment recorded with a part (default: BENCH_ENV).
+    """
+    mode = "quick" if args.quick else "full"
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    for p in parts:  # every name checked before the first (long) part starts
+        if p not in runners:
+            ap.error(f"unknown part {p!r}; use {', '.join(parts_all)}")
+    for p in parts:
+        t0 = time.perf_counter()
+        out = runners[p](cfg)
+        out["elapsed"] = time.perf_counter() - t0
+        out["command"] = f"python -m bench.{bench}{' --quick' if args.quick else ''} --parts {p}"
+        out["env"] = env(p) if env else dict(BENCH_ENV)
+        save_part(path, mode, p, out)
+        say(f"[{p}] done in {out['elapsed']:.0f} s -> {path}")
+    return 0
+
+
 def fit_power(ns, vals, orders=None):
     """Least-squares fit vals = f_inf + C n^-p over p in a scan; returns (f_inf, C, p, rms residual)."""
     import numpy as np
@@ -658,20 +679,7 @@ def main(argv=None):
                 save_part(RESULTS, mode, p, fn(data[p]), machine=False)
         say(f"re-analysed {RESULTS}")
         return 0
-    cfg = MODES[mode]
-    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
-    for p in parts:
-        if p not in RUNNERS:
-            ap.error(f"unknown part {p!r}; use {', '.join(PARTS)}")
-    for p in parts:
-        t0 = time.perf_counter()
-        out = RUNNERS[p](cfg)
-        out["elapsed"] = time.perf_counter() - t0
-        out["command"] = f"python -m bench.accuracy{' --quick' if args.quick else ''} --parts {p}"
-        out["env"] = dict(BENCH_ENV)
-        save_part(RESULTS, mode, p, out)
-        say(f"[{p}] done in {out['elapsed']:.0f} s -> {RESULTS}")
-    return 0
+    return run_parts(ap, args, "accuracy", RESULTS, RUNNERS, PARTS, MODES[mode])
 
 
 if __name__ == "__main__":

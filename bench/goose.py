@@ -30,7 +30,7 @@ import json
 import sys
 import time
 
-from .accuracy import emit, run_case, save_part, say
+from .accuracy import emit, run_case, run_parts, say
 
 import os
 
@@ -223,20 +223,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--parts", default=",".join(PARTS))
     args = ap.parse_args(argv)
-    mode = "quick" if args.quick else "full"
-    cfg = MODES[mode]
-    for p in [p.strip() for p in args.parts.split(",") if p.strip()]:
-        if p not in RUNNERS:
-            ap.error(f"unknown part {p!r}; use {', '.join(PARTS)}")
-        t0 = time.perf_counter()
-        out = RUNNERS[p](cfg)
-        out["elapsed"] = time.perf_counter() - t0
-        out["command"] = f"python -m bench.goose{' --quick' if args.quick else ''} --parts {p}"
-        from .accuracy import BENCH_ENV
-        out["env"] = dict(BENCH_ENV)
-        save_part(RESULTS, mode, p, out)
-        say(f"[{p}] done in {out['elapsed']:.0f} s -> {RESULTS}")
-    return 0
+    return run_parts(ap, args, "goose", RESULTS, RUNNERS, PARTS, MODES["quick" if args.quick else "full"])
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ import sys
 import tempfile
 import time
 
-from .accuracy import BENCH_ENV, emit, run_case, save_part, say
+from .accuracy import BENCH_ENV, emit, run_case, run_parts, say
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results", "timing.json")
@@ -385,19 +385,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--parts", default=",".join(PARTS))
     args = ap.parse_args(argv)
-    mode = "quick" if args.quick else "full"
-    cfg = MODES[mode]
-    for p in [p.strip() for p in args.parts.split(",") if p.strip()]:
-        if p not in RUNNERS:
-            ap.error(f"unknown part {p!r}; use {', '.join(PARTS)}")
-        t0 = time.perf_counter()
-        out = RUNNERS[p](cfg)
-        out["elapsed"] = time.perf_counter() - t0
-        out["command"] = f"python -m bench.timing{' --quick' if args.quick else ''} --parts {p}"
-        out["env"] = dict(BENCH_ENV) if p != "blas" else "see rows"
-        save_part(RESULTS, mode, p, out)
-        say(f"[{p}] done in {out['elapsed']:.0f} s -> {RESULTS}")
-    return 0
+    return run_parts(ap, args, "timing", RESULTS, RUNNERS, PARTS, MODES["quick" if args.quick else "full"],
+                     env=lambda p: dict(BENCH_ENV) if p != "blas" else "see rows")
 
 
 if __name__ == "__main__":
