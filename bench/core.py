@@ -562,6 +562,13 @@ def store_json(data, path):
     os.replace(tmp, path)
 
 
+def machine_line(mach):
+    """One report line describing the machine and versions a result was measured with."""
+    return (f"Machine: {mach.get('cpu', '?')}, {mach.get('cores', '?')} cores; Python {mach.get('python')}, "
+            f"numpy {mach.get('numpy')}, numba {mach.get('numba')}; fftmre commit {mach.get('commit')}"
+            f"{' (plus uncommitted changes in fftmre/)' if mach.get('fftmre_dirty') else ''}; run {mach.get('date')}.")
+
+
 def md_table(header, rows):
     """A markdown table (one string) from a header and rows of printable cells."""
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]

@@ -34,7 +34,7 @@ import time
 import warnings
 
 import numpy as np
-from bench.core import _machine, load_json, md_table, store_json
+from bench.core import _machine, load_json, machine_line, md_table, store_json
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -220,10 +220,7 @@ def write_report(data):
         mach = entry.get("machine", {})
         flag = "" if mode == "full" else " --quick"
         lines += [f"## Mode `{mode}`", "",
-                  f"Machine: {mach.get('cpu', '?')}, {mach.get('cores', '?')} cores; Python {mach.get('python')}, "
-                  f"numpy {mach.get('numpy')}, numba {mach.get('numba')}; fftmre commit {mach.get('commit')}"
-                  f"{' (plus uncommitted changes in fftmre/)' if mach.get('fftmre_dirty') else ''}; "
-                  f"run {mach.get('date')}.", ""]
+                  machine_line(mach), ""]
         ms = entry.get("magnetostriction")
         if ms:
             runs = ms["runs"]

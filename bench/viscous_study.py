@@ -40,7 +40,7 @@ import sys
 import time
 import warnings
 
-from bench.core import load_json, md_table, store_json
+from bench.core import load_json, machine_line, md_table, store_json
 
 import numpy as np
 
@@ -401,10 +401,7 @@ def write_report(data):
         mach = entry.get("machine", {})
         flag = "" if mode == "full" else " --quick"
         lines += [f"## Mode `{mode}`", "",
-                  f"Machine: {mach.get('cpu', '?')}, {mach.get('cores', '?')} cores; Python {mach.get('python')}, "
-                  f"numpy {mach.get('numpy')}, numba {mach.get('numba')}; fftmre commit {mach.get('commit')}"
-                  f"{' (plus uncommitted changes in fftmre/)' if mach.get('fftmre_dirty') else ''}; run "
-                  f"{mach.get('date')}.", "",
+                  machine_line(mach), "",
                   f"Common choices: matrix of Table 1 (mu = 1.03 kPa, mu_v = 1.52 kPa, tau_v = 0.22 kPa s, "
                   f"incompressible), particles incompressible with the shear modulus capped at "
                   f"{cfg['contrast']:g} x the matrix's (elastic, non-magnetic: no field in this study), `fe`, "
