@@ -70,6 +70,8 @@ MODES = {
 MAG_H = 2.0e5  # A/m
 MAG_TOL = 1e-6
 
+MAX_N = 256  # largest cubic grid a 24 GB machine holds for a mechanics solve (~1.2 kB per voxel)
+
 SMALL_STRETCH = 0.99  # first step: 1 % compression, where the small-strain modulus is read
 
 
@@ -408,6 +410,87 @@ def _bias_notes(res_rows, what):
     return notes
 
 
+def _order_fit(rows, key="P33_final_by_seed"):
+    """Observed order p and constant a of Q(n) = Q* (1 + a n^-p) from the three finest grids, paired by seed.
+
+    The differences to the finest grid, d_i = <Q_i / Q_f - 1> over common seeds, fix p through
+    d_1 / d_2 = (n_1^-p - n_f^-p) / (n_2^-p - n_f^-p) (bisection) and then a. Returns None when the
+    differences do not shrink monotonically (no asymptotic range yet).
+    """
+    if len(rows) < 3:
+        return None
+    r1, r2, rf = rows[-3], rows[-2], rows[-1]
+    d = []
+    for r in (r1, r2):
+        common = [s for s in r.get(key, {}) if s in rf.get(key, {})]
+        if len(common) < 2:
+            return None
+        d.append(float(np.mean([r[key][s] / rf[key][s] - 1.0 for s in common])))
+    n1, n2, nf = r1["n"], r2["n"], rf["n"]
+    if d[0] * d[1] <= 0 or abs(d[0]) <= abs(d[1]):
+        return None
+    ratio = d[0] / d[1]
+
+    def g(p):
+        return (n1 ** -p - nf ** -p) / (n2 ** -p - nf ** -p) - ratio
+
+    lo, hi = 0.05, 6.0
+    if g(lo) * g(hi) > 0:
+        return None
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if g(lo) * g(mid) > 0 else (lo, mid)
+    p = 0.5 * (lo + hi)
+    a = d[1] / (n2 ** -p - nf ** -p)
+    return {"p": p, "a": a, "grids": (n1, n2, nf), "d": d, "error_finest": a * nf ** -p}
+
+
+def _one_percent_notes(d):
+    """Grid and realisations for a 1 % answer: 0.5 % discretisation bias (fitted order) + 0.5 % CI half-width."""
+    notes = []
+    for part, what in (("resolution", "plain"), ("pv_resolution", "partial-volume")):
+        rows = sorted(d.get(part, []), key=lambda r: r["n"])
+        fit = _order_fit(rows)
+        if fit is None:
+            continue
+        rf = rows[-1]
+        if fit["p"] < 0.8:
+            notes.append(
+                f"Voxels for a 1 % answer, fitted ({what} voxelisation, 20 particles, final P33): the paired "
+                f"differences to n = {rf['n']} ({100 * fit['d'][0]:+.2f} % at n = {fit['grids'][0]}, "
+                f"{100 * fit['d'][1]:+.2f} % at n = {fit['grids'][1]}) give an observed order p = {fit['p']:.2f}, "
+                "below the first order of a stair-cased interface: these grids are not in the asymptotic range "
+                "(voxel bridges between close particles open and close as n changes), so no grid for 1 % is "
+                "predicted from them.")
+            continue
+        walls = [(r["n"], r["wall_per_realisation_s"]) for r in rows if r.get("wall_per_realisation_s")]
+        beta = (np.polyfit(np.log([w[0] for w in walls]), np.log([w[1] for w in walls]), 1)[0]
+                if len(walls) >= 2 else 3.0)
+        parts = []
+        for tb in (0.01, 0.005):
+            n_t = (abs(fit["a"]) / tb) ** (1.0 / fit["p"])
+            n_t = int(math.ceil(min(n_t, 1e4) / 8.0) * 8)  # FFT-friendly grids
+            wall_t = rf["wall_per_realisation_s"] * (n_t / rf["n"]) ** beta
+            parts.append((tb, n_t, wall_t))
+        cv = rf.get("cv_P33_final")
+        k05 = int(math.ceil((1.96 * cv / 0.005) ** 2)) if cv else None
+        (t1, n1, w1), (t2, n2, w2) = parts
+        notes.append(
+            f"Voxels for a 1 % answer, fitted ({what} voxelisation, 20 particles, final P33): the paired differences "
+            f"to n = {rf['n']} ({100 * fit['d'][0]:+.2f} % at n = {fit['grids'][0]}, {100 * fit['d'][1]:+.2f} % at "
+            f"n = {fit['grids'][1]}) give an observed order p = {fit['p']:.2f} and an error of "
+            f"{100 * fit['error_finest']:+.2f} % at n = {rf['n']}; the discretisation error falls to 1 % at "
+            f"n = {n1} and to 0.5 % at n = {n2} (rounded up to a multiple of 8). The wall time per realisation "
+            f"grows like n^{beta:.2f} over the grids measured, so one realisation costs ~{w1:.0f} s at n = {n1} and "
+            f"~{w2:.0f} s at n = {n2} (this machine, 1 thread)"
+            + (f"; with cv = {100 * cv:.1f} % a 0.5 % CI half-width needs {k05} realisations, so a 1 % total "
+               f"(0.5 % bias + 0.5 % statistics) answer costs ~{k05 * w2 / 3600:.1f} CPU h at n = {n2}" if k05 else "")
+            + ". Predicted from the fit, not measured beyond the finest grid"
+            + (f"; n = {n2} is beyond the ~{MAX_N}^3 that 24 GB hold at ~1.2 kB per voxel (fourier mechanics)"
+               if n2 > MAX_N else "") + ".")
+    return notes
+
+
 def _extrapolation_notes(d):
     """First-order (p = 1) Richardson estimate of the means from the two finest grids of both voxelisations.
 
@@ -448,7 +531,7 @@ def _extrapolation_notes(d):
            for r in rows["pv_resolution"] if r["n"] in pl and r.get("cv_P33_final") and pl[r["n"]].get("cv_P33_final")
            and r.get("cv_M3") and pl[r["n"]].get("cv_M3")]
     if cmp:
-        out.append("Scatter (cv of the final P33) of the same 8 arrangements, plain vs partial-volume voxelisation: "
+        out.append("Scatter (cv of the final P33) of the same arrangements, plain vs partial-volume voxelisation: "
                    + "; ".join(cmp) + ". The extra plain-voxel scatter is consistent with voxel bridges between "
                    "close particles (the outliers above), which interface phases make softer; this was not isolated.")
     return out
@@ -500,6 +583,7 @@ def _auto_notes(d):
     for part, what in (("resolution", "plain voxelisation"), ("pv_resolution", "partial volume")):
         notes += _bias_notes(sorted(d.get(part, []), key=lambda r: r["n"]), what)
     notes += _extrapolation_notes(d)
+    notes += _one_percent_notes(d)
     sc = [r for r in d.get("scatter", []) if r.get("mu_eff_mean") is not None]
     if sc:
         notes.append("Mean small-strain modulus against mu (1-c)^-5/2 (rigid particles, Lopez-Pamies et al. 2013): "
@@ -628,6 +712,9 @@ def main(argv=None):
     ap.add_argument("--parts", default="scatter,resolution,pv_resolution,throughput", help="comma list of parts to run")
     ap.add_argument("--h5-dir", default=None, help="keep the ensemble HDF5 files here (a rerun resumes them)")
     ap.add_argument("--report-only", action="store_true", help="rewrite ENSEMBLE.md from the JSON")
+    ap.add_argument("--resolutions", default=None,
+                    help="comma list of grids for the resolution parts instead of the mode's (rows of other grids "
+                         "already in the JSON are kept)")
     ap.add_argument("--realisations", type=int, default=None,
                     help="realisations per ensemble instead of the mode's (the first seeds are the same for any "
                          "count, so a rerun with --h5-dir reuses finished ones)")
@@ -650,6 +737,8 @@ def main(argv=None):
     cfg = dict(MODES[mode])
     if args.realisations:
         cfg["realisations"] = int(args.realisations)
+    if args.resolutions:
+        cfg["resolutions"] = [int(v) for v in args.resolutions.split(",") if v.strip()]
     h5_dir = args.h5_dir or tempfile.mkdtemp(prefix="fftmre-ensemble-")
     os.makedirs(h5_dir, exist_ok=True)
 
@@ -658,6 +747,7 @@ def main(argv=None):
 
     command = ("python bench/ensemble_study.py" + (" --quick" if args.quick else "")
                + ("" if args.parts == ap.get_default("parts") else f" --parts {args.parts}")
+               + (f" --resolutions {args.resolutions}" if args.resolutions else "")
                + (f" --realisations {args.realisations}" if args.realisations else "")
                + (f" --h5-dir {args.h5_dir}" if args.h5_dir else ""))
     entry = {"commands": {**data.get(mode, {}).get("commands", {}),
@@ -674,6 +764,10 @@ def main(argv=None):
             ap.error(f"unknown part {p!r}; choose from {sorted(funcs)}")
         previous = list(data.get(mode, {}).get(p, [])) + (list(entry.get("scatter", [])) if p == "resolution" else [])
         entry[p] = funcs[p](cfg, h5_dir, log, previous)
+        if p in ("resolution", "pv_resolution"):  # keep the grids this run did not touch
+            done = {r["n"] for r in entry[p]}
+            entry[p] = sorted(entry[p] + [r for r in data.get(mode, {}).get(p, []) if r["n"] not in done],
+                              key=lambda r: r["n"])
     entry["wall_time_s"] = time.perf_counter() - t0
     # the solves run in child processes: count their CPU time too
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
