@@ -61,7 +61,10 @@ MODES = {
     # timings, not run yet
     "full": dict(n=32, particles=[5, 10, 20, 40], realisations=10, volume_fraction=0.2, contrast=1e2,
                  discretization="fourier", tol=1e-5, final_stretch=0.8, increments=4,
-                 resolutions=[16, 24, 32], throughput_n=64, throughput_realisations=4),
+                 resolutions=[16, 24, 32], throughput_n=64, throughput_realisations=4,
+                 # one realisation at 32^3 took 27-389 s on the loaded machine, one ran > 45 min: a
+                 # realisation over the budget is recorded as failed (reason wall_time) and counted
+                 max_wall_time=900.0),
 }
 
 # magnetization of every realisation: solve_magnetic on the undeformed RVE with the paper's
@@ -148,7 +151,9 @@ def run_ensemble(cfg, n, particles, realisations, h5_dir, tag, workers=None, bas
     steps = steps or uniaxial_steps(cfg["final_stretch"], cfg["increments"])
     res = ensemble(gen, materials(cfg["contrast"], pv), steps,
                    seeds=default_seeds(realisations, base_seed=base_seed), out=out, workers=workers,
-                   solve_options=dict(discretization=cfg["discretization"], tol=cfg["tol"]), on_result=ran.append)
+                   solve_options=dict(discretization=cfg["discretization"], tol=cfg["tol"],
+                                      **({"max_wall_time": cfg["max_wall_time"]} if cfg.get("max_wall_time") else {})),
+                   on_result=ran.append)
     wall = time.perf_counter() - t0
     return res, wall, (load0, os.getloadavg()[0]), len(ran)
 

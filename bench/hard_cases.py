@@ -120,8 +120,22 @@ def worker(name, size, path, threads=None):
     log.setLevel(logging.INFO)
     log.propagate = False
 
+    def stretch_range(res):
+        """Smallest and largest principal stretch over the matrix voxels (phase 0) of the current state."""
+        try:
+            f = res.current_fields()
+        except Exception:  # pragma: no cover - fields unavailable: the range is evidence only
+            return None, None
+        F = np.asarray(f["F"]).reshape(-1, 3, 3)
+        m = np.asarray(f["phase"]).ravel() == 0
+        if not m.any():
+            return None, None
+        lam = np.sqrt(np.clip(np.linalg.eigvalsh(np.einsum("nji,njk->nik", F[m], F[m])), 0.0, None))
+        return float(lam.min()), float(lam.max())
+
     def on_increment(res, k):
-        emit(event="increment", k=k, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
+        lo, hi = stretch_range(res)
+        emit(event="increment", k=k, stretch_min=lo, stretch_max=hi, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
              cutbacks=int(res.cutbacks[-1]), wall=float(res.wall_time[-1]), residual=float(res.residual[-1]),
              J=float(res.max_J_error[-1]), F=np.asarray(res.F[-1]).tolist(), P=np.asarray(res.P[-1]).tolist())
 
@@ -270,6 +284,13 @@ def evidence(rec, events, last_k):
                          f"voxels squeezed between near-rigid particles)")
         if all(y > x for x, y in zip(eq, eq[1:])) and eq[-1] > 1e-3:
             notes.append(f"equilibrium residual grew over the last 4 Newton iterations, {eq[0]:.1e} to {eq[-1]:.1e}")
+    incs = [e for e in events if e["event"] == "increment" and e.get("stretch_min") is not None]
+    if incs:
+        e = incs[-1]
+        prev = (f" ({incs[-2]['stretch_min']:.2f} to {incs[-2]['stretch_max']:.2f} at increment {incs[-2]['k']})"
+                if len(incs) > 1 else "")
+        notes.append(f"matrix principal stretches at the last converged increment ({e['k']}): {e['stretch_min']:.2f} "
+                     f"to {e['stretch_max']:.2f}{prev}")
     if newton:
         e = newton[-1]
         notes.append(f"last Newton iterate: equilibrium {e['eq']:.1e}, |J-1| {e['J']:.1e}, stress {e['stress']:.1e}")

@@ -67,9 +67,9 @@ CRASHED = "crashed"
 FORMAT = "fftmre.ensemble"
 FORMAT_VERSION = 1
 
-# solve() options that change only round-off or logging, not the physics: a file may be resumed
-# with different values of these
-_NON_PHYSICAL_OPTIONS = ("verbose", "on_increment", "planner", "fft_backend")
+# solve() options that change only round-off, logging or the time allowed, not the physics of a
+# converged realisation: a file may be resumed with different values of these
+_NON_PHYSICAL_OPTIONS = ("verbose", "on_increment", "planner", "fft_backend", "max_wall_time")
 
 # BLAS libraries thread 1-D dot products above ~1e4 entries, and a threaded sum rounds
 # differently; one BLAS thread per worker (Dask's nanny sets the same) keeps results identical

@@ -11,7 +11,8 @@ ready for ``fftmre.solve(rve, materials, steps, **options)``. Three sizes:
   capped (10-1000 x the matrix's); the ``contrast8e7_*`` cases keep the real modulus with a 5 %
   compression.
 - ``"quick"``: the paper's loads (20 % compression, field ramps to the target, shear to F_max = 0.3)
-  in a few increments on 8^3 grids (12^3 for random RVEs and the chain), the particle modulus
+  in a few increments on 8^3 grids (12^3 for random RVEs, the chain and the real-contrast BCC and
+  FCC lattices), the particle modulus
   capped at 1e3 x the matrix's as in the small :mod:`fftmre.scenes` (the ``contrast8e7_*`` cases:
   the real one). What ``python -m bench.hard_cases --quick`` runs, each case under a wall-clock cap.
 - ``"paper"``: the grids, loads and materials of the reference study (particle modulus of Table 1,
@@ -171,11 +172,14 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
     default mixed formulation (MINRES; the CI-size non-SC cases fail fast in penalty form).
 
     paper: 32^3 lattices / 64^3 random (30 spheres, min gap 0.1 r), 20 % in 20 increments.
-    quick: 8^3 lattices / 12^3 random (5 spheres), 20 % in 4 increments.
+    quick: 8^3 SC / 12^3 BCC, FCC and random (5 spheres), 20 % in 4 increments. At 8^3 the BCC
+    and FCC spheres (radius 2.3 and 2.0 voxels) leave per-voxel J = 1 constraints that only
+    particle strain can satisfy at second order in the increment: |J-1| stalls near 1e-5 at the
+    real contrast, while 12^3 and 16^3 converge in 16-20 Newton iterations (bench/STABILITY.md).
     ci: 8^3 (random: 4 spheres), 5 % in one increment; must converge on SC.
     """
     m = microstructure.lower()
-    n = _pick(size, 8, 12 if m == "random" else 8, 64 if m == "random" else 32)
+    n = _pick(size, 8, 8 if m == "sc" else 12, 64 if m == "random" else 32)
     if m == "random":  # a plain draw (seed 1); the closest-pair packings are the close_particles cases
         rve = _quiet(random_spheres, n, _pick(size, 4, 5, 30), volume_fraction, min_gap=0.1, seed=1)
         rve.info["min_gap_voxels"] = min_surface_gap(rve)

@@ -69,7 +69,7 @@ FIELD_NAMES = ("F", "P", "P_mech", "pressure", "J", "phase", "u", "H", "B", "b",
 WAVEFORMS = ("linear", "sine")
 # solve() options that only steer the numerics (a resumed run may change them)
 NUMERICAL_CONTROLS = ("tol", "tol_J", "max_newton", "max_krylov", "max_cutbacks", "threads", "fft_backend",
-                      "planner", "verbose", "penalty")
+                      "planner", "verbose", "penalty", "max_wall_time")
 # solve() options the scene layer sets itself
 MANAGED_OPTIONS = ("fields", "on_increment", "restart")
 # A quasi-static step (duration = inf) in a run with an active viscous branch is given this many
@@ -1208,7 +1208,7 @@ def _solve_parameters():
 _SOLVER_CHOICES = {"discretization": ("fe", "fourier"), "incompressibility": ("mixed", "penalty"),
                    "viscous_update": ("backward_euler", "exponential"), "verbose": (0, 1, 2),
                    "stress_measure": ("paper", "danas")}
-_SOLVER_POSITIVE = ("tol", "tol_J", "penalty")
+_SOLVER_POSITIVE = ("tol", "tol_J", "penalty", "max_wall_time")
 _SOLVER_INT = {"max_newton": 1, "max_krylov": 1, "max_cutbacks": 0, "threads": 1}
 
 

@@ -251,6 +251,18 @@ def test_non_convergence_is_recorded_with_the_reason_and_retried_on_request(tmp_
     assert len(ran) == 2
 
 
+def test_a_realisation_over_its_wall_time_budget_is_recorded_and_the_others_finish(tmp_path):
+    """solve_options max_wall_time: a slow realisation is recorded (reason wall_time), not waited for."""
+    path = tmp_path / "budget.h5"
+    res = ensemble(GENERATOR, MATERIALS, STEPS, realisations=2, out=path, workers=1,
+                   solve_options=dict(OPTIONS, max_wall_time=1e-6))
+    assert res.status == [FAILED, FAILED]
+    assert {r.reason for r in res.realisations} == {"wall_time"}
+    ok = ensemble(GENERATOR, MATERIALS, STEPS, realisations=2, out=tmp_path / "ok.h5", workers=1,
+                  solve_options=dict(OPTIONS, max_wall_time=600.0))
+    assert all(s != FAILED for s in ok.status)
+
+
 # ---- Dask ----------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -52,3 +52,26 @@ def test_truncated_cg_returns_a_descent_direction_on_negative_curvature():
     assert info.negative_curvature and not info.breakdown and not info.converged
     assert np.linalg.norm(x) > 0 and b @ x > 0
     assert 0.5 * x @ A @ x - b @ x < 0.0
+
+
+def test_checked_minres_reports_the_true_residual_and_keeps_the_plain_answer():
+    """check > 0: info.residual is ||b - A x||_M of the returned x, even where the recursion drifts."""
+    A, D, b = _system(True, n=120)
+    x0, i0 = minres(lambda v: A @ v, b, lambda r: D @ r, rtol=1e-10, maxiter=2000, check=0)
+    x1, i1 = minres(lambda v: A @ v, b, lambda r: D @ r, rtol=1e-10, maxiter=2000, check=50)
+    assert i1.converged and i1.iterations == i0.iterations
+    assert np.allclose(x1, x0, rtol=1e-12, atol=1e-14)
+    # an operator that is not quite symmetric breaks MINRES's recursive residual estimate
+    rng = np.random.default_rng(5)
+    E = rng.standard_normal(A.shape)
+    for eps in (0.1, 1.0):
+        Ab = A + eps * (E - E.T)
+        xs = {}
+        for check in (0, 50):
+            x, info = minres(lambda v: Ab @ v, b, lambda r: D @ r, rtol=1e-10, maxiter=2000, check=check)
+            r = b - Ab @ x
+            xs[check] = (np.sqrt(r @ D @ r), info)
+        true, info = xs[50]
+        assert abs(info.residual - true) <= 1e-8 * true
+        assert true <= 1.0001 * xs[0][0]  # the best iterate: never worse than the plain recursion
+        assert abs(xs[0][1].residual - xs[0][0]) > 0.1 * xs[0][0]  # the plain estimate was off

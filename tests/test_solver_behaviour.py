@@ -98,6 +98,28 @@ def test_failure_keeps_converged_increments():
     assert "cut-backs" in str(e)
 
 
+def test_wall_time_budget_stops_at_once_and_keeps_converged_increments():
+    """max_wall_time: the increment after the budget ran out stops without cut-backs; the history stays."""
+    import time
+    steps = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=COMPRESS["P"], increments=3)
+    rve = fftmre.lattice("sc", 0.2, 8)
+    full = fftmre.solve(rve, MATS, steps, tol=1e-8)
+
+    def slow(result, k):  # the budget runs out during increment 1's callback
+        if k == 1:
+            time.sleep(1.5)
+
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, MATS, steps, tol=1e-8, max_wall_time=1.0, on_increment=slow)
+    e = err.value
+    assert e.reason == "wall_time" and e.increment == 2 and e.iteration == 0
+    assert "max_wall_time" in str(e)
+    assert e.result.n_increments == 1 and not e.result.converged
+    assert e.result.P[-1][2, 2] == pytest.approx(full.P[1][2, 2], rel=1e-12)
+    with pytest.raises(ValueError, match="max_wall_time"):
+        fftmre.solve(rve, MATS, steps, max_wall_time=0)
+
+
 def test_cutback_gives_the_same_answer_as_small_increments():
     rve = fftmre.lattice("sc", 0.2, 8)
     step = lambda k: Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.85]], P=COMPRESS["P"], increments=k)  # noqa

@@ -8,7 +8,8 @@ class ConvergenceError(RuntimeError):
     Attributes
     ----------
     reason : str          short machine-readable cause ("nonfinite", "negative_jacobian",
-                          "stagnation", "divergence", "max_iterations", "krylov")
+                          "stagnation", "divergence", "max_iterations", "krylov",
+                          "wall_time")
     increment : int       1-based nominal increment where it stopped
     iteration : int       Newton iteration of the last failure
     voxel : tuple | None  grid index of the offending voxel, where one is known

@@ -353,6 +353,7 @@ class NewtonOptions:
         self.krylov_tol_max = float(krylov_tol_max)
         self.retry_krylov_tol_max = float(retry_krylov_tol_max)
         self.retry = False  # set by the stepping between a failed attempt and the end of its increment
+        self.deadline = None  # time.perf_counter() value after which no Newton iteration starts
         self.max_krylov = int(max_krylov)
         self.line_search = int(line_search)
         self.stagnation = int(stagnation)
@@ -404,6 +405,8 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     best = math.inf
     stalled = 0
     for it in range(opts.max_newton + 1):
+        if opts.deadline is not None and time.perf_counter() > opts.deadline:
+            raise NewtonFailure("wall_time", "the wall-clock budget (max_wall_time) ran out", it)
         R, info = problem.evaluate(problem.u, problem.p, Fbar)
         if not np.all(np.isfinite(R)):
             bad = ~np.isfinite(problem.P).all(axis=(1, 2, 3))

@@ -116,28 +116,31 @@ class KrylovInfo:
         self.negative_curvature = False
 
 
-def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
-    """Preconditioned MINRES for symmetric (indefinite) A with SPD preconditioner M.
-
-    Stops when the M-norm of the residual falls below rtol times that of b.
-    Returns (x, KrylovInfo).
-    """
+def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
+    """One MINRES recursion from x0 (A, M already in (x, out) form). Every ``check`` iterations (and
+    where the recursion claims convergence) the true residual b - A x is measured in the M-norm; the
+    best iterate is kept. Returns (x, info, tracking): ``tracking`` is False when the recursion was
+    abandoned because it no longer followed the true residual, and ``x`` is then the best iterate."""
     n = b.size
     info = KrylovInfo()
-    A, M = _with_out(A), _with_out(M)
     x, r1 = _start(A, b, x0)
     y = M(r1, _empty(n))
     beta1 = float(r1 @ y)
     if beta1 < 0:
         info.breakdown = "preconditioner is not positive definite"
-        return x, info
+        return x, info, True
     beta1 = math.sqrt(beta1)
     info.initial = beta1
     if beta1 == 0.0:
         info.converged, info.residual = True, 0.0
-        return x, info
+        return x, info, True
     oldb, beta, dbar, epsln, phibar = 0.0, beta1, 0.0, 0.0, beta1
     cs, sn = -1.0, 0.0
+    best_x, best, rt, zt = None, math.inf, None, None
+    if check:
+        best_x, best = _copy(x), beta1
+        rt, zt = _empty(n), _empty(n)
+    tracking = True
     w = _zeros(n)
     w1 = _zeros(n)
     w2 = _zeros(n)
@@ -175,13 +178,94 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None):
         if not math.isfinite(phibar):
             info.breakdown = "non-finite residual"
             break
-        if phibar <= rtol * beta1:
+        done = phibar <= rtol * beta1 or beta == 0.0  # beta = 0: exact invariant subspace
+        if check and (done or k % check == 0):
+            A(x, rt)
+            np.subtract(b, rt, out=rt)
+            M(rt, zt)
+            true = math.sqrt(max(float(rt @ zt), 0.0))
+            if true < best:
+                best = true
+                best_x[...] = x
+            if done and true > 10.0 * max(rtol * beta1, phibar) or \
+                    not done and true > drift * phibar and true > 1.5 * best:
+                # rounding has decoupled the recursion from the true residual (it keeps falling
+                # while b - A x grows: MINRES's gap grows like eps kappa^2): the rest is noise
+                tracking = False
+                x[...] = best_x
+                info.residual = best
+                break
+        if done:
             info.converged = True
             break
-        if beta == 0.0:  # exact invariant subspace: x is the solution
-            info.converged = True
-            break
-    return x, info
+    return x, info, tracking
+
+
+def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None, check=50, drift=2.0):
+    """Preconditioned MINRES for symmetric (indefinite) A with SPD preconditioner M.
+
+    Stops when the M-norm of the residual falls below rtol times that of b.
+    Returns (x, KrylovInfo).
+
+    ``check`` > 0: every ``check`` iterations, and where the recursion claims convergence, the true
+    residual b - A x is computed (one extra A and M product) and the best iterate kept. At stiffness
+    contrast 8e7 the recursive residual of MINRES can keep falling while the true one grows past
+    the right-hand side (BCC 20 %, 8^3: recursive 1e-4, true 35 x |b|; bench/STABILITY.md); the
+    recursion then restarts from the best iterate (residual replacement) and ``info.residual`` is
+    the true residual of the returned iterate, ``info.converged`` that of the true residual.
+    ``check=0``: the plain recursion.
+    """
+    info = KrylovInfo()
+    A, M = _with_out(A), _with_out(M)
+    if not check:
+        x, info, _ = _minres_cycle(A, b, M, rtol, maxiter, x0, 0, drift)
+        return x, info
+    n = b.size
+    z = _empty(n)
+    M(b, z)
+    target = rtol * math.sqrt(max(float(b @ z), 0.0))
+    x, used, start = (None if x0 is None else _copy(x0)), 0, math.inf
+    while True:
+        x, ci, tracking = _cycle_to(A, b, M, target, maxiter - used, x, check, drift)
+        used += ci.iterations
+        if math.isnan(info.initial):
+            info.initial = ci.initial
+        info.iterations, info.residual, info.breakdown = used, ci.residual, ci.breakdown
+        info.converged = ci.converged or ci.residual <= target
+        if info.converged or tracking or ci.breakdown or used >= maxiter or not ci.residual < 0.9 * start:
+            return x, info
+        start = ci.residual
+
+
+def _cycle_to(A, b, M, target, maxiter, x, check, drift):
+    """A checked MINRES cycle on b - A x to the absolute M-norm ``target``; returns (x, info, tracking)
+    with ``info.initial`` the M-norm of b and ``info.residual`` the true residual of x."""
+    n = b.size
+    r = _empty(n)
+    if x is None:
+        x = _zeros(n)
+        r[...] = b
+    else:
+        A(x, r)
+        np.subtract(b, r, out=r)
+    z = _empty(n)
+    M(r, z)
+    r0 = math.sqrt(max(float(r @ z), 0.0))
+    M(b, z)
+    nb = math.sqrt(max(float(b @ z), 0.0))
+    if r0 <= target or r0 == 0.0:
+        info = KrylovInfo()
+        info.initial, info.residual, info.converged = nb, r0, True
+        return x, info, True
+    dx, info, tracking = _minres_cycle(A, r, M, target / r0, maxiter, None, check, drift)
+    x += dx
+    A(x, r)
+    np.subtract(b, r, out=r)
+    M(r, z)
+    info.residual = math.sqrt(max(float(r @ z), 0.0))
+    info.initial = nb
+    info.converged = info.residual <= 10.0 * target
+    return x, info, tracking
 
 
 def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):

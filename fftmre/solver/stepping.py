@@ -78,7 +78,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
-          pressure_block="diagonal", reference_medium="isotropic"):
+          pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -101,6 +101,12 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         pressure); it conditions the saddle-point system.
     max_cutbacks : int
         How many times an increment may be halved before the solve stops.
+    max_wall_time : float or None
+        Wall-clock budget of the whole solve (s; None: unbounded). Checked before every Newton
+        iteration (each bounded by ``max_krylov``); when it runs out the solve stops at once with a
+        ConvergenceError of reason "wall_time" whose result holds every converged increment (no
+        cut-back: a smaller increment would not be cheaper). For ensembles and batch jobs, where
+        one slow realisation must not hold up the others.
     threads : int, FFT and kernel threads (default: all cores from 32^3 voxels on, one below).
     fft_backend, planner : see :class:`fftmre.grid.Grid`.
     fields : bool
@@ -156,7 +162,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
                       stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
-                      reference_medium=reference_medium)
+                      reference_medium=reference_medium, max_wall_time=max_wall_time)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -165,8 +171,10 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
-           reference_medium="isotropic"):
+           reference_medium="isotropic", max_wall_time=None):
     t_setup = time.perf_counter()
+    if max_wall_time is not None and not (float(max_wall_time) > 0):
+        raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
     materials = _check_materials(materials, phase)
     if stress_measure not in ("paper", "danas"):
         raise ValueError(f"stress_measure must be 'paper' or 'danas', got {stress_measure!r}")
@@ -208,6 +216,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
                           magnetic=magnetic, magnetic_precond=mprecond)
     opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling)
+    if max_wall_time is not None:
+        opts.deadline = t_setup + float(max_wall_time)
 
     result = Result()
     result.info = {
@@ -304,6 +314,16 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                 except NewtonFailure as fail:
                     _restore(problem, snapshot)
+                    if fail.reason == "wall_time":
+                        result.converged = False
+                        result.error = (f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}")
+                        result.info["total_time"] = time.perf_counter() - t_setup
+                        result.finalize()
+                        raise ConvergenceError(
+                            result.error + ". The result holds every converged increment; raise max_wall_time "
+                            "or restart from result.checkpoint().",
+                            reason="wall_time", increment=k_inc, iteration=fail.iteration,
+                            result=result) from None
                     opts.retry = True
                     agg["cutbacks"] += 1
                     successes = 0
