@@ -23,8 +23,9 @@ timestep       ramp (0.1 s) and hold (0.4 s) to F33 = 0.9 of the SC 20 % cell wi
                x1, x2, x4, x8 (x16 full): first order shown. Quick: 8^3 fourier, particles capped at
                1e1; full: 12^3 fe, cap 1e2; backward Euler and the exponential update in both.
 cap            particle stiffness cap 1e1..8e7 x the matrix modulus against the 8e7 answer for a
-               SMALL load (12^3, 2 % compression; 20 % at contrast >= 1e5 does not finish in
-               reasonable time today): what converges, iterations, time.
+               SMALL load (12^3, 2 % compression): what converges, iterations, time.
+cap_large      the same sweep at the paper's 20 % compression in 4 increments (8^3 quick, 12^3
+               full), where the column gaps close and the cap costs far more accuracy.
 
 Voxelised volume fractions differ from 0.2 by up to several % on small grids, which moves a
 modulus by more than the discretization error; the modulus and magnetostriction series are
@@ -55,7 +56,7 @@ MATRIX_MU = 1.03e3
 # default, 0.15 s with this); bench/timing.py --parts blas measures the effect. numba and FFTW threads
 # are not affected.
 BENCH_ENV = {"OPENBLAS_NUM_THREADS": "1"}
-PARTS = ("permeability", "modulus", "magnetostriction", "tolerance", "timestep", "cap")
+PARTS = ("permeability", "modulus", "magnetostriction", "tolerance", "timestep", "cap", "cap_large")
 
 MODES = {
     "quick": dict(
@@ -66,7 +67,8 @@ MODES = {
         krylov_values=[3e-1, 1e-1, 1e-2, 1e-3], krylov_discs=["fe"],
         ts_n=8, ts_factors=[1, 2, 4, 8], ts_methods=["backward_euler", "exponential"], ts_contrast=1e1, ts_disc="fourier",
         cap_n=12, cap_strain=0.02, cap_contrasts=[1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7],
-        cap_series=[("fe", "mixed")], case_cap=240.0),
+        cap_series=[("fe", "mixed")], case_cap=240.0,
+        capl_n=8, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed")]),
     "full": dict(
         perm_sizes=[16, 24, 32, 40, 48, 56, 64, 96, 128], perm_discs=["fe", "fourier"],
         mod_sizes=[10, 12, 14, 16, 20, 24, 28, 30, 36, 40], mod_discs=["fe", "fourier"], mod_sens_n=16,
@@ -76,7 +78,8 @@ MODES = {
         ts_n=12, ts_factors=[1, 2, 4, 8, 16], ts_methods=["backward_euler", "exponential"], ts_contrast=1e2,
         ts_disc="fe",
         cap_n=12, cap_strain=0.02, cap_contrasts=[1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7],
-        cap_series=[("fe", "mixed"), ("fe", "penalty"), ("fourier", "mixed")], case_cap=900.0),
+        cap_series=[("fe", "mixed"), ("fe", "penalty"), ("fourier", "mixed")], case_cap=900.0,
+        capl_n=12, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed")]),
 }
 
 
@@ -459,7 +462,8 @@ def case_cap(spec):
     _warmup(disc)
     rve = _sc(spec["n"])
     for c in spec["contrasts"]:
-        res, rec = _timed_solve(rve, _materials(c), _uniaxial(spec["strain"]), discretization=disc,
+        res, rec = _timed_solve(rve, _materials(c), _uniaxial(spec["strain"], spec.get("increments", 1)),
+                                discretization=disc,
                                 incompressibility=inc, tol=spec["tol"], max_krylov=spec.get("max_krylov", 5000),
                                 max_cutbacks=2)
         rec.update(disc=disc, incompressibility=inc, contrast=c, n=spec["n"], strain=spec["strain"],
@@ -637,8 +641,8 @@ def run_timestep(cfg):
 
 def run_cap(cfg):
     out = {"problem": f"SC 20 %, {cfg['cap_n']}^3, incompressible phases, uniaxial compression "
-                      f"{100 * cfg['cap_strain']:.0f} % in one increment (SMALL load: 20 % compression at contrast "
-                      ">= 1e5 does not finish in reasonable time today), tol 1e-8, max_krylov 5000; error = "
+                      f"{100 * cfg['cap_strain']:.0f} % in one increment (SMALL load; the 20 % compression sweep "
+                      "follows in the next table), tol 1e-8, max_krylov 5000; error = "
                       "P33(cap) / P33(8e7) - 1", "series": []}
     for disc, inc in cfg["cap_series"]:
         spec = {"disc": disc, "incompressibility": inc, "n": cfg["cap_n"], "strain": cfg["cap_strain"],
@@ -655,8 +659,29 @@ def run_cap(cfg):
     return out
 
 
+def run_cap_large(cfg):
+    """The cap sweep at the paper's 20 % compression, where the gaps between particles close."""
+    out = {"problem": f"SC 20 %, {cfg['capl_n']}^3, incompressible phases, uniaxial compression "
+                      f"{100 * cfg['capl_strain']:.0f} % in {cfg['capl_increments']} increments (LARGE load: the "
+                      "column gaps close, so the particles' deformation matters more than at 2 %), tol 1e-8, "
+                      "max_krylov 5000; error = P33(cap) / P33(8e7) - 1", "series": []}
+    for disc, inc in cfg["capl_series"]:
+        spec = {"disc": disc, "incompressibility": inc, "n": cfg["capl_n"], "strain": cfg["capl_strain"],
+                "increments": cfg["capl_increments"], "contrasts": cfg["cap_contrasts"], "tol": 1e-8}
+        res, status, err, el = _series("bench.accuracy", "cap", spec, cfg["case_cap"] * 4, "cap_large")
+        ref = next((r for r in res if r["contrast"] == max(cfg["cap_contrasts"]) and r["converged"]), None)
+        for r in res:
+            if ref is not None and r.get("P33") is not None:
+                r["err_rel"] = r["P33"] / ref["P33"] - 1.0
+        done = {r["contrast"] for r in res}
+        out["series"].append({"disc": disc, "incompressibility": inc, "rows": res, "status": status, "elapsed": el,
+                              "not_run": [c for c in cfg["cap_contrasts"] if c not in done],
+                              "reference_contrast": ref["contrast"] if ref else None})
+    return out
+
+
 RUNNERS = {"permeability": run_permeability, "modulus": run_modulus, "magnetostriction": run_magnetostriction,
-           "tolerance": run_tolerance, "timestep": run_timestep, "cap": run_cap}
+           "tolerance": run_tolerance, "timestep": run_timestep, "cap": run_cap, "cap_large": run_cap_large}
 
 
 def main(argv=None):

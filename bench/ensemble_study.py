@@ -777,6 +777,10 @@ def main(argv=None):
     # the solves run in child processes: count their CPU time too
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     entry["cpu_time_s"] = time.process_time() - cpu0 + ru.ru_utime + ru.ru_stime
+    if os.path.exists(RESULTS):  # another run of this script may have stored its parts meanwhile
+        with open(RESULTS) as fh:
+            data = json.load(fh)
+    entry["commands"] = {**data.get(mode, {}).get("commands", {}), **entry["commands"]}
     data[mode] = {**data.get(mode, {}), **entry}
     os.makedirs(os.path.dirname(RESULTS), exist_ok=True)
     with open(RESULTS, "w") as fh:

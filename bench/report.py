@@ -299,13 +299,13 @@ def report_timestep(acc, L, figs):
     return dt_rec
 
 
-def report_cap(acc, L, figs):
-    sec = acc.get("cap")
+def report_cap(acc, L, figs, key="cap", title="Particle stiffness cap"):
+    sec = acc.get(key)
     if not sec:
         return None
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    L += ["### Particle stiffness cap", "", f"Command: `{sec['command']}`. {sec['problem']}.", ""]
+    L += [f"### {title}", "", f"Command: `{sec['command']}`. {sec['problem']}.", ""]
     rows = []
     rec = {}
     for s in sec["series"]:
@@ -334,7 +334,7 @@ def report_cap(acc, L, figs):
         a.set_xlabel("particle / matrix modulus")
         a.grid(True, which="both", alpha=0.3)
         a.legend(fontsize=8)
-    figs["cap"] = _save(fig, "cap.png")
+    figs[key] = _save(fig, f"{key}.png")
     L += _table(["series", "contrast", "converged", "Newton", "Krylov", "solve (s)", "P33 (Pa)", "error vs 8e7",
                  "max abs(J-1)"], rows)
     L.append("")
@@ -581,6 +581,8 @@ def main(argv=None):
     best_tol = report_tolerance(acc, body, figs) if acc else None
     dt_rec = report_timestep(acc, body, figs) if acc else None
     cap_rec = report_cap(acc, body, figs) if acc else None
+    if acc:
+        report_cap(acc, body, figs, key="cap_large", title="Particle stiffness cap at 20 % compression")
     gbody = []
     report_goose(goose, gbody)
     tbody = []
@@ -659,7 +661,7 @@ def main(argv=None):
           f"![error vs time]({figs.get('error_vs_time')})" if figs.get("error_vs_time") else "", ""]
     L += ["## Accuracy versus wall time", "", f"![error vs n]({figs.get('error_vs_n')})" if figs.get("error_vs_n") else "",
           ""] + body
-    for k in ("tolerance", "timestep", "cap"):
+    for k in ("tolerance", "timestep", "cap", "cap_large"):
         if figs.get(k):
             L += [f"![{k}]({figs[k]})", ""]
     L += gbody
