@@ -639,15 +639,15 @@ def run_timestep(cfg):
     return out
 
 
-def run_cap(cfg):
-    out = {"problem": f"SC 20 %, {cfg['cap_n']}^3, incompressible phases, uniaxial compression "
-                      f"{100 * cfg['cap_strain']:.0f} % in one increment (SMALL load; the 20 % compression sweep "
-                      "follows in the next table), tol 1e-8, max_krylov 5000; error = "
-                      "P33(cap) / P33(8e7) - 1", "series": []}
-    for disc, inc in cfg["cap_series"]:
-        spec = {"disc": disc, "incompressibility": inc, "n": cfg["cap_n"], "strain": cfg["cap_strain"],
+def _cap_sweep(cfg, key, n, strain, increments, series, load):
+    """P33 against the particle/matrix modulus ratio, error relative to the stiffest (8e7) answer."""
+    out = {"problem": f"SC 20 %, {n}^3, incompressible phases, uniaxial compression {100 * strain:.0f} % in "
+                      f"{'one increment' if increments == 1 else f'{increments} increments'} ({load}), tol 1e-8, "
+                      "max_krylov 5000; error = P33(cap) / P33(8e7) - 1", "series": []}
+    for disc, inc in series:
+        spec = {"disc": disc, "incompressibility": inc, "n": n, "strain": strain, "increments": increments,
                 "contrasts": cfg["cap_contrasts"], "tol": 1e-8}
-        res, status, err, el = _series("bench.accuracy", "cap", spec, cfg["case_cap"] * 4, "cap")
+        res, status, err, el = _series("bench.accuracy", "cap", spec, cfg["case_cap"] * 4, key)
         ref = next((r for r in res if r["contrast"] == max(cfg["cap_contrasts"]) and r["converged"]), None)
         for r in res:
             if ref is not None and r.get("P33") is not None:
@@ -657,27 +657,18 @@ def run_cap(cfg):
                               "not_run": [c for c in cfg["cap_contrasts"] if c not in done],
                               "reference_contrast": ref["contrast"] if ref else None})
     return out
+
+
+def run_cap(cfg):
+    return _cap_sweep(cfg, "cap", cfg["cap_n"], cfg["cap_strain"], 1, cfg["cap_series"],
+                      "SMALL load; the 20 % compression sweep follows in the next table")
 
 
 def run_cap_large(cfg):
     """The cap sweep at the paper's 20 % compression, where the gaps between particles close."""
-    out = {"problem": f"SC 20 %, {cfg['capl_n']}^3, incompressible phases, uniaxial compression "
-                      f"{100 * cfg['capl_strain']:.0f} % in {cfg['capl_increments']} increments (LARGE load: the "
-                      "column gaps close, so the particles' deformation matters more than at 2 %), tol 1e-8, "
-                      "max_krylov 5000; error = P33(cap) / P33(8e7) - 1", "series": []}
-    for disc, inc in cfg["capl_series"]:
-        spec = {"disc": disc, "incompressibility": inc, "n": cfg["capl_n"], "strain": cfg["capl_strain"],
-                "increments": cfg["capl_increments"], "contrasts": cfg["cap_contrasts"], "tol": 1e-8}
-        res, status, err, el = _series("bench.accuracy", "cap", spec, cfg["case_cap"] * 4, "cap_large")
-        ref = next((r for r in res if r["contrast"] == max(cfg["cap_contrasts"]) and r["converged"]), None)
-        for r in res:
-            if ref is not None and r.get("P33") is not None:
-                r["err_rel"] = r["P33"] / ref["P33"] - 1.0
-        done = {r["contrast"] for r in res}
-        out["series"].append({"disc": disc, "incompressibility": inc, "rows": res, "status": status, "elapsed": el,
-                              "not_run": [c for c in cfg["cap_contrasts"] if c not in done],
-                              "reference_contrast": ref["contrast"] if ref else None})
-    return out
+    return _cap_sweep(cfg, "cap_large", cfg["capl_n"], cfg["capl_strain"], cfg["capl_increments"],
+                      cfg["capl_series"], "LARGE load: the column gaps close, so the particles' deformation "
+                      "matters more than at 2 %")
 
 
 RUNNERS = {"permeability": run_permeability, "modulus": run_modulus, "magnetostriction": run_magnetostriction,
