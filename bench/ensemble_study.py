@@ -471,28 +471,30 @@ def _one_percent_notes(d):
         walls = [(r["n"], r["wall_per_realisation_s"]) for r in rows if r.get("wall_per_realisation_s")]
         beta = (np.polyfit(np.log([w[0] for w in walls]), np.log([w[1] for w in walls]), 1)[0]
                 if len(walls) >= 2 else 3.0)
-        parts = []
-        for tb in (0.01, 0.005):
-            n_t = (abs(fit["a"]) / tb) ** (1.0 / fit["p"])
-            n_t = int(math.ceil(min(n_t, 1e4) / 8.0) * 8)  # FFT-friendly grids
-            wall_t = rf["wall_per_realisation_s"] * (n_t / rf["n"]) ** beta
-            parts.append((tb, n_t, wall_t))
         cv = rf.get("cv_P33_final")
-        k05 = int(math.ceil((1.96 * cv / 0.005) ** 2)) if cv else None
-        (t1, n1, w1), (t2, n2, w2) = parts
-        notes.append(
-            f"Voxels for a 1 % answer, fitted ({what} voxelisation, 20 particles, final P33): the paired differences "
-            f"to n = {rf['n']} ({100 * fit['d'][0]:+.2f} % at n = {fit['grids'][0]}, {100 * fit['d'][1]:+.2f} % at "
-            f"n = {fit['grids'][1]}) give an observed order p = {fit['p']:.2f} and an error of "
-            f"{100 * fit['error_finest']:+.2f} % at n = {rf['n']}; the discretisation error falls to 1 % at "
-            f"n = {n1} and to 0.5 % at n = {n2} (rounded up to a multiple of 8). The wall time per realisation "
-            f"grows like n^{beta:.2f} over the grids measured, so one realisation costs ~{w1:.0f} s at n = {n1} and "
-            f"~{w2:.0f} s at n = {n2} (this machine, 1 thread)"
-            + (f"; with cv = {100 * cv:.1f} % a 0.5 % CI half-width needs {k05} realisations, so a 1 % total "
-               f"(0.5 % bias + 0.5 % statistics) answer costs ~{k05 * w2 / 3600:.1f} CPU h at n = {n2}" if k05 else "")
-            + ". Predicted from the fit, not measured beyond the finest grid"
-            + (f"; n = {n2} is beyond the ~{MAX_N}^3 that 24 GB hold at ~1.2 kB per voxel (fourier mechanics)"
-               if n2 > MAX_N else "") + ".")
+
+        def grid_for(tb):  # smallest FFT-friendly grid whose fitted discretisation error is <= tb
+            n_t = (abs(fit["a"]) / tb) ** (1.0 / fit["p"])
+            n_t = int(math.ceil(min(max(n_t, 8.0), 1e4) / 8.0) * 8)
+            return n_t, rf["wall_per_realisation_s"] * (n_t / rf["n"]) ** beta
+
+        n1, w1 = grid_for(0.01)
+        text = (f"Voxels for a given accuracy, fitted ({what} voxelisation, 20 particles, final P33): the paired "
+                f"differences to n = {rf['n']} ({100 * fit['d'][0]:+.2f} % at n = {fit['grids'][0]}, "
+                f"{100 * fit['d'][1]:+.2f} % at n = {fit['grids'][1]}) give an observed order p = {fit['p']:.2f} and "
+                f"an error of {100 * fit['error_finest']:+.2f} % at n = {rf['n']}; the discretisation error alone "
+                f"falls to 1 % at n = {n1} (grids rounded up to a multiple of 8). The wall time per realisation "
+                f"grows like n^{beta:.2f} over the grids measured (this machine, 1 thread, loaded).")
+        for total in (0.05, 0.01):  # half of the budget to the bias, half to the 95 % CI half-width
+            n_t, w_t = grid_for(total / 2)
+            k = int(math.ceil((1.96 * cv / (total / 2)) ** 2)) if cv else None
+            text += (f" A {100 * total:g} % answer ({100 * total / 2:g} % bias + {100 * total / 2:g} % statistics) "
+                     f"needs n = {n_t} (~{w_t:.0f} s per realisation)"
+                     + (f" and {max(k, 2)} realisations at cv = {100 * cv:.1f} %: ~{max(k, 2) * w_t / 3600:.2g} CPU h"
+                        if k else "")
+                     + (f" (n = {n_t} is beyond the ~{MAX_N}^3 that 24 GB hold at ~1.2 kB per voxel)"
+                        if n_t > MAX_N else "") + ".")
+        notes.append(text + " Predicted from the fit, not measured beyond the finest grid.")
     return notes
 
 
@@ -640,7 +642,10 @@ def write_report(data):
                 + f". Machine: {d['machine']}; fftmre {d['fftmre_version']}; run {d['date']}.", "",
                 f"Choices: random sequential addition, volume fraction {c['volume_fraction']}, min gap 0.1 r; "
                 f"incompressible neo-Hookean matrix mu = 1 Pa and particles capped at a contrast of "
-                f"{c['contrast']:.0e} (the paper's 8e7 is out of reach, see CORE.md); `{c['discretization']}` "
+                f"{c['contrast']:.0e} (these are the statistics of a {c['contrast']:.0e}-contrast composite: at 20 % "
+                "compression such a cap puts the SC 20 % stress 74 % below the 8e7 one, at 5 % far less; "
+                "REPORT.md, cap sections; 8e7 ensembles at 32^3 do not fit this machine's hours); "
+                f"`{c['discretization']}` "
                 f"discretization, tol {c['tol']:g}, FFTW estimate plans, 1 thread per process; uniaxial compression "
                 f"along 3 with stress-free lateral faces: F33 = {SMALL_STRETCH} in 1 increment, then "
                 f"{c['final_stretch']} in {c['increments']}; {c['realisations']} realisations per row (seeds "

@@ -72,7 +72,9 @@ def worker(name, size, path, threads=None):
         opts["threads"] = threads
     P13 = max((abs(float(s.P_value[0, 2])) for s in steps if not s.F_given[0, 2]), default=0.0)
     emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
-         increments=sum(s.increments for s in steps), voxels=int(np.prod(rve.shape)), P13_target=P13)
+         increments=sum(s.increments for s in steps), voxels=int(np.prod(rve.shape)), P13_target=P13,
+         contact_ratio_end=contact_ratio_at_end(rve, steps),
+         contact_ratio_by_increment=contact_ratios_by_increment(rve, steps))
 
     class Relay(logging.Handler):
         def emit(self, record):
@@ -153,6 +155,51 @@ def worker(name, size, path, threads=None):
     emit(**summary)
     fh.close()
     return 0
+
+
+def contact_ratios_by_increment(rve, steps):
+    """contact_ratio_at_end at the end of every increment of a one-step uniaxial load (else None)."""
+    if len(steps) != 1 or contact_ratio_at_end(rve, steps) is None:
+        return None
+    import numpy as np
+    st = steps[0]
+    k = int(np.flatnonzero(np.diag(st.F_given))[0])
+    lam_end = float(st.F_value[k, k])
+    return [contact_ratio_at_end(rve, steps, 1.0 + (lam_end - 1.0) * j / st.increments)
+            for j in range(1, st.increments + 1)]
+
+
+def contact_ratio_at_end(rve, steps, lam=None):
+    """Closest particle pair at the end of a uniaxial load, as a fraction of the contact distance.
+
+    The centres move affinely with the end-of-load Fbar: the one prescribed diagonal stretch lam and
+    lam^-1/2 laterally (incompressible, stress free); min over pairs and periodic images of
+    |Fbar d| / (r_i + r_j). Below 1, rigid particles would overlap: the matrix alone cannot carry
+    the load, the particles themselves must deform. None when the RVE has no particle geometry
+    or the last step is not of that form.
+    """
+    import numpy as np
+    c = np.asarray(getattr(rve, "centres", np.zeros((0, 3))), float)
+    r = np.asarray(getattr(rve, "radii", np.zeros(0)), float)
+    if c.shape[0] == 0:
+        return None
+    last = steps[-1]
+    given = np.flatnonzero(np.diag(last.F_given))
+    off = last.F_given & ~np.eye(3, dtype=bool)
+    if given.size != 1 or np.any(last.F_value[off] != 0):
+        return None
+    lam = float(last.F_value[given[0], given[0]]) if lam is None else float(lam)
+    F = np.eye(3) * lam ** -0.5
+    F[given[0], given[0]] = lam
+    L = np.asarray(rve.size, float)
+    shifts = np.array([(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)], float) * L
+    best = np.inf
+    for i in range(len(c)):
+        d = (c[None, :, :] - c[i] + shifts[:, None, :]).reshape(-1, 3)
+        rr = np.tile(r + r[i], len(shifts))
+        keep = np.linalg.norm(d, axis=1) > 1e-12 * L.max()
+        best = min(best, float(np.min(np.linalg.norm(d[keep] @ F.T, axis=1) / rr[keep])))
+    return best
 
 
 # ----------------------------------------------------------------------------------------------
@@ -284,6 +331,21 @@ def evidence(rec, events, last_k):
                          f"voxels squeezed between near-rigid particles)")
         if all(y > x for x, y in zip(eq, eq[1:])) and eq[-1] > 1e-3:
             notes.append(f"equilibrium residual grew over the last 4 Newton iterations, {eq[0]:.1e} to {eq[-1]:.1e}")
+    start = next((e for e in events if e["event"] == "start"), {})
+    cr = start.get("contact_ratio_end")
+    by_inc = start.get("contact_ratio_by_increment")
+    k_fail = rec.get("at_increment")
+    cr_fail = by_inc[k_fail - 1] if by_inc and k_fail and 0 < k_fail <= len(by_inc) else None
+    if cr_fail is not None and cr_fail >= 1.0 and cr is not None and cr < 1.0:
+        notes.append(f"the load would bring rigid particles into contact only later (closest pair at {cr:.2f} of "
+                     f"its contact distance at the end of the load, moved affinely), but it fails earlier: at the "
+                     f"end of increment {k_fail} that pair is still at {cr_fail:.2f}")
+    elif cr is not None and cr < 1.0:
+        notes.append(f"the load brings rigid particles into contact: moved affinely with the end-of-load Fbar "
+                     f"(lateral stretch from incompressibility) the closest pair would sit at {cr:.2f} of its contact "
+                     f"distance: unless the particles leave the affine path sideways (buckling; no imperfection is applied "
+                     f"here), the matrix alone cannot accommodate the strain and the near-rigid particles must "
+                     f"deform (a contact problem at the particles' stiffness, not a solver failure)")
     incs = [e for e in events if e["event"] == "increment" and e.get("stretch_min") is not None]
     if incs:
         e = incs[-1]

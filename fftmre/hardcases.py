@@ -271,12 +271,15 @@ def magnetostriction(b=15e-3, size="ci", contrast=None):
     paper's fast ramp, viscous matrix. b = 15, 50, 100 mT and 1 T (particle saturation:
     mu0 |M| = 2.5 T reached locally).
 
-    paper: 32^3, 20 increments, real contrast.  quick: 8^3, 4 increments, contrast 1e3.
+    paper: 32^3, 20 increments, real contrast.  quick: 8^3, 4 increments (20 for 1 T), contrast 1e3.
     ci: 6^3 (sphere diameter 4.4 voxels), 2 increments (1 for 1 T), contrast 1e2.
     """
     rve = _lattice("sc", 0.2, _pick(size, 6, 8, 32))
     big = b > 0.06
-    steps = [_stress_free(0.15, _pick(size, 1 if b >= SATURATION_B else 2, 4, 20), float(b))]
+    # saturation, quick: 50 mT increments, so that the path up to where the column gaps close is
+    # recorded (the matrix's smallest principal stretch is 0.30 at 100 mT on 8^3)
+    sat = b >= SATURATION_B
+    steps = [_stress_free(0.15, _pick(size, 1 if sat else 2, 20 if sat else 4, 20), float(b))]
     opts = _options(size)
     if size == "ci" and big:  # expected to fail at CI size (the stress far above the matrix's modulus): fail fast
         opts.update(max_newton=8, max_krylov=600, max_cutbacks=0)
