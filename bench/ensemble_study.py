@@ -457,6 +457,11 @@ def _one_percent_notes(d):
         rows = sorted(d.get(part, []), key=lambda r: r["n"])
         fit = _order_fit(rows)
         if fit is None:
+            if len(rows) >= 3:
+                notes.append(f"Voxels for a given accuracy ({what} voxelisation, 20 particles, final P33): the paired "
+                             f"differences to n = {rows[-1]['n']} on n = {', '.join(str(r['n']) for r in rows[:-1])} "
+                             "fit no positive order of convergence (they do not shrink like a power of 1/n: voxel "
+                             "bridges between close particles open and close with n), so no grid is predicted.")
             continue
         rf = rows[-1]
         if fit["p"] < 0.8:
