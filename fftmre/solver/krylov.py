@@ -223,10 +223,11 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None, check=50, drift=2.0):
     n = b.size
     z = _empty(n)
     M(b, z)
-    target = rtol * math.sqrt(max(float(b @ z), 0.0))
+    nb = math.sqrt(max(float(b @ z), 0.0))
+    target = rtol * nb
     x, used, start = (None if x0 is None else _copy(x0)), 0, math.inf
     while True:
-        x, ci, tracking = _cycle_to(A, b, M, target, maxiter - used, x, check, drift)
+        x, ci, tracking = _cycle_to(A, b, nb, M, target, maxiter - used, x, check, drift)
         used += ci.iterations
         if math.isnan(info.initial):
             info.initial = ci.initial
@@ -237,22 +238,21 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None, check=50, drift=2.0):
         start = ci.residual
 
 
-def _cycle_to(A, b, M, target, maxiter, x, check, drift):
-    """A checked MINRES cycle on b - A x to the absolute M-norm ``target``; returns (x, info, tracking)
-    with ``info.initial`` the M-norm of b and ``info.residual`` the true residual of x."""
+def _cycle_to(A, b, nb, M, target, maxiter, x, check, drift):
+    """A checked MINRES cycle on b - A x to the absolute M-norm ``target`` (``nb``: the M-norm of b);
+    returns (x, info, tracking) with ``info.initial`` = nb and ``info.residual`` the true residual of x."""
     n = b.size
     r = _empty(n)
+    z = _empty(n)
     if x is None:
         x = _zeros(n)
         r[...] = b
+        r0 = nb
     else:
         A(x, r)
         np.subtract(b, r, out=r)
-    z = _empty(n)
-    M(r, z)
-    r0 = math.sqrt(max(float(r @ z), 0.0))
-    M(b, z)
-    nb = math.sqrt(max(float(b @ z), 0.0))
+        M(r, z)
+        r0 = math.sqrt(max(float(r @ z), 0.0))
     if r0 <= target or r0 == 0.0:
         info = KrylovInfo()
         info.initial, info.residual, info.converged = nb, r0, True

@@ -314,16 +314,10 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                 except NewtonFailure as fail:
                     _restore(problem, snapshot)
-                    if fail.reason == "wall_time":
-                        result.converged = False
-                        result.error = (f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}")
-                        result.info["total_time"] = time.perf_counter() - t_setup
-                        result.finalize()
-                        raise ConvergenceError(
-                            result.error + ". The result holds every converged increment; raise max_wall_time "
-                            "or restart from result.checkpoint().",
-                            reason="wall_time", increment=k_inc, iteration=fail.iteration,
-                            result=result) from None
+                    if fail.reason == "wall_time":  # no cut-back: a smaller increment is not cheaper
+                        raise _stopped(result, t_setup, k_inc, fail,
+                                       f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}",
+                                       "raise max_wall_time or restart from result.checkpoint().") from None
                     opts.retry = True
                     agg["cutbacks"] += 1
                     successes = 0
@@ -331,16 +325,11 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     if verbose:
                         logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
                     if dt_sub < dt_nom / 2 ** max_cutbacks:
-                        result.converged = False
-                        result.error = (f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
-                                        f"{max_cutbacks} cut-backs: {fail.message}")
-                        result.info["total_time"] = time.perf_counter() - t_setup
-                        result.finalize()
-                        raise ConvergenceError(
-                            result.error + ". The result holds every converged increment; try smaller "
-                            "increments, a looser tol, or a capped particle stiffness.",
-                            reason=fail.reason, increment=k_inc, iteration=fail.iteration, voxel=fail.voxel,
-                            result=result) from None
+                        raise _stopped(result, t_setup, k_inc, fail,
+                                       f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
+                                       f"{max_cutbacks} cut-backs: {fail.message}",
+                                       "try smaller increments, a looser tol, or a capped particle "
+                                       "stiffness.") from None
                     continue
                 t = t_next
                 model.accept()
@@ -368,6 +357,16 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         result.info["max_det_Fv_error"] = model.max_det_Fv_error()
     result.info["total_time"] = time.perf_counter() - t_setup
     return result.finalize()
+
+
+def _stopped(result, t_setup, k_inc, fail, error, hint):
+    """Close ``result`` at its last converged increment; the ConvergenceError to raise."""
+    result.converged = False
+    result.error = error
+    result.info["total_time"] = time.perf_counter() - t_setup
+    result.finalize()
+    return ConvergenceError(f"{error}. The result holds every converged increment; {hint}", reason=fail.reason,
+                            increment=k_inc, iteration=fail.iteration, voxel=fail.voxel, result=result)
 
 
 def _checkpoint(problem, model, result, here, n_total):
