@@ -179,8 +179,8 @@ def contact_ratio_at_end(rve, steps, lam=None):
     or the last step is not of that form.
     """
     import numpy as np
-    c = np.asarray(getattr(rve, "centres", np.zeros((0, 3))), float)
-    r = np.asarray(getattr(rve, "radii", np.zeros(0)), float)
+    c = np.asarray(rve.centres, float)
+    r = np.asarray(rve.radii, float)
     if c.shape[0] == 0:
         return None
     last = steps[-1]

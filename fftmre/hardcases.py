@@ -12,9 +12,8 @@ ready for ``fftmre.solve(rve, materials, steps, **options)``. Three sizes:
   compression.
 - ``"quick"``: the paper's loads (20 % compression, field ramps to the target, shear to F_max = 0.3)
   in a few increments on 8^3 grids (12^3 for random RVEs, the chain and the real-contrast BCC and
-  FCC lattices), the particle modulus
-  capped at 1e3 x the matrix's as in the small :mod:`fftmre.scenes` (the ``contrast8e7_*`` cases:
-  the real one). What ``python -m bench.hard_cases --quick`` runs, each case under a wall-clock cap.
+  FCC lattices), the particle modulus capped at 1e3 x the matrix's as in the small
+  :mod:`fftmre.scenes` (the ``contrast8e7_*`` cases: the real one). What ``python -m bench.hard_cases --quick`` runs, each case under a wall-clock cap.
 - ``"paper"``: the grids, loads and materials of the reference study (particle modulus of Table 1,
   81.78 GPa, contrast 7.9e7 over the 1.03 kPa matrix): the list of issue #6 item 1.
 
