@@ -218,7 +218,7 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     from fftmre.solver.krylov import minres
 
     if iters is None:
-        iters = {16: 30, 24: 20, 32: 12, 48: 8, 64: 6, 96: 4, 128: 3}.get(n, 4)
+        iters = {16: 30, 24: 20, 32: 12, 48: 10, 64: 8, 96: 6, 128: 5}.get(n, 5)
     rve = fftmre.lattice("sc", 0.2, n)
     mats = materials_for(contrast)
     t0 = time.perf_counter()
@@ -233,31 +233,44 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     t_eval = time.perf_counter() - t0
     b = -R
     log, count = _record_ffts(problem)
-    A, M = problem.apply, problem.apply_preconditioner
+    M = problem.apply_preconditioner
+    stamps = []
+
+    def A(x, out=None):  # timestamps at every operator call: the steady-state iteration time
+        stamps.append((time.perf_counter(), time.process_time()))
+        return problem.apply(x, out=out)
     # warm-up (compilation / cache load, first-touch of pages)
     minres(A, b, M, rtol=0.0, maxiter=2)
     _fft_floor(g, log, 1)
-    it_times, floor_times, raw_times, ratios, n_its = [], [], [], [], []
+    it_times, floor_times, raw_times, ratios, n_its, call_times = [], [], [], [], [], []
     cpu_ratios = []  # the same ratio in process CPU time: robust to other load on one thread
     finite = True
     for _ in range(rounds):  # interleaved so that both see the same machine load
+        stamps.clear()
         t0 = time.perf_counter()
-        c0 = time.process_time()
         x, kinfo = minres(A, b, M, rtol=0.0, maxiter=iters)
-        c_it = time.process_time() - c0
-        t_it = (time.perf_counter() - t0) / max(kinfo.iterations, 1)
+        call_times.append((time.perf_counter() - t0) / max(kinfo.iterations, 1))
+        # the k iterations call A at stamps[0..k-1] (then once more for the final true residual):
+        # from the first to the k-th call is k - 1 whole iterations, without the per-call set-up
+        # (fresh vectors, the initial and final residuals), which a solve of hundreds of iterations
+        # amortizes and a 5-iteration timing would not
+        k = kinfo.iterations
+        steady = k - 1
+        t_it = (stamps[k - 1][0] - stamps[0][0]) / steady
+        c_it = stamps[k - 1][1] - stamps[0][1]
         c0 = time.process_time()
-        t_fl, fin = _fft_floor(g, log, kinfo.iterations)
+        t_fl, fin = _fft_floor(g, log, steady)
         cpu_ratios.append(c_it / max(time.process_time() - c0, 1e-9))
-        t_fl /= max(kinfo.iterations, 1)
-        t_raw, _ = _fft_floor(g, log, kinfo.iterations, raw=True)
-        t_raw /= max(kinfo.iterations, 1)
+        t_fl /= steady
+        t_raw, _ = _fft_floor(g, log, steady, raw=True)
+        t_raw /= steady
         finite &= fin
         it_times.append(t_it)
         floor_times.append(t_fl)
         raw_times.append(t_raw)
         ratios.append(t_it / t_fl)
-        n_its.append(kinfo.iterations)
+        n_its.append(k)
+    A = problem.apply
     # instrumented run: exclusive time per category
     prof = _Profiler()
     saved = {}
@@ -291,6 +304,7 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
         "ratio": med(ratios), "ratio_all": ratios, "ratio_raw": med(it_times) / med(raw_times),
         "ratio_cpu": med(cpu_ratios), "ratio_cpu_all": cpu_ratios,
         "t_iteration_all": it_times, "t_fft_floor_all": floor_times,
+        "t_per_call_iteration": med(call_times), "timing": "steady state (first to last operator call)",
         "fft_components_per_iteration": count, "fft_calls": [list(x[:3]) for x in log],
         "fft_misaligned_calls": [list(x) for x in log if not (x[3] and x[4])],
         "floor_buffers_finite": finite,

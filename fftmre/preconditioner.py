@@ -18,16 +18,62 @@ import numpy as np
 
 
 @numba.njit(cache=True, parallel=True)
-def apply_hermitian3(Kinv, x, out):
-    """out[:, f] = Kinv[:, :, f] @ x[:, f] for every frequency f (flattened)."""
-    n = x.shape[1]
-    for f in numba.prange(n):
-        a0 = x[0, f]
-        a1 = x[1, f]
-        a2 = x[2, f]
-        out[0, f] = Kinv[0, 0, f] * a0 + Kinv[0, 1, f] * a1 + Kinv[0, 2, f] * a2
-        out[1, f] = Kinv[1, 0, f] * a0 + Kinv[1, 1, f] * a1 + Kinv[1, 2, f] * a2
-        out[2, f] = Kinv[2, 0, f] * a0 + Kinv[2, 1, f] * a1 + Kinv[2, 2, f] * a2
+def apply_hermitian3(Kp, xr, outr):
+    """out[:, f] = K[:, :, f] @ x[:, f] for every frequency f, K Hermitian and packed (see pack_hermitian3).
+
+    x, out: float views (3, 2 nf) of complex (3, nf) arrays (re, im interleaved). Half the memory
+    traffic of the full complex 3x3 per frequency, and no complex arithmetic (which numba does not
+    vectorize here).
+    """
+    n = Kp.shape[1]
+    nchunk = (n + 1023) // 1024
+    for ch in numba.prange(nchunk):
+        for f in range(ch * 1024, min(n, (ch + 1) * 1024)):
+            a0r = xr[0, 2 * f]
+            a0i = xr[0, 2 * f + 1]
+            a1r = xr[1, 2 * f]
+            a1i = xr[1, 2 * f + 1]
+            a2r = xr[2, 2 * f]
+            a2i = xr[2, 2 * f + 1]
+            d0 = Kp[0, f]
+            d1 = Kp[1, f]
+            d2 = Kp[2, f]
+            br = Kp[3, f]  # K01
+            bi = Kp[4, f]
+            cr = Kp[5, f]  # K02
+            ci = Kp[6, f]
+            er = Kp[7, f]  # K12
+            ei = Kp[8, f]
+            # row 0: d0 a0 + K01 a1 + K02 a2
+            outr[0, 2 * f] = d0 * a0r + (br * a1r - bi * a1i) + (cr * a2r - ci * a2i)
+            outr[0, 2 * f + 1] = d0 * a0i + (br * a1i + bi * a1r) + (cr * a2i + ci * a2r)
+            # row 1: conj(K01) a0 + d1 a1 + K12 a2
+            outr[1, 2 * f] = (br * a0r + bi * a0i) + d1 * a1r + (er * a2r - ei * a2i)
+            outr[1, 2 * f + 1] = (br * a0i - bi * a0r) + d1 * a1i + (er * a2i + ei * a2r)
+            # row 2: conj(K02) a0 + conj(K12) a1 + d2 a2
+            outr[2, 2 * f] = (cr * a0r + ci * a0i) + (er * a1r + ei * a1i) + d2 * a2r
+            outr[2, 2 * f + 1] = (cr * a0i - ci * a0r) + (er * a1i - ei * a1r) + d2 * a2i
+
+
+def pack_hermitian3(K):
+    """(3, 3, nf) Hermitian -> (9, nf) float: K00, K11, K22 (real), then re/im of K01, K02, K12."""
+    return np.ascontiguousarray(np.stack([K[0, 0].real, K[1, 1].real, K[2, 2].real,
+                                          K[0, 1].real, K[0, 1].imag, K[0, 2].real, K[0, 2].imag,
+                                          K[1, 2].real, K[1, 2].imag]))
+
+
+def unpack_hermitian3(Kp):
+    """The inverse of :func:`pack_hermitian3`: (9, nf) -> (3, 3, nf) complex."""
+    K = np.empty((3, 3, Kp.shape[1]), dtype=np.complex128)
+    for i in range(3):
+        K[i, i] = Kp[i]
+    K[0, 1] = Kp[3] + 1j * Kp[4]
+    K[0, 2] = Kp[5] + 1j * Kp[6]
+    K[1, 2] = Kp[7] + 1j * Kp[8]
+    K[1, 0] = np.conj(K[0, 1])
+    K[2, 0] = np.conj(K[0, 2])
+    K[2, 1] = np.conj(K[1, 2])
+    return K
 
 
 def reference_stiffness(D, weights, mu0, lam0=0.0, gamma0=0.0):
@@ -132,11 +178,12 @@ class MechanicalPreconditioner:
             K0 = anisotropic_reference_stiffness(D, disc.weights, self.C0, self.G0)
         Kinv = invert_hermitian3(K0)
         Kinv[:, :, 0, 0, 0] = 0.0  # the mean of a fluctuation is zero
-        self.Kinv = Kinv.reshape(3, 3, -1)
+        Kinv = Kinv.reshape(3, 3, -1)
+        self._Kp = pack_hermitian3(Kinv)  # what apply_u reads: 9 doubles per frequency
         B = np.tensordot(disc.weights, D, axes=(0, 0))  # (3, *cshape)
         # the constraint row of the reference: dJ = cbar_ij d_j u_i
         Bf = np.tensordot(self.cbar, B, axes=(1, 0)).reshape(3, -1) if not isotropic else B.reshape(3, -1)
-        S0 = np.einsum("if,ikf,kf->f", Bf, self.Kinv, np.conj(Bf)).real.reshape(grid.cshape)
+        S0 = np.einsum("if,ikf,kf->f", Bf, Kinv, np.conj(Bf)).real.reshape(grid.cshape)
         # modes the voxel-mean divergence cannot see (k = 0, Q1-P0 checkerboards, Nyquist)
         # are floored: they are (near-)null modes of the system and only need a finite weight
         Smax = S0.max() if S0.size > 1 else 1.0
@@ -151,7 +198,12 @@ class MechanicalPreconditioner:
         # contrast 1e3, MINRES to 1e-6 at 20 % compression 869 (spectral) vs 485 (diagonal) iterations.
         # It is also two FFTs cheaper per iteration.
         self.pdiag = (self.s * self.s / Smax).ravel()
-        del D, K0
+        del D, K0, Kinv
+
+    @property
+    def Kinv(self):
+        """The reference inverse K0(k)^-1 (3, 3, n_frequencies), complex (unpacked: a copy)."""
+        return unpack_hermitian3(self._Kp)
 
     def update_reference(self, problem):
         """Replace the isotropic reference by the tangent of the soft phase at the current state.
@@ -214,7 +266,7 @@ class MechanicalPreconditioner:
     def apply_u(self, r, out):
         """out = K0^-1 r for a nodal vector field r (3, n1, n2, n3)."""
         self.grid.rfft(r, self._uh)
-        apply_hermitian3(self.Kinv, self._uh.reshape(3, -1), self._vh.reshape(3, -1))
+        apply_hermitian3(self._Kp, self._uh.reshape(3, -1).view(np.float64), self._vh.reshape(3, -1).view(np.float64))
         self.grid.irfft(self._vh, out)
         return out
 

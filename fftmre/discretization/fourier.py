@@ -8,42 +8,68 @@ from ..materials import neohooke as nh
 from .base import Discretization
 
 
+# The two symbol kernels work on float views of the half spectra (re, im interleaved along the
+# last axis) and write one output component per pass: numba's complex arithmetic on 4-d arrays
+# and three interleaved output streams were 6-10x slower (64^3, one thread: 11.7 -> 1.1 ms).
+
 @numba.njit(cache=True, parallel=True)
-def _spectral_gradient(uh, x1, x2, x3, Fh):
-    """Fh[3c+j] = i xi_j uh[c]: derivative of each component along each axis."""
-    nc, n1, n2, n3 = uh.shape
-    for a in numba.prange(n1):
-        for b in range(n2):
-            for k in range(n3):
-                for c in range(nc):
-                    v = 1j * uh[c, a, b, k]
-                    Fh[3 * c, a, b, k] = x1[a] * v
-                    Fh[3 * c + 1, a, b, k] = x2[b] * v
-                    Fh[3 * c + 2, a, b, k] = x3[k] * v
+def _spectral_gradient(ur, x1, x2, x3, Fr):
+    """Fh[3c+j] = i xi_j uh[c]: derivative of each component along each axis (float views)."""
+    nc, n1, n2, m2 = ur.shape
+    for t in numba.prange(3 * nc):
+        c = t // 3
+        j = t % 3
+        o = 3 * c + j
+        for a in range(n1):
+            for b in range(n2):
+                if j == 2:
+                    for k in range(m2 // 2):
+                        s = x3[k]
+                        Fr[o, a, b, 2 * k] = -s * ur[c, a, b, 2 * k + 1]
+                        Fr[o, a, b, 2 * k + 1] = s * ur[c, a, b, 2 * k]
+                else:
+                    s = x1[a] if j == 0 else x2[b]
+                    for k in range(m2 // 2):
+                        Fr[o, a, b, 2 * k] = -s * ur[c, a, b, 2 * k + 1]
+                        Fr[o, a, b, 2 * k + 1] = s * ur[c, a, b, 2 * k]
 
 
 @numba.njit(cache=True, parallel=True)
-def _spectral_divergence(Fh, x1, x2, x3, uh):
-    """uh[c] = sum_j conj(i xi_j) Fh[3c+j]: the adjoint of the spectral gradient."""
-    nc, n1, n2, n3 = uh.shape
-    for a in numba.prange(n1):
+def _spectral_divergence(Fr, x1, x2, x3, ur):
+    """uh[c] = sum_j conj(i xi_j) Fh[3c+j]: the adjoint of the spectral gradient (float views)."""
+    nc, n1, n2, m2 = ur.shape
+    for ca in numba.prange(nc * n1):
+        c = ca // n1
+        a = ca % n1
+        s0 = x1[a]
         for b in range(n2):
-            for k in range(n3):
-                for c in range(nc):
-                    uh[c, a, b, k] = -1j * (x1[a] * Fh[3 * c, a, b, k] + x2[b] * Fh[3 * c + 1, a, b, k]
-                                            + x3[k] * Fh[3 * c + 2, a, b, k])
+            s1 = x2[b]
+            for k in range(m2 // 2):
+                s2 = x3[k]
+                re = (s0 * Fr[3 * c, a, b, 2 * k] + s1 * Fr[3 * c + 1, a, b, 2 * k]
+                      + s2 * Fr[3 * c + 2, a, b, 2 * k])
+                im = (s0 * Fr[3 * c, a, b, 2 * k + 1] + s1 * Fr[3 * c + 1, a, b, 2 * k + 1]
+                      + s2 * Fr[3 * c + 2, a, b, 2 * k + 1])
+                ur[c, a, b, 2 * k] = im
+                ur[c, a, b, 2 * k + 1] = -re
+
+
+def _f(z):
+    """The float64 view (re, im interleaved) of a contiguous complex array."""
+    return z.view(np.float64)
 
 
 _CHUNK = 2048  # points per parallel task of the fused tangent (a multiple of nh.TILE)
 
 
 @numba.njit(cache=True, parallel=True)
-def _fused_points(F, d, dFbar, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, dc):
+def _fused_points(F, d, dFbar, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, dc, stored):
     """d <- dP/dF : (d + dFbar) + pressure terms at every point, d[3 i + j, e] (one point per voxel e).
 
     F[e, 3 i + j] the state; per point: neo-Hookean matrix-free with nhc = mu J^-2/3, stored rows
     el_off[e] of Ael and v_off[e] of Av (flat, packed symmetric if v_sym; -1: none), inc[e]: pressure terms, writing dc[e]. The points
-    go through tile blocks of :data:`fftmre.materials.neohooke.TILE` (SIMD loops).
+    go through tile blocks of :data:`fftmre.materials.neohooke.TILE` (SIMD loops). ``stored``: some
+    point has a stored tangent (else the offsets, two int64 streams, are not read).
     """
     T = nh.TILE
     N = d.shape[1]
@@ -74,12 +100,13 @@ def _fused_points(F, d, dFbar, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_
                     ws[28 * T + k] = 0.0
                     ws[29 * T + k] = 0.0
             nh.tile_neohooke_pressure_tangent(ws, 0, L)
-            for k in range(L):
-                e = k0 + k
-                if el_off[e] >= 0:
-                    nh.tile_stored_add(Ael, el_off[e], ws, 0, k)
-                if v_off[e] >= 0:
-                    nh.tile_flat_add(Av, v_off[e], ws, 0, k, v_sym)
+            if stored:
+                for k in range(L):
+                    e = k0 + k
+                    if el_off[e] >= 0:
+                        nh.tile_stored_add(Ael, el_off[e], ws, 0, k)
+                    if v_off[e] >= 0:
+                        nh.tile_flat_add(Av, v_off[e], ws, 0, k, v_sym)
             for r in range(9):
                 for k in range(L):
                     d[r, k0 + k] = ws[(18 + r) * T + k]
@@ -123,7 +150,7 @@ class FourierCollocation(Discretization):
         c = u.shape[0]
         uh, Fh, Freal = self._buffers(c)
         self.grid.rfft(u, uh)
-        _spectral_gradient(uh, *self._xi, Fh)
+        _spectral_gradient(_f(uh), *self._xi, _f(Fh))
         self.grid.irfft(Fh, Freal)  # (3c, n1, n2, n3)
         out[:, 0, :, :] = Freal.reshape(c, 3, -1).transpose(2, 0, 1)
         return out
@@ -133,7 +160,7 @@ class FourierCollocation(Discretization):
         uh, Fh, Preal = self._buffers(c)
         Preal.reshape(3 * c, -1)[...] = P[:, 0].reshape(-1, 3 * c).T
         self.grid.rfft(Preal, Fh)
-        _spectral_divergence(Fh, *self._xi, uh)
+        _spectral_divergence(_f(Fh), *self._xi, _f(uh))
         self.grid.irfft(uh, out)
         return out
 
@@ -148,13 +175,13 @@ class FourierCollocation(Discretization):
         mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym = laws
         uh, Fh, Freal = self._buffers(3)
         self.grid.rfft(du, uh)
-        _spectral_gradient(uh, *self._xi, Fh)
+        _spectral_gradient(_f(uh), *self._xi, _f(Fh))
         self.grid.irfft(Fh, Freal)
         d = Freal.reshape(9, -1)
         _fused_points(F.reshape(-1, 9), d, np.ascontiguousarray(dFbar, dtype=np.float64), nhc, inc, p, gamma,
-                      Jbar, dp, A_el, el_off, A_v, v_off, v_sym, dc)
+                      Jbar, dp, A_el, el_off, A_v, v_off, v_sym, dc, A_el.size > 0 or A_v.size > 0)
         self.grid.rfft(Freal, Fh)
         dPbar = Fh[:, 0, 0, 0].real.reshape(3, 3) / self.grid.n_voxels
-        _spectral_divergence(Fh, *self._xi, uh)
+        _spectral_divergence(_f(Fh), *self._xi, _f(uh))
         self.grid.irfft(uh, out)
         return dPbar

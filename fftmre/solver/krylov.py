@@ -28,13 +28,6 @@ def _axpy(y, a, x):
 
 
 @numba.njit(cache=True)
-def _scale(out, x, a):
-    """out = x * a."""
-    for i in range(x.size):
-        out[i] = x[i] * a
-
-
-@numba.njit(cache=True)
 def _xpay(p, a, z):
     """p = p a + z (the CG direction update)."""
     for i in range(p.size):
@@ -42,10 +35,22 @@ def _xpay(p, a, z):
 
 
 @numba.njit(cache=True)
-def _minres_step(w, w1, w2, v, oldeps, delta, igamma, x, phi):
-    """w = (v - oldeps w1 - delta w2) / gamma, then x += phi w: MINRES's direction and solution update."""
+def _lanczos_axpy_dot(y, s, a, r, z):
+    """y = y s - a r, returning z . y: the first Lanczos update of A z (s = 1/beta) and its dot with z."""
+    acc = 0.0
+    for i in range(y.size):
+        t = y[i] * s - a * r[i]
+        y[i] = t
+        acc += z[i] * t
+    return acc
+
+
+@numba.njit(cache=True)
+def _minres_step(w, w1, w2, z, iz, oldeps, delta, igamma, x, phi):
+    """w = (z iz - oldeps w1 - delta w2) / gamma, then x += phi w: MINRES's direction and solution
+    update (v = z iz, the normalised Lanczos vector, is never stored)."""
     for i in range(w.size):
-        t = ((w1[i] * -oldeps + v[i]) - delta * w2[i]) * igamma
+        t = ((w1[i] * -oldeps + z[i] * iz) - delta * w2[i]) * igamma
         w[i] = t
         x[i] += phi * t
 
@@ -145,13 +150,11 @@ def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
     w1 = _zeros(n)
     w2 = _zeros(n)
     r2 = _copy(r1)
-    v = _empty(n)
+    z, y = y, _empty(n)  # z = M r2 = beta v: A is applied to it and v = z / beta is never formed
     for k in range(1, maxiter + 1):
-        _scale(v, y, 1.0 / beta)
-        A(v, y)  # y's content is in v now: its buffer takes A v
-        if k >= 2:
-            _axpy(y, beta / oldb, r1)
-        alfa = float(v @ y)
+        A(z, y)  # y = beta A v
+        # y = A v - (beta / oldb) r1 and alfa = v . y in one pass, then y -= (alfa / beta) r2
+        alfa = _lanczos_axpy_dot(y, 1.0 / beta, beta / oldb if k >= 2 else 0.0, r1, z) / beta
         _axpy(y, alfa / beta, r2)
         r1, r2, y = r2, y, r1  # the old r1 buffer receives M r2
         M(r2, y)
@@ -172,7 +175,8 @@ def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
         phibar = sn * phibar
         # w_new = (v - oldeps w1 - delta w2) / gamma, rotating the three buffers in place
         w1, w2, w = w2, w, w1
-        _minres_step(w, w1, w2, v, oldeps, delta, 1.0 / gamma, x, phi)
+        _minres_step(w, w1, w2, z, 1.0 / oldb, oldeps, delta, 1.0 / gamma, x, phi)
+        z, y = y, z
         info.iterations = k
         info.residual = phibar
         if not math.isfinite(phibar):
