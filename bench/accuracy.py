@@ -24,8 +24,10 @@ timestep       ramp (0.1 s) and hold (0.4 s) to F33 = 0.9 of the SC 20 % cell wi
                1e1; full: 12^3 fe, cap 1e2; backward Euler and the exponential update in both.
 cap            particle stiffness cap 1e1..8e7 x the matrix modulus against the 8e7 answer for a
                SMALL load (12^3, 2 % compression): what converges, iterations, time.
-cap_large      the same sweep at the paper's 20 % compression in 4 increments (8^3 quick, 12^3
-               full), where the column gaps close and the cap costs far more accuracy.
+cap_large      the same sweep at the paper's 20 % compression in 4 increments (12^3), fe and
+               fourier (quick), where the column gaps close and the cap costs far more accuracy.
+               Not at 8^3: there the 2-voxel gaps of the fe mesh lock as they close (P33 at 8e7
+               -10.3 kPa at 8^3 against -3.2 kPa at 12^3), so a sweep would measure the locking.
 
 Voxelised volume fractions differ from 0.2 by up to several % on small grids, which moves a
 modulus by more than the discretization error; the modulus and magnetostriction series are
@@ -68,7 +70,7 @@ MODES = {
         ts_n=8, ts_factors=[1, 2, 4, 8], ts_methods=["backward_euler", "exponential"], ts_contrast=1e1, ts_disc="fourier",
         cap_n=12, cap_strain=0.02, cap_contrasts=[1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7],
         cap_series=[("fe", "mixed")], case_cap=240.0,
-        capl_n=8, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed")]),
+        capl_n=12, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed"), ("fourier", "mixed")]),
     "full": dict(
         perm_sizes=[16, 24, 32, 40, 48, 56, 64, 96, 128], perm_discs=["fe", "fourier"],
         mod_sizes=[10, 12, 14, 16, 20, 24, 28, 30, 36, 40], mod_discs=["fe", "fourier"], mod_sens_n=16,

@@ -166,10 +166,13 @@ def _record_ffts(problem):
         return orig_b(xh, out)
 
     g.rfft, g.irfft = rf, ib
-    v = np.random.default_rng(1).standard_normal(problem.size)
+    from fftmre.solver.krylov import _empty
+    v = _empty(problem.size)  # aligned like the Krylov vectors
+    v[...] = np.random.default_rng(1).standard_normal(problem.size)
+    y, z = _empty(problem.size), _empty(problem.size)
     c0 = g.fft_count
-    y = problem.apply(v)
-    problem.apply_preconditioner(y)
+    problem.apply(v, out=y)
+    problem.apply_preconditioner(y, out=z)
     count = g.fft_count - c0
     del g.rfft, g.irfft  # back to the class methods
     return log, count
@@ -460,7 +463,18 @@ def memory_case(n, discretization, incompressibility="mixed", strain=0.05, max_n
     gc.collect()
     rss0 = _vmrss_kb()
     hwm0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    tracemalloc.start()
+    # where the bytes are: the live arrays at the 15th operator call (inside the Krylov solve, the peak)
+    from fftmre.solver import increment
+    snap, calls = [], [0]
+    orig_apply = increment.CellProblem.apply
+
+    def apply(self, *a, **k):
+        calls[0] += 1
+        if calls[0] == min(15, max_krylov):
+            snap.append(tracemalloc.take_snapshot())
+        return orig_apply(self, *a, **k)
+    increment.CellProblem.apply = apply
+    tracemalloc.start(12)
     t0 = time.perf_counter()
     converged, err = True, ""
     try:
@@ -473,15 +487,41 @@ def memory_case(n, discretization, incompressibility="mixed", strain=0.05, max_n
     wall = time.perf_counter() - t0
     _, tpeak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
+    increment.CellProblem.apply = orig_apply
     hwm1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     nv = n ** 3
+    breakdown = _memory_breakdown(snap[0], nv) if snap else []
     return {"n": n, "discretization": discretization, "physics": physics, "incompressibility": incompressibility,
             "voxels": nv,
             "rss_before_kb": rss0, "hwm_before_kb": hwm0, "hwm_after_kb": hwm1,
             "rss_increase_bytes": (hwm1 - rss0) * 1024, "bytes_per_voxel_rss": (hwm1 - rss0) * 1024 / nv,
             "tracemalloc_peak_bytes": tpeak, "bytes_per_voxel_tracemalloc": tpeak / nv,
             "phase_map_bytes": phase_bytes, "wall": wall, "solve_completed": converged, "stop_reason": err,
-            "max_newton": max_newton, "max_krylov": max_krylov, "newton": newton, "krylov": krylov}
+            "max_newton": max_newton, "max_krylov": max_krylov, "newton": newton, "krylov": krylov,
+            "breakdown": breakdown}
+
+
+def _memory_breakdown(snapshot, nv, floor=16.0):
+    """Live bytes per voxel by allocating place in fftmre (its two innermost frames: the allocating line
+    and its caller, since the first is often a buffer helper), largest first; places under ``floor``
+    B/voxel are summed into one "other" entry."""
+    acc = {}
+    for st in snapshot.statistics("traceback"):
+        frames = [f for f in st.traceback if "/fftmre/" in f.filename.replace("\\", "/")][-2:]  # oldest first
+        key = " <- ".join(f"{f.filename.replace(chr(92), '/').split('/fftmre/')[-1]}:{f.lineno}"
+                          for f in reversed(frames)) or "outside fftmre"
+        acc[key] = acc.get(key, 0) + st.size
+    import linecache
+    rows = sorted(((k, v / nv) for k, v in acc.items()), key=lambda kv: -kv[1])
+    code = {}
+    for st in snapshot.statistics("traceback"):  # the caller's source line says what the array is
+        frames = [f for f in st.traceback if "/fftmre/" in f.filename.replace("\\", "/")][-2:]
+        if frames:
+            code[" <- ".join(f"{f.filename.replace(chr(92), '/').split('/fftmre/')[-1]}:{f.lineno}"
+                             for f in reversed(frames))] = linecache.getline(frames[0].filename, frames[0].lineno).strip()
+    big = [[k, round(v, 1), code.get(k, "")] for k, v in rows if v >= floor]
+    rest = sum(v for _, v in rows if v < floor)
+    return big + ([["other (lines under %g B/voxel)" % floor, round(rest, 1)]] if rest else [])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -716,12 +756,36 @@ def run_contrast(mode, cfg, command):
             "env": cfg.get("contrast_env", {})}
 
 
-def run_memory(mode, cfg, command):
+def _mem_available_bytes():
+    with open("/proc/meminfo") as fh:
+        for line in fh:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    return None
+
+
+def run_memory(mode, cfg, command, known=()):
+    """Every size x physics x scheme; a case that a smaller grid's bytes per voxel predicts to need more
+    than 80 % of the available memory is skipped (its row says so) rather than run into the OOM killer."""
     rows = []
     for n in cfg["memory_sizes"]:
         for physics in cfg.get("memory_physics", MEMORY_PHYSICS):
             for disc in ("fe", "fourier"):
                 _say(f"[memory] {n}^3 {disc} {physics} ...")
+                smaller = [r for r in list(known) + rows if r.get("discretization") == disc and
+                           r.get("physics", "mechanics") == physics and r.get("n", n) < n and
+                           "bytes_per_voxel_rss" in r]
+                avail = _mem_available_bytes()
+                if smaller and avail:
+                    per = max(r["bytes_per_voxel_rss"] for r in smaller)
+                    need = per * n ** 3
+                    if need > 0.8 * avail:
+                        rows.append({"n": n, "discretization": disc, "physics": physics,
+                                     "error": f"skipped: {per:.0f} B/voxel (measured at a smaller grid) predicts "
+                                              f"{need / 2 ** 30:.1f} GiB, above 80 % of the {avail / 2 ** 30:.1f} "
+                                              "GiB available"})
+                        _say("  " + rows[-1]["error"])
+                        continue
                 res, status, err = _run_worker("memory", {"n": n, "discretization": disc, "physics": physics},
                                                timeout=1200)
                 if res:
@@ -784,7 +848,11 @@ def main(argv=None):
         if p == "contrast" and args.cap:
             cmd += f" --cap {args.cap:g}"
         t0 = time.perf_counter()
-        out = RUNNERS[p](mode, cfg, cmd)
+        if p == "memory":  # rows of smaller grids measured before predict what a bigger one needs
+            known = [r for m in ("quick", "full") for r in data.get(m, {}).get("memory", {}).get("rows", [])]
+            out = run_memory(mode, cfg, cmd, known)
+        else:
+            out = RUNNERS[p](mode, cfg, cmd)
         out["elapsed"] = time.perf_counter() - t0
         data = _load()  # merge: another invocation may have written meanwhile
         data.setdefault("machine", {})[mode] = _machine()
@@ -845,7 +913,8 @@ def _report_iteration(sec):
         met = "-" if r["n"] < 64 else ("yes" if r["ratio"] <= 1.5 else "**no**")
         rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
                      r["fft_components_per_iteration"],
-                     _f(r["t_iteration"] * 1e3, ".1f"), _f(r["t_fft_floor"] * 1e3, ".1f"),
+                     _f(r["t_iteration"] * 1e3, ".1f"), _f(r.get("t_per_call_iteration", 0) * 1e3 or None, ".1f"),
+                     _f(r["t_fft_floor"] * 1e3, ".1f"),
                      _f(r["ratio"], ".2f"), " / ".join(_f(x, ".2f") for x in r["ratio_all"]),
                      _f(r.get("ratio_cpu"), ".2f"), met,
                      _f(r["t_fft_raw"] * 1e3, ".1f"), _f(r["ratio_raw"], ".2f"),
@@ -858,7 +927,8 @@ def _report_iteration(sec):
                            _f(tot * 1e3, ".1f"), pc("fft"), pc("grad_div"),
                            pc("constitutive"), pc("fused"), pc("precond_kernel"), pc("mean"), pc("vector_work"),
                            f"{s.get('operator_glue', 0) * 1e3:.1f} / {s.get('minres_updates', 0) * 1e3:.1f}"])
-    L.append(_table(["grid", "disc.", "threads", "FFT comps/it", "t_it (ms)", "FFT floor (ms)", "ratio", "ratio per round",
+    L.append(_table(["grid", "disc.", "threads", "FFT comps/it", "t_it (ms)", "t per call / iterations (ms)",
+                     "FFT floor (ms)", "ratio", "ratio per round",
                      "ratio (CPU time)", "<= 1.5 met", "raw FFTW (ms)", "ratio vs raw", "FFT in iteration / floor", "misaligned FFT calls",
                      "threads FFT/numba", "load avg"],
                     rows))
@@ -971,6 +1041,21 @@ def _report_memory(sec):
                      _f(r["wall"], ".0f"), "completed" if r["solve_completed"] else "stopped at the bound"])
     L.append(_table(["grid", "disc.", "physics", "RSS increase (MiB)", "bytes/voxel (RSS)",
                      "bytes/voxel (tracemalloc)", "solve wall (s)", "solve"], rows))
+    big = [r for r in sec["rows"] if r.get("breakdown") and r.get("physics") == "coupled"]
+    if big:
+        n = max(r["n"] for r in big)
+        L += ["", f"Where the bytes of the fully coupled viscous problem are ({n}^3; live numpy/pyFFTW arrays at the "
+              "15th operator call, inside the Krylov solve; place = allocating line <- its caller, code = the "
+              "caller's line):", ""]
+        for r in big:
+            if r["n"] != n:
+                continue
+            brows = []
+            for entry in r["breakdown"][:10]:
+                code = entry[2] if len(entry) > 2 else ""
+                brows.append([r["discretization"], entry[0], _f(entry[1], ".0f"), f"`{code[:90]}`" if code else ""])
+            L.append(_table(["disc.", "place", "B/voxel", "code"], brows))
+            L.append("")
     return L
 
 
@@ -992,9 +1077,11 @@ def write_report(data):
         if "iteration" in sec:
             L += ["### 1. Time per Krylov iteration over the time of its FFTs", "",
                   "SC 20 %, contrast 1e3, incompressible, mixed formulation (MINRES), state: homogeneous isochoric "
-                  "10 % compression plus a small random displacement, evaluated once. t_it = time of `minres` "
-                  "with rtol = 0 divided by its iterations (each: `apply`, `apply_preconditioner`, vector "
-                  "updates; plus one extra preconditioner application per call). FFT floor = the same sequence "
+                  "10 % compression plus a small random displacement, evaluated once. t_it = steady-state time "
+                  "per iteration of `minres` with rtol = 0 (each: `apply`, `apply_preconditioner`, vector "
+                  "updates), from its first to its last operator call: the per-call set-up (fresh vectors, the "
+                  "initial and final true residuals), which a solve of hundreds of iterations amortizes, is left "
+                  "out (rows measured before this change, without a `t per call` value, include it). FFT floor = the same sequence "
                   "of `grid.rfft`/`irfft` calls (recorded during one iteration, same component counts) on "
                   "aligned buffers; raw FFTW = the same plans' `execute()` without pyFFTW's call overhead and "
                   "inverse normalisation. Median of 3 interleaved rounds. Target: ratio <= 1.5 at 64^3 and 128^3. "

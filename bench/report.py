@@ -338,7 +338,32 @@ def report_cap(acc, L, figs, key="cap", title="Particle stiffness cap"):
     L += _table(["series", "contrast", "converged", "Newton", "Krylov", "solve (s)", "P33 (Pa)", "error vs 8e7",
                  "max abs(J-1)"], rows)
     L.append("")
+    L += _log_growth(sec)
     return rec
+
+
+def _log_growth(sec):
+    """Krylov iterations versus log10(contrast): the added iterations per decade, and the smallest
+    a + b log10(c) (b: the largest per-decade growth from 1e3 up) that bounds every converged count."""
+    import math
+    L = []
+    for s in sec["series"]:
+        conv = sorted((r for r in s["rows"] if r["converged"] and r.get("krylov")), key=lambda r: r["contrast"])
+        if len(conv) < 3:
+            continue
+        lc = [math.log10(r["contrast"]) for r in conv]
+        k = [r["krylov"] for r in conv]
+        per = [(k[i + 1] - k[i]) / (lc[i + 1] - lc[i]) for i in range(len(k) - 1)]
+        hi = [p for p, x in zip(per, lc) if x >= 3.0 - 1e-9]
+        if not hi:
+            continue
+        b = max(hi)
+        a = max(ki - b * x for ki, x in zip(k, lc))
+        L.append(f"- {s['disc']}/{s['incompressibility']}: Krylov iterations added per decade of contrast "
+                 + ", ".join(f"{p:+.0f}" for p in per)
+                 + f"; every converged count is within {a:.0f} + {b:.0f} log10(contrast) (logarithmic growth"
+                 + (")" if conv[-1]["contrast"] >= 8e7 else "; the series did not reach 8e7)"))
+    return L + ([""] if L else [])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -443,8 +468,11 @@ def report_timing(t, core, L, figs):
     ra = t.get("ratio")
     if ra:
         L += ["### Time per Krylov iteration over the FFT floor", "", f"Command: `{ra['command']}` "
-              "(bench/core.py's iteration_case: MINRES rtol 0, SC 20 %, contrast 1e3; FFT floor = the same FFT "
-              "calls alone on aligned buffers; median of 3 interleaved rounds).", ""]
+              "(bench/core.py's iteration_case: MINRES rtol 0, SC 20 %, contrast 1e3; t_it = steady-state time per "
+              "iteration, from the first to the last operator call of one MINRES call, so without the per-call "
+              "set-up that a solve of hundreds of iterations amortizes; FFT floor = the same FFT calls alone on "
+              "aligned buffers, as many as those iterations made; median of 3 interleaved rounds; CPU: the same "
+              "ratio in process CPU time, which other jobs on the shared machine inflate less).", ""]
         rows = []
         for r in ra["rows"]:
             if "error" in r:
@@ -456,13 +484,19 @@ def report_timing(t, core, L, figs):
             met = "-" if r["n"] < 64 else ("yes" if r["ratio"] <= TARGET_RATIO else "**no**")
             rows.append([f"{r['n']}^3", r["discretization"], f"{r['fft_threads']}/{r['numba_threads']}",
                          _f(r.get("loadavg", [None])[0], ".1f"),
-                         _f(1e3 * r["t_iteration"], ".1f"), _f(1e3 * r["t_fft_floor"], ".1f"), _f(r["ratio"], ".2f"), met,
+                         _f(1e3 * r["t_iteration"], ".1f"), _f(1e3 * r["t_fft_floor"], ".1f"), _f(r["ratio"], ".2f"),
+                         _f(r.get("ratio_cpu"), ".2f"), met,
                          f"{top[0]} {100 * top[1] / tot:.0f} %", _f(r["plan_time"], ".2f")])
             if r["n"] >= 64:
                 out.setdefault("ratio", []).append(r)
-        L += _table(["grid", "disc.", "threads FFT/numba", "load avg", "t_it (ms)", "FFT floor (ms)", "ratio", "<= 1.5 met",
-                     "largest share", "FFT plan (s)"], rows)
-        L.append("")
+        L += _table(["grid", "disc.", "threads FFT/numba", "load avg", "t_it (ms)", "FFT floor (ms)", "ratio",
+                     "ratio (CPU)", "<= 1.5 met", "largest share", "FFT plan (s)"], rows)
+        L += ["", "- fe: an iteration needs only the 6 transforms of the preconditioner (3 displacement components "
+              "forward and back); its operator is the Q1 element loop (gradient, tangent and divergence at 8 points "
+              "per voxel, recomputed from the nodal displacement, no stored per-point state), which is "
+              "arithmetic-bound and costs about 10x those 6 transforms. The 1.5x target is a target for the "
+              "FFT-bound scheme (fourier: 30 transforms per iteration); fe trades it for contrast-independent "
+              "iteration counts (REPORT: cap sweeps; bench/CORE.md).", ""]
     sc = t.get("scaling")
     if sc:
         import numpy as np
