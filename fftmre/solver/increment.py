@@ -25,6 +25,7 @@ import numpy as np
 from ..materials import neohooke as nh
 from .errors import NewtonFailure
 from .krylov import cg, gmres, minres
+from .rotation import RigidClusters
 
 
 class CellProblem:
@@ -84,6 +85,12 @@ class CellProblem:
         # linearization point of the fused Q1 operator, which recomputes F from it
         self._u_lin = g.empty_real(3) if self._fusable and disc.name == "fe" else None
         self._Fbar_lin = np.eye(3)
+        # stiff particles follow the rotation of a Newton direction, not its tangent (rotation.py):
+        # Q1 nodes are the voxel corners the clusters are built on
+        self.rigid = None
+        if disc.name == "fe":
+            rigid = RigidClusters(model.ref_modulus.reshape(g.shape), g.voxel_size)
+            self.rigid = rigid if len(rigid) else None
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
 
     @property
@@ -346,7 +353,7 @@ class NewtonOptions:
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
-                 coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4):
+                 coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
@@ -364,6 +371,7 @@ class NewtonOptions:
             raise ValueError(f"coupling must be 'monolithic' or 'staggered', got {coupling!r}")
         self.coupling = coupling
         self.gmres_memory = float(gmres_memory)
+        self.rotation_update = bool(rotation_update)  # stiff particles rotate finitely along a step
         if coupling == "staggered":
             self.stagnation = max(self.stagnation, 8)  # each block's merit moves every other step
 
@@ -524,8 +532,11 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         phi_try = H_try = None
         alpha, accepted = 1.0, False
         Jmin_seen = None
+        fits = problem.rigid.rotations(u0, Fbar, du, dFbar) if problem.rigid is not None and opts.rotation_update else None
         for _ in range(opts.line_search + 1):
             u_try = u0 + alpha * du
+            if fits is not None:
+                u_try += problem.rigid.correction(fits, alpha, problem.zu)
             p_try = p0 + alpha * dx[s[1]] if problem.has_p else p0
             F_try = Fbar + alpha * dFbar
             if magnetic:
