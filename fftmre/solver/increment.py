@@ -574,7 +574,10 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             problem.Hbar = H_try
         if problem.gauge:
             _apply_gauge(problem, Fbar, info_t["Pmech"])
-        stats.setdefault("alphas", []).append(alpha)
+        taken = alpha if accepted else 2.0 * alpha  # the loop halves alpha once more after its last try
+        stats.setdefault("alphas", []).append(taken)
+        if log and (taken < 1.0 or not accepted):
+            log(f"    line search: step {taken:.3g}" + ("" if accepted else " (no sufficient decrease, shortest step taken)"))
     raise AssertionError("unreachable")  # pragma: no cover
 
 
