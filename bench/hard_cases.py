@@ -74,7 +74,8 @@ def worker(name, size, path, threads=None):
     emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
          increments=sum(s.increments for s in steps), voxels=int(np.prod(rve.shape)), P13_target=P13,
          contact_ratio_end=contact_ratio_at_end(rve, steps),
-         contact_ratio_by_increment=contact_ratios_by_increment(rve, steps))
+         contact_ratio_by_increment=contact_ratios_by_increment(rve, steps),
+         **_gap_geometry(rve))
 
     class Relay(logging.Handler):
         def emit(self, record):
@@ -155,6 +156,19 @@ def worker(name, size, path, threads=None):
     emit(**summary)
     fh.close()
     return 0
+
+
+def _gap_geometry(rve):
+    """Closest surface gap (voxels), pairs under one voxel and locked matrix voxels of a sphere RVE."""
+    import numpy as np
+    from fftmre import hardcases as hc
+    if rve.centres is None or len(rve.radii) < 2:
+        return {}
+    from fftmre.microstructure.random import closest_pairs
+    h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
+    gaps = closest_pairs(rve.centres, rve.radii, rve.size)[0] / h
+    return {"min_gap_voxels": float(gaps[0]), "pairs_under_one_voxel": int(np.count_nonzero(gaps < 1.0)),
+            "locked_voxels": hc.locked_voxels(rve)}
 
 
 def contact_ratios_by_increment(rve, steps):
@@ -346,6 +360,12 @@ def evidence(rec, events, last_k):
                      f"distance: unless the particles leave the affine path sideways (buckling; no imperfection is applied "
                      f"here), the matrix alone cannot accommodate the strain and the near-rigid particles must "
                      f"deform (a contact problem at the particles' stiffness, not a solver failure)")
+    if start.get("pairs_under_one_voxel") and stalled:
+        notes.append(f"the RVE has {start['pairs_under_one_voxel']} sphere pair(s) closer than one voxel (closest "
+                     f"{start['min_gap_voxels']:.2f} voxel) and {start['locked_voxels']} matrix voxels whose 8 nodes all "
+                     f"lie on particles; MINRES stalls on this saddle-point system although it is symmetric with an "
+                     f"SPD preconditioner and its recursive residual follows the true one (measured): the "
+                     f"residual left is mostly pressure, spread over the matrix rather than at the gaps")
     incs = [e for e in events if e["event"] == "increment" and e.get("stretch_min") is not None]
     if incs:
         e = incs[-1]

@@ -50,7 +50,7 @@ PARTS = ("split", "ratio", "scaling", "blas", "memory", "compile")
 MODES = {
     "quick": dict(split_cases=[(32, "fe", "mechanics"), (32, "fourier", "mechanics"), (32, "fe", "viscous"),
                                (16, "fe", "coupled"), (16, "fourier", "coupled")],
-                  ratio_sizes=[32, 64], ratio_one_thread=[64], scaling_sizes=[16, 32, 48], scaling_threads=[1, 2],
+                  ratio_sizes=[32, 64], ratio_one_thread=[64, 128], scaling_sizes=[16, 32, 48], scaling_threads=[1, 2],
                   blas_sizes=[24], memory_n=32, cap=600.0),
     "full": dict(split_cases=[(64, "fe", "mechanics"), (64, "fourier", "mechanics"), (32, "fe", "viscous"),
                               (32, "fourier", "viscous"), (24, "fe", "coupled"), (24, "fourier", "coupled")],

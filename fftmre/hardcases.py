@@ -41,7 +41,7 @@ from .microstructure import RVE, lattice, particle_chain, random_spheres
 
 __all__ = ["CASES", "HardCase", "case", "names", "describe", "SIZES", "PAPER_CONTRAST", "REASONS",
            "real_contrast", "close_particles", "viscous_compression", "sc_buckling", "magnetostriction",
-           "cyclic_shear", "tilted_chain", "min_surface_gap", "check_bounds"]
+           "cyclic_shear", "tilted_chain", "min_surface_gap", "locked_voxels", "check_bounds"]
 
 X = "x"
 SIZES = ("ci", "quick", "paper")
@@ -130,6 +130,25 @@ def min_surface_gap(rve):
             d -= L * np.round(d / L)
             best = min(best, float(np.linalg.norm(d)) - r[i] - r[j])
     return best / h
+
+
+def locked_voxels(rve):
+    """Matrix voxels whose 8 corner nodes all touch particle voxels (Q1 nodes = voxel corners).
+
+    Such a voxel has no node of its own: near-rigid particles fix its deformation, so its J = 1 and
+    its equilibrium are constraints on the particles' motion (sub-voxel gaps make them)."""
+    P = np.asarray(rve.phase) > 0
+    node = np.zeros_like(P)
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                node |= np.roll(P, (a, b, c), axis=(0, 1, 2))  # node (i,j,k) touches voxel (i-a, j-b, k-c)
+    every = np.ones_like(P)
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                every &= np.roll(node, (-a, -b, -c), axis=(0, 1, 2))  # voxel (i,j,k) has node (i+a, j+b, k+c)
+    return int(np.count_nonzero(every & ~P))
 
 
 def _quiet(fn, *a, **k):

@@ -140,4 +140,40 @@ def test_argument_errors(kwargs, match):
 def test_no_warning_for_adequate_grid():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        random_spheres(48, 10, 0.2, seed=2)
+        # fraction resolved, and the minimum gap 0.25 r = 2 voxels (0.1 r would be 0.8: a gap warning)
+        random_spheres(48, 10, 0.2, min_gap=0.25, seed=2)
+
+
+def test_gap_under_one_voxel_is_reported_with_the_grid_that_resolves_it():
+    from fftmre.microstructure import UnresolvedGapWarning
+    from fftmre.hardcases import min_surface_gap
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        coarse = random_spheres(12, 5, 0.2, min_gap=0.1, seed=1)
+    gap_warnings = [x for x in w if issubclass(x.category, UnresolvedGapWarning)]
+    assert len(gap_warnings) == 1
+    msg = str(gap_warnings[0].message)
+    assert "less than one voxel apart" in msg and "n >= " in msg
+    # the recorded gap is the closest pair's, in voxel edges
+    assert coarse.info["min_gap_voxels"] == pytest.approx(min_surface_gap(coarse), rel=1e-12)
+    assert coarse.info["min_gap_voxels"] < 1.0 and coarse.info["pairs_under_one_voxel"] >= 1
+    need = int(msg.split("n >= ")[1].split()[0])
+    # the placement does not depend on the grid: on the suggested grid the same draw is resolved
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        fine = random_spheres(need, 5, 0.2, min_gap=0.1, seed=1)
+    assert not [x for x in w if issubclass(x.category, UnresolvedGapWarning)]
+    assert fine.info["min_gap_voxels"] == pytest.approx(coarse.info["min_gap_voxels"] * need / 12, rel=1e-9)
+    assert fine.info["min_gap_voxels"] >= 1.0
+
+
+@pytest.mark.parametrize("g1, g2", [(1, 2), (2, 2), (1, 1), (2, 3)])
+def test_locked_voxels_counts_matrix_voxels_with_every_node_on_particles(g1, g2):
+    from fftmre.hardcases import locked_voxels
+    from fftmre.microstructure import RVE
+    n = 8
+    phase = np.ones((n, n, n), dtype=np.int8)  # stiff everywhere but two matrix layers normal to x3
+    phase[:, :, 0:g1] = 0
+    phase[:, :, 4:4 + g2] = 0
+    # a one-voxel layer has every node on the particles around it; a thicker one has nodes of its own
+    assert locked_voxels(RVE(phase=phase)) == n * n * ((g1 == 1) + (g2 == 1))

@@ -10,7 +10,7 @@ from .chains import bcc_offset, particle_chain
 from .lattices import laminate, lattice, single_sphere
 from .partial_volume import MIXING_RULES, PartialVolume, mix_modulus, partial_volume
 from .random import random_spheres
-from .rve import RVE, VoxelFractionWarning, rotation90_matrix
+from .rve import RVE, UnresolvedGapWarning, VoxelFractionWarning, rotation90_matrix
 from .voxelize import sphere_volume_fractions, voxelize_spheres
 
 __all__ = [
@@ -18,6 +18,7 @@ __all__ = [
     "PartialVolume",
     "RVE",
     "VoxelFractionWarning",
+    "UnresolvedGapWarning",
     "bcc_offset",
     "laminate",
     "lattice",

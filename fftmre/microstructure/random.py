@@ -11,11 +11,12 @@ volume fraction (the RSA saturation limit).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from numba import njit
 
-from .rve import RVE, _check_diameter, _check_fraction, _cube_edge, _grid_shape, _warn_fraction
+from .rve import RVE, UnresolvedGapWarning, _check_diameter, _check_fraction, _cube_edge, _grid_shape, _warn_fraction
 from .voxelize import voxelize_spheres
 
 __all__ = ["random_spheres", "rsa_limit", "RSA_SATURATION_FRACTION"]
@@ -271,4 +272,57 @@ def random_spheres(
     )
     rve.info["volume_fraction"] = rve.volume_fraction
     _warn_fraction(c, rve.volume_fraction, "random_spheres")
+    _check_gaps(rve, g)
     return rve
+
+
+def closest_pairs(centres, radii, size):
+    """Surface-to-surface gaps (m) of every pair of spheres, nearest periodic images, ascending:
+    (gaps, i, j). O(N^2) in memory blocks; fine for the few thousand spheres of an RVE."""
+    c = np.asarray(centres, float)
+    r = np.asarray(radii, float)
+    L = np.asarray(size, float)
+    n = len(r)
+    gaps, I, J = [], [], []
+    for i in range(n - 1):
+        d = c[i + 1:] - c[i]
+        d -= L * np.round(d / L)
+        gaps.append(np.linalg.norm(d, axis=1) - r[i] - r[i + 1:])
+        I.append(np.full(n - 1 - i, i))
+        J.append(np.arange(i + 1, n))
+    if not gaps:
+        return np.empty(0), np.empty(0, int), np.empty(0, int)
+    gaps, I, J = np.concatenate(gaps), np.concatenate(I), np.concatenate(J)
+    order = np.argsort(gaps)
+    return gaps[order], I[order], J[order]
+
+
+def _check_gaps(rve, min_gap):
+    """Record the closest surface gap in voxels (rve.info) and warn when a pair is under one voxel.
+
+    Under one voxel the two spheres share grid nodes or sandwich single matrix voxels whose nodes
+    all lie on particles: the voxel model joins them into one stiff cluster, which no longer
+    measures the gap (and, at high contrast, makes the Newton systems far harder:
+    bench/STABILITY.md, random cases)."""
+    h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
+    gaps, I, J = closest_pairs(rve.centres, rve.radii, rve.size)
+    if gaps.size == 0:
+        return
+    vox = gaps / h
+    rve.info["min_gap_voxels"] = float(vox[0])
+    under = int(np.count_nonzero(vox < 1.0))
+    rve.info["pairs_under_one_voxel"] = under
+    if under:
+        r_min = float(np.min(rve.radii))
+        L = float(np.max(rve.size))
+        need = math.ceil(L / (min_gap * r_min)) if min_gap > 0 else None
+        warnings.warn(
+            f"random_spheres: {under} pair(s) of spheres are less than one voxel apart (closest: "
+            f"spheres {int(I[0])} and {int(J[0])}, surface gap {vox[0]:.2f} voxel); the grid does not resolve "
+            "the matrix between them, which then behaves as one stiff cluster"
+            + (f"; a grid of n >= {need} resolves the minimum gap min_gap * r = {min_gap:g} r by one voxel"
+               if need else "")
+            + ", or raise min_gap",
+            UnresolvedGapWarning,
+            stacklevel=3,
+        )

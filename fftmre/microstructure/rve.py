@@ -41,6 +41,10 @@ class VoxelFractionWarning(UserWarning):
     """The voxelised volume fraction differs notably from the requested one."""
 
 
+class UnresolvedGapWarning(UserWarning):
+    """Two particles are closer than one voxel: the grid does not resolve the matrix between them."""
+
+
 # --------------------------------------------------------------------------
 # small validation helpers shared by the generator modules
 # --------------------------------------------------------------------------
