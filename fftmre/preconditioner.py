@@ -55,6 +55,35 @@ def apply_hermitian3(Kp, xr, outr):
             outr[2, 2 * f + 1] = (cr * a0i - ci * a0r) + (er * a1i - ei * a1r) + d2 * a2i
 
 
+@numba.njit(cache=True, parallel=True)
+def apply_isotropic_fourier(x1, x2, x3, mu0, m, xr, outr):
+    """out = K0(xi)^-1 x with K0 = mu0 |xi|^2 I + m xi xi^T (isotropic reference, Fourier symbols i xi):
+    K0^-1 = (I - m / (mu0 + m) xi xi^T / |xi|^2) / (mu0 |xi|^2), zero where xi = 0. The wave numbers
+    come per axis (x1, x2, x3), so nothing is stored per frequency. x, out: float views (3, n1, n2, 2 m3)."""
+    n1, n2, m2 = xr.shape[1], xr.shape[2], xr.shape[3]
+    f = m / (mu0 + m)
+    for a in numba.prange(n1):
+        for b in range(n2):
+            for k in range(m2 // 2):
+                s0, s1, s2 = x1[a], x2[b], x3[k]
+                q = s0 * s0 + s1 * s1 + s2 * s2
+                if q == 0.0:
+                    for c in range(3):
+                        outr[c, a, b, 2 * k] = 0.0
+                        outr[c, a, b, 2 * k + 1] = 0.0
+                    continue
+                c1 = 1.0 / (mu0 * q)
+                c2 = f / q
+                dr = s0 * xr[0, a, b, 2 * k] + s1 * xr[1, a, b, 2 * k] + s2 * xr[2, a, b, 2 * k]
+                di = s0 * xr[0, a, b, 2 * k + 1] + s1 * xr[1, a, b, 2 * k + 1] + s2 * xr[2, a, b, 2 * k + 1]
+                outr[0, a, b, 2 * k] = c1 * (xr[0, a, b, 2 * k] - c2 * s0 * dr)
+                outr[0, a, b, 2 * k + 1] = c1 * (xr[0, a, b, 2 * k + 1] - c2 * s0 * di)
+                outr[1, a, b, 2 * k] = c1 * (xr[1, a, b, 2 * k] - c2 * s1 * dr)
+                outr[1, a, b, 2 * k + 1] = c1 * (xr[1, a, b, 2 * k + 1] - c2 * s1 * di)
+                outr[2, a, b, 2 * k] = c1 * (xr[2, a, b, 2 * k] - c2 * s2 * dr)
+                outr[2, a, b, 2 * k + 1] = c1 * (xr[2, a, b, 2 * k + 1] - c2 * s2 * di)
+
+
 def pack_hermitian3(K):
     """(3, 3, nf) Hermitian -> (9, nf) float: K00, K11, K22 (real), then re/im of K01, K02, K12."""
     return np.ascontiguousarray(np.stack([K[0, 0].real, K[1, 1].real, K[2, 2].real,
@@ -179,7 +208,10 @@ class MechanicalPreconditioner:
         Kinv = invert_hermitian3(K0)
         Kinv[:, :, 0, 0, 0] = 0.0  # the mean of a fluctuation is zero
         Kinv = Kinv.reshape(3, 3, -1)
-        self._Kp = pack_hermitian3(Kinv)  # what apply_u reads: 9 doubles per frequency
+        # what apply_u reads: 9 doubles per frequency, or nothing for the isotropic reference of the
+        # Fourier scheme, whose inverse has a closed form in the per-axis wave numbers
+        self._closed_form = isotropic and disc.name == "fourier" and self.mu0 + self.lam0 + self.gamma0 > -self.mu0
+        self._Kp = None if self._closed_form else pack_hermitian3(Kinv)
         B = np.tensordot(disc.weights, D, axes=(0, 0))  # (3, *cshape)
         # the constraint row of the reference: dJ = cbar_ij d_j u_i
         Bf = np.tensordot(self.cbar, B, axes=(1, 0)).reshape(3, -1) if not isotropic else B.reshape(3, -1)
@@ -203,7 +235,18 @@ class MechanicalPreconditioner:
     @property
     def Kinv(self):
         """The reference inverse K0(k)^-1 (3, 3, n_frequencies), complex (unpacked: a copy)."""
-        return unpack_hermitian3(self._Kp)
+        if self._Kp is not None:
+            return unpack_hermitian3(self._Kp)
+        cols = []
+        for j in range(3):  # K0^-1 e_j at every frequency, by the kernel apply_u uses
+            e = self.grid.empty_complex(3)
+            e[...] = 0.0
+            e[j] = 1.0
+            o = self.grid.empty_complex(3)
+            apply_isotropic_fourier(*self.disc._xi, self.mu0, self.mu0 + self.lam0 + self.gamma0,
+                                    e.view(np.float64), o.view(np.float64))
+            cols.append(o.reshape(3, -1))
+        return np.stack(cols, axis=1)
 
     def update_reference(self, problem):
         """Replace the isotropic reference by the tangent of the soft phase at the current state.
@@ -266,7 +309,12 @@ class MechanicalPreconditioner:
     def apply_u(self, r, out):
         """out = K0^-1 r for a nodal vector field r (3, n1, n2, n3)."""
         self.grid.rfft(r, self._uh)
-        apply_hermitian3(self._Kp, self._uh.reshape(3, -1).view(np.float64), self._vh.reshape(3, -1).view(np.float64))
+        if self._Kp is None:
+            apply_isotropic_fourier(*self.disc._xi, self.mu0, self.mu0 + self.lam0 + self.gamma0,
+                                    self._uh.view(np.float64), self._vh.view(np.float64))
+        else:
+            apply_hermitian3(self._Kp, self._uh.reshape(3, -1).view(np.float64),
+                             self._vh.reshape(3, -1).view(np.float64))
         self.grid.irfft(self._vh, out)
         return out
 

@@ -59,6 +59,7 @@ class CellProblem:
         self.dc = np.zeros(nv)
         self.zu = g.empty_real(3)
         self.inc = model.inc_vox
+        self._inc_all = self.inc.size == self.nv  # every voxel constrained: no gather/scatter needed
         # mixed: pressures are Krylov unknowns beside u, a symmetric saddle point solved by MINRES;
         # otherwise (and without incompressible phases) the system is SPD and CG is used, the
         # pressures being augmented-Lagrangian multipliers updated between converged Newton solves
@@ -264,7 +265,10 @@ class CellProblem:
                 y[s[4]] = self.nv * (dBt - dBbar)[self.h_idx]
         self.disc.divergence(self.dP, y[s[0]].reshape(3, *self.grid.shape))
         if self.has_p:
-            y[s[1]][self.inc] = -self.dc[self.inc]
+            if self._inc_all:
+                np.negative(self.dc, out=y[s[1]])
+            else:
+                y[s[1]][self.inc] = -self.dc[self.inc]
         if self.nf:
             if not self.has_phi:
                 dPc = self.disc.mean(self.dP)
@@ -289,8 +293,11 @@ class CellProblem:
             dPbar = self.disc.fused_apply(self.F, self._nhc, du, dFbar, laws, dp, yu, self.dc)
         if self.has_p:
             yp = y[s[1]]
-            yp[...] = 0.0
-            yp[self.inc] = -self.dc[self.inc]
+            if self._inc_all:
+                np.negative(self.dc, out=yp)
+            else:
+                yp[...] = 0.0
+                yp[self.inc] = -self.dc[self.inc]
         if self.nf:
             y[s[2]] = self.nv * dPbar.ravel()[self.free_idx]
         return y
