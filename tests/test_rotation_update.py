@@ -48,3 +48,15 @@ def test_percolating_region_left_alone():
     mod[:, 2:4, 2:4] = 1e6  # a column through the periodic cell: no rotation of its own
     rc = RigidClusters(mod, (1.0,) * 3)
     assert len(rc) == 0 and rc.percolating == 1
+
+
+def test_region_across_the_periodic_faces_is_one_cluster():
+    n = 10
+    mod = np.ones((n, n, n))
+    idx = np.array([8, 9, 0, 1])
+    mod[np.ix_(idx, idx, idx)] = 1e6  # a 4^3 cube split over the eight corners of the box
+    rc = RigidClusters(mod, (1.0,) * 3)
+    assert len(rc) == 1 and rc.percolating == 0
+    flat, X = rc.clusters[0]
+    assert flat.size == 5 ** 3  # the cube's nodes, each once
+    assert np.allclose(np.sort(np.unique(X[:, 0])), np.arange(5) - 2.0)  # unwrapped: one image, centred

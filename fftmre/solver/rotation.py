@@ -46,6 +46,64 @@ def _expm_minus_linear(w):
     return (np.sin(th) / th - 1.0) * W + (1.0 - np.cos(th)) / (th * th) * W2
 
 
+def _unwrapped_regions(stiff, counter):
+    """Face-connected regions of ``stiff`` on the periodic grid, each as its voxels' integer
+    coordinates unwrapped across the periodic faces (one image); regions connected to their own
+    periodic image are counted in ``counter.percolating`` and left out.
+
+    scipy.ndimage.label finds the regions of the box; a union-find with image shifts then joins the
+    labels that touch across each periodic face pair (a join that closes a loop with a nonzero
+    shift is a percolating region)."""
+    from scipy import ndimage
+    n = np.array(stiff.shape)
+    lab, K = ndimage.label(stiff)
+    parent = np.arange(K + 1)
+    shift = np.zeros((K + 1, 3), np.int64)  # image shift of a label relative to its parent
+    perc = np.zeros(K + 1, bool)
+
+    def find(a):
+        s = np.zeros(3, np.int64)
+        while parent[a] != a:
+            s += shift[a]
+            a = parent[a]
+        return a, s
+
+    for d in range(3):
+        lo = np.take(lab, 0, axis=d).ravel()
+        hi = np.take(lab, -1, axis=d).ravel()
+        both = (lo > 0) & (hi > 0)
+        e = np.zeros(3, np.int64)
+        e[d] = n[d]
+        for a, b in {(int(x), int(y)) for x, y in zip(hi[both], lo[both])}:
+            # voxel n-1 of label a touches voxel 0 of label b: b's image sits at +n along d
+            ra, sa = find(a)
+            rb, sb = find(b)
+            if ra == rb:
+                if np.any(sb - sa != e):
+                    perc[ra] = True
+                continue
+            parent[rb] = ra
+            shift[rb] = sa + e - sb
+            perc[ra] |= perc[rb]
+    roots = np.empty(K + 1, np.int64)
+    offs = np.zeros((K + 1, 3), np.int64)
+    for a in range(1, K + 1):
+        roots[a], offs[a] = find(a)
+    coords = np.argwhere(stiff)
+    labs = lab[stiff]
+    order = np.argsort(roots[labs], kind="stable")
+    r_sorted = roots[labs][order]
+    cuts = np.flatnonzero(np.diff(r_sorted)) + 1
+    for grp in np.split(order, cuts):
+        if grp.size == 0:
+            continue
+        r = roots[labs[grp[0]]]
+        if perc[r]:
+            counter.percolating += 1
+            continue
+        yield coords[grp] + offs[labs[grp]]
+
+
 class RigidClusters:
     """Face-connected regions of stiff voxels, their nodes and unwrapped reference positions.
 
@@ -64,43 +122,13 @@ class RigidClusters:
         self.percolating = 0
         if not stiff.any() or stiff.all():
             return
-        seen = np.zeros(shape, bool)
-        n = np.array(shape)
-        for start in map(tuple, np.argwhere(stiff)):
-            if seen[start]:
-                continue
-            # breadth-first search on face neighbours, carrying unwrapped integer coordinates
-            seen[start] = True
-            vox = [np.array(start)]
-            frontier = [np.array(start)]
-            where = {start: np.array(start)}
-            wraps = False
-            while frontier:
-                nxt = []
-                for v in frontier:
-                    for d in range(3):
-                        for s in (-1, 1):
-                            u = v.copy()
-                            u[d] += s
-                            key = tuple(u % n)
-                            if not stiff[key]:
-                                continue
-                            if seen[key]:
-                                if np.any(where[key] != u):
-                                    wraps = True  # reached again through another periodic image
-                                continue
-                            seen[key] = True
-                            where[key] = u
-                            vox.append(u)
-                            nxt.append(u)
-                frontier = nxt
-            if wraps:
-                self.percolating += 1
-                continue
-            V = np.array(vox)
+        for V in _unwrapped_regions(stiff, self):
             corners = (V[:, None, :] + _CORNERS[None, :, :]).reshape(-1, 3)
-            corners = np.unique(corners, axis=0)
-            wrapped = corners % n
+            lo = corners.min(axis=0)
+            ext = corners.max(axis=0) - lo + 1
+            code = np.unique(np.ravel_multi_index((corners - lo).T, ext))  # sorted like the coordinates
+            corners = np.stack(np.unravel_index(code, ext), axis=1) + lo
+            wrapped = corners % np.array(shape)
             flat = np.ravel_multi_index(wrapped.T, shape)
             if np.unique(flat).size != flat.size:  # a node met through two images: treat as percolating
                 self.percolating += 1
