@@ -7,7 +7,7 @@
 
 Parts (each one point per setting: error against a reference, wall time)
 -----
-permeability   SC 20 %, linear particles mu_p = 31, H along z, `solve_magnetic`, n = 16..64 (128 full):
+permeability   SC 20 %, linear particles mu_p = 31, H along z, `solve_magnetic`, n = 16..128:
                mu_eff against a Richardson extrapolation of the same scheme (and against Rayleigh's
                formula, imported from bench/magnetic.py); observed order per scheme.
 modulus        effective small-strain uniaxial modulus of the SC 20 % lattice (incompressible phases,
@@ -62,7 +62,7 @@ PARTS = ("permeability", "modulus", "magnetostriction", "tolerance", "timestep",
 
 MODES = {
     "quick": dict(
-        perm_sizes=[16, 24, 32, 40, 48, 56, 64], perm_discs=["fe", "fourier"],
+        perm_sizes=[16, 24, 32, 40, 48, 56, 64, 96, 128], perm_discs=["fe", "fourier"],
         mod_sizes=[10, 12, 14, 16, 20, 24], mod_discs=["fe", "fourier"], mod_sens_n=12,
         ms_sizes=[8, 10, 12, 14, 16], ms_discs=["fe", "fourier"], ms_sens_n=10,
         tol_n=12, tol_values=[1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-9], tol_discs=["fe", "fourier"],

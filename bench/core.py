@@ -933,7 +933,10 @@ def _report_iteration(sec):
                      "threads FFT/numba", "load avg"],
                     rows))
     L += ["", "Split of one instrumented iteration (ms, share of the instrumented iteration time; "
-          "exclusive times, FFT time taken out of the calls that contain it):", ""]
+          "exclusive times, FFT time taken out of the calls that contain it). The split is of one whole MINRES "
+          "call of 5-12 iterations, set-up included (fresh vectors, initial and final residuals), which "
+          "lands in `vector work` / `MINRES updates`: at 128^3, 5 iterations, it is most of that column; "
+          "t_it above leaves it out.", ""]
     L.append(_table(["grid", "disc.", "threads", "t_it instr. (ms)", "FFTs", "gradient/divergence", "constitutive (tangent)",
                      "fused operator (non-FFT)", "preconditioner kernels", "mean <dP>", "vector work",
                      "glue / MINRES updates"], split_rows))

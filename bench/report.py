@@ -472,7 +472,8 @@ def report_timing(t, core, L, figs):
               "iteration, from the first to the last operator call of one MINRES call, so without the per-call "
               "set-up that a solve of hundreds of iterations amortizes; FFT floor = the same FFT calls alone on "
               "aligned buffers, as many as those iterations made; median of 3 interleaved rounds; CPU: the same "
-              "ratio in process CPU time, which other jobs on the shared machine inflate less).", ""]
+              "ratio in process CPU time, which other jobs on the shared machine inflate less; largest share: "
+              "of one instrumented MINRES call, its set-up included, which counts as vector work).", ""]
         rows = []
         for r in ra["rows"]:
             if "error" in r:
