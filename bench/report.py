@@ -671,6 +671,22 @@ def main(argv=None):
                            f"{100 * abs(r64['err_rel_chi']):.1f} % of chi_eff); 1 % needs n = {n_need} ({how})",
                            "met" if met else "**not met**"])
     L += _table(["target", "measured", "status"], tr) + [""]
+    if perm and perm.get("joint_extrapolation"):
+        # the reference is an extrapolation: say how much the verdict depends on it
+        jx = perm["joint_extrapolation"]
+        alt = []
+        for s in perm["series"]:
+            within = [r for r in _rows_ok(s, "err_rel") if r["n"] <= 64]
+            if within:
+                r64 = max(within, key=lambda r: r["n"])
+                v = r64["value_c02"]
+                alt.append(f"{s['disc']} {100 * abs(v / jx['ref_order1'] - 1):.2f} % against the order-1 joint fit "
+                           f"({jx['ref_order1']:.5f}) and {100 * abs(v / perm['rayleigh_02'] - 1):.2f} % against "
+                           f"Rayleigh's formula ({perm['rayleigh_02']:.5f})")
+        if alt:
+            L += [f"- The permeability reference {jx['reference']:.5f} extrapolates with fitted orders "
+                  f"{', '.join(f'{p:.2f}' for p in jx['fitted_orders'])} (grids {jx['grids'][0]}); the error at "
+                  f"n = 64 is " + "; ".join(alt) + ".", ""]
     # recommended settings
     L += ["## Recommended settings", "",
           "For 1 % (and 5 %) accuracy on each quantity: the smallest grid whose error (against the joint "
