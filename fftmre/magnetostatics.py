@@ -720,6 +720,8 @@ def newton_magnetic(problem, tol=1e-8, max_newton=30, max_cg=2000, krylov_tol_ma
                 if mt <= (1.0 - 1e-4 * alpha) * merit or mt <= (0.1 * tol) ** 2:
                     break
             alpha *= 0.5
+        else:
+            alpha *= 2.0  # no sufficient decrease: the state holds the last (shortest) step tried
         stats.setdefault("alphas", []).append(alpha)
         # measured nonlinearity: a full step leaves e_new = (linear residual) + C e^2
         if alpha == 1.0:
