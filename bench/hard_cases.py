@@ -42,6 +42,7 @@ REPORT = os.path.join(HERE, "STABILITY.md")
 CAPS = {"ci": 120.0, "quick": 50.0, "paper": 7200.0}
 
 _NEWTON = re.compile(r"newton (\d+): equilibrium (\S+)\s+\|J-1\| (\S+)\s+stress (\S+)")
+_RITZ = re.compile(r"Ritz \|theta\| (\S+) to (\S+), (\d+) negative")
 _KRYLOV = re.compile(r"krylov: (\d+) iterations, rtol (\S+), (converged|NOT converged) \((\S+)\)(.*)")
 
 
@@ -87,8 +88,10 @@ def worker(name, size, path, threads=None):
                 return
             m = _KRYLOV.search(msg)
             if m:
+                rz = _RITZ.search(m.group(5))
                 emit(event="krylov", iterations=int(m.group(1)), converged=m.group(3) == "converged",
-                     ratio=float(m.group(4)), negative_curvature="negative curvature" in m.group(5))
+                     ratio=float(m.group(4)), negative_curvature="negative curvature" in m.group(5),
+                     ritz=[float(rz.group(1)), float(rz.group(2)), int(rz.group(3))] if rz else None)
                 return
             if "cutting back" in msg:
                 emit(event="cutback", message=msg.strip())
@@ -334,6 +337,13 @@ def evidence(rec, events, last_k):
         notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt stopped at max_krylov "
                      + (f"(linear residual down only to {worst:.2g} of its start at worst)" if worst < 1 else
                         f"(linear residual {worst:.2g} x its start at worst)"))
+        rz = [e["ritz"] for e in stalled if e.get("ritz")]
+        if rz:
+            lo = min(r[0] for r in rz)
+            hi = max(r[1] for r in rz)
+            notes.append(f"Ritz values of the preconditioned operator in those solves: |theta| from {lo:.1e} to "
+                         f"{hi:.1e} (condition ~{hi / max(lo, 1e-300):.0e}), {max(r[2] for r in rz)} negative at most"
+                         + (": a near-singular Newton system" if hi / max(lo, 1e-300) > 1e6 else ""))
     tol = rec["options"].get("tol", 1e-8)
     tol_J = rec["options"].get("tol_J", 1e-6)
     if len(newton) >= 4:

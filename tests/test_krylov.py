@@ -75,3 +75,24 @@ def test_checked_minres_reports_the_true_residual_and_keeps_the_plain_answer():
         assert abs(info.residual - true) <= 1e-8 * true
         assert true <= 1.0001 * xs[0][0]  # the best iterate: never worse than the plain recursion
         assert abs(xs[0][1].residual - xs[0][0]) > 0.1 * xs[0][0]  # the plain estimate was off
+
+
+def test_stalled_minres_reports_ritz_values_of_the_preconditioned_operator():
+    # M^1/2 A M^1/2 has eigenvalues -0.5, 1e-6 and 198 values in [1, 50]: a MINRES cut short
+    # (not converged) must report the extremes its Lanczos cycle found
+    rng = np.random.default_rng(3)
+    n = 200
+    ev = np.concatenate([[-0.5, 1e-6], np.linspace(1.0, 50.0, n - 2)])
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    S = Q @ np.diag(ev) @ Q.T
+    m = np.exp(rng.uniform(-2, 2, n))  # a diagonal SPD preconditioner M = diag(m)
+    A = np.diag(1 / np.sqrt(m)) @ S @ np.diag(1 / np.sqrt(m))
+    b = rng.standard_normal(n)
+    x, info = minres(lambda v: A @ v, b, lambda r: m * r, rtol=1e-14, maxiter=120, check=0)
+    assert not info.converged and info.ritz is not None
+    lo, hi, neg = info.ritz
+    assert abs(hi - 50.0) < 1e-6 * 50  # the largest eigenvalue is found to high accuracy
+    assert neg == 1  # the one negative eigenvalue, and only it
+    assert lo < 0.5  # below the rest of the spectrum: the near-null direction shows up
+    x, info = minres(lambda v: A @ v, b, lambda r: m * r, rtol=1e-6, maxiter=5000)
+    assert info.ritz is None or not info.converged

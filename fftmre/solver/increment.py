@@ -518,7 +518,8 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         if log:
             log(f"    krylov: {kinfo.iterations} iterations, rtol {eta:.1e}, "
                 f"{'converged' if kinfo.converged else 'NOT converged'} ({kinfo.residual / max(kinfo.initial, 1e-300):.1e})"
-                + (" - negative curvature, truncated" if kinfo.negative_curvature else ""))
+                + (" - negative curvature, truncated" if kinfo.negative_curvature else "")
+                + (" - Ritz |theta| {:.1e} to {:.1e}, {} negative".format(*kinfo.ritz) if kinfo.ritz else ""))
         stats["linear_rtol"].append(eta)
         if kinfo.breakdown:
             raise NewtonFailure("krylov", f"Krylov solver broke down: {kinfo.breakdown}", it)

@@ -110,7 +110,11 @@ def _with_out(op):
 
 
 class KrylovInfo:
-    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown", "negative_curvature")
+    """What a Krylov solve did. ``ritz`` (MINRES, when it did not converge): (smallest |theta|, largest
+    |theta|, number of distinct negative theta) of the Ritz values of its last Lanczos cycle, i.e. estimates
+    of the extreme eigenvalues of the preconditioned operator M^1/2 A M^1/2: a stall with a tiny
+    smallest |theta| is a near-singular system, not a solver fault."""
+    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown", "negative_curvature", "ritz")
 
     def __init__(self):
         self.iterations = 0
@@ -119,6 +123,25 @@ class KrylovInfo:
         self.initial = math.nan
         self.breakdown = ""
         self.negative_curvature = False
+        self.ritz = None
+
+
+def _ritz(alphas, betas):
+    """(min |theta|, max |theta|, negatives) of the Lanczos tridiagonal (diagonal alphas, off-diagonal betas)."""
+    from scipy.linalg import eigvalsh_tridiagonal
+    k = len(alphas)
+    if k == 0:
+        return None
+    d = np.asarray(alphas, float)
+    e = np.asarray(betas[:k - 1], float)
+    if not (np.all(np.isfinite(d)) and np.all(np.isfinite(e))):
+        return None
+    th = eigvalsh_tridiagonal(d, e) if k > 1 else d
+    a = np.abs(th)
+    # finite-precision Lanczos repeats converged Ritz values ("ghosts"): count distinct negatives
+    neg = np.sort(th[th < 0])
+    distinct = int(neg.size and 1 + np.count_nonzero(np.diff(neg) > 1e-6 * a.max()))
+    return float(a.min()), float(a.max()), distinct
 
 
 def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
@@ -151,6 +174,7 @@ def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
     w2 = _zeros(n)
     r2 = _copy(r1)
     z, y = y, _empty(n)  # z = M r2 = beta v: A is applied to it and v = z / beta is never formed
+    alphas, betas = [], []  # the Lanczos tridiagonal, for the Ritz values of a solve that stalls
     for k in range(1, maxiter + 1):
         A(z, y)  # y = beta A v
         # y = A v - (beta / oldb) r1 and alfa = v . y in one pass, then y -= (alfa / beta) r2
@@ -164,6 +188,8 @@ def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
             info.breakdown = "preconditioner is not positive definite"
             break
         beta = math.sqrt(beta2)
+        alphas.append(alfa)
+        betas.append(beta)
         oldeps = epsln
         delta = cs * dbar + sn * alfa
         gbar = sn * dbar - cs * alfa
@@ -202,6 +228,8 @@ def _minres_cycle(A, b, M, rtol, maxiter, x0, check, drift):
         if done:
             info.converged = True
             break
+    if not info.converged:
+        info.ritz = _ritz(alphas, betas)
     return x, info, tracking
 
 
@@ -237,6 +265,7 @@ def minres(A, b, M, rtol=1e-6, maxiter=500, x0=None, check=50, drift=2.0):
             info.initial = ci.initial
         info.iterations, info.residual, info.breakdown = used, ci.residual, ci.breakdown
         info.converged = ci.converged or ci.residual <= target
+        info.ritz = None if info.converged else (ci.ritz or info.ritz)
         if info.converged or tracking or ci.breakdown or used >= maxiter or not ci.residual < 0.9 * start:
             return x, info
         start = ci.residual
