@@ -38,6 +38,7 @@ import numpy as np
 from .loading import Step, validate_steps
 from .materials.material import paper_materials
 from .microstructure import RVE, lattice, particle_chain, random_spheres
+from .microstructure.random import closest_pairs
 
 __all__ = ["CASES", "HardCase", "case", "names", "describe", "SIZES", "PAPER_CONTRAST", "REASONS",
            "real_contrast", "close_particles", "viscous_compression", "sc_buckling", "magnetostriction",
@@ -120,16 +121,9 @@ def _simple_shear(F23, duration, increments, b3):
 def min_surface_gap(rve):
     """Smallest surface-to-surface distance between two spheres of ``rve`` (nearest periodic
     images), in voxel edges; inf with fewer than two spheres."""
-    c, r = np.asarray(rve.centres), np.asarray(rve.radii)
-    L = np.asarray(rve.size)
-    h = float(np.min(L / np.asarray(rve.shape)))
-    best = math.inf
-    for i in range(len(r)):
-        for j in range(i + 1, len(r)):
-            d = c[j] - c[i]
-            d -= L * np.round(d / L)
-            best = min(best, float(np.linalg.norm(d)) - r[i] - r[j])
-    return best / h
+    gaps = closest_pairs(rve.centres, rve.radii, rve.size)[0]
+    h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
+    return float(gaps[0]) / h if gaps.size else math.inf
 
 
 def locked_voxels(rve):

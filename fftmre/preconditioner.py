@@ -210,8 +210,8 @@ class MechanicalPreconditioner:
         Kinv = Kinv.reshape(3, 3, -1)
         # what apply_u reads: 9 doubles per frequency, or nothing for the isotropic reference of the
         # Fourier scheme, whose inverse has a closed form in the per-axis wave numbers
-        self._closed_form = isotropic and disc.name == "fourier" and self.mu0 + self.lam0 + self.gamma0 > -self.mu0
-        self._Kp = None if self._closed_form else pack_hermitian3(Kinv)
+        closed_form = isotropic and disc.name == "fourier" and self.mu0 + self.lam0 + self.gamma0 > -self.mu0
+        self._Kp = None if closed_form else pack_hermitian3(Kinv)
         B = np.tensordot(disc.weights, D, axes=(0, 0))  # (3, *cshape)
         # the constraint row of the reference: dJ = cbar_ij d_j u_i
         Bf = np.tensordot(self.cbar, B, axes=(1, 0)).reshape(3, -1) if not isotropic else B.reshape(3, -1)
