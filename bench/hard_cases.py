@@ -167,11 +167,10 @@ def _gap_geometry(rve):
     from fftmre import hardcases as hc
     if rve.centres is None or len(rve.radii) < 2:
         return {}
-    from fftmre.microstructure.random import closest_pairs
+    from fftmre.microstructure.random import closest_pair
     h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
-    gaps = closest_pairs(rve.centres, rve.radii, rve.size)[0] / h
-    return {"min_gap_voxels": float(gaps[0]), "pairs_under_one_voxel": int(np.count_nonzero(gaps < 1.0)),
-            "locked_voxels": hc.locked_voxels(rve)}
+    gap, _, _, under = closest_pair(rve.centres, rve.radii, rve.size, below=h)
+    return {"min_gap_voxels": gap / h, "pairs_under_one_voxel": under, "locked_voxels": hc.locked_voxels(rve)}
 
 
 def contact_ratios_by_increment(rve, steps):

@@ -13,7 +13,8 @@ ready for ``fftmre.solve(rve, materials, steps, **options)``. Three sizes:
 - ``"quick"``: the paper's loads (20 % compression, field ramps to the target, shear to F_max = 0.3)
   in a few increments on 8^3 grids (12^3 for random RVEs, the chain and the real-contrast BCC and
   FCC lattices), the particle modulus capped at 1e3 x the matrix's as in the small
-  :mod:`fftmre.scenes` (the ``contrast8e7_*`` cases: the real one). What ``python -m bench.hard_cases --quick`` runs, each case under a wall-clock cap.
+  :mod:`fftmre.scenes` (the ``contrast8e7_*`` cases: the real one). What
+  ``python -m bench.hard_cases --quick`` runs, each case under a wall-clock cap.
 - ``"paper"``: the grids, loads and materials of the reference study (particle modulus of Table 1,
   81.78 GPa, contrast 7.9e7 over the 1.03 kPa matrix): the list of issue #6 item 1.
 
@@ -29,6 +30,7 @@ the diagonal are 0.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import warnings
 from dataclasses import dataclass
@@ -38,7 +40,7 @@ import numpy as np
 from .loading import Step, validate_steps
 from .materials.material import paper_materials
 from .microstructure import RVE, lattice, particle_chain, random_spheres
-from .microstructure.random import closest_pairs
+from .microstructure.random import closest_pair
 
 __all__ = ["CASES", "HardCase", "case", "names", "describe", "SIZES", "PAPER_CONTRAST", "REASONS",
            "real_contrast", "close_particles", "viscous_compression", "sc_buckling", "magnetostriction",
@@ -121,9 +123,8 @@ def _simple_shear(F23, duration, increments, b3):
 def min_surface_gap(rve):
     """Smallest surface-to-surface distance between two spheres of ``rve`` (nearest periodic
     images), in voxel edges; inf with fewer than two spheres."""
-    gaps = closest_pairs(rve.centres, rve.radii, rve.size)[0]
     h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
-    return float(gaps[0]) / h if gaps.size else math.inf
+    return closest_pair(rve.centres, rve.radii, rve.size)[0] / h
 
 
 def locked_voxels(rve):
@@ -132,16 +133,13 @@ def locked_voxels(rve):
     Such a voxel has no node of its own: near-rigid particles fix its deformation, so its J = 1 and
     its equilibrium are constraints on the particles' motion (sub-voxel gaps make them)."""
     P = np.asarray(rve.phase) > 0
+    corners = list(itertools.product((0, 1), repeat=3))
     node = np.zeros_like(P)
-    for a in (0, 1):
-        for b in (0, 1):
-            for c in (0, 1):
-                node |= np.roll(P, (a, b, c), axis=(0, 1, 2))  # node (i,j,k) touches voxel (i-a, j-b, k-c)
+    for o in corners:  # node (i,j,k) touches voxel (i,j,k) - o
+        node |= np.roll(P, o, axis=(0, 1, 2))
     every = np.ones_like(P)
-    for a in (0, 1):
-        for b in (0, 1):
-            for c in (0, 1):
-                every &= np.roll(node, (-a, -b, -c), axis=(0, 1, 2))  # voxel (i,j,k) has node (i+a, j+b, k+c)
+    for o in corners:  # voxel (i,j,k) has node (i,j,k) + o
+        every &= np.roll(node, tuple(-x for x in o), axis=(0, 1, 2))
     return int(np.count_nonzero(every & ~P))
 
 

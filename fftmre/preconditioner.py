@@ -243,10 +243,14 @@ class MechanicalPreconditioner:
             e[...] = 0.0
             e[j] = 1.0
             o = self.grid.empty_complex(3)
-            apply_isotropic_fourier(*self.disc._xi, self.mu0, self.mu0 + self.lam0 + self.gamma0,
-                                    e.view(np.float64), o.view(np.float64))
+            self._apply_closed_form(e, o)
             cols.append(o.reshape(3, -1))
         return np.stack(cols, axis=1)
+
+    def _apply_closed_form(self, xh, out):
+        """out = K0^-1 xh for the isotropic Fourier reference (complex (3, *cshape) arrays)."""
+        apply_isotropic_fourier(*self.disc._xi, self.mu0, self.mu0 + self.lam0 + self.gamma0,
+                                xh.view(np.float64), out.view(np.float64))
 
     def update_reference(self, problem):
         """Replace the isotropic reference by the tangent of the soft phase at the current state.
@@ -310,8 +314,7 @@ class MechanicalPreconditioner:
         """out = K0^-1 r for a nodal vector field r (3, n1, n2, n3)."""
         self.grid.rfft(r, self._uh)
         if self._Kp is None:
-            apply_isotropic_fourier(*self.disc._xi, self.mu0, self.mu0 + self.lam0 + self.gamma0,
-                                    self._uh.view(np.float64), self._vh.view(np.float64))
+            self._apply_closed_form(self._uh, self._vh)
         else:
             apply_hermitian3(self._Kp, self._uh.reshape(3, -1).view(np.float64),
                              self._vh.reshape(3, -1).view(np.float64))

@@ -276,25 +276,23 @@ def random_spheres(
     return rve
 
 
-def closest_pairs(centres, radii, size):
-    """Surface-to-surface gaps (m) of every pair of spheres, nearest periodic images, ascending:
-    (gaps, i, j). O(N^2) in memory blocks; fine for the few thousand spheres of an RVE."""
+def closest_pair(centres, radii, size, below=0.0):
+    """The closest pair of spheres (nearest periodic images): (surface gap in m, i, j, number of pairs
+    with a gap under ``below`` m); (inf, -1, -1, 0) with fewer than two spheres. One row of pairs at a
+    time: memory O(N) for the thousands of spheres of a large RVE."""
     c = np.asarray(centres, float)
     r = np.asarray(radii, float)
     L = np.asarray(size, float)
-    n = len(r)
-    gaps, I, J = [], [], []
-    for i in range(n - 1):
+    best, bi, bj, count = math.inf, -1, -1, 0
+    for i in range(len(r) - 1):
         d = c[i + 1:] - c[i]
         d -= L * np.round(d / L)
-        gaps.append(np.linalg.norm(d, axis=1) - r[i] - r[i + 1:])
-        I.append(np.full(n - 1 - i, i))
-        J.append(np.arange(i + 1, n))
-    if not gaps:
-        return np.empty(0), np.empty(0, int), np.empty(0, int)
-    gaps, I, J = np.concatenate(gaps), np.concatenate(I), np.concatenate(J)
-    order = np.argsort(gaps)
-    return gaps[order], I[order], J[order]
+        g = np.linalg.norm(d, axis=1) - r[i] - r[i + 1:]
+        count += int(np.count_nonzero(g < below))
+        k = int(np.argmin(g))
+        if g[k] < best:
+            best, bi, bj = float(g[k]), i, i + 1 + k
+    return best, bi, bj, count
 
 
 def _check_gaps(rve, min_gap):
@@ -305,12 +303,10 @@ def _check_gaps(rve, min_gap):
     measures the gap (and, at high contrast, makes the Newton systems far harder:
     bench/STABILITY.md, random cases)."""
     h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
-    gaps, I, J = closest_pairs(rve.centres, rve.radii, rve.size)
-    if gaps.size == 0:
+    gap, i, j, under = closest_pair(rve.centres, rve.radii, rve.size, below=h)
+    if i < 0:
         return
-    vox = gaps / h
-    rve.info["min_gap_voxels"] = float(vox[0])
-    under = int(np.count_nonzero(vox < 1.0))
+    rve.info["min_gap_voxels"] = gap / h
     rve.info["pairs_under_one_voxel"] = under
     if under:
         r_min = float(np.min(rve.radii))
@@ -318,7 +314,7 @@ def _check_gaps(rve, min_gap):
         need = math.ceil(L / (min_gap * r_min)) if min_gap > 0 else None
         warnings.warn(
             f"random_spheres: {under} pair(s) of spheres are less than one voxel apart (closest: "
-            f"spheres {int(I[0])} and {int(J[0])}, surface gap {vox[0]:.2f} voxel); the grid does not resolve "
+            f"spheres {i} and {j}, surface gap {gap / h:.2f} voxel); the grid does not resolve "
             "the matrix between them, which then behaves as one stiff cluster"
             + (f"; a grid of n >= {need} resolves the minimum gap min_gap * r = {min_gap:g} r by one voxel"
                if need else "")

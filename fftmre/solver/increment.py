@@ -265,10 +265,7 @@ class CellProblem:
                 y[s[4]] = self.nv * (dBt - dBbar)[self.h_idx]
         self.disc.divergence(self.dP, y[s[0]].reshape(3, *self.grid.shape))
         if self.has_p:
-            if self._inc_all:
-                np.negative(self.dc, out=y[s[1]])
-            else:
-                y[s[1]][self.inc] = -self.dc[self.inc]
+            self._pressure_rows(y[s[1]])
         if self.nf:
             if not self.has_phi:
                 dPc = self.disc.mean(self.dP)
@@ -292,15 +289,18 @@ class CellProblem:
         else:
             dPbar = self.disc.fused_apply(self.F, self._nhc, du, dFbar, laws, dp, yu, self.dc)
         if self.has_p:
-            yp = y[s[1]]
-            if self._inc_all:
-                np.negative(self.dc, out=yp)
-            else:
-                yp[...] = 0.0
-                yp[self.inc] = -self.dc[self.inc]
+            self._pressure_rows(y[s[1]])
         if self.nf:
             y[s[2]] = self.nv * dPbar.ravel()[self.free_idx]
         return y
+
+    def _pressure_rows(self, yp):
+        """yp = -dc on the constrained voxels (the linearized J = 1 rows), 0 elsewhere."""
+        if self._inc_all:  # no gather/scatter
+            np.negative(self.dc, out=yp)
+        else:
+            yp[...] = 0.0
+            yp[self.inc] = -self.dc[self.inc]
 
     def apply_preconditioner(self, r, out=None):
         """M r (into ``out`` if given, which must not be ``r``)."""
