@@ -12,7 +12,7 @@ permeability   SC 20 %, linear particles mu_p = 31, H along z, `solve_magnetic`,
                formula, imported from bench/magnetic.py); observed order per scheme.
 modulus        effective small-strain uniaxial modulus of the SC 20 % lattice (incompressible phases,
                particle/matrix contrast CAPPED at 1e2, 0.2 % compression, stress-free sides),
-               n = 10..24 (..40 full); Richardson reference per scheme; observed order.
+               n = 10..24 (..32 full); Richardson reference per scheme; observed order.
 magnetostriction  stretch F33 - 1 of the stress-free SC 20 % cell at b = 15 mT (elastic matrix
                1.03 kPa, particles chi = 30, mu0 ms = 2.5 T, particle modulus capped at 1e2 x the
                matrix's), n = 8..16 (..20 full); Richardson reference; observed order.
@@ -58,7 +58,7 @@ MATRIX_MU = 1.03e3
 # default, 0.15 s with this); bench/timing.py --parts blas measures the effect. numba and FFTW threads
 # are not affected.
 BENCH_ENV = {"OPENBLAS_NUM_THREADS": "1"}
-PARTS = ("permeability", "modulus", "magnetostriction", "tolerance", "timestep", "cap", "cap_large")
+PARTS = ("permeability", "modulus", "magnetostriction", "tolerance", "timestep", "cap_large", "cap")
 
 MODES = {
     "quick": dict(
@@ -73,14 +73,14 @@ MODES = {
         capl_n=12, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed"), ("fourier", "mixed")]),
     "full": dict(
         perm_sizes=[16, 24, 32, 40, 48, 56, 64, 96, 128], perm_discs=["fe", "fourier"],
-        mod_sizes=[10, 12, 14, 16, 20, 24, 28, 30, 36, 40], mod_discs=["fe", "fourier"], mod_sens_n=16,
+        mod_sizes=[10, 12, 14, 16, 20, 24, 28, 32], mod_discs=["fe", "fourier"], mod_sens_n=16,
         ms_sizes=[8, 10, 12, 14, 16, 20], ms_discs=["fe", "fourier"], ms_sens_n=12,
         tol_n=16, tol_values=[1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9], tol_discs=["fe", "fourier"],
         krylov_values=[3e-1, 1e-1, 3e-2, 1e-2, 1e-3, 1e-4], krylov_discs=["fe", "fourier"],
         ts_n=12, ts_factors=[1, 2, 4, 8, 16], ts_methods=["backward_euler", "exponential"], ts_contrast=1e2,
         ts_disc="fe",
         cap_n=12, cap_strain=0.02, cap_contrasts=[1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7],
-        cap_series=[("fe", "mixed"), ("fe", "penalty"), ("fourier", "mixed")], case_cap=900.0,
+        cap_series=[("fe", "mixed"), ("fe", "penalty"), ("fourier", "mixed")], case_cap=90.0,
         capl_n=12, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed")]),
 }
 
@@ -116,6 +116,11 @@ def run_case(module, kind, spec, timeout, env=None):
     Returns (list of RESULT dicts printed before the end, status, stderr tail, elapsed s).
     """
     cmd = [sys.executable, "-m", module, "_case", kind, json.dumps(spec)]
+    global BUDGET_CUTS
+    left = budget_left()
+    budget_cut = left is not None and left < timeout
+    if budget_cut:
+        timeout = max(1.0, left)
     e = dict(os.environ)
     e.update(BENCH_ENV)
     for k, v in (env or {}).items():
@@ -131,9 +136,21 @@ def run_case(module, kind, spec, timeout, env=None):
     except subprocess.TimeoutExpired:
         proc.kill()  # the worker this function started, by its handle
         out, err = proc.communicate()
-        status = f"killed after the {timeout:.0f} s cap"
+        status = (f"killed at the suite's time budget ({timeout:.0f} s left)" if budget_cut
+                  else f"killed after the {timeout:.0f} s cap")
+        BUDGET_CUTS += budget_cut
     res = [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RESULT ")]
     return res, status, err[-1500:], time.perf_counter() - t0
+
+
+DEADLINE_ENV = "FFTMRE_BENCH_DEADLINE"
+BUDGET_CUTS = 0  # cases of this process stopped at the suite's budget
+
+
+def budget_left():
+    """Seconds left of the suite's time budget (``python -m bench``), or None outside a budgeted run."""
+    d = os.environ.get(DEADLINE_ENV)
+    return None if not d else float(d) - time.time()
 
 
 def load(path):
@@ -168,14 +185,37 @@ def run_parts(ap, args, bench, path, runners, parts_all, cfg, env=None):
         if p not in runners:
             ap.error(f"unknown part {p!r}; use {', '.join(parts_all)}")
     for p in parts:
+        left = budget_left()
+        if left is not None and left <= 0:
+            # the stored result of an earlier run stays; the suite log says this part was not rerun
+            say(f"[{p}] skipped: the suite's time budget is spent")
+            _suite_log(bench, mode, p, "skipped (time budget spent)", 0.0)
+            continue
         t0 = time.perf_counter()
+        cuts = BUDGET_CUTS
         out = runners[p](cfg)
         out["elapsed"] = time.perf_counter() - t0
         out["command"] = f"python -m bench.{bench}{' --quick' if args.quick else ''} --parts {p}"
         out["env"] = env(p) if env else dict(BENCH_ENV)
         save_part(path, mode, p, out)
+        _suite_log(bench, mode, p, "run" if BUDGET_CUTS == cuts else "run, cut short at the budget", out["elapsed"])
         say(f"[{p}] done in {out['elapsed']:.0f} s -> {path}")
     return 0
+
+
+SUITE_LOG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "suite.json")
+
+
+def _suite_log(bench, mode, part, status, elapsed):
+    """Inside ``python -m bench``: record what each part of this run did (bench/results/suite.json)."""
+    if budget_left() is None:
+        return
+    data = load(SUITE_LOG)
+    run = data.setdefault(mode, {})
+    run.setdefault("parts", []).append({"bench": bench, "part": part, "status": status, "elapsed": elapsed})
+    with open(SUITE_LOG + ".tmp", "w") as fh:
+        json.dump(data, fh, indent=1)
+    os.replace(SUITE_LOG + ".tmp", SUITE_LOG)
 
 
 def fit_power(ns, vals, orders=None):

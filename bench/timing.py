@@ -54,7 +54,7 @@ MODES = {
                   blas_sizes=[24], memory_n=32, cap=600.0),
     "full": dict(split_cases=[(64, "fe", "mechanics"), (64, "fourier", "mechanics"), (32, "fe", "viscous"),
                               (32, "fourier", "viscous"), (24, "fe", "coupled"), (24, "fourier", "coupled")],
-                 ratio_sizes=[32, 64, 128], ratio_one_thread=[64, 128], scaling_sizes=[16, 24, 32, 48, 64, 96], scaling_threads=[1, 2],
+                 ratio_sizes=[32, 64, 128], ratio_one_thread=[64, 128], scaling_sizes=[16, 24, 32, 48, 64], scaling_threads=[1, 2],
                  blas_sizes=[24, 48, 64], memory_n=64, cap=1800.0),
 }
 PHYSICS = ("mechanics", "magnetics", "viscous", "coupled")

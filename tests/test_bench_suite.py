@@ -1,0 +1,54 @@
+"""The benchmark suite's time budget (``python -m bench``): a case is stopped at the budget and a part
+not yet started is skipped, so the full mode cannot overrun its hour."""
+import json
+import os
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from bench import accuracy  # noqa: E402
+
+
+def test_case_is_stopped_at_the_budget(monkeypatch):
+    monkeypatch.setenv(accuracy.DEADLINE_ENV, str(time.time() + 2.0))
+    t0 = time.perf_counter()
+    # a worker that would sleep 60 s; the budget leaves it about 2
+    res, status, err, el = accuracy.run_case("bench._sleeper", "sleep", {"seconds": 60}, timeout=600)
+    assert time.perf_counter() - t0 < 30
+    assert status.startswith("killed at the suite's time budget"), status
+
+
+def test_parts_after_the_budget_are_skipped(monkeypatch, tmp_path):
+    monkeypatch.setenv(accuracy.DEADLINE_ENV, str(time.time() - 1.0))
+    monkeypatch.setattr(accuracy, "SUITE_LOG", str(tmp_path / "suite.json"))
+    ran = []
+
+    class Args:
+        quick = True
+        parts = "a,b"
+
+    path = str(tmp_path / "bench.json")
+    rc = accuracy.run_parts(None, Args(), "x", path, {"a": lambda cfg: ran.append("a") or {},
+                                                       "b": lambda cfg: ran.append("b") or {}}, ("a", "b"), {})
+    assert rc == 0 and ran == []
+    assert not os.path.exists(path)  # an earlier run's stored result is left as it was
+    log = json.load(open(tmp_path / "suite.json"))["quick"]["parts"]
+    assert [(p["part"], p["status"]) for p in log] == [("a", "skipped (time budget spent)"),
+                                                        ("b", "skipped (time budget spent)")]
+
+
+def test_outside_a_suite_run_there_is_no_budget(monkeypatch):
+    monkeypatch.delenv(accuracy.DEADLINE_ENV, raising=False)
+    assert accuracy.budget_left() is None
+    monkeypatch.setenv(accuracy.DEADLINE_ENV, str(time.time() + 100.0))
+    assert 90.0 < accuracy.budget_left() <= 100.0
+
+
+def test_suite_rejects_a_bad_budget():
+    from bench.__main__ import run_suite
+    with pytest.raises(SystemExit):
+        run_suite(["--budget", "-5"])
