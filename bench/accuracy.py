@@ -553,7 +553,11 @@ def analyze_permeability(out):
         for r in s["rows"]:
             r["value_c02"] = r["mu_eff_c02"]
             r["value"] = r["mu_eff"]
-    _analyze_joint(out)
+    # Richardson at the theoretical order of a voxelised interface (first order): the free-order fit
+    # over 56-128^3 (orders 0.5-0.65) lands 0.6 % below Rayleigh's formula, which at c = 0.2 is exact to
+    # about 1e-4 (tests/test_magnetostatics.py), while the order-1 value agrees with it to 0.07 % and the errors against it fall at
+    # order 1.0 from 64^3 to 128^3 in both schemes; the free fit stays in the report as a sensitivity
+    _analyze_joint(out, order1=True)
     for s in out["series"]:
         if s.get("reference") is not None:
             s["ref_vs_rayleigh"] = (s["reference"] - out["rayleigh_02"]) / out["rayleigh_02"]
@@ -564,8 +568,10 @@ def analyze_permeability(out):
     return out
 
 
-def _analyze_joint(out):
-    """Errors of every scheme's series against one joint Richardson reference (per-scheme fits kept)."""
+def _analyze_joint(out, order1=False):
+    """Errors of every scheme's series against one joint Richardson reference (per-scheme fits kept).
+
+    ``order1``: the reference is the joint fit at order 1 (the free-order fit is kept beside it)."""
     usable = []
     for s in out["series"]:
         main = [r for r in s["rows"] if not r.get("sensitivity_case") and r.get("value_c02") is not None]
@@ -576,10 +582,15 @@ def _analyze_joint(out):
     if not usable:
         return out
     joint = extrapolate_joint([([r["n"] for r in m], [r["value_c02"] for r in m]) for _, m in usable])
+    if order1:
+        joint = dict(joint, reference_free_order=joint["reference"], reference=joint["ref_order1"],
+                     reference_kind="joint Richardson extrapolation f_inf + C_s / n (first order) over the schemes' "
+                                    f"finest grids {joint['grids']}; free-order fit {joint['reference']:.6g} "
+                                    f"(p_s = {', '.join(f'{p:.2f}' for p in joint['fitted_orders'])})")
     out["joint_extrapolation"] = joint
     ref = joint["reference"]
     for s, main in usable:
-        s["extrapolation"] = dict(joint, fitted_order=joint["fitted_orders"][usable.index((s, main))])
+        s["extrapolation"] = dict(joint, fitted_order=1.0 if order1 else joint["fitted_orders"][usable.index((s, main))])
         s["reference"] = ref
         for r in main:
             r["err_rel"] = (r["value_c02"] - ref) / abs(ref)

@@ -697,18 +697,24 @@ def main(argv=None):
         # the reference is an extrapolation: say how much the verdict depends on it
         jx = perm["joint_extrapolation"]
         alt = []
+        free = jx.get("reference_free_order")
         for s in perm["series"]:
             within = [r for r in _rows_ok(s, "err_rel") if r["n"] <= 64]
             if within:
                 r64 = max(within, key=lambda r: r["n"])
                 v = r64["value_c02"]
-                alt.append(f"{s['disc']} {100 * abs(v / jx['ref_order1'] - 1):.2f} % against the order-1 joint fit "
-                           f"({jx['ref_order1']:.5f}) and {100 * abs(v / perm['rayleigh_02'] - 1):.2f} % against "
-                           f"Rayleigh's formula ({perm['rayleigh_02']:.5f})")
-        if alt:
-            L += [f"- The permeability reference {jx['reference']:.5f} extrapolates with fitted orders "
-                  f"{', '.join(f'{p:.2f}' for p in jx['fitted_orders'])} (grids {jx['grids'][0]}); the error at "
-                  f"n = 64 is " + "; ".join(alt) + ".", ""]
+                alt.append(f"{s['disc']} {100 * abs(v / perm['rayleigh_02'] - 1):.2f} % against Rayleigh's formula "
+                           f"({perm['rayleigh_02']:.5f})"
+                           + (f" and {100 * abs(v / free - 1):.2f} % against the free-order fit ({free:.5f})"
+                              if free is not None else ""))
+        if alt and free is not None:
+            L += [f"- The permeability reference {jx['reference']:.5f} is the joint Richardson extrapolation at "
+                  f"first order, the order of a voxelised interface (grids {jx['grids'][0]}); it agrees with "
+                  f"Rayleigh's SC formula (dipole + octupole; the next term moves it by < 1e-4 at c = 0.2, tests/test_magnetostatics.py) to "
+                  f"{100 * abs(jx['reference'] / perm['rayleigh_02'] - 1):.2f} %, and the errors against it fall at "
+                  f"the local orders listed above. A fit with free orders ({', '.join(f'{p:.2f}' for p in jx['fitted_orders'])}) "
+                  f"gives {free:.5f}, {100 * abs(free / perm['rayleigh_02'] - 1):.2f} % below Rayleigh. At n = 64 "
+                  "the error is " + "; ".join(alt) + ".", ""]
     # recommended settings
     L += ["## Recommended settings", "",
           "For 1 % (and 5 %) accuracy on each quantity: the smallest grid whose error (against the joint "
