@@ -12,16 +12,16 @@ permeability   SC 20 %, linear particles mu_p = 31, H along z, `solve_magnetic`,
                formula, imported from bench/magnetic.py); observed order per scheme.
 modulus        effective small-strain uniaxial modulus of the SC 20 % lattice (incompressible phases,
                particle/matrix contrast CAPPED at 1e2, 0.2 % compression, stress-free sides),
-               n = 10..24 (..32 full); Richardson reference per scheme; observed order.
+               n = 10..24 (..48 full); Richardson reference per scheme; observed order.
 magnetostriction  stretch F33 - 1 of the stress-free SC 20 % cell at b = 15 mT (elastic matrix
                1.03 kPa, particles chi = 30, mu0 ms = 2.5 T, particle modulus capped at 1e2 x the
-               matrix's), n = 8..16 (..20 full); Richardson reference; observed order.
+               matrix's), n = 8..16 (..24 full); Richardson reference; observed order.
 tolerance      Newton tolerance `tol` 1e-3..1e-9 (and the Krylov forcing cap) against a tol = 1e-11
                solve: P33 error vs time (SC 20 %, 12^3, contrast 1e2, 5 % compression).
 timestep       ramp (0.1 s) and hold (0.4 s) to F33 = 0.9 of the SC 20 % cell with the paper's
                viscous matrix: P33(t) error against a Richardson extrapolation in dt, for increments
                x1, x2, x4, x8 (x16 full): first order shown. Quick: 8^3 fourier, particles capped at
-               1e1; full: 12^3 fe, cap 1e2; backward Euler and the exponential update in both.
+               1e1; full: 8^3 fe, cap 1e2; backward Euler and the exponential update in both.
 cap            particle stiffness cap 1e1..8e7 x the matrix modulus against the 8e7 answer for a
                SMALL load (12^3, 2 % compression): what converges, iterations, time.
 cap_large      the same sweep at the paper's 20 % compression in 4 increments (12^3), fe and
@@ -73,14 +73,14 @@ MODES = {
         capl_n=12, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed"), ("fourier", "mixed")]),
     "full": dict(
         perm_sizes=[16, 24, 32, 40, 48, 56, 64, 96, 128], perm_discs=["fe", "fourier"],
-        mod_sizes=[10, 12, 14, 16, 20, 24, 28, 32], mod_discs=["fe", "fourier"], mod_sens_n=16,
-        ms_sizes=[8, 10, 12, 14, 16, 20], ms_discs=["fe", "fourier"], ms_sens_n=12,
+        mod_sizes=[10, 12, 14, 16, 20, 24, 28, 32, 40, 48], mod_discs=["fe", "fourier"], mod_sens_n=16,
+        ms_sizes=[8, 10, 12, 14, 16, 20, 24], ms_discs=["fe", "fourier"], ms_sens_n=12,
         tol_n=16, tol_values=[1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9], tol_discs=["fe", "fourier"],
         krylov_values=[3e-1, 1e-1, 3e-2, 1e-2, 1e-3, 1e-4], krylov_discs=["fe", "fourier"],
-        ts_n=12, ts_factors=[1, 2, 4, 8, 16], ts_methods=["backward_euler", "exponential"], ts_contrast=1e2,
+        ts_n=8, ts_factors=[1, 2, 4, 8, 16], ts_methods=["backward_euler", "exponential"], ts_contrast=1e2,
         ts_disc="fe",
         cap_n=12, cap_strain=0.02, cap_contrasts=[1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7],
-        cap_series=[("fe", "mixed"), ("fe", "penalty"), ("fourier", "mixed")], case_cap=90.0,
+        cap_series=[("fe", "mixed"), ("fe", "penalty"), ("fourier", "mixed")], case_cap=300.0, sweep_cap=90.0,
         capl_n=12, capl_strain=0.2, capl_increments=4, capl_series=[("fe", "mixed")]),
 }
 
@@ -700,7 +700,8 @@ def _cap_sweep(cfg, key, n, strain, increments, series, load):
     for disc, inc in series:
         spec = {"disc": disc, "incompressibility": inc, "n": n, "strain": strain, "increments": increments,
                 "contrasts": cfg["cap_contrasts"], "tol": 1e-8}
-        res, status, err, el = _series("bench.accuracy", "cap", spec, cfg["case_cap"] * 4, key)
+        # a series stops at its cap: a scheme that fails at one contrast fails at the stiffer ones too
+        res, status, err, el = _series("bench.accuracy", "cap", spec, cfg.get("sweep_cap", cfg["case_cap"]) * 4, key)
         ref = next((r for r in res if r["contrast"] == max(cfg["cap_contrasts"]) and r["converged"]), None)
         for r in res:
             if ref is not None and r.get("P33") is not None:

@@ -345,13 +345,16 @@ def evidence(rec, events, last_k):
                          + (": a near-singular Newton system" if hi / max(lo, 1e-300) > 1e6 else ""))
     tol = rec["options"].get("tol", 1e-8)
     tol_J = rec["options"].get("tol_J", 1e-6)
+    locked = next((e for e in events if e["event"] == "start"), {}).get("locked_voxels")
     if len(newton) >= 4:
         J = [e["J"] for e in newton[-4:]]
         eq = [e["eq"] for e in newton[-4:]]
         if min(J) > tol_J and max(J) < 1.05 * min(J) and max(eq) < 100 * tol:
+            why = ("locking of Q1-P0 voxels squeezed between near-rigid particles" if locked is None or locked > 0 else
+                   "with no matrix voxel locked between particles, so not a resolution effect: the Newton "
+                   "corrections are no better than the Krylov solves that stopped at their bound")
             notes.append(f"|J-1| stuck at {J[-1]:.2g} over the last 4 Newton iterations while equilibrium holds "
-                         f"({eq[-1]:.1e}): the incompressibility constraint cannot be met (locking of Q1-P0 "
-                         f"voxels squeezed between near-rigid particles)")
+                         f"({eq[-1]:.1e}): the incompressibility constraint is not met ({why})")
         if all(y > x for x, y in zip(eq, eq[1:])) and eq[-1] > 1e-3:
             notes.append(f"equilibrium residual grew over the last 4 Newton iterations, {eq[0]:.1e} to {eq[-1]:.1e}")
     start = next((e for e in events if e["event"] == "start"), {})

@@ -624,10 +624,16 @@ def _readme_settings(rows, mode):
         fh.write(text)
 
 
-def suite_section(run):
-    """What the last ``python -m bench`` run of this mode did, part by part (bench/results/suite.json)."""
+def suite_section(run, results=None):
+    """What the last ``python -m bench`` run of this mode did, part by part (bench/results/suite.json),
+    and which parts were rerun since with their own command (their stored elapsed time differs)."""
     if not run or not run.get("parts"):
         return []
+    rerun = []
+    for p in run["parts"]:
+        cur = ((results or {}).get(p["bench"]) or {}).get(p["part"]) or {}
+        if p["status"].startswith("run") and cur.get("elapsed") is not None and abs(cur["elapsed"] - p["elapsed"]) > 1.0:
+            rerun.append(f"{p['bench']}/{p['part']} ({cur['elapsed']:.0f} s, `{cur.get('command')}`)")
     skipped = [f"{p['bench']}/{p['part']}" for p in run["parts"] if not p["status"].startswith("run")]
     cut = [f"{p['bench']}/{p['part']}" for p in run["parts"] if p["status"].startswith("run,")]
     total = run.get("elapsed")
@@ -639,7 +645,9 @@ def suite_section(run):
          + (f" Cut short at the budget (some cases killed, listed in their tables): {', '.join(cut)}." if cut else "")
          + " Time per part (s): "
          + ", ".join(f"{p['bench']}/{p['part']} {p['elapsed']:.0f}" for p in run["parts"] if p["status"] == "run")
-         + ".", ""]
+         + "."
+         + (" Rerun since with changed settings (tables below from the rerun; with them the suite takes about the same time): " + "; ".join(rerun) + "."
+            if rerun else ""), ""]
     return L
 
 
@@ -689,7 +697,8 @@ def main(argv=None):
         L += [f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores; Python {m.get('python')}, numpy "
               f"{m.get('numpy')}, numba {m.get('numba')}; fftmre commit {m.get('commit')}"
               f"{' (fftmre/ has uncommitted changes)' if m.get('fftmre_dirty') else ''}; last run {m.get('date')}.", ""]
-    L += suite_section(_load("suite.json").get(args.mode))
+    L += suite_section(_load("suite.json").get(args.mode),
+                       {"accuracy": acc, "goose": goose, "timing": tim})
     # targets
     L += ["## Targets (reported, not asserted)", ""]
     tr = []

@@ -230,6 +230,37 @@ def close_particles(gap="min", size="ci", contrast=None):
     return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, _options(size)
 
 
+def resolved_random(size="quick", contrast=None):
+    """``contrast8e7_random_20`` on a grid that resolves every gap: the closest pair of spheres at
+    least 2 voxels apart and no matrix voxel with all 8 nodes on particles (:func:`locked_voxels`
+    = 0), so that what it shows is the solver's, not the resolution's.
+
+    quick: 20^3, 5 spheres, 20 % particles, the first seed of 1..8 whose draw has no locked voxel;
+    paper: 64^3, 30 spheres. The load, materials and options of ``contrast8e7_random_20``. Not at
+    CI size: no 8^3 or 12^3 grid packs 20 % with 2-voxel gaps.
+    """
+    if size == "ci":
+        raise ValueError("resolved_random has no CI size (2-voxel gaps do not fit 20 % particles on 8^3-12^3)")
+    n, k = _pick(size, None, (20, 5), (64, 30))
+    c = 0.2
+    r = (3.0 * c / (4.0 * math.pi * k)) ** (1.0 / 3.0)
+    rve = None
+    for seed in range(1, 9):
+        try:
+            cand = _quiet(random_spheres, n, k, c, min_gap=2.0 / (n * r), seed=seed)
+        except RuntimeError:  # random sequential addition did not place every sphere with that gap
+            continue
+        if locked_voxels(cand) == 0:
+            rve = cand
+            break
+    if rve is None:
+        raise RuntimeError(f"no seed of 1..8 draws {k} spheres at 20 % on {n}^3 without a locked voxel")
+    rve.info["min_gap_voxels"] = min_surface_gap(rve)
+    rve.info["seed"] = seed
+    _, materials, steps, opts = real_contrast("random", c, size, contrast)
+    return rve, materials, steps, opts
+
+
 def viscous_compression(size="ci", contrast=None):
     """Uniaxial compression at the fastest rate (1/s) with the viscous matrix of Table 1
     (relaxation time tau_v / mu_v = 0.145 s): the Maxwell branch stiffens the matrix up to 2.5x.
@@ -342,8 +373,8 @@ def tilted_chain(size="ci", contrast=None, b=50e-3, tilt_deg=15.0):
 class HardCase:
     """A named hard case.
 
-    sizes: the sizes it runs at (every case has all three; the 10 and 30 % contrast cases on BCC,
-    FCC and random RVEs only at paper size). must_converge: at CI size a ConvergenceError is a
+    sizes: the sizes it runs at (all three, except the 10 and 30 % contrast cases on BCC, FCC and
+    random RVEs, only at paper size, and the resolved random RVE, at quick and paper size). must_converge: at CI size a ConvergenceError is a
     failure, not an admissible outcome. what: one line.
     """
 
@@ -373,6 +404,8 @@ def _registry():
                 sizes=SIZES if every else ("paper",), must_converge=m == "sc", microstructure=m, volume_fraction=c)
     add("random_min_gap", close_particles, "random RVE, closest pair at the minimum gap 0.1 r, compression", gap="min")
     add("random_gap_1voxel", close_particles, "random RVE, minimum gap one voxel, compression", gap="voxel")
+    add("contrast8e7_random_resolved", resolved_random, "real contrast 7.9e7, RANDOM 20 %, every gap >= 2 voxels, "
+        "no locked voxel", sizes=("quick", "paper"))
     add("viscous_fast_compression", viscous_compression, "compression at 1/s, viscous stiffening")
     add("sc_buckling", sc_buckling, "SC 30 % compression along the columns: buckling-type instability (penalty, CG)")
     add("sc_buckling_mixed", sc_buckling, "the same with the mixed formulation (MINRES)", incompressibility="mixed")

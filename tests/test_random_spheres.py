@@ -177,3 +177,18 @@ def test_locked_voxels_counts_matrix_voxels_with_every_node_on_particles(g1, g2)
     phase[:, :, 4:4 + g2] = 0
     # a one-voxel layer has every node on the particles around it; a thicker one has nodes of its own
     assert locked_voxels(RVE(phase=phase)) == n * n * ((g1 == 1) + (g2 == 1))
+
+
+def test_resolved_random_hard_case_has_no_locked_voxel():
+    """The resolved random RVE of the hard-case suite: every gap >= 2 voxels and no matrix voxel
+    with all 8 nodes on particles, at 20 % (voxelised) particles; it has no CI size."""
+    from fftmre import hardcases
+    rve, mats, steps, opts = hardcases.case("contrast8e7_random_resolved", "quick")
+    assert rve.shape == (20, 20, 20)
+    assert rve.info["min_gap_voxels"] >= 2.0
+    assert hardcases.locked_voxels(rve) == 0
+    assert abs(rve.volume_fraction - 0.2) < 0.01
+    assert mats[1].mu / mats[0].mu == pytest.approx(hardcases.PAPER_CONTRAST)
+    assert "contrast8e7_random_resolved" not in hardcases.names("ci")
+    with pytest.raises(ValueError, match="no CI size"):
+        hardcases.case("contrast8e7_random_resolved", "ci")
