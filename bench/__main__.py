@@ -30,7 +30,7 @@ EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast"
          "physics_switch": "physics_switch", "coupling": "coupling", "accuracy": "accuracy", "goose": "goose",
          "timing": "timing", "report": "report", "hard_cases": "hard_cases", "magnetostriction": "magnetostriction",
          "viscous_study": "viscous_study", "partial_volume": "partial_volume",
-         "deformed_krylov": "deformed_krylov"}
+         "deformed_krylov": "deformed_krylov", "spectrum": "spectrum"}
 
 
 def run_suite(argv):

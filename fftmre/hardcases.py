@@ -127,20 +127,26 @@ def min_surface_gap(rve):
     return closest_pair(rve.centres, rve.radii, rve.size)[0] / h
 
 
-def locked_voxels(rve):
-    """Matrix voxels whose 8 corner nodes all touch particle voxels (Q1 nodes = voxel corners).
-
-    Such a voxel has no node of its own: near-rigid particles fix its deformation, so its J = 1 and
-    its equilibrium are constraints on the particles' motion (sub-voxel gaps make them)."""
+def rigid_node_count(rve):
+    """Per voxel: how many of its 8 corner nodes (Q1 nodes = voxel corners) touch a particle voxel;
+    -1 in particle voxels. An (n1, n2, n3) int array."""
     P = np.asarray(rve.phase) > 0
     corners = list(itertools.product((0, 1), repeat=3))
     node = np.zeros_like(P)
     for o in corners:  # node (i,j,k) touches voxel (i,j,k) - o
         node |= np.roll(P, o, axis=(0, 1, 2))
-    every = np.ones_like(P)
+    count = np.zeros(P.shape, dtype=np.int64)
     for o in corners:  # voxel (i,j,k) has node (i,j,k) + o
-        every &= np.roll(node, tuple(-x for x in o), axis=(0, 1, 2))
-    return int(np.count_nonzero(every & ~P))
+        count += np.roll(node, tuple(-x for x in o), axis=(0, 1, 2))
+    return np.where(P, -1, count)
+
+
+def locked_voxels(rve):
+    """Matrix voxels whose 8 corner nodes all touch particle voxels (see :func:`rigid_node_count`).
+
+    Such a voxel has no node of its own: near-rigid particles fix its deformation, so its J = 1 and
+    its equilibrium are constraints on the particles' motion (sub-voxel gaps make them)."""
+    return int(np.count_nonzero(rigid_node_count(rve) == 8))
 
 
 def _quiet(fn, *a, **k):

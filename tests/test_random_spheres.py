@@ -1,6 +1,8 @@
 """Tests of the random sequential addition generator fftmre.microstructure.random_spheres."""
 
 import math
+import os
+import sys
 import warnings
 
 import numpy as np
@@ -177,6 +179,42 @@ def test_locked_voxels_counts_matrix_voxels_with_every_node_on_particles(g1, g2)
     phase[:, :, 4:4 + g2] = 0
     # a one-voxel layer has every node on the particles around it; a thicker one has nodes of its own
     assert locked_voxels(RVE(phase=phase)) == n * n * ((g1 == 1) + (g2 == 1))
+
+
+def test_rigid_node_count_around_one_particle_voxel():
+    """Around a single particle voxel: face neighbours share 4 of their corner nodes with it, edge
+    neighbours 2, corner neighbours 1, every other matrix voxel none; the particle voxel is -1."""
+    from fftmre.hardcases import rigid_node_count
+    from fftmre.microstructure import RVE
+    phase = np.zeros((6, 6, 6), dtype=np.int8)
+    phase[2, 3, 4] = 1
+    c = rigid_node_count(RVE(phase=phase))
+    assert c[2, 3, 4] == -1
+    assert sorted(np.bincount(c[c >= 0].ravel()).tolist()) == sorted([6 ** 3 - 27, 8, 12, 0, 6])
+    assert c[1, 3, 4] == 4 and c[1, 2, 4] == 2 and c[1, 2, 3] == 1 and c[5, 0, 1] == 0
+
+
+def test_dense_preconditioned_spectrum_matches_the_eigenvalues_of_MA():
+    """bench.spectrum's diagonal scaling and M^1/2 factor give the eigenvalues of M A (A symmetric
+    indefinite, M SPD with entries over many decades, as the solver's preconditioner has)."""
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from bench.spectrum import preconditioned_spectrum
+    rng = np.random.default_rng(4)
+    n = 40
+    B = rng.standard_normal((n, n))
+    A = B + B.T
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    d = 10.0 ** rng.uniform(-6, 6, n)
+    G = Q @ np.diag(np.sqrt(rng.uniform(0.5, 2.0, n))) @ Q.T
+    M = np.diag(np.sqrt(d)) @ G @ G.T @ np.diag(np.sqrt(d))
+    theta, X = preconditioned_spectrum(A, M)
+    ref = np.sort(np.linalg.eigvals(M @ A).real)
+    assert np.allclose(np.sort(theta), ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max())
+    # the returned vectors are eigenvectors of M A after the same scaling: M A (D^-1 x) = theta D^-1 x
+    Dinv = np.sqrt(np.diag(M))
+    for i in (0, n // 2, n - 1):
+        v = X[:, i] * Dinv
+        assert np.allclose(M @ A @ v, theta[i] * v, atol=1e-6 * np.abs(theta).max() * np.linalg.norm(v))
 
 
 def test_resolved_random_hard_case_has_no_locked_voxel():
