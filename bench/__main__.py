@@ -13,7 +13,6 @@ what this run did (bench/results/suite.json).
 """
 import argparse
 import importlib
-import json
 import os
 import sys
 import time
@@ -44,23 +43,20 @@ def run_suite(argv):
     budget = BUDGET[mode] if args.budget is None else args.budget
     if not budget > 0:
         ap.error(f"--budget must be a positive number of seconds, got {budget}")
-    from .accuracy import DEADLINE_ENV, SUITE_LOG, load
+    from .accuracy import DEADLINE_ENV, SUITE_LOG
     t0 = time.time()
-    data = load(SUITE_LOG)
+    data = core.load_json(SUITE_LOG)
     data[mode] = {"mode": mode, "started": time.strftime("%Y-%m-%d %H:%M:%S"), "budget": budget, "parts": []}
-    os.makedirs(os.path.dirname(SUITE_LOG), exist_ok=True)
-    with open(SUITE_LOG, "w") as fh:
-        json.dump(data, fh, indent=1)
+    core.store_json(data, SUITE_LOG)
     for i, (name, share) in enumerate(SUITE):
         left = t0 + budget - time.time()
         os.environ[DEADLINE_ENV] = str(time.time() + max(0.0, left) * share)
         print(f"== {name} ({mode}; {max(0.0, left) * share:.0f} s of the {budget:.0f} s budget)", flush=True)
         importlib.import_module(f"bench.{EXTRA[name]}").main(["--quick"] if args.quick else [])
     os.environ.pop(DEADLINE_ENV, None)
-    data = load(SUITE_LOG)
+    data = core.load_json(SUITE_LOG)
     data[mode]["elapsed"] = time.time() - t0
-    with open(SUITE_LOG, "w") as fh:
-        json.dump(data, fh, indent=1)
+    core.store_json(data, SUITE_LOG)
     from . import report
     return report.main(["--mode", mode])
 

@@ -48,6 +48,9 @@ import sys
 import time
 import warnings
 
+from .core import _machine, store_json
+from .core import load_json as load
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 RESULTS_DIR = os.path.join(HERE, "results")
@@ -110,6 +113,16 @@ def _jsonable(o):
     return str(o)
 
 
+DEADLINE_ENV = "FFTMRE_BENCH_DEADLINE"
+BUDGET_CUTS = 0  # cases of this process stopped at the suite's budget
+
+
+def budget_left():
+    """Seconds left of the suite's time budget (``python -m bench``), or None outside a budgeted run."""
+    d = os.environ.get(DEADLINE_ENV)
+    return None if not d else float(d) - time.time()
+
+
 def run_case(module, kind, spec, timeout, env=None):
     """Run ``python -m module _case kind spec`` in a subprocess started here, killed after ``timeout`` s.
 
@@ -143,35 +156,13 @@ def run_case(module, kind, spec, timeout, env=None):
     return res, status, err[-1500:], time.perf_counter() - t0
 
 
-DEADLINE_ENV = "FFTMRE_BENCH_DEADLINE"
-BUDGET_CUTS = 0  # cases of this process stopped at the suite's budget
-
-
-def budget_left():
-    """Seconds left of the suite's time budget (``python -m bench``), or None outside a budgeted run."""
-    d = os.environ.get(DEADLINE_ENV)
-    return None if not d else float(d) - time.time()
-
-
-def load(path):
-    if os.path.exists(path):
-        with open(path) as fh:
-            return json.load(fh)
-    return {}
-
-
 def save_part(path, mode, part, out, machine=True):
     """Merge one part's output into ``path`` under data[mode][part] (re-read first: other runs may write)."""
-    from .core import _machine
     data = load(path)
     if machine:
         data.setdefault("machine", {})[mode] = _machine()
     data.setdefault(mode, {})[part] = out
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1, default=_jsonable)
-    os.replace(tmp, path)
+    store_json(data, path, default=_jsonable)
 
 
 def run_parts(ap, args, bench, path, runners, parts_all, cfg, env=None):
@@ -213,9 +204,7 @@ def _suite_log(bench, mode, part, status, elapsed):
     data = load(SUITE_LOG)
     run = data.setdefault(mode, {})
     run.setdefault("parts", []).append({"bench": bench, "part": part, "status": status, "elapsed": elapsed})
-    with open(SUITE_LOG + ".tmp", "w") as fh:
-        json.dump(data, fh, indent=1)
-    os.replace(SUITE_LOG + ".tmp", SUITE_LOG)
+    store_json(data, SUITE_LOG)
 
 
 def fit_power(ns, vals, orders=None):

@@ -607,12 +607,13 @@ def load_json(path):
     return {}
 
 
-def store_json(data, path):
-    """Write a results file atomically, so that an interrupted run never leaves half a file."""
+def store_json(data, path, default=None):
+    """Write a results file atomically, so that an interrupted run never leaves half a file
+    (``default``: json's converter for values it cannot write)."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp"
     with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1)
+        json.dump(data, fh, indent=1, default=default)
     os.replace(tmp, path)
 
 

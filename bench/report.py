@@ -637,7 +637,7 @@ def suite_section(run, results=None):
     skipped = [f"{p['bench']}/{p['part']}" for p in run["parts"] if not p["status"].startswith("run")]
     cut = [f"{p['bench']}/{p['part']}" for p in run["parts"] if p["status"].startswith("run,")]
     total = run.get("elapsed")
-    L = [f"Last suite run (`python -m bench{' --quick' if run is not None and run.get('mode') == 'quick' else ''}`): "
+    L = [f"Last suite run (`python -m bench{' --quick' if run.get('mode') == 'quick' else ''}`): "
          f"started {run.get('started')}, budget {run.get('budget', 0):.0f} s, "
          + (f"took {total:.0f} s ({total / 60:.1f} min); " if total is not None else "did not finish; ")
          + ("every part ran." if not skipped else

@@ -21,7 +21,6 @@ Results: bench/results/spectrum.json and bench/SPECTRUM.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -211,7 +210,7 @@ def main(argv=None):
     ap.add_argument("--scale-locked", default="1e3,1e5,1e7", help="factors for the locked voxels' pressure block")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
-    data = load_json(RESULTS) if os.path.exists(RESULTS) else {}
+    data = load_json(RESULTS)
     if not a.report_only:
         alphas = [float(x) for x in a.scale_locked.split(",") if x]
         for name in a.cases.split(","):
