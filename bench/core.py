@@ -71,7 +71,7 @@ def uniaxial_steps(strain, increments):
 
 
 def build_problem(rve, materials, discretization="fe", incompressibility="mixed", penalty=50.0,
-                  threads=None, planner=None):
+                  threads=None, planner=None, particle_split=False):
     """CellProblem exactly as ``fftmre.solve`` builds it (same lines as in stepping.py)."""
     import numpy as np
     from fftmre.discretization import make_discretization
@@ -97,7 +97,8 @@ def build_problem(rve, materials, discretization="fe", incompressibility="mixed"
         lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
     precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
                                        lam0=lam0, gamma0=gamma0)
-    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed")
+    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
+                          particle_split=particle_split)
     return problem, sigma0
 
 
@@ -615,6 +616,22 @@ def store_json(data, path, default=None):
     with open(tmp, "w") as fh:
         json.dump(data, fh, indent=1, default=default)
     os.replace(tmp, path)
+
+
+def store_results(data, path):
+    """Stamp a results dict with the machine and date ("_meta") and store it (:func:`store_json`)."""
+    data["_meta"] = {"machine": _machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    store_json(data, path)
+
+
+def write_markdown(lines, path, meta=None):
+    """Write a report page from its lines, with the machine and date of ``meta`` (a results file's
+    "_meta": {"machine", "date"}) as its last line."""
+    lines = list(lines)
+    if meta:
+        lines += [f"Machine: {meta.get('machine', '')}; {meta.get('date', '')}.", ""]
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines))
 
 
 def machine_line(mach):

@@ -5,10 +5,13 @@
 
 A case (fftmre.hardcases, quick size) is taken to the state after ``--newton`` Newton iterations of
 the first attempt of its first increment (``newton_solve`` as ``fftmre.solve`` runs it; SC converges
-before). There the Newton operator A and the preconditioner M are assembled column by column
+before). There the Newton operator A and a preconditioner M are assembled column by column
 (one operator application per unknown: small grids only) and the eigenvalues theta of
 M^1/2 A M^1/2 - the quantity that MINRES's iteration count depends on - computed densely, after a
 diagonal scaling that keeps M's 13 decades from hiding its small eigenvalues in round-off.
+
+M is the block-diagonal preconditioner that defines the Newton norms and, for cases with stiff
+clusters, also the particle split that MINRES uses (fftmre.preconditioner.ParticleSplit).
 
 Reported: a histogram of |theta| by decade (with how many are negative); the eigenvectors of the
 smallest |theta| (pressure share, how many voxels hold 90 % of their pressure, and how many of
@@ -28,7 +31,7 @@ import warnings
 
 import numpy as np
 
-from bench.core import _machine, build_problem, load_json, store_json
+from bench.core import build_problem, load_json, store_results, write_markdown
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results", "spectrum.json")
@@ -62,12 +65,16 @@ def newton_state(name, newton):
         text = f"converged in {st['newton']} Newton iterations"
     except NewtonFailure as e:
         text = f"after {newton} Newton iterations ({e})"
+    # the iterate's own average gradient: problem.Fbar is still the start state if Newton failed
+    problem.Fbar = problem.Fbar_iterate.copy()
     problem.evaluate(problem.u, problem.p, problem.Fbar)
     return problem, rve, text
 
 
-def assemble(problem):
-    """Dense A and M (symmetrized: both are symmetric up to round-off, which is measured)."""
+def assemble(problem, preconditioner=None):
+    """Dense A and M (symmetrized: both are symmetric up to round-off, which is measured); M is the
+    Krylov preconditioner (``problem.apply_preconditioner``) unless another operator is given."""
+    op = problem.apply_preconditioner if preconditioner is None else preconditioner
     n = problem.size
     A = np.empty((n, n))
     M = np.empty((n, n))
@@ -75,10 +82,20 @@ def assemble(problem):
     for j in range(n):
         e[j] = 1.0
         A[:, j] = problem.apply(e)
-        M[:, j] = problem.apply_preconditioner(e)
+        M[:, j] = op(e)
         e[j] = 0.0
     asym = float(np.abs(A - A.T).max() / np.abs(A).max())
     return 0.5 * (A + A.T), 0.5 * (M + M.T), asym
+
+
+def _dense(op, n):
+    M = np.empty((n, n))
+    e = np.zeros(n)
+    for j in range(n):
+        e[j] = 1.0
+        M[:, j] = op(e)
+        e[j] = 0.0
+    return 0.5 * (M + M.T)
 
 
 def preconditioned_spectrum(A, M):
@@ -106,15 +123,7 @@ def histogram(theta):
     return rows
 
 
-def analyse(name, newton, scale_locked=()):
-    from fftmre.hardcases import rigid_node_count
-
-    t0 = time.perf_counter()
-    problem, rve, state = newton_state(name, newton)
-    A, M, asym = assemble(problem)
-    theta, X = preconditioned_spectrum(A, M)
-    s = problem.slices
-    rigid = rigid_node_count(rve).ravel()
+def _describe(theta, X, s, rigid):
     small = []
     for i in np.argsort(np.abs(theta))[:20]:
         x = X[:, i]
@@ -134,6 +143,23 @@ def analyse(name, newton, scale_locked=()):
         top8 = float(np.sort(u)[::-1][:8].sum() / max(pu, 1e-300))
         negative.append({"theta": float(theta[i]), "u_share": pu / (pu + float(np.sum(x[s[1]] ** 2)) + 1e-300),
                          "top8_nodes_share": top8})
+    return {"min_abs": float(np.abs(theta).min()), "max_abs": float(np.abs(theta).max()),
+            "negative": int(np.sum(theta < 0)), "histogram": histogram(theta), "smallest": small,
+            "most_negative": negative}
+
+
+def analyse(name, newton, scale_locked=()):
+    """The spectrum with the block-diagonal preconditioner (the Newton metric) and, where the case has
+    stiff clusters, with the particle split the Krylov solver uses."""
+    from fftmre.hardcases import rigid_node_count
+
+    t0 = time.perf_counter()
+    problem, rve, state = newton_state(name, newton)
+    A, M, asym = assemble(problem, problem.metric)
+    s = problem.slices
+    rigid = rigid_node_count(rve).ravel()
+    theta, X = preconditioned_spectrum(A, M)
+    out = {"block": _describe(theta, X, s, rigid)}
     scaled = []
     locked = np.flatnonzero(rigid == 8)
     for alpha in scale_locked:
@@ -143,11 +169,15 @@ def analyse(name, newton, scale_locked=()):
         th, _ = preconditioned_spectrum(A, Ma)
         scaled.append({"alpha": float(alpha), "min_abs": float(np.abs(th).min()), "max_abs": float(np.abs(th).max()),
                        "below_1e-4": int(np.sum(np.abs(th) < 1e-4))})
+    out["block"]["scale_locked"] = scaled
+    if problem.use_particle_split():  # the same state, the Krylov preconditioner of particle_split=True
+        del M
+        theta, X = preconditioned_spectrum(A, _dense(problem.apply_preconditioner, problem.size))
+        out["split"] = _describe(theta, X, s, rigid)
+        out["split"]["scale_locked"] = []
     return {"case": name, "newton": newton, "state": state, "grid": list(problem.grid.shape),
             "unknowns": int(problem.size), "locked_voxels": int(locked.size), "asymmetry": asym,
-            "min_abs": float(np.abs(theta).min()), "max_abs": float(np.abs(theta).max()),
-            "negative": int(np.sum(theta < 0)), "histogram": histogram(theta), "smallest": small,
-            "most_negative": negative, "scale_locked": scaled, "seconds": time.perf_counter() - t0}
+            "preconditioners": out, "seconds": time.perf_counter() - t0}
 
 
 def _fmt_decade(lo, hi):
@@ -161,46 +191,51 @@ def _summary(r):
     on_locked = sum(1 for m in tiny if m["rigid_nodes"] and min(m["rigid_nodes"]) == 8)
     big_neg = sum(c_neg for lo, hi, c, c_neg in r["histogram"] if lo >= 1e3)
     return (f"{len(tiny)} eigenvalue(s) below 1e-4 in abs value, {on_locked} of them a pressure mode on locked "
-            f"voxels only; {big_neg} negative eigenvalue(s) beyond -1e3"
-            + (" (the particle scale: the operator is indefinite at the stiff end of its spectrum too, not only "
-               "through the pressure block)." if big_neg else "."))
+            f"voxels only; {big_neg} negative eigenvalue(s) beyond -1e3.")
+
+
+_NAMES = {"block": "block-diagonal M0 (reference inverse, diagonal pressure block): the Newton metric",
+          "split": "particle split M (ParticleSplit): what MINRES uses"}
 
 
 def write_report(data):
     L = ["# Spectrum of the preconditioned Newton operator", "",
          "Generated by `python -m bench.spectrum` from bench/results/spectrum.json. Issue #6: why random "
          "packings stall at the real contrast while lattices converge. theta = eigenvalues of M^1/2 A M^1/2 "
-         "(A the Newton operator of the mixed Q1 / per-voxel pressure system, M the block preconditioner: FFT "
-         "inverse of the reference medium, diagonal pressure block), computed densely on the quick-size grid at "
-         "the state named; MINRES's iteration count follows the spread of |theta| and how many eigenvalues "
-         "sit near zero or on both sides of it.", ""]
+         "(A the Newton operator of the mixed Q1 / per-voxel pressure system, M a preconditioner), computed densely "
+         "on the quick-size grid at the state named, for the block-diagonal preconditioner (FFT inverse of the "
+         "reference medium, diagonal pressure block) and for its particle split (rigid motions of the stiff "
+         "clusters at the matrix's scale, their deformation at the particles'); MINRES's iteration count follows "
+         "the spread of |theta| and how many eigenvalues sit near zero or on both sides of it. The states of "
+         "runs before 2026-12-21 evaluated a failed Newton iterate at its start Fbar; that gave the 27 large "
+         "negative eigenvalues reported then, which the true iterate does not have.", ""]
     for name, r in data.items():
-        if name == "_meta":
+        if name == "_meta" or "preconditioners" not in r:
             continue
         L += [f"## {name} ({'x'.join(map(str, r['grid']))}, {r['unknowns']} unknowns, {r['locked_voxels']} locked voxels)",
-              "", f"State: {r['state']}. |theta| from {r['min_abs']:.2e} to {r['max_abs']:.2e}, {r['negative']} negative; "
-              f"A symmetric to {r['asymmetry']:.0e}; {r['seconds']:.0f} s.", "",
-              _summary(r), "", "| abs(theta) in | count | negative |", "|---|---|---|"]
-        L += [f"| {_fmt_decade(lo, hi)} | {c} | {neg} |" for lo, hi, c, neg in r["histogram"]]
-        L += ["", "Smallest abs(theta): pressure share of the eigenvector, voxels holding 90 % of its pressure, "
-              "rigid corner nodes (of 8) of those voxels:", "", "| theta | pressure share | voxels (90 %) | rigid nodes |",
-              "|---|---|---|---|"]
-        L += [f"| {m['theta']:.2e} | {m['p_share']:.3f} | {m['voxels_90']} | {', '.join(map(str, m['rigid_nodes']))} |"
-              for m in r["smallest"][:16]]
-        if r["most_negative"]:
-            L += ["", "Most negative theta (displacement share; share of the largest 8 nodes in it):", "",
-                  "| theta | displacement share | top-8-node share |", "|---|---|---|"]
-            L += [f"| {m['theta']:.2e} | {m['u_share']:.3f} | {m['top8_nodes_share']:.2f} |" for m in r["most_negative"]]
-        if r["scale_locked"]:
-            L += ["", "Pressure block of the locked voxels multiplied by alpha (same A):", "",
-                  "| alpha | min abs(theta) | max abs(theta) | below 1e-4 |", "|---|---|---|---|"]
-            L += [f"| {m['alpha']:.0e} | {m['min_abs']:.2e} | {m['max_abs']:.2e} | {m['below_1e-4']} |" for m in r["scale_locked"]]
-        L.append("")
-    meta = data.get("_meta", {})
-    if meta:
-        L += [f"Machine: {meta.get('machine', '')}; {meta.get('date', '')}.", ""]
-    with open(REPORT, "w") as fh:
-        fh.write("\n".join(L))
+              "", f"State: {r['state']}. A symmetric to {r['asymmetry']:.0e}; {r['seconds']:.0f} s.", ""]
+        for key, q in r["preconditioners"].items():
+            L += [f"### {_NAMES.get(key, key)}", "",
+                  f"|theta| from {q['min_abs']:.2e} to {q['max_abs']:.2e}, {q['negative']} negative. " + _summary(q), "",
+                  "| abs(theta) in | count | negative |", "|---|---|---|"]
+            L += [f"| {_fmt_decade(lo, hi)} | {c} | {neg} |" for lo, hi, c, neg in q["histogram"]]
+            L += ["", "Smallest abs(theta): pressure share of the eigenvector, voxels holding 90 % of its pressure, "
+                  "rigid corner nodes (of 8) of those voxels:", "",
+                  "| theta | pressure share | voxels (90 %) | rigid nodes |", "|---|---|---|---|"]
+            L += [f"| {m['theta']:.2e} | {m['p_share']:.3f} | {m['voxels_90']} | {', '.join(map(str, m['rigid_nodes']))} |"
+                  for m in q["smallest"][:12]]
+            if q["most_negative"]:
+                L += ["", "Most negative theta (displacement share; share of the largest 8 nodes in it):", "",
+                      "| theta | displacement share | top-8-node share |", "|---|---|---|"]
+                L += [f"| {m['theta']:.2e} | {m['u_share']:.3f} | {m['top8_nodes_share']:.2f} |"
+                      for m in q["most_negative"]]
+            if q["scale_locked"]:
+                L += ["", "Pressure block of the locked voxels multiplied by alpha (same A):", "",
+                      "| alpha | min abs(theta) | max abs(theta) | below 1e-4 |", "|---|---|---|---|"]
+                L += [f"| {m['alpha']:.0e} | {m['min_abs']:.2e} | {m['max_abs']:.2e} | {m['below_1e-4']} |"
+                      for m in q["scale_locked"]]
+            L.append("")
+    write_markdown(L, REPORT, data.get("_meta"))
 
 
 def main(argv=None):
@@ -216,10 +251,9 @@ def main(argv=None):
         for name in a.cases.split(","):
             r = analyse(name, a.newton, alphas)
             data[name] = r
-            print(f"{name}: |theta| {r['min_abs']:.2e} .. {r['max_abs']:.2e}, {r['negative']} negative "
-                  f"({r['seconds']:.0f} s)", flush=True)
-        data["_meta"] = {"machine": _machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
-        store_json(data, RESULTS)
+            print(f"{name}: " + "; ".join(f"{k} |theta| {q['min_abs']:.2e} .. {q['max_abs']:.2e}, {q['negative']} negative"
+                                          for k, q in r["preconditioners"].items()) + f" ({r['seconds']:.0f} s)", flush=True)
+        store_results(data, RESULTS)
     write_report(data)
     print(f"wrote {REPORT}")
 

@@ -127,3 +127,29 @@ def test_cutback_gives_the_same_answer_as_small_increments():
     small = fftmre.solve(rve, MATS, step(4), tol=1e-10)
     assert big.cutbacks[-1] >= 1
     assert big.P[-1][2, 2] == pytest.approx(small.P[-1][2, 2], rel=1e-7)
+
+
+def test_failed_newton_keeps_its_iterate_consistent():
+    """After a failed Newton solve, (u, p, Fbar_iterate) is the iterate the log described: evaluated
+    there, the equilibrium norm is the last one logged (problem.Fbar is still the start state)."""
+    import warnings
+
+    from bench.core import build_problem
+    from fftmre.solver.increment import NewtonFailure, NewtonOptions, newton_solve
+
+    rve = fftmre.lattice("sc", 0.2, 8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pb, _ = build_problem(rve, [Material(mu=1.0), Material(mu=1e4)], threads=1)
+    free = np.array([[True, True, True], [False, True, True], [False, False, False]])
+    pb.set_control(free, np.zeros((3, 3)))
+    lines = []
+    F_target = np.diag([1.0, 1.0, 0.9])
+    with pytest.raises(NewtonFailure):
+        newton_solve(pb, F_target, NewtonOptions(tol=1e-12, max_newton=2, max_krylov=30), log=lines.append)
+    logged = float([m for m in lines if m.strip().startswith("newton")][-1].split("equilibrium")[1].split()[0])
+    assert np.allclose(pb.Fbar, np.eye(3)) and not np.allclose(pb.Fbar_iterate, np.eye(3))
+    assert pb.Fbar_iterate[2, 2] == pytest.approx(0.9)
+    R, _ = pb.evaluate(pb.u, pb.p, pb.Fbar_iterate)
+    eu = pb.norms(R, pb.metric(R))[0]
+    assert eu == pytest.approx(logged, rel=1e-3)

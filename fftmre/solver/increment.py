@@ -24,7 +24,8 @@ import numpy as np
 
 from ..materials import neohooke as nh
 from .errors import NewtonFailure
-from .krylov import cg, gmres, minres
+from ..preconditioner import ParticleSplit
+from .krylov import KrylovInfo, cg, gmres, minres
 from .rotation import RigidClusters
 
 
@@ -37,7 +38,8 @@ class CellProblem:
     system stays symmetric: a minimum in u, a maximum in phi (MINRES).
     """
 
-    def __init__(self, disc, model, precond, mu0=1.0, mixed=True, magnetic=None, magnetic_precond=None):
+    def __init__(self, disc, model, precond, mu0=1.0, mixed=True, magnetic=None, magnetic_precond=None,
+                 particle_split=False):
         self.disc = disc
         self.grid = g = disc.grid
         self.model = model
@@ -51,6 +53,7 @@ class CellProblem:
         self.u[...] = 0.0
         self.p = model.rest_pressure()
         self.Fbar = np.eye(3)
+        self.Fbar_iterate = self.Fbar  # the average gradient of the current Newton iterate (newton_solve)
         # work arrays (allocated once)
         self.F = np.empty((nv, nq, 3, 3))
         self.P = np.empty_like(self.F)
@@ -92,7 +95,34 @@ class CellProblem:
         if disc.name == "fe":
             rigid = RigidClusters(model.ref_modulus.reshape(g.shape), g.voxel_size)
             self.rigid = rigid if len(rigid) else None
+        self.split = None
+        self._pdiag_krylov = self._lock_scale = self._pdiag_src = self._rt = None
+        if particle_split:
+            self.use_particle_split()
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
+
+    def use_particle_split(self, on=True):
+        """Precondition the Krylov solves with the particle split (ParticleSplit) or not; returns
+        whether it is in use (it needs Q1 nodes and clusters stiffer than SPLIT_MIN_RATIO).
+
+        The Newton norms keep the block-diagonal metric (:meth:`metric`), in which a particle's
+        internal residual counts at the matrix's scale, so that its stress converges too."""
+        self.split = self._lock_scale = self._pdiag_src = self._pdiag_krylov = self._rt = None
+        if not on or self.rigid is None:
+            return False
+        g = self.grid
+        split = ParticleSplit(self.rigid, self.model.ref_modulus.reshape(g.shape))
+        if not split.n_clusters:
+            return False
+        self.split = split
+        self._su = (g.empty_real(3), g.empty_real(3))
+        # matrix voxels whose 8 nodes all move with clusters have no deformation of their own: their
+        # J = 1 rows are (near-)dependent on the particles' rigid motions, pressure modes of eigenvalue
+        # ~1/kappa (bench/SPECTRUM.md); weighting them like particle voxels lifts them
+        locked = split.locked_voxels() & self.model.incompressible_mask
+        if locked.any():
+            self._lock_scale = np.where(locked, float(split.kappa.max()), 1.0)
+        return True
 
     @property
     def dF(self):
@@ -302,8 +332,41 @@ class CellProblem:
             yp[...] = 0.0
             yp[self.inc] = -self.dc[self.inc]
 
+    def metric(self, r, out=None):
+        """The block-diagonal preconditioner M0 r, which defines the Newton norms (:meth:`norms`)."""
+        return self._block_preconditioner(r, out)
+
     def apply_preconditioner(self, r, out=None):
-        """M r (into ``out`` if given, which must not be ``r``)."""
+        """M r for the Krylov solver (into ``out`` if given, which must not be ``r``): the block-diagonal
+        M0 of :meth:`metric`, or with stiff clusters its particle split (ParticleSplit), applied in the
+        variables (du + E dFbar, dp, dFbar) as T^-1 M~ T^-T."""
+        if self.split is None:
+            return self._block_preconditioner(r, out)
+        s, sp = self.slices, self.split
+        nf = self.nf
+        if self._rt is None or self._rt.size != r.size:  # the free Fbar components set its size
+            self._rt = np.empty_like(r)
+        rt = self._rt
+        rt[...] = r
+        ru = r[s[0]].reshape(3, -1)
+        if nf:
+            rt[s[2]] -= sp.moments(ru).ravel()[self.free_idx]
+        pdiag = None
+        if self._lock_scale is not None:
+            if self._pdiag_src is not self.precond.pdiag:  # rebuilt by update_reference
+                self._pdiag_src = self.precond.pdiag
+                self._pdiag_krylov = self.precond.pdiag * self._lock_scale
+            pdiag = self._pdiag_krylov
+        z = self._block_preconditioner(rt, out, pdiag=pdiag)
+        zu = z[s[0]].reshape(3, -1)
+        sp.apply(self.precond, ru, zu, self._su)
+        if nf:
+            G = np.zeros(9)
+            G[self.free_idx] = z[s[2]]
+            sp.add_affine(G.reshape(3, 3), zu)
+        return z
+
+    def _block_preconditioner(self, r, out=None, pdiag=None):
         s = self.slices
         z = np.empty_like(r) if out is None else out
         zu = z[s[0]].reshape(3, *self.grid.shape)
@@ -313,7 +376,7 @@ class CellProblem:
             self.precond.apply_u(r[s[0]].reshape(3, *self.grid.shape), self.zu)
             zu[...] = self.zu
         if self.has_p:
-            self.precond.apply_p(r[s[1]], z[s[1]])
+            self.precond.apply_p(r[s[1]], z[s[1]], pdiag)
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure
                 z[s[1]] -= z[s[1]].mean()
         z[s[2]] = self.Cff_inv @ r[s[2]]
@@ -322,6 +385,51 @@ class CellProblem:
             z[s[3]] = self.zphi.ravel()
             z[s[4]] = self.Chh_inv * r[s[4]]
         return z
+
+
+def _solve_in_metric(krylov, A, b, M, N, eta, maxiter, kw, passes=4, fallback=0.5):
+    """Krylov iterations preconditioned with M until ||b - A x||_N <= eta ||b||_N.
+
+    With the particle split, M weighs a particle's internal residual by 1/kappa, N (the Newton
+    metric) at the matrix's scale: a solve converged in M's norm can leave residual forces inside
+    the particles that make their stress wrong. Each pass solves for the correction of the current
+    residual, its tolerance (in M's norm) scaled by how far the N-norm still is from the target.
+    After ``fallback`` of the budget, the rest goes to N itself (the plain block preconditioner),
+    started afresh: on a cell at rest the plain preconditioner can be far better than the split
+    (random 20 % at 8e7, 20^3, first solve to 1e-8: 176 vs > 6000 iterations), on a deformed one far
+    worse (SC 20 %, 8e7, 20 % compression: 28170 vs 9630 in all)."""
+    nb = math.sqrt(max(float(b @ N(b)), 0.0))
+    total = KrylovInfo()
+    total.initial = nb
+    x, r, rt, P = None, b, eta, M
+    budget = int(fallback * maxiter) if fallback else maxiter
+    for _ in range(2 * passes):
+        left = min(budget, maxiter) - total.iterations
+        if left <= 0:
+            if P is N or budget >= maxiter:
+                break
+            # from scratch: the residual the split leaves is what the plain preconditioner does worst
+            # (random 20 %, 12^3, at rest: 341 iterations from zero, > 3000 from the split's iterate)
+            P, budget, rt, x, r = N, maxiter, eta, None, b
+            continue
+        d, info = krylov(A, r, P, rtol=min(rt, 0.5), maxiter=left, **kw)
+        total.iterations += info.iterations
+        total.negative_curvature |= info.negative_curvature
+        total.breakdown = info.breakdown
+        total.ritz = info.ritz
+        x = d if x is None else x + d
+        r = b - A(x)
+        nr = math.sqrt(max(float(r @ N(r)), 0.0))
+        total.residual = nr
+        if nr <= eta * nb or info.breakdown or not np.isfinite(nr):
+            break
+        if P is N:
+            rt = eta * nb / nr
+        else:
+            reached = info.residual / info.initial if info.initial > 0 else 1.0
+            rt = max(0.5 * reached * eta * nb / nr, 1e-14)
+    total.converged = total.residual <= eta * nb
+    return x, total
 
 
 def _block_mask(problem, magnetic_block):
@@ -423,6 +531,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:
             raise NewtonFailure("wall_time", "the wall-clock budget (max_wall_time) ran out", it)
         R, info = problem.evaluate(problem.u, problem.p, Fbar)
+        problem.Fbar_iterate = Fbar  # problem.Fbar keeps the last converged state until this one converges
         if not np.all(np.isfinite(R)):
             bad = ~np.isfinite(problem.P).all(axis=(1, 2, 3))
             vox = _worst_voxel(problem, bad) if bad.any() else None
@@ -430,7 +539,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         if problem.model.failed_points:
             raise NewtonFailure("return_map", f"the viscous return map did not converge at "
                                 f"{problem.model.failed_points} points", it)
-        MR = problem.apply_preconditioner(R)
+        MR = problem.metric(R)
         eu, ej, ef, merit = problem.norms(R, MR)
         jump = np.where(given, F_target - Fbar, 0.0)
         hjump = np.where(H_given, H_target - problem.Hbar, 0.0) if magnetic else None
@@ -450,7 +559,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             stats["uzawa"] = stats.get("uzawa", 0) + 1
             best, stalled = math.inf, 0
             R, info = problem.evaluate(problem.u, problem.p, Fbar)
-            MR = problem.apply_preconditioner(R)
+            MR = problem.metric(R)
             eu, ej, ef, merit = problem.norms(R, MR)
             if log:
                 log(f"  multiplier update {stats['uzawa']}: equilibrium {eu:.3e}  stress {ef:.3e}")
@@ -483,13 +592,20 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                                        "stability: buckling, or an increment too large)" if nc else ""), it)
         # right-hand side: -R minus the linear response to the remaining prescribed jump
         b = -R
+        x_jump = np.zeros(problem.size)
+        u_jump = None
         if has_jump:
-            b -= problem.apply(np.zeros(problem.size), dFbar_given=jump, dHbar_given=hjump)
+            if problem.split is not None:
+                # the stiff clusters follow a prescribed jump rigidly (u = -jump (X - X_c) on their
+                # nodes) instead of taking its strain at their stiffness: the rest is a soft problem
+                u_jump = x_jump[problem.slices[0]]
+                problem.split.add_affine(jump, u_jump.reshape(3, -1))
+            b -= problem.apply(x_jump, dFbar_given=jump, dHbar_given=hjump)
         if problem.gauge and problem.has_p:
             # the mean volume change cannot move when Fbar is fully prescribed: only the rest of
             # the constraint residual is in the range of the operator
             b[problem.slices[1]] -= b[problem.slices[1]].mean()
-        Mb = problem.apply_preconditioner(b)
+        Mb = problem.metric(b)
         eb = math.sqrt(max(float(b @ Mb), 0.0) / (problem.nv * problem.mu0))
         # inexact Newton forcing on an absolute scale: the rhs of a load jump is dominated by the
         # stiff particles' response, so a relative tolerance would mean nothing there
@@ -503,7 +619,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         eta = min(0.5, target / max(eb, 1e-300))
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
         kw = {"truncate": True} if krylov is cg else {"restart": opts.restart(problem.size)} if krylov is gmres else {}
-        A_op, M_op = problem.apply, problem.apply_preconditioner
+        A_op, M_op, N_op = problem.apply, problem.apply_preconditioner, problem.metric
         if magnetic and opts.coupling == "staggered":
             # block Gauss-Seidel Newton: alternate the mechanical (u, p, Fbar) and the magnetic
             # (phi, Hbar) unknowns, each step solving its own block with the other frozen
@@ -511,7 +627,11 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             b = np.where(keep, b, 0.0)
             A_op = _masked(problem.apply, keep)
             M_op = _masked(problem.apply_preconditioner, keep)
-        dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.max_krylov, **kw)
+            N_op = _masked(problem.metric, keep)
+        if problem.split is None:
+            dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.max_krylov, **kw)
+        else:
+            dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.max_krylov, kw)
         if kinfo.negative_curvature:
             stats["negative_curvature"] = stats.get("negative_curvature", 0) + 1
         stats["krylov"] += kinfo.iterations
@@ -527,7 +647,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             raise NewtonFailure("nonfinite", "non-finite Newton correction", it)
         # line search: keep det F > 0 everywhere, and decrease the merit once the load is applied
         s = problem.slices
-        du = dx[s[0]].reshape(3, *problem.grid.shape)
+        du = (dx[s[0]] if u_jump is None else dx[s[0]] + u_jump).reshape(3, *problem.grid.shape)
         dFf = np.zeros(9)
         dFf[problem.free_idx] = dx[s[2]]
         dFbar = dFf.reshape(3, 3) + jump
@@ -560,7 +680,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                 if has_jump:
                     accepted = True
                     break
-                mt = problem.norms(Rt, problem.apply_preconditioner(Rt))[3]
+                mt = problem.norms(Rt, problem.metric(Rt))[3]
                 if mt <= (1.0 - 1e-4 * alpha) * merit or alpha == 1.0 and mt <= merit:
                     accepted = True
                     break

@@ -118,6 +118,7 @@ class RigidClusters:
         self.h = np.asarray(h, float)
         soft = mod[mod > 0].min() if np.any(mod > 0) else 0.0
         stiff = mod >= stiff_ratio * soft if soft > 0 else np.zeros(shape, bool)
+        self.stiff = stiff  # (n1, n2, n3) the voxels of the clusters' phases
         self.clusters = []  # (flat node indices, reference offsets from the centroid (n, 3))
         self.percolating = 0
         if not stiff.any() or stiff.all():

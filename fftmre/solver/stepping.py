@@ -78,7 +78,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
-          pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None):
+          pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -138,6 +138,15 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         softest phase averaged at the start of every increment (exact for a homogeneously deformed
         cell; on particle lattices it did not help, see bench/DEFORMED_KRYLOV.md). Mechanics only:
         ignored under a field.
+    particle_split : bool (default False)
+        ``"fe"`` with particles stiffer than 1e5 x the matrix: the Krylov preconditioner splits each
+        particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
+        own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
+        (:class:`fftmre.preconditioner.ParticleSplit`). The preconditioned spectrum then no longer
+        spreads with the contrast, and lattices under large strain need 2-3x fewer Krylov iterations
+        at 8e7; on a cell at rest the plain preconditioner is faster, and random packings with
+        sub-voxel gaps gain nothing (bench/PARTICLE_SPLIT.md). MINRES falls back to the plain
+        preconditioner for the second half of its budget. The Newton norms are the same either way.
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -162,7 +171,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
                       stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
-                      reference_medium=reference_medium, max_wall_time=max_wall_time)
+                      reference_medium=reference_medium, max_wall_time=max_wall_time,
+                      particle_split=particle_split)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -171,7 +181,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
-           reference_medium="isotropic", max_wall_time=None):
+           reference_medium="isotropic", max_wall_time=None, particle_split=False):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
@@ -214,6 +224,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
         mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
+                          particle_split=bool(particle_split),
                           magnetic=magnetic, magnetic_precond=mprecond)
     opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling)
     if max_wall_time is not None:
