@@ -214,7 +214,8 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
         opts = _options(size)
     if m != "random":
         # lattices at the real contrast: the particle split keeps MINRES from growing with it (SC 20 %,
-        # quick: 9551 Krylov iterations instead of 28464); random draws with sub-voxel gaps gain nothing
+        # quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md); random draws with
+        # sub-voxel gaps gain nothing
         opts["particle_split"] = True
     return rve, _materials(contrast, viscous=False), steps, opts
 

@@ -417,7 +417,7 @@ def rigid_remainder(r, nodes, ptr, Y, Iinv, out):
 
 #: clusters below this modulus ratio keep the plain reference: the split pays off from ~1e5 on (SC 20 %,
 #: 8^3, 20 % compression in 4 increments, Krylov iterations plain / split: 1e2 1493 / 7146,
-#: 1e4 10644 / 12002, 1e5 17759 / 11817, 1e6 20992 / 11434, 8e7 28170 / 9630)
+#: 1e4 10644 / 12002, 1e5 17759 / 12664, 1e6 20992 / 14207, 8e7 28170 / 11165; bench/PARTICLE_SPLIT.md)
 SPLIT_MIN_RATIO = 1e5
 
 

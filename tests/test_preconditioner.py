@@ -201,7 +201,8 @@ def test_particle_split_keeps_minres_flat_in_contrast():
             ParticleSplit(pb.rigid, pb.model.ref_modulus.reshape(pb.grid.shape)).add_affine(
                 jump, x[pb.slices[0]].reshape(3, -1))
             b = -R - pb.apply(x, dFbar_given=jump)
-            dx, info = _solve_in_metric(minres, pb.apply, b, pb.apply_preconditioner, pb.metric, 1e-8, 6000, {})
+            dx, info = _solve_in_metric(minres, pb.apply, b, pb.apply_preconditioner, pb.metric, 1e-8, 6000, {},
+                                        fallback=0)
             assert info.converged
             counts[split, c] = info.iterations
             sols[split, c] = dx[pb.slices[0]] + x[pb.slices[0]]

@@ -397,7 +397,7 @@ def _solve_in_metric(krylov, A, b, M, N, eta, maxiter, kw, passes=4, fallback=0.
     After ``fallback`` of the budget, the rest goes to N itself (the plain block preconditioner),
     started afresh: on a cell at rest the plain preconditioner can be far better than the split
     (random 20 % at 8e7, 20^3, first solve to 1e-8: 176 vs > 6000 iterations), on a deformed one far
-    worse (SC 20 %, 8e7, 20 % compression: 28170 vs 9630 in all)."""
+    worse (SC 20 %, 8e7, 20 % compression: 28170 plain vs 11165 in all; bench/PARTICLE_SPLIT.md)."""
     nb = math.sqrt(max(float(b @ N(b)), 0.0))
     total = KrylovInfo()
     total.initial = nb
