@@ -415,6 +415,27 @@ def rigid_remainder(r, nodes, ptr, Y, Iinv, out):
             out[2, n] = r[2, n] - t2 - (w0 * y1 - w1 * y0)
 
 
+@numba.njit(cache=True)
+def cluster_moments(r, nodes, Y, out):
+    """out (3, 3) = sum over the cluster nodes of r[:, node] (X - X_c)^T: E^T r, the first moment of a
+    nodal force field over the clusters (what a macroscopic strain with rigid particles works against)."""
+    out[...] = 0.0
+    for k in range(nodes.size):
+        n = nodes[k]
+        for i in range(3):
+            for j in range(3):
+                out[i, j] += r[i, n] * Y[k, j]
+
+
+@numba.njit(cache=True)
+def subtract_affine(G, nodes, Y, out):
+    """out[:, node] -= G (X - X_c) on the cluster nodes: minus E G, the rigid-particle part of a strain G."""
+    for k in range(nodes.size):
+        n = nodes[k]
+        for i in range(3):
+            out[i, n] -= G[i, 0] * Y[k, 0] + G[i, 1] * Y[k, 1] + G[i, 2] * Y[k, 2]
+
+
 #: clusters below this modulus ratio keep the plain reference: the split pays off from ~1e5 on (SC 20 %,
 #: 8^3, 20 % compression in 4 increments, Krylov iterations plain / split: 1e2 1493 / 7146,
 #: 1e4 10644 / 12002, 1e5 17759 / 12664, 1e6 20992 / 14207, 8e7 28170 / 11165; bench/PARTICLE_SPLIT.md)
@@ -476,6 +497,7 @@ class ParticleSplit:
             self.inv_kappa[self.nodes[self.ptr[c]:self.ptr[c + 1]]] = 1.0 / kap[c]
         self.kappa = np.asarray(kap)
         self._P = np.empty((3, n_nodes))
+        self._G = np.empty((3, 3))
 
     def locked_voxels(self):
         """(n_voxels,) bool: soft voxels whose 8 corner nodes all lie on stiff clusters."""
@@ -492,11 +514,12 @@ class ParticleSplit:
 
     def moments(self, ru):
         """E^T r: sum over the cluster nodes of r (X - X_c)^T, (3, 3)."""
-        return ru[:, self.nodes] @ self.Y
+        cluster_moments(ru, self.nodes, self.Y, self._G)
+        return self._G
 
     def add_affine(self, G, out):
         """out -= E G: the nodal field G (X - X_c) on the cluster nodes, subtracted."""
-        out[:, self.nodes] -= (self.Y @ np.asarray(G).T).T
+        subtract_affine(np.ascontiguousarray(G, dtype=np.float64), self.nodes, self.Y, out)
 
     def apply(self, precond, ru, zu, scratch):
         """zu = M_u ru for the split block (flat (3, n_nodes) arrays; ru is left unchanged).

@@ -155,6 +155,12 @@ def test_particle_split_removes_exactly_the_rigid_motions():
     rig = np.zeros((3, n))
     rig[:, sp.nodes] = (t + np.cross(w, sp.Y)).T
     np.testing.assert_allclose(sp.remainder(rig, P2), 0.0, atol=1e-12)
+    # moments() is the transpose of add_affine(): <E G, r> = <G, E^T r>
+    G = rng.standard_normal((3, 3))
+    EG = np.zeros((3, n))
+    sp.add_affine(G, EG)
+    assert abs(float((-EG * r).sum()) - float((G * sp.moments(r)).sum())) < 1e-10 * np.abs(EG).sum()
+    np.testing.assert_allclose(EG[:, sp.nodes], -(sp.Y @ G.T).T)
 
 
 def test_particle_split_preconditioner_is_spd_and_follows_the_macro_strain():
