@@ -68,8 +68,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # ------------------------------------------------------------------------------------------ sizes
 # Each size gives the grids, the capped particle modulus (contrast x matrix mu; None = Table 1),
-# the increments and the fields. "default" runs in minutes on a 2-core machine; "tiny" is the CI size;
-# "full" the paper's scale (scenes' full=True values).
+# the increments and the fields. "default" runs in minutes on a 2-core machine; "tiny" is the CI size
+# (its per-solve budget leaves room for a machine shared with other jobs: the tilted chain took over 180 s
+# with three benchmarks beside it, 78 s alone); "full" the paper's scale (scenes' full=True values).
 
 SIZES = {
     "tiny": dict(
@@ -78,7 +79,7 @@ SIZES = {
         sh_n=6, sh_vf=0.3, sh_b=50e-3, sh_fmax=0.1, sh_per=8, sh_shear_inc=2, sh_periods=[1.0], sh_ramp_inc=2,
         ch_n=10, ch_b=15e-3, ch_tilt=15.0, ch_ramp_inc=2, ch_hold=1.0, ch_hold_inc=1, ch_viscous=False,
         uc_n=6, uc_strain=0.05, uc_rates=[0.05, 0.5], uc_inc=2,
-        cr_n=6, cr_inc=3, cr_hold_inc=16, budget=180.0),
+        cr_n=6, cr_inc=3, cr_hold_inc=16, budget=400.0),
     "default": dict(
         contrast=1e2, ms_n=8, ms_rates=[0.015, 0.15, 1.5], ms_ramp_inc=5, ms_hold_inc=8, ms_b=15e-3, hold_min=20.0,
         mr_n=8, mr_rates=[0.015, 0.15, 1.5],
