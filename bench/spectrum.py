@@ -72,30 +72,23 @@ def newton_state(name, newton):
 
 
 def assemble(problem, preconditioner=None):
-    """Dense A and M (symmetrized: both are symmetric up to round-off, which is measured); M is the
-    Krylov preconditioner (``problem.apply_preconditioner``) unless another operator is given."""
-    op = problem.apply_preconditioner if preconditioner is None else preconditioner
+    """Dense A and M (symmetrized: both are symmetric up to round-off, which A's asymmetry measures); M is
+    the Krylov preconditioner (``problem.apply_preconditioner``) unless another operator is given."""
     n = problem.size
-    A = np.empty((n, n))
-    M = np.empty((n, n))
-    e = np.zeros(n)
-    for j in range(n):
-        e[j] = 1.0
-        A[:, j] = problem.apply(e)
-        M[:, j] = op(e)
-        e[j] = 0.0
+    A = _dense(problem.apply, n, symmetrize=False)
     asym = float(np.abs(A - A.T).max() / np.abs(A).max())
-    return 0.5 * (A + A.T), 0.5 * (M + M.T), asym
+    return 0.5 * (A + A.T), _dense(problem.apply_preconditioner if preconditioner is None else preconditioner, n), asym
 
 
-def _dense(op, n):
+def _dense(op, n, symmetrize=True):
+    """The n x n matrix of a linear operator, column by column (one application per unknown)."""
     M = np.empty((n, n))
     e = np.zeros(n)
     for j in range(n):
         e[j] = 1.0
         M[:, j] = op(e)
         e[j] = 0.0
-    return 0.5 * (M + M.T)
+    return 0.5 * (M + M.T) if symmetrize else M
 
 
 def preconditioned_spectrum(A, M):

@@ -30,13 +30,13 @@ the diagonal are 0.
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
+from .discretization.fe import corner_sum, node_max
 from .loading import Step, validate_steps
 from .materials.material import paper_materials
 from .microstructure import RVE, lattice, particle_chain, random_spheres
@@ -131,14 +131,7 @@ def rigid_node_count(rve):
     """Per voxel: how many of its 8 corner nodes (Q1 nodes = voxel corners) touch a particle voxel;
     -1 in particle voxels. An (n1, n2, n3) int array."""
     P = np.asarray(rve.phase) > 0
-    corners = list(itertools.product((0, 1), repeat=3))
-    node = np.zeros_like(P)
-    for o in corners:  # node (i,j,k) touches voxel (i,j,k) - o
-        node |= np.roll(P, o, axis=(0, 1, 2))
-    count = np.zeros(P.shape, dtype=np.int64)
-    for o in corners:  # voxel (i,j,k) has node (i,j,k) + o
-        count += np.roll(node, tuple(-x for x in o), axis=(0, 1, 2))
-    return np.where(P, -1, count)
+    return np.where(P, -1, corner_sum(node_max(P)))
 
 
 def locked_voxels(rve):

@@ -13,10 +13,10 @@ medium can be rebuilt from the deformed state (update_reference).
 """
 from __future__ import annotations
 
-import itertools
-
 import numba
 import numpy as np
+
+from .discretization.fe import corner_sum, node_max
 
 
 @numba.njit(cache=True, parallel=True)
@@ -464,11 +464,7 @@ class ParticleSplit:
         """rigid: RigidClusters of the Q1 nodes; voxel_modulus: (n1, n2, n3) rest modulus ratio per voxel."""
         vm = np.asarray(voxel_modulus, float)
         n_nodes = vm.size
-        # a node's modulus: the stiffest voxel it touches (node (i,j,k) is corner (0,0,0) of voxel (i,j,k))
-        modulus = vm.copy()
-        for o in itertools.product((0, 1), repeat=3):
-            np.maximum(modulus, np.roll(vm, o, axis=(0, 1, 2)), out=modulus)
-        modulus = modulus.ravel()
+        modulus = node_max(vm).ravel()  # a node's modulus: the stiffest voxel it touches
         owner = np.zeros(n_nodes, np.int64)
         for flat, _ in rigid.clusters:
             owner[flat] += 1
@@ -501,11 +497,7 @@ class ParticleSplit:
 
     def locked_voxels(self):
         """(n_voxels,) bool: soft voxels whose 8 corner nodes all lie on stiff clusters."""
-        on = self._on_cluster
-        locked = on & self._soft_voxel
-        for o in itertools.product((0, 1), repeat=3):
-            locked &= np.roll(on, tuple(-x for x in o), axis=(0, 1, 2))  # node (i,j,k) + o of voxel (i,j,k)
-        return locked.ravel()
+        return ((corner_sum(self._on_cluster) == 8) & self._soft_voxel).ravel()
 
     def remainder(self, r, out):
         """out = P r (flat (3, n_nodes) views of nodal fields)."""

@@ -17,6 +17,24 @@ _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
 _CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)
 
 
+def node_max(voxel_values):
+    """Per node, the largest value of the 8 voxels that share it (periodic; same shape)."""
+    v = np.asarray(voxel_values)
+    out = v.copy()
+    for o in _CORNERS:  # node (i,j,k) is corner o of voxel (i,j,k) - o
+        np.maximum(out, np.roll(v, tuple(o), axis=(0, 1, 2)), out=out)
+    return out
+
+
+def corner_sum(node_values):
+    """Per voxel, the sum of its 8 corner nodes' values (periodic; same shape, int for bool input)."""
+    v = np.asarray(node_values)
+    out = np.zeros(v.shape, dtype=np.int64 if v.dtype == bool else v.dtype)
+    for o in _CORNERS:  # voxel (i,j,k) has node (i,j,k) + o
+        out += np.roll(v, tuple(-x for x in o), axis=(0, 1, 2))
+    return out
+
+
 def shape_gradients(h, points=None):
     """dN[q, a, d]: derivative along d (1/m) of the shape function of corner a at Gauss point q."""
     if points is None:
