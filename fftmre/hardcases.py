@@ -207,9 +207,12 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
         opts = _options(size)
     if m != "random":
         # lattices at the real contrast: the particle split keeps MINRES from growing with it (SC 20 %,
-        # quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md); random draws with
-        # sub-voxel gaps gain nothing
+        # quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md), and without Q1-P0's
+        # plane-checkerboard pressures it needs half that again (6035); random draws with sub-voxel
+        # gaps gain nothing from the split, and the filter can stall them (locked voxels)
         opts["particle_split"] = True
+        if opts.get("incompressibility", "mixed") == "mixed":
+            opts["pressure_filter"] = True
     return rve, _materials(contrast, viscous=False), steps, opts
 
 
@@ -262,6 +265,8 @@ def resolved_random(size="quick", contrast=None):
     rve.info["min_gap_voxels"] = min_surface_gap(rve)
     rve.info["seed"] = seed
     _, materials, steps, opts = real_contrast("random", c, size, contrast)
+    # no locked voxel: the plane-checkerboard pressures are what stalls it (bench/STABILITY.md)
+    opts["pressure_filter"] = True
     return rve, materials, steps, opts
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..materials import neohooke as nh
 from .errors import NewtonFailure
-from ..preconditioner import ParticleSplit
+from ..preconditioner import ParticleSplit, SpuriousPressureFilter
 from .krylov import KrylovInfo, cg, gmres, minres
 from .rotation import RigidClusters
 
@@ -39,7 +39,7 @@ class CellProblem:
     """
 
     def __init__(self, disc, model, precond, mu0=1.0, mixed=True, magnetic=None, magnetic_precond=None,
-                 particle_split=False):
+                 particle_split=False, pressure_filter=False):
         self.disc = disc
         self.grid = g = disc.grid
         self.model = model
@@ -99,6 +99,12 @@ class CellProblem:
         self._pdiag_krylov = self._lock_scale = self._pdiag_src = self._rt = None
         if particle_split:
             self.use_particle_split()
+        # Q1-P0's plane-checkerboard pressures: out of the pressure block (SpuriousPressureFilter)
+        self.pfilter = None
+        if pressure_filter and self.has_p and self._inc_all and disc.name == "fe" \
+                and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape):
+            self.pfilter = SpuriousPressureFilter(g.shape)
+        self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
 
     def use_particle_split(self, on=True):
@@ -250,6 +256,11 @@ class CellProblem:
             eu += float(R[s[3]] @ MR[s[3]])
         eu = math.sqrt(max(eu, 0.0) / n)
         ej = float(np.abs(self.Jbar[self.inc] - 1.0).max()) if self.has_constraint else 0.0
+        self.J_raw = ej
+        if self.pfilter is not None:
+            # the constraint is enforced where the filtered pressure acts; plane checkerboards of
+            # J - 1 (zero on every 2x2 block of a plane) are left to the discretization
+            ej = float(np.abs(self.pfilter.controlled(self.precond.pdiag, self.Jbar - 1.0)).max())
         ef = float(np.abs(R[s[2]]).max()) / (self.nv * self.mu0) if self.nf else 0.0
         if self.nh:
             ef = max(ef, float(np.abs(R[s[4]]).max()) / self.nv)
@@ -377,6 +388,8 @@ class CellProblem:
             zu[...] = self.zu
         if self.has_p:
             self.precond.apply_p(r[s[1]], z[s[1]], pdiag)
+            if self.pfilter is not None:
+                self.pfilter.correct(self.precond.pdiag if pdiag is None else pdiag, r[s[1]], z[s[1]])
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure
                 z[s[1]] -= z[s[1]].mean()
         z[s[2]] = self.Cff_inv @ r[s[2]]
@@ -568,6 +581,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             stats["newton"] = it
             stats["time"] = time.perf_counter() - t0
             stats["norms"] = (eu, ej, ef)
+            stats["J_raw"] = problem.J_raw
             stats["Pbar"] = info["Pbar"]
             stats["Pmech"] = info["Pmech"]
             if magnetic:

@@ -21,7 +21,7 @@ from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
-from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
+from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner, SpuriousPressureFilter
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
 from .increment import CellProblem, NewtonOptions, newton_solve
@@ -78,7 +78,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
-          pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False):
+          pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
+          pressure_filter=False):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -147,6 +148,18 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         at 8e7; on a cell at rest the plain preconditioner is faster, and random packings with
         sub-voxel gaps gain nothing (bench/PARTICLE_SPLIT.md). MINRES falls back to the plain
         preconditioner for the second half of its budget. The Newton norms are the same either way.
+    pressure_filter : bool (default False)
+        Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
+        undeformed Q1 divergence does not see) out of the pressure block of the preconditioner
+        (:class:`fftmre.preconditioner.SpuriousPressureFilter`). In a deformed cell they turn into
+        near-null modes that stall MINRES and leave |J - 1| stuck (random RVEs under compression);
+        with the filter the constraint is enforced on the rest and ``Result.max_J_error`` measures
+        that part (``Result.info["max_J_raw"]``: the full max |Jbar - 1| per increment). Cells whose
+        fields vary along one axis only are unchanged. Needs ``"fe"``, mixed, every phase
+        incompressible, the diagonal pressure block and a grid with an even pair of axes. With the
+        particle split, real-contrast lattices need half the Krylov iterations; on random cells with
+        matrix voxels locked between particles (sub-voxel gaps) it can stall where the plain solver
+        converges (bench/STABILITY.md), hence off by default.
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -172,7 +185,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
                       stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
                       reference_medium=reference_medium, max_wall_time=max_wall_time,
-                      particle_split=particle_split)
+                      particle_split=particle_split, pressure_filter=pressure_filter)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -181,7 +194,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
-           reference_medium="isotropic", max_wall_time=None, particle_split=False):
+           reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter=False):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
@@ -223,8 +236,15 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     if has_field:
         magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
         mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
+    if pressure_filter not in (True, False):
+        raise ValueError(f"pressure_filter must be True or False, got {pressure_filter!r}")
+    filter_ok = (discretization == "fe" and incompressibility == "mixed" and pressure_block == "diagonal"
+                 and model.inc_vox.size == phase.size and SpuriousPressureFilter.applies(phase.shape))
+    if pressure_filter is True and not filter_ok:
+        raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
+                         "pressure_block 'diagonal', every phase incompressible and two even grid axes")
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
-                          particle_split=bool(particle_split),
+                          particle_split=bool(particle_split), pressure_filter=bool(pressure_filter),
                           magnetic=magnetic, magnetic_precond=mprecond)
     opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling)
     if max_wall_time is not None:
@@ -430,6 +450,7 @@ def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
                P_mech=np.array(Pmech), newton_iterations=agg["newton"], krylov_iterations=agg["krylov"],
                cutbacks=agg["cutbacks"], wall_time=agg["time"], max_J_error=agg["norms"][1],
                residual=agg["norms"][0])
+    result.info.setdefault("max_J_raw", []).append(float((st or {}).get("J_raw", agg["norms"][1])))
     if problem.has_phi and st is not None and "Bbar" in st:
         Fb = problem.Fbar
         J = np.linalg.det(Fb)
