@@ -143,7 +143,8 @@ def worker(name, size, path, threads=None):
         lo, hi = stretch_range(res)
         emit(event="increment", k=k, stretch_min=lo, stretch_max=hi, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
              cutbacks=int(res.cutbacks[-1]), wall=float(res.wall_time[-1]), residual=float(res.residual[-1]),
-             J=float(res.max_J_error[-1]), F=np.asarray(res.F[-1]).tolist(), P=np.asarray(res.P[-1]).tolist())
+             J=float(res.max_J_error[-1]), J_raw=float(res.info.get("max_J_raw", [res.max_J_error[-1]])[-1]),
+             F=np.asarray(res.F[-1]).tolist(), P=np.asarray(res.P[-1]).tolist())
 
     err = None
     try:
@@ -267,6 +268,7 @@ def summarize(name, size, events, wall, cap, timed_out, returncode, stderr):
         "newton_not_accepted": sum(1 for e in tail if e["event"] == "newton" and not e["loading"]),
         "krylov_not_accepted": sum(e["iterations"] for e in tail if e["event"] == "krylov") + _running(tail),
         "max_J_error": max((e["J"] for e in incs), default=None),
+        "max_J_raw": max((e.get("J_raw", e["J"]) for e in incs), default=None),
         "max_residual": max((e["residual"] for e in incs), default=None),
         "wall": wall, "solve_time": done.get("solve_time") if done else None,
         "converged": bool(done and done["converged"]),
@@ -433,6 +435,14 @@ def _md(s):
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
+def _jcell(c):
+    """max |J-1|; with the pressure filter, the raw voxel value beside the controlled one when they differ."""
+    j, raw = c.get("max_J_error"), c.get("max_J_raw")
+    if j is not None and raw is not None and raw > 10.0 * max(j, 1e-300):
+        return f"{_f(j)} (raw {_f(raw)})"
+    return _f(j)
+
+
 def write_report(data, path=REPORT):
     out = ["# Stability of the hard cases", "",
            "Issue #6: the hard cases of the reference study, each a named scene of `fftmre/hardcases.py` "
@@ -444,7 +454,9 @@ def write_report(data, path=REPORT):
            "the accepted increments (`Result` histories), and in parentheses those spent in attempts that were "
            "not accepted (failed attempts of the failing increment, or the increment unfinished at the cap; read "
            "from the Newton log, which `Result` does not keep); "
-           "**max abs(J-1)** over the accepted increments (incompressible voxels); **residual**: the largest "
+           "**max abs(J-1)** over the accepted increments (incompressible voxels; with `pressure_filter=True` the "
+           "part the filtered pressure controls, and in parentheses the raw voxel value where it is 10x larger: "
+           "plane checkerboards of J the filter leaves free, bench/PRESSURE_FILTER.md); **residual**: the largest "
            "`Result.residual` of the accepted increments, the solver's dimensionless equilibrium norm (the rms "
            "strain a reference medium needs to remove the residual, in the preconditioner's metric). It is the "
            "one norm of the div P residual and, under a field, the div B residual together: the solver does not "
@@ -479,7 +491,7 @@ def write_report(data, path=REPORT):
             if c.get("bounds"):
                 where += f"; BOUNDS VIOLATED: {'; '.join(c['bounds'])}"
             out.append(f"| {name} | {'yes' if c['converged'] else '**no**'} | {c['increments_done']} / "
-                       f"{c['increments_total']} | {c['cutbacks']} | {nw} | {kr} | {_f(c['max_J_error'])} | "
+                       f"{c['increments_total']} | {c['cutbacks']} | {nw} | {kr} | {_jcell(c)} | "
                        f"{_f(c['max_residual'])} | {c['wall']:.0f} | {_md(where)} |")
         out += ["", "Cases (this size):", ""]
         for name, c in cases.items():

@@ -41,6 +41,7 @@ def _solve(name, split, contrast=None):
 
     rve, mats, steps, opts = hardcases.case(name, "quick", contrast=contrast)
     opts["particle_split"] = split
+    opts["pressure_filter"] = False  # what this page measures is the split alone (bench/PRESSURE_FILTER.md)
     t0 = time.perf_counter()
     try:
         res = fftmre.solve(rve, mats, steps, **opts)

@@ -234,7 +234,11 @@ def close_particles(gap="min", size="ci", contrast=None):
     r = (3.0 * c / (4.0 * math.pi * k)) ** (1.0 / 3.0)
     rve = _random(n, k, c, 0.1 if gap == "min" else (1.0 / n) / r)
     steps = [_pick(size, _uniaxial(0.95, 1.0, 2), _uniaxial(0.8, 1.0, 4), _uniaxial(0.8, 1.0, 20))]
-    return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, _options(size)
+    # without Q1-P0's plane-checkerboard pressures (the locked voxels kept): the minimum-gap draw
+    # converges (34 Newton / 46291 Krylov) where it stalled in increment 1, and the one-voxel gap
+    # needs 16 / 15154 instead of 42 / 74410 (bench/PRESSURE_FILTER.md)
+    opts = _options(size, pressure_filter=True)
+    return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, opts
 
 
 def resolved_random(size="quick", contrast=None):

@@ -582,11 +582,18 @@ class SpuriousPressureFilter:
     has no component in these modes: such solutions are unchanged. Axes must be even in pairs
     (a plane checkerboard on an odd axis pair does not close periodically); the orientations whose
     two in-plane axes are not both even are left out.
+
+    ``exclude``: voxels taken out of V (their rows of V set to zero), for matrix voxels whose 8 nodes
+    all lie on near-rigid particles: their J is set by the particles' motion, and a checkerboard through
+    them is no spurious mode; filtering them stalled a random draw with 26 such voxels that converges
+    without them (7 Newton / 7098 Krylov iterations; unfiltered 20 / 50821).
     """
 
-    def __init__(self, shape):
+    def __init__(self, shape, exclude=None):
         n1, n2, n3 = (int(v) for v in shape)
         self.shape = (n1, n2, n3)
+        # voxels left out of V (locked between near-rigid particles: their checkerboards are not spurious)
+        self.m = np.ones(self.shape) if exclude is None else (~np.asarray(exclude, bool)).reshape(self.shape) * 1.0
         even = [n % 2 == 0 for n in self.shape]
         # orientation normal to axis a: in-plane axes both even
         use = [even[1] and even[2], even[0] and even[2], even[0] and even[1]]  # normal to 1, 2, 3
@@ -607,7 +614,7 @@ class SpuriousPressureFilter:
         if hit is not None and hit[0] is D:
             return hit[1]
         n1, n2, n3 = self.shape
-        w = (1.0 / D).reshape(self.shape)
+        w = self.m / D.reshape(self.shape)
         sa = np.array([1.0, -1.0])
         si, sj, sk = (np.resize(sa, n) for n in self.shape)
         G = np.zeros((n1 + n2 + n3, n1 + n2 + n3))
@@ -637,18 +644,18 @@ class SpuriousPressureFilter:
         return W
 
     def _coefficients(self, D, r):
-        plane_checkerboard_moments(np.ascontiguousarray(r).reshape(self.shape), self._c)
+        plane_checkerboard_moments(self.m * r.reshape(self.shape), self._c)
         return self._gram_pinv(D) @ self._c
 
     def correct(self, D, r, z):
         """z -= V (V^T D^-1 V)^+ V^T r: turns z = D r into M_p r (in place; r, z: (n_voxels,))."""
         y = self._coefficients(D, r)
-        add_plane_checkerboards(-y, np.ones(self.shape), z.reshape(self.shape))
+        add_plane_checkerboards(-y, self.m, z.reshape(self.shape))
         return z
 
     def controlled(self, D, e):
         """The part of a constraint residual e the filtered pressure acts on: e - D^-1 V (V^T D^-1 V)^+ V^T e."""
         y = self._coefficients(D, e)
         out = np.array(e, dtype=np.float64).reshape(self.shape)
-        add_plane_checkerboards(-y, (1.0 / D).reshape(self.shape), out)
+        add_plane_checkerboards(-y, self.m / D.reshape(self.shape), out)
         return out.ravel()

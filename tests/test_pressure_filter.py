@@ -57,17 +57,19 @@ def test_plane_checkerboards_exert_no_nodal_force_at_rest_and_some_when_deformed
     assert np.abs(pb.apply(x)[s[0]]).max() > 1e-3 * np.abs(pb.apply(x2)[s[0]]).max()
 
 
-@pytest.mark.parametrize("shape", [(6, 4, 8), (4, 5, 6)])
-def test_filter_equals_the_dense_d_weighted_projection(shape):
+@pytest.mark.parametrize("shape, excluded", [((6, 4, 8), 0), ((4, 5, 6), 0), ((6, 4, 8), 7)])
+def test_filter_equals_the_dense_d_weighted_projection(shape, excluded):
     rng = np.random.default_rng(2)
     N = int(np.prod(shape))
     D = rng.uniform(0.1, 1e4, N)  # a particle's scale beside the matrix's
-    f = SpuriousPressureFilter(shape)
+    exclude = np.zeros(N, bool)
+    exclude[rng.choice(N, excluded, replace=False)] = True
+    f = SpuriousPressureFilter(shape, exclude=exclude.reshape(shape))
     V = _plane_checkerboards(shape)
     even = [n % 2 == 0 for n in shape]
     keep = np.concatenate([np.full(shape[2], even[0] and even[1]), np.full(shape[1], even[0] and even[2]),
                            np.full(shape[0], even[1] and even[2])])
-    V = V[:, keep]
+    V = V[:, keep] * ~exclude[:, None]
     Mp = np.diag(D) - V @ np.linalg.pinv(V.T @ (V / D[:, None])) @ V.T
     r = rng.standard_normal(N)
     z = D * r
@@ -103,6 +105,28 @@ def test_filter_halves_the_krylov_work_of_a_real_contrast_lattice_and_keeps_its_
     assert abs(on.P[-1][2, 2] / off.P[-1][2, 2] - 1.0) < 1e-5
     assert on.max_J_error[-1] <= 1e-6
     assert len(on.info["max_J_raw"]) == len(on.time)
+
+
+def _locked_draw(pressure_filter):
+    """12^3, 4 spheres at contrast 1e3 whose sub-voxel gaps lock 26 matrix voxels; 5 % compression."""
+    from fftmre import hardcases
+    rve = fftmre.random_spheres(12, 4, 0.2, min_gap=0.3, seed=3)
+    assert hardcases.locked_voxels(rve) == 26
+    mats = [Material(mu=1.0), Material(mu=1e3)]
+    steps = [fftmre.Step(F=[["x", 0, 0], [0, "x", 0], [0, 0, 0.95]], P=[[0, "x", "x"], ["x", 0, "x"], ["x", "x", "x"]],
+                         duration=1.0, increments=1)]
+    return fftmre.solve(rve, mats, steps, tol=1e-7, max_newton=25, max_krylov=3000, max_cutbacks=0,
+                        pressure_filter=pressure_filter, threads=1)
+
+
+def test_filter_leaves_locked_voxels_alone_and_converges_a_random_draw_faster():
+    on = _locked_draw(True)
+    off = _locked_draw(False)
+    assert on.krylov_iterations.sum() < 0.3 * off.krylov_iterations.sum()
+    # a different discrete constraint set: the stress moves by well under the voxel resolution's error
+    assert abs(on.P[-1][2, 2] / off.P[-1][2, 2] - 1.0) < 1e-2
+    assert on.max_J_error[-1] <= 1e-6 and off.max_J_error[-1] <= 1e-6
+    assert on.info["max_J_raw"][-1] > on.max_J_error[-1]  # the plane checkerboards of J it leaves free
 
 
 def test_pressure_filter_option_is_checked():

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..materials import neohooke as nh
 from .errors import NewtonFailure
+from ..discretization.fe import corner_sum, node_max
 from ..preconditioner import ParticleSplit, SpuriousPressureFilter
 from .krylov import KrylovInfo, cg, gmres, minres
 from .rotation import RigidClusters
@@ -103,7 +104,11 @@ class CellProblem:
         self.pfilter = None
         if pressure_filter and self.has_p and self._inc_all and disc.name == "fe" \
                 and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape):
-            self.pfilter = SpuriousPressureFilter(g.shape)
+            locked = None
+            if self.rigid is not None:
+                stiff = self.rigid.stiff.reshape(g.shape)
+                locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
+            self.pfilter = SpuriousPressureFilter(g.shape, exclude=locked)
         self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
 

@@ -240,7 +240,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         raise ValueError(f"pressure_filter must be True or False, got {pressure_filter!r}")
     filter_ok = (discretization == "fe" and incompressibility == "mixed" and pressure_block == "diagonal"
                  and model.inc_vox.size == phase.size and SpuriousPressureFilter.applies(phase.shape))
-    if pressure_filter is True and not filter_ok:
+    if pressure_filter and not filter_ok:
         raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
                          "pressure_block 'diagonal', every phase incompressible and two even grid axes")
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
