@@ -76,6 +76,10 @@ def write_report(data):
                  f"{f(on.get('J'), '.1e')} | {f(on.get('J_raw'), '.1e')} |")
     L += ["",
           "Notes:", "",
+          "- Where a stalled solve sits (the resolved 20^3 draw capped at 1e4, unfiltered, Newton step 4; scratch "
+          "measurement, FFT of the fields): 80 % of the pressure's energy, 91 % of the Newton pressure correction's "
+          "and 70 % of the constraint residual left by MINRES lie within one wave number of the two-axis Nyquist "
+          "lines (5.7 % of the Fourier modes); the plane checkerboards live on those lines.",
           "- Matrix voxels whose 8 nodes all touch near-rigid particles (locked voxels) stay out of the filter: "
           "their J is set by the particles' motion, and filtering them stalled a 12^3 draw with 26 of them "
           "(tests/test_pressure_filter.py) that converges without them. The lattices have none; "

@@ -535,15 +535,16 @@ class ParticleSplit:
 # ------------------------------------------------------------------ Q1-P0 spurious pressure modes
 
 @numba.njit(cache=True)
-def plane_checkerboard_moments(r, c):
-    """c = V^T r for the plane checkerboards of a voxel field r (n1, n2, n3): c[k] = sum_ij (-1)^(i+j)
-    r[i, j, k] (planes normal to 3), then n2 entries for planes normal to 2, then n1 for planes normal to 1."""
+def plane_checkerboard_moments(r, w, c):
+    """c = V^T (w r) for the plane checkerboards of a voxel field r weighted by w (n1, n2, n3):
+    c[k] = sum_ij (-1)^(i+j) w r[i, j, k] (planes normal to 3), then n2 entries for planes normal to 2,
+    then n1 for planes normal to 1."""
     n1, n2, n3 = r.shape
     c[:] = 0.0
     for i in range(n1):
         for j in range(n2):
             for k in range(n3):
-                v = r[i, j, k]
+                v = w[i, j, k] * r[i, j, k]
                 c[k] += v if (i + j) % 2 == 0 else -v
                 c[n3 + j] += v if (i + k) % 2 == 0 else -v
                 c[n3 + n2 + i] += v if (j + k) % 2 == 0 else -v
@@ -571,8 +572,9 @@ class SpuriousPressureFilter:
     undeformed Q1 divergence (its symbol vanishes wherever two wave numbers are at Nyquist). These
     3n - 2 modes carry no physics at F = I; in a deformed cell B^T is no longer blind to them and
     they become near-null modes of the Schur complement: the Newton pressure fills with plane
-    checkerboards, MINRES stalls on them, and |J - 1| stops falling (random 20 % at 8e7, 20^3:
-    80 % of the pressure in these modes at the stalled Newton step, bench/STABILITY.md).
+    checkerboards, MINRES stalls on them, and |J - 1| stops falling (a random 20 % draw, 20^3, every
+    gap >= 2 voxels, particles capped at 1e4: at its stalled Newton step 80 % of the pressure's energy lies within one
+    wave number of the two-axis Nyquist lines, 5.7 % of the Fourier modes; bench/PRESSURE_FILTER.md).
 
     The filter takes them out of the preconditioner's pressure block in the metric of that block:
     M_p = D - V (V^T D^-1 V)^+ V^T (D: the diagonal pressure block), which is zero on D^-1 V and
@@ -644,7 +646,7 @@ class SpuriousPressureFilter:
         return W
 
     def _coefficients(self, D, r):
-        plane_checkerboard_moments(self.m * r.reshape(self.shape), self._c)
+        plane_checkerboard_moments(r.reshape(self.shape), self.m, self._c)
         return self._gram_pinv(D) @ self._c
 
     def correct(self, D, r, z):
