@@ -91,8 +91,11 @@ def write_report(data):
           "- The filter changes the discrete problem (3n - 2 fewer constraints), not only the solver: where the "
           "solution has plane-checkerboard components (random cells) the stress moves by a few 1e-3 (-0.4 % on "
           "the one-voxel-gap draw at 20 % compression) and the raw voxel J by up to 1e-2. Lattices, laminates and "
-          "homogeneous cells have no such components (their stress agrees to the solver tolerance). Which of "
-          "the two is closer to the converged-grid answer has not been measured yet.", ""]
+          "homogeneous cells have no such components (their stress agrees to the solver tolerance). The shift "
+          "vanishes with the voxel size faster than the discretization error: the one-voxel-gap draw voxelized "
+          "at 24^3 with the same centres (scratch run, same load and options) gives P33 -1316.238 Pa off "
+          "(42 Newton / 141486 Krylov, 802 s) and -1315.735 on (17 / 30167, 129 s): -0.04 %, against -0.40 % at "
+          "12^3, while the 12^3 -> 24^3 change itself is -19 %.", ""]
     write_markdown(L, REPORT, data.get("_meta"))
 
 
