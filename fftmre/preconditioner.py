@@ -596,18 +596,21 @@ class SpuriousPressureFilter:
         self.shape = (n1, n2, n3)
         # voxels left out of V (locked between near-rigid particles: their checkerboards are not spurious)
         self.m = np.ones(self.shape) if exclude is None else (~np.asarray(exclude, bool)).reshape(self.shape) * 1.0
-        even = [n % 2 == 0 for n in self.shape]
-        # orientation normal to axis a: in-plane axes both even
-        use = [even[1] and even[2], even[0] and even[2], even[0] and even[1]]  # normal to 1, 2, 3
+        use = self._orientations(self.shape)
         self.keep = np.concatenate([np.full(n3, use[2]), np.full(n2, use[1]), np.full(n1, use[0])])
-        self.active = bool(self.keep.any())
         self._c = np.empty(n1 + n2 + n3)
         self._cache = {}
 
     @staticmethod
+    def _orientations(shape):
+        """Per plane normal (axis 1, 2, 3): whether both in-plane axes are even."""
+        even = [int(n) % 2 == 0 for n in shape]
+        return [even[1] and even[2], even[0] and even[2], even[0] and even[1]]
+
+    @staticmethod
     def applies(shape):
         """Whether a grid of this shape has any spurious plane-checkerboard modes."""
-        return SpuriousPressureFilter(shape).active
+        return any(SpuriousPressureFilter._orientations(shape))
 
     def _gram_pinv(self, D):
         """(V^T D^-1 V)^+ for the diagonal pressure block D (cached per array)."""

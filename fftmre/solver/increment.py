@@ -102,8 +102,11 @@ class CellProblem:
             self.use_particle_split()
         # Q1-P0's plane-checkerboard pressures: out of the pressure block (SpuriousPressureFilter)
         self.pfilter = None
-        if pressure_filter and self.has_p and self._inc_all and disc.name == "fe" \
-                and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape):
+        if pressure_filter:
+            if not (mixed and self.has_constraint and self._inc_all and disc.name == "fe"
+                    and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape)):
+                raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
+                                 "pressure_block 'diagonal', every phase incompressible and two even grid axes")
             locked = None
             if self.rigid is not None:
                 stiff = self.rigid.stiff.reshape(g.shape)

@@ -21,7 +21,7 @@ from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
-from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner, SpuriousPressureFilter
+from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
 from .increment import CellProblem, NewtonOptions, newton_solve
@@ -238,11 +238,6 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
     if pressure_filter not in (True, False):
         raise ValueError(f"pressure_filter must be True or False, got {pressure_filter!r}")
-    filter_ok = (discretization == "fe" and incompressibility == "mixed" and pressure_block == "diagonal"
-                 and model.inc_vox.size == phase.size and SpuriousPressureFilter.applies(phase.shape))
-    if pressure_filter and not filter_ok:
-        raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
-                         "pressure_block 'diagonal', every phase incompressible and two even grid axes")
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
                           particle_split=bool(particle_split), pressure_filter=bool(pressure_filter),
                           magnetic=magnetic, magnetic_precond=mprecond)
