@@ -69,8 +69,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 # ------------------------------------------------------------------------------------------ sizes
 # Each size gives the grids, the capped particle modulus (contrast x matrix mu; None = Table 1),
 # the increments and the fields. "default" runs in minutes on a 2-core machine; "tiny" is the CI size
-# (its per-solve budget leaves room for a machine shared with other jobs: the tilted chain took over 180 s
-# with three benchmarks beside it, 78 s alone); "full" the paper's scale (scenes' full=True values).
+# (its per-solve budget leaves room for a machine shared with other jobs: the tilted chain, whose spheres
+# sit less than a voxel apart, took 78-300 s before the pressure filter and takes about 11 s with it);
+# "full" the paper's scale (scenes' full=True values).
 
 SIZES = {
     "tiny": dict(

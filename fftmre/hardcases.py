@@ -207,12 +207,10 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
         opts = _options(size)
     if m != "random":
         # lattices at the real contrast: the particle split keeps MINRES from growing with it (SC 20 %,
-        # quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md), and without Q1-P0's
-        # plane-checkerboard pressures it needs half that again (6035); random draws with sub-voxel
-        # gaps gain nothing from the split, and the filter can stall them (locked voxels)
+        # quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md), and with the
+        # default pressure filter it needs half that again (6035); random draws with sub-voxel gaps
+        # gain nothing from the split
         opts["particle_split"] = True
-        if opts.get("incompressibility", "mixed") == "mixed":
-            opts["pressure_filter"] = True
     return rve, _materials(contrast, viscous=False), steps, opts
 
 
@@ -234,10 +232,10 @@ def close_particles(gap="min", size="ci", contrast=None):
     r = (3.0 * c / (4.0 * math.pi * k)) ** (1.0 / 3.0)
     rve = _random(n, k, c, 0.1 if gap == "min" else (1.0 / n) / r)
     steps = [_pick(size, _uniaxial(0.95, 1.0, 2), _uniaxial(0.8, 1.0, 4), _uniaxial(0.8, 1.0, 20))]
-    # without Q1-P0's plane-checkerboard pressures (the locked voxels kept): the minimum-gap draw
-    # converges (34 Newton / 46291 Krylov) where it stalled in increment 1, and the one-voxel gap
-    # needs 16 / 15154 instead of 42 / 74410 (bench/PRESSURE_FILTER.md)
-    opts = _options(size, pressure_filter=True)
+    # the default pressure filter matters here: without it the minimum-gap draw stalls in
+    # increment 1 and the one-voxel gap needs 42 Newton / 74410 Krylov instead of 16 / 15154
+    # (bench/PRESSURE_FILTER.md)
+    opts = _options(size)
     return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, opts
 
 
@@ -269,8 +267,8 @@ def resolved_random(size="quick", contrast=None):
     rve.info["min_gap_voxels"] = min_surface_gap(rve)
     rve.info["seed"] = seed
     _, materials, steps, opts = real_contrast("random", c, size, contrast)
-    # no locked voxel: the plane-checkerboard pressures are what stalls it (bench/STABILITY.md)
-    opts["pressure_filter"] = True
+    # no locked voxel: without the default pressure filter its plane-checkerboard pressures stall it
+    # in increment 1 (bench/PRESSURE_FILTER.md)
     return rve, materials, steps, opts
 
 

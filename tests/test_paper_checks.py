@@ -3,7 +3,7 @@ particle modulus capped at 100 x the matrix's, two ramp rates): the RVE magnetos
 (contraction along the field, viscous lag at the end of a fast ramp, one steady state for all rates),
 the rate independence of the magnetic relaxation stress of figure 9, the shear stiffening (SC) and
 softening (FCC) under 50 mT with the magnetization changes of figures 10-11, and the rotation of a
-tilted chain toward the field of figure 12. About 100 s together."""
+tilted chain toward the field of figure 12. About 40 s together."""
 import importlib.util
 import json
 import os

@@ -1,5 +1,7 @@
 """Q1-P0's spurious pressure modes (plane checkerboards) and the filter that takes them out of the
 pressure block (fftmre.preconditioner.SpuriousPressureFilter)."""
+import warnings
+
 import numpy as np
 import pytest
 
@@ -138,3 +140,28 @@ def test_pressure_filter_option_is_checked():
         fftmre.solve(rve, mats, steps, pressure_filter="yes")
     with pytest.raises(ValueError, match="pressure_filter=True needs"):
         fftmre.solve(rve, mats, steps, pressure_filter=True, discretization="fourier")
+
+
+def test_auto_uses_the_filter_exactly_where_it_applies():
+    """The default "auto": on for fe / mixed / all incompressible / an even axis pair, off elsewhere;
+    off and on reach the same lattice stress."""
+    mats = [Material(mu=1.0), Material(mu=10.0)]
+    steps = [fftmre.Step(F=[["x", 0, 0], [0, "x", 0], [0, 0, 0.99]], P=[[0, "x", "x"], ["x", 0, "x"], ["x", "x", "x"]],
+                         duration=1.0, increments=1)]
+
+    def used(rve, materials=mats, **kw):
+        r = fftmre.solve(rve, materials, steps, threads=1, planner="estimate", **kw)
+        return r.info["pressure_filter"], r
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        even, odd = fftmre.lattice("sc", 0.2, 6), fftmre.lattice("sc", 0.2, 5)
+    on, r_on = used(even)
+    assert on
+    off, r_off = used(even, pressure_filter=False)
+    assert not off
+    assert r_on.P[-1][2, 2] == pytest.approx(r_off.P[-1][2, 2], rel=1e-6)
+    assert not used(odd)[0]  # no even pair of axes: no plane checkerboard modes
+    assert not used(even, discretization="fourier")[0]
+    assert not used(even, incompressibility="penalty")[0]
+    assert not used(even, [Material(mu=1.0), Material(mu=10.0, kappa=100.0)])[0]

@@ -102,11 +102,12 @@ class CellProblem:
             self.use_particle_split()
         # Q1-P0's plane-checkerboard pressures: out of the pressure block (SpuriousPressureFilter)
         self.pfilter = None
-        if pressure_filter:
-            if not (mixed and self.has_constraint and self._inc_all and disc.name == "fe"
-                    and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape)):
-                raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
-                                 "pressure_block 'diagonal', every phase incompressible and two even grid axes")
+        applicable = (mixed and self.has_constraint and self._inc_all and disc.name == "fe"
+                      and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape))
+        if pressure_filter is True and not applicable:
+            raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
+                             "pressure_block 'diagonal', every phase incompressible and two even grid axes")
+        if pressure_filter and applicable:
             locked = None
             if self.rigid is not None:
                 stiff = self.rigid.stiff.reshape(g.shape)

@@ -79,7 +79,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
-          pressure_filter=False):
+          pressure_filter="auto"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -148,18 +148,21 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         at 8e7; on a cell at rest the plain preconditioner is faster, and random packings with
         sub-voxel gaps gain nothing (bench/PARTICLE_SPLIT.md). MINRES falls back to the plain
         preconditioner for the second half of its budget. The Newton norms are the same either way.
-    pressure_filter : bool (default False)
+    pressure_filter : "auto" (default), True or False
         Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
         undeformed Q1 divergence does not see) out of the pressure block of the preconditioner
         (:class:`fftmre.preconditioner.SpuriousPressureFilter`). In a deformed cell they turn into
-        near-null modes that stall MINRES and leave |J - 1| stuck (random RVEs under compression);
-        with the filter the constraint is enforced on the rest and ``Result.max_J_error`` measures
-        that part (``Result.info["max_J_raw"]``: the full max |Jbar - 1| per increment). Cells whose
-        fields vary along one axis only are unchanged. Needs ``"fe"``, mixed, every phase
-        incompressible, the diagonal pressure block and a grid with an even pair of axes. With the
-        particle split, real-contrast lattices need half the Krylov iterations; on random cells with
-        matrix voxels locked between particles (sub-voxel gaps) it can stall where the plain solver
-        converges (bench/STABILITY.md), hence off by default.
+        near-null modes that stall MINRES and leave |J - 1| stuck (random RVEs under compression,
+        particles closer than a voxel); with the filter the constraint is enforced on the rest and
+        ``Result.max_J_error`` measures that part (``Result.info["max_J_raw"]``: the full max
+        |Jbar - 1| per increment). Cells whose fields vary along one axis only are unchanged. It
+        applies to ``"fe"``, mixed, every phase incompressible, the diagonal pressure block and a
+        grid with an even pair of axes: ``"auto"`` uses it there (``Result.info["pressure_filter"]``
+        says whether it did), True raises a ValueError elsewhere, False never uses it. The
+        hard cases of bench/PRESSURE_FILTER.md converge in equal or fewer iterations with it (the
+        tilted chain and the random RVEs with one-voxel and smaller gaps only with it) and their
+        stress moves by less than the discretization error (-0.40 % at 12^3, -0.04 % at 24^3 on
+        the one-voxel-gap draw, 1e-6 on the lattices).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -194,7 +197,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
-           reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter=False):
+           reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto"):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
@@ -236,10 +239,10 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     if has_field:
         magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
         mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
-    if pressure_filter not in (True, False):
-        raise ValueError(f"pressure_filter must be True or False, got {pressure_filter!r}")
+    if not (pressure_filter is True or pressure_filter is False or pressure_filter == "auto"):
+        raise ValueError(f"pressure_filter must be 'auto', True or False, got {pressure_filter!r}")
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
-                          particle_split=bool(particle_split), pressure_filter=bool(pressure_filter),
+                          particle_split=bool(particle_split), pressure_filter=pressure_filter,
                           magnetic=magnetic, magnetic_precond=mprecond)
     opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling)
     if max_wall_time is not None:
@@ -252,6 +255,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         "physics": ["mechanics"] + (["incompressibility"] if model.inc_vox.size else [])
                    + ([f"viscosity ({viscous_update})"] if model.has_state else [])
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
+        "pressure_filter": problem.pfilter is not None,
     }
     units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
     n_total = sum(s.increments for s in steps)
@@ -261,7 +265,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     R0, info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)
     result.info["setup_time"] = time.perf_counter() - t_setup
     if verbose:
-        logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}; "
+        logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}"
+                    f"{' (pressure filter)' if problem.pfilter is not None else ''}; "
                     f"set-up {result.info['setup_time']:.2f} s (FFT plans {grid.plan_time:.2f} s)")
     t = float(restart["t"]) if restart is not None else 0.0
     P0 = np.asarray(restart["P_mech"]) if restart is not None else info0["Pmech"] * sigma0
