@@ -171,7 +171,10 @@ def _gap_geometry(rve):
     from fftmre.microstructure.random import closest_pair
     h = float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
     gap, _, _, under = closest_pair(rve.centres, rve.radii, rve.size, below=h)
-    return {"min_gap_voxels": gap / h, "pairs_under_one_voxel": under, "locked_voxels": hc.locked_voxels(rve)}
+    r = np.asarray(rve.radii, float)
+    return {"min_gap_voxels": gap / h, "pairs_under_one_voxel": under, "locked_voxels": hc.locked_voxels(rve),
+            # one radius: a contact ratio converts to a gap in voxels
+            "pair_diameter_voxels": 2.0 * float(r[0]) / h if np.ptp(r) == 0 else None}
 
 
 def contact_ratios_by_increment(rve, steps):
@@ -368,6 +371,12 @@ def evidence(rec, events, last_k):
         notes.append(f"the load would bring rigid particles into contact only later (closest pair at {cr:.2f} of "
                      f"its contact distance at the end of the load, moved affinely), but it fails earlier: at the "
                      f"end of increment {k_fail} that pair is still at {cr_fail:.2f}")
+    elif cr_fail is not None and cr is not None and start.get("pair_diameter_voxels"):
+        d = start["pair_diameter_voxels"]
+        notes.append(f"no contact, but the closest pair's gap, moved affinely, narrows from "
+                     f"{start['min_gap_voxels']:.2f} voxels to {(cr_fail - 1.0) * d:.2f} at the end of increment "
+                     f"{k_fail} and {(cr - 1.0) * d:.2f} at the end of the load: ever fewer voxels resolve the "
+                     f"matrix squeezed between them")
     elif cr is not None and cr < 1.0:
         notes.append(f"the load brings rigid particles into contact: moved affinely with the end-of-load Fbar "
                      f"(lateral stretch from incompressibility) the closest pair would sit at {cr:.2f} of its contact "

@@ -88,7 +88,10 @@ def write_report(data):
           "still stalls in its first increment, filter or not).",
           "- `contrast8e7_random_resolved` (20^3, no locked voxel; bench/STABILITY.md, 1200 s cap): without the "
           "filter it never finished its first increment; with it the first two of four converge (6 Newton / 10384 "
-          "Krylov and 17 / 34000) and the third runs out of time in its cut-backs.",
+          "Krylov and 17 / 34000) and the third runs out of time in its cut-backs. With the particles capped at 1e4 "
+          "(`hardcases.case(\"contrast8e7_random_resolved\", \"quick\", 1e4)`, one thread) all four converge with "
+          "the filter (5 / 5773, 7 / 12092, 22 / 43015, 23 / 42751; 481 s, P33 -1724.43 Pa, raw J 4.6e-3), where "
+          "without it the first increment did not converge in 40 Newton iterations.",
           "- Why it is the default: in no case does it cost more than 0.5 % more Krylov iterations (the "
           "magnetostriction cases, whose fields vary smoothly), and the cells with particles closer than a voxel "
           "converge with it where they stall or crawl without (the tilted chain, 0.19 voxel gaps: 3 of 4 "

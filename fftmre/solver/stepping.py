@@ -158,11 +158,12 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         |Jbar - 1| per increment). Cells whose fields vary along one axis only are unchanged. It
         applies to ``"fe"``, mixed, every phase incompressible, the diagonal pressure block and a
         grid with an even pair of axes: ``"auto"`` uses it there (``Result.info["pressure_filter"]``
-        says whether it did), True raises a ValueError elsewhere, False never uses it. The
-        hard cases of bench/PRESSURE_FILTER.md converge in equal or fewer iterations with it (the
-        tilted chain and the random RVEs with one-voxel and smaller gaps only with it) and their
-        stress moves by less than the discretization error (-0.40 % at 12^3, -0.04 % at 24^3 on
-        the one-voxel-gap draw, 1e-6 on the lattices).
+        says whether it did), True raises a ValueError elsewhere, False never uses it. No hard
+        case of bench/PRESSURE_FILTER.md needs more than 0.5 % more Krylov iterations with it, most
+        need far fewer (the tilted chain and the random RVEs with gaps under a voxel converge in
+        time only with it), and the stress moves by less than the discretization error (-0.40 % at
+        12^3, -0.04 % at 24^3 on the one-voxel-gap draw; a sheared SC 30 % lattice's normal stress
+        +7.3 % at 8^3, +2.9 % at 12^3, where the 8^3 -> 12^3 change is +17-22 %).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
