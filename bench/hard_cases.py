@@ -371,7 +371,7 @@ def evidence(rec, events, last_k):
         notes.append(f"the load would bring rigid particles into contact only later (closest pair at {cr:.2f} of "
                      f"its contact distance at the end of the load, moved affinely), but it fails earlier: at the "
                      f"end of increment {k_fail} that pair is still at {cr_fail:.2f}")
-    elif cr_fail is not None and cr is not None and start.get("pair_diameter_voxels"):
+    elif cr_fail is not None and cr is not None and cr >= 1.0 and start.get("pair_diameter_voxels"):
         d = start["pair_diameter_voxels"]
         notes.append(f"no contact, but the closest pair's gap, moved affinely, narrows from "
                      f"{start['min_gap_voxels']:.2f} voxels to {(cr_fail - 1.0) * d:.2f} at the end of increment "

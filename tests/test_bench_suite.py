@@ -52,3 +52,20 @@ def test_suite_rejects_a_bad_budget():
     from bench.__main__ import run_suite
     with pytest.raises(SystemExit):
         run_suite(["--budget", "-5"])
+
+
+def test_hard_case_evidence_tells_contact_from_a_narrowing_gap():
+    """bench.hard_cases.evidence: a load that brings the particles into contact says so; one that
+    does not reports the closest gap (affine motion, in voxels) at the failing increment."""
+    from bench import hard_cases
+
+    rec = {"status": "ConvergenceError", "options": {"tol": 1e-7}, "at_increment": 3}
+    start = {"event": "start", "t": 0.0, "min_gap_voxels": 2.04, "pair_diameter_voxels": 8.0,
+             "contact_ratio_end": 1.09, "contact_ratio_by_increment": [1.2, 1.16, 1.125, 1.09]}
+    newton = {"event": "newton", "t": 1.0, "loading": False, "eq": 1e-5, "J": 1e-6, "stress": 1e-6}
+    note = hard_cases.evidence(rec, [start, newton], 0.5)
+    assert "narrows from 2.04 voxels to 1.00 at the end of increment 3 and 0.72 at the end" in note
+    assert "contact:" not in note
+    start_contact = dict(start, contact_ratio_end=0.96, contact_ratio_by_increment=[1.1, 1.05, 0.99, 0.96])
+    note = hard_cases.evidence(rec, [start_contact, newton], 0.5)
+    assert "the load brings rigid particles into contact" in note and "narrows" not in note
