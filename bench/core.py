@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import select
@@ -1029,6 +1030,18 @@ def _report_contrast(sec):
                          ""])
     L.append(_table(["disc.", "incompr.", "contrast", "converged", "Newton", "Krylov", "cut-backs", "wall (s)",
                      "P33 (Pa)", "P33 error vs ref", "max abs(J-1)"], rows))
+    # logarithmic growth = a bounded Krylov increase per decade of contrast
+    growth = []
+    for s in sec["series"]:
+        ok = [r for r in s["cases"] if r["converged"] and r.get("krylov") is not None]
+        if len(ok) >= 3:
+            steps = [f"{(b['krylov'] - a['krylov']) / math.log10(b['contrast'] / a['contrast']):+.0f}"
+                     for a, b in zip(ok, ok[1:])]
+            growth.append(f"- {s['discretization']}/{s['incompressibility']} ({ok[0]['contrast']:.0e} to "
+                          f"{ok[-1]['contrast']:.0e}): {', '.join(steps)}")
+    if growth:
+        L += ["", "Krylov increase per decade of contrast between consecutive converged rows (the target, growth "
+                  "no faster than logarithmic, is a bounded increase per decade):", ""] + growth
     notes = []
     for s in sec["series"]:
         if s["note"]:
