@@ -235,8 +235,7 @@ def close_particles(gap="min", size="ci", contrast=None):
     # the default pressure filter matters here: without it the minimum-gap draw stalls in
     # increment 1 and the one-voxel gap needs 42 Newton / 74410 Krylov instead of 16 / 15154
     # (bench/PRESSURE_FILTER.md)
-    opts = _options(size)
-    return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, opts
+    return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, _options(size)
 
 
 def resolved_random(size="quick", contrast=None):

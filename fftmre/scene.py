@@ -1225,7 +1225,8 @@ def _check_solver(opts, chk):
             chk.add(p, f"unknown solver option; fftmre.solve accepts "
                        f"{', '.join(n for n in names if n not in MANAGED_OPTIONS)}")
             continue
-        if k in _SOLVER_CHOICES and v not in _SOLVER_CHOICES[k]:
+        # by value and type: True == 1, but verbose = true or pressure_filter = 1 is a mistake
+        if k in _SOLVER_CHOICES and not any(v == c and type(v) is type(c) for c in _SOLVER_CHOICES[k]):
             chk.add(p, f"must be one of {', '.join(map(repr, _SOLVER_CHOICES[k]))}, got {v!r}")
         elif k in _SOLVER_POSITIVE and not (_is_number(v) and v > 0):
             chk.add(p, f"must be a number > 0, got {v!r}")
