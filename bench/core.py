@@ -741,35 +741,39 @@ def run_compile(mode, cfg, command):
     return {"command": command, "rows": rows}
 
 
+SERIES = ("fe/mixed", "fe/penalty", "fourier/mixed", "fourier/penalty")
+
+
 def run_contrast(mode, cfg, command):
     series = []
     cap = cfg["contrast_cap"]
-    for disc in ("fe", "fourier"):
-        for inc in ("mixed", "penalty"):
-            _say(f"[contrast] {disc} {inc} {cfg['contrast_n']}^3 ...")
-            spec = {"n": cfg["contrast_n"], "contrasts": CONTRASTS, "discretization": disc, "incompressibility": inc,
-                    "strain": cfg["contrast_strain"], "increments": cfg["contrast_increments"], "cap": cap,
-                    "max_krylov": 3000, "max_cutbacks": 2, "tol": 1e-8}
-            res, killed, err, rc = _run_series(spec, cap, cfg.get("contrast_env"))
-            done = {r["contrast"] for r in res}
-            skipped = [c for c in CONTRASTS if c not in done and c != killed]
-            note = ""
-            if killed is not None:
-                note = f"killed at contrast {killed:g} after the {cap:.0f} s cap"
-            elif rc != 0:
-                note = f"worker exit code {rc}: {err[-500:]}"
-            elif res and (not res[-1]["converged"]):
-                note = f"stopped after the failure at contrast {res[-1]['contrast']:g}"
-            elif res and res[-1]["wall"] > cap:
-                note = f"stopped: contrast {res[-1]['contrast']:g} took {res[-1]['wall']:.0f} s > {cap:.0f} s"
-            # error from the stiffness cap: relative to the largest-contrast converged answer
-            conv = [r for r in res if r["converged"] and r.get("P33") is not None]
-            ref = max(conv, key=lambda r: r["contrast"]) if conv else None
-            for r in res:
-                if ref is not None and r.get("P33") is not None and r["converged"]:
-                    r["P33_rel_error_vs_ref"] = r["P33"] / ref["P33"] - 1.0
-            series.append({"discretization": disc, "incompressibility": inc, "cases": res, "killed": killed,
-                           "skipped": skipped, "note": note, "reference_contrast": ref["contrast"] if ref else None})
+    for name in cfg.get("contrast_series", SERIES):
+        disc, inc = name.split("/")
+        _say(f"[contrast] {disc} {inc} {cfg['contrast_n']}^3 ...")
+        spec = {"n": cfg["contrast_n"], "contrasts": CONTRASTS, "discretization": disc, "incompressibility": inc,
+                "strain": cfg["contrast_strain"], "increments": cfg["contrast_increments"], "cap": cap,
+                "max_krylov": 3000, "max_cutbacks": 2, "tol": 1e-8}
+        res, killed, err, rc = _run_series(spec, cap, cfg.get("contrast_env"))
+        done = {r["contrast"] for r in res}
+        skipped = [c for c in CONTRASTS if c not in done and c != killed]
+        note = ""
+        if killed is not None:
+            note = f"killed at contrast {killed:g} after the {cap:.0f} s cap"
+        elif rc != 0:
+            note = f"worker exit code {rc}: {err[-500:]}"
+        elif res and (not res[-1]["converged"]):
+            note = f"stopped after the failure at contrast {res[-1]['contrast']:g}"
+        elif res and res[-1]["wall"] > cap:
+            note = f"stopped: contrast {res[-1]['contrast']:g} took {res[-1]['wall']:.0f} s > {cap:.0f} s"
+        # error from the stiffness cap: relative to the largest-contrast converged answer
+        conv = [r for r in res if r["converged"] and r.get("P33") is not None]
+        ref = max(conv, key=lambda r: r["contrast"]) if conv else None
+        for r in res:
+            if ref is not None and r.get("P33") is not None and r["converged"]:
+                r["P33_rel_error_vs_ref"] = r["P33"] / ref["P33"] - 1.0
+        series.append({"discretization": disc, "incompressibility": inc, "cases": res, "killed": killed,
+                       "skipped": skipped, "note": note, "reference_contrast": ref["contrast"] if ref else None,
+                       "cap": cap, "command": command})
     return {"command": command, "n": cfg["contrast_n"], "strain": cfg["contrast_strain"],
             "increments": cfg["contrast_increments"], "cap": cap, "matrix_mu": MATRIX_MU, "series": series,
             "env": cfg.get("contrast_env", {})}
@@ -831,6 +835,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None,
                     help="iteration part: FFT and numba threads (default: fftmre's defaults)")
     ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
+    ap.add_argument("--series", default=None,
+                    help=f"contrast part: comma list of {', '.join(SERIES)} (default all; the others are kept)")
     ap.add_argument("--report-only", action="store_true", help="only regenerate bench/CORE.md")
     args = ap.parse_args(argv)
     if args.report_only:
@@ -847,6 +853,11 @@ def main(argv=None):
         cfg["contrast_cap"] = args.cap
     if args.threads:
         cfg["threads"] = args.threads
+    if args.series:
+        cfg["contrast_series"] = [x.strip() for x in args.series.split(",") if x.strip()]
+        bad = [x for x in cfg["contrast_series"] if x not in SERIES]
+        if bad:
+            ap.error(f"unknown series {', '.join(bad)}; use {', '.join(SERIES)}")
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     for p in parts:
         if p not in RUNNERS:
@@ -866,6 +877,8 @@ def main(argv=None):
             cmd += f" --memory-sizes {args.memory_sizes}"
         if p == "contrast" and args.cap:
             cmd += f" --cap {args.cap:g}"
+        if p == "contrast" and args.series:
+            cmd += f" --series {args.series}"
         t0 = time.perf_counter()
         if p == "memory":  # rows of smaller grids measured before predict what a bigger one needs
             known = [r for m in ("quick", "full") for r in data.get(m, {}).get("memory", {}).get("rows", [])]
@@ -894,6 +907,20 @@ def main(argv=None):
             out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("physics", "mechanics"),
                                                                    r.get("discretization", "")))
             out["command"] = cmd + (" (other sizes from an earlier run)" if old else "")
+        if p == "contrast" and args.series and "contrast" in data[mode]:
+            # keep the series not rerun, each with the command and cap that made it
+            prev = data[mode]["contrast"]
+            kept = []
+            for old in prev.get("series", []):
+                old.setdefault("cap", prev.get("cap"))
+                old.setdefault("command", prev.get("command"))
+                if f"{old['discretization']}/{old['incompressibility']}" not in cfg["contrast_series"]:
+                    kept.append(old)
+            order = {name: i for i, name in enumerate(SERIES)}
+            out["series"] = sorted(kept + out["series"],
+                                   key=lambda x: order[f"{x['discretization']}/{x['incompressibility']}"])
+            out["command"] = "see the commands below the table"
+            out["cap"] = None
         data[mode][p] = out
         _save(data)
         write_report(data)
@@ -1012,7 +1039,7 @@ def _report_contrast(sec):
     L = [f"Command: `{sec['command']}`", "",
          f"SC lattice 20 %, {sec['n']}^3 voxels, matrix mu = {sec['matrix_mu']:g} Pa, both phases incompressible, "
          f"uniaxial compression {100 * sec['strain']:.0f} % in {sec['increments']} increment(s), tol 1e-8, "
-         f"max_krylov 3000, max_cutbacks 2, per-case cap {sec['cap']:.0f} s (a series stops after a failure or a "
+         f"max_krylov 3000, max_cutbacks 2, per-case cap {_caps(sec)} (a series stops after a failure or a "
          "case over the cap). P33 error = P33(contrast) / P33(largest converged contrast of the series) - 1. "
          f"Environment of the solve processes: {sec.get('env') or 'default (all cores)'}.", ""]
     rows = []
@@ -1024,7 +1051,7 @@ def _report_contrast(sec):
                          _f(r.get("P33_rel_error_vs_ref"), ".2e"), _f(r.get("max_J_error"), ".1e")])
         if s["killed"] is not None:
             rows.append([s["discretization"], s["incompressibility"], f"{s['killed']:.0e}", "**killed (cap)**",
-                         "", "", "", f"> {sec['cap']:.0f}", "", "", ""])
+                         "", "", "", f"> {s.get('cap') or sec['cap']:.0f}", "", "", ""])
         for c in s["skipped"]:
             rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}", "skipped", "", "", "", "", "", "",
                          ""])
@@ -1052,7 +1079,21 @@ def _report_contrast(sec):
                              f"`{r['error'][:400]}`")
     if notes:
         L += ["", "Failures and stops:", ""] + notes
+    cmds = {s.get("command") for s in sec["series"] if s.get("command")}
+    if len(cmds) > 1 or sec.get("cap") is None:
+        L += ["", "Commands of the series:", ""] + [
+            f"- {s['discretization']}/{s['incompressibility']}: `{s.get('command') or sec['command']}`"
+            for s in sec["series"]]
     return L
+
+
+def _caps(sec):
+    """The per-case cap of a contrast section, per series when they differ."""
+    caps = {s.get("cap") or sec["cap"] for s in sec["series"]}
+    if len(caps) == 1:
+        return f"{caps.pop():.0f} s"
+    return ", ".join(f"{s['discretization']}/{s['incompressibility']} {s.get('cap') or sec['cap']:.0f} s"
+                     for s in sec["series"])
 
 
 def _report_memory(sec):

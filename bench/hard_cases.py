@@ -194,32 +194,26 @@ def contact_ratio_at_end(rve, steps, lam=None):
 
     The centres move affinely with the end-of-load Fbar: the one prescribed diagonal stretch lam and
     lam^-1/2 laterally (incompressible, stress free); min over pairs and periodic images of
-    |Fbar d| / (r_i + r_j). Below 1, rigid particles would overlap: the matrix alone cannot carry
-    the load, the particles themselves must deform. None when the RVE has no particle geometry
-    or the last step is not of that form.
+    |Fbar d| / (r_i + r_j) (:mod:`fftmre.microstructure.contact`; values above 3 read 3 or more).
+    Below 1, rigid particles would overlap: the matrix alone cannot carry the load, the particles
+    themselves must deform. None when the RVE has no particle geometry or the last step is not of
+    that form.
     """
     import numpy as np
-    c = np.asarray(rve.centres, float)
-    r = np.asarray(rve.radii, float)
-    if c.shape[0] == 0:
+    from fftmre.microstructure.contact import candidate_pairs, contact_ratio, estimated_F
+    if np.asarray(rve.centres).shape[0] == 0:
         return None
     last = steps[-1]
     given = np.flatnonzero(np.diag(last.F_given))
     off = last.F_given & ~np.eye(3, dtype=bool)
     if given.size != 1 or np.any(last.F_value[off] != 0):
         return None
-    lam = float(last.F_value[given[0], given[0]]) if lam is None else float(lam)
-    F = np.eye(3) * lam ** -0.5
-    F[given[0], given[0]] = lam
-    L = np.asarray(rve.size, float)
-    shifts = np.array([(a, b, d) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)], float) * L
-    best = np.inf
-    for i in range(len(c)):
-        d = (c[None, :, :] - c[i] + shifts[:, None, :]).reshape(-1, 3)
-        rr = np.tile(r + r[i], len(shifts))
-        keep = np.linalg.norm(d, axis=1) > 1e-12 * L.max()
-        best = min(best, float(np.min(np.linalg.norm(d[keep] @ F.T, axis=1) / rr[keep])))
-    return best
+    value = np.array(last.F_value, float)
+    if lam is not None:
+        value[given[0], given[0]] = float(lam)
+    F = estimated_F(last.F_given, value)
+    d, s = candidate_pairs(rve.centres, rve.radii, rve.size, reach=3.0 / np.linalg.svd(F, compute_uv=False).min())
+    return contact_ratio(d, s, F)
 
 
 # ----------------------------------------------------------------------------------------------

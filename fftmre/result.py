@@ -27,7 +27,8 @@ class Result:
     fields : dict of final local fields when requested (see :func:`fftmre.solve`)
     converged : bool, False if the solve stopped early (then ``error`` says why)
     info : dict, solver set-up (discretization, active physics, plan and compile times, whether the
-        pressure filter ran: ``info["pressure_filter"]``, ...)
+        pressure filter ran: ``info["pressure_filter"]``, the increment at which near-rigid particles
+        would touch if they moved affinely: ``info["contact_increment"]``, ...)
     """
 
     time: list = field(default_factory=list)

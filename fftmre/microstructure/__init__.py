@@ -7,6 +7,7 @@ h2, (k + .5) h3)`` with ``h = size / shape``; all cells are periodic.
 """
 
 from .chains import bcc_offset, particle_chain
+from .contact import ContactWarning, first_contact
 from .lattices import laminate, lattice, single_sphere
 from .partial_volume import MIXING_RULES, PartialVolume, mix_modulus, partial_volume
 from .random import random_spheres
@@ -14,12 +15,14 @@ from .rve import RVE, UnresolvedGapWarning, VoxelFractionWarning, rotation90_mat
 from .voxelize import sphere_volume_fractions, voxelize_spheres
 
 __all__ = [
+    "ContactWarning",
     "MIXING_RULES",
     "PartialVolume",
     "RVE",
     "VoxelFractionWarning",
     "UnresolvedGapWarning",
     "bcc_offset",
+    "first_contact",
     "laminate",
     "lattice",
     "mix_modulus",

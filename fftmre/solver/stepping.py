@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 
 import numba
 import numpy as np
@@ -21,6 +22,7 @@ from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
+from ..microstructure.contact import ContactWarning, describe_F, first_contact
 from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
@@ -171,9 +173,20 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     -------
     Result. Raises ConvergenceError (with ``.result`` holding every accepted increment) when an
     increment cannot converge even after ``max_cutbacks`` halvings.
+
+    Warns
+    -----
+    fftmre.microstructure.ContactWarning, before any solving, when near-rigid particles (at least
+    CONTACT_CONTRAST = 1e4 times the matrix's modulus) of a sphere RVE in an incompressible matrix,
+    moved affinely with the load's estimated Fbar, would touch at some increment
+    (:func:`fftmre.microstructure.first_contact`): no matrix is left between them to carry the
+    strain, and the solve will likely stop there (an SC 30 % lattice compressed to F33 = 0.8 meets
+    its own periodic image at F33 = 2 r / a = 0.83). ``Result.info["contact_increment"]`` holds that
+    increment (None without one); a ConvergenceError at or after it says so.
     """
     steps = validate_steps(steps)
     phase, size = _phase_map(rve)
+    particles = (getattr(rve, "centres", None), getattr(rve, "radii", None))
     n_threads = threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
     previous = numba.get_num_threads()
     # small grids: one thread; a parallel region costs more to synchronise than it saves there
@@ -189,7 +202,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
                       stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
                       reference_medium=reference_medium, max_wall_time=max_wall_time,
-                      particle_split=particle_split, pressure_filter=pressure_filter)
+                      particle_split=particle_split, pressure_filter=pressure_filter, particles=particles)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -198,7 +211,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
-           reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto"):
+           reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto",
+           particles=(None, None)):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
@@ -208,6 +222,15 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     # only the effects the load calls for: no magnetic keyword in any step, no magnetic solve
     has_field = any(s.magnetic is not None for s in steps)
     _check_fully_prescribed(steps, materials, phase)
+    contact = first_contact(particles[0], particles[1], size, steps, materials) if particles[0] is not None else None
+    if contact is not None:
+        k_c, ratio, F_c = contact
+        contact = (k_c, f"the load brings near-rigid particles into contact at increment {k_c}: moved affinely "
+                        f"with Fbar ~ {describe_F(F_c)} (incompressible, stress-free lateral faces) the closest "
+                        f"pair would sit at {ratio:.3f} of its contact distance, leaving no matrix between them "
+                        "to carry the strain at J = 1")
+        warnings.warn(ContactWarning(contact[1] + "; expect the solve to stop there unless the particles leave "
+                                     "the affine path (buckling, rotation)"), stacklevel=3)
     if verbose and not logger.handlers:
         h = logging.StreamHandler()
         h.setFormatter(logging.Formatter("%(message)s"))
@@ -257,6 +280,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                    + ([f"viscosity ({viscous_update})"] if model.has_state else [])
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
+        "contact_increment": contact[0] if contact is not None else None,
     }
     units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
     n_total = sum(s.increments for s in steps)
@@ -357,11 +381,14 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     if verbose:
                         logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
                     if dt_sub < dt_nom / 2 ** max_cutbacks:
+                        hint = "try smaller increments, a looser tol, or a capped particle stiffness."
+                        if contact is not None and k_inc >= contact[0]:
+                            hint = (f"{contact[1]}: end the load before increment {contact[0]} (smaller "
+                                    "increments do not help), or give the particles room (a lower volume "
+                                    "fraction, or softer particles).")
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
-                                       f"{max_cutbacks} cut-backs: {fail.message}",
-                                       "try smaller increments, a looser tol, or a capped particle "
-                                       "stiffness.") from None
+                                       f"{max_cutbacks} cut-backs: {fail.message}", hint) from None
                     continue
                 t = t_next
                 model.accept()
