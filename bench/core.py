@@ -72,8 +72,9 @@ def uniaxial_steps(strain, increments):
 
 
 def build_problem(rve, materials, discretization="fe", incompressibility="mixed", penalty=50.0,
-                  threads=None, planner=None, particle_split=False):
-    """CellProblem exactly as ``fftmre.solve`` builds it (same lines as in stepping.py)."""
+                  threads=None, planner=None, particle_split=False, pressure_filter="auto"):
+    """CellProblem exactly as ``fftmre.solve`` builds it (same lines as in stepping.py), the pressure
+    filter included where it applies (``solve``'s default)."""
     import numpy as np
     from fftmre.discretization import make_discretization
     from fftmre.grid import Grid
@@ -99,7 +100,7 @@ def build_problem(rve, materials, discretization="fe", incompressibility="mixed"
     precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
                                        lam0=lam0, gamma0=gamma0)
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
-                          particle_split=particle_split)
+                          particle_split=particle_split, pressure_filter=pressure_filter)
     return problem, sigma0
 
 

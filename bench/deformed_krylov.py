@@ -50,6 +50,17 @@ NOTES = """
   scaled by 3/|cof|^2: no gain. Additive nodal block Jacobi (K0^-1 + w D^-1): -35 ... -48 % at 20 %
   but +110 % at F = I, and restricted to the deformed voxels it is worse than without; multiplicative
   Jacobi-FFT-Jacobi: worse.
+- **Rejected: an algebraic multigrid displacement block** (`--amg`, section above; pyamg smoothed
+  aggregation on the probed A_uu). On A_uu alone it is what the FFT reference is not: 21 CG
+  iterations at 10 and 20 % where the reference needs 256 and 428. Inside the saddle point it is
+  not enough: 204 / 205 MINRES iterations (four V-cycles 109 / 110) where the exact block needs 27 / 29
+  and the FFT block 467 / 1051, at 3.9x the FFT block's time per iteration at 24^3 in the same run
+  (140 vs 36 ms, loaded machine), plus 2.4 s of probing and set-up per tangent. In FFT-iteration
+  equivalents: 296 x 3.9 = 1150 against 409 at the 24^3 5 % state (a loss), 205 x 3.9 = 800 against
+  1051 at the 12^3 20 % state (a quarter saved before the set-up): no order of magnitude anywhere,
+  for a new dependency and a matrix of 81 non-zeros per row (0.8 GB at 64^3). With the exact block
+  MINRES would need ~30: what both miss is the augmented term gamma (cof F : grad du)^2 of the
+  squeezed gaps, which the V-cycle's point smoother does not resolve either.
 - **Kept: the diagonal pressure block** (`pressure_block="diagonal"`, default). The reference Schur
   complement S0(k) = B K0^-1 B^H is flat at 1/(gamma0 + 4/3 mu0) except near the Q1-P0 spurious
   pressure modes (B(k) ~ 0), which the spectral block weights up to 100x (the 1e-2 floor). Those modes
@@ -188,6 +199,166 @@ def diagnose(n=8, contrast=1e3):
     return rows
 
 
+def probe_block(apply, size, nu, shape):
+    """The displacement block A_uu of ``apply`` as a sparse matrix (node-major: row 3 node + c), by
+    coloured probing: Q1 couples a node to its 27 neighbours only, so nodes of one colour (index mod
+    p, p >= 3 dividing the axis) never share a row; 27-64 colours x 3 components of operator calls."""
+    import numpy as np
+    import scipy.sparse as sp
+    N = nu // 3
+    per = [next(q for q in range(3, s + 1) if s % q == 0) for s in shape]
+    idx = np.indices(shape).reshape(3, -1)
+    rows, cols, vals = [], [], []
+    x = np.zeros(size)
+    for col in np.ndindex(*per):
+        near = []
+        for ax in range(3):  # the node of this colour within +-1 of every row node, per axis
+            t = np.full(N, -1)
+            for o in (-1, 0, 1):
+                m = (idx[ax] + o) % shape[ax]
+                t = np.where((m % per[ax] == col[ax]) & (t < 0), m, t)
+            near.append(t)
+        ok = np.all([t >= 0 for t in near], axis=0)
+        cnode = np.ravel_multi_index([np.where(ok, t, 0) for t in near], shape)
+        sel = np.all([idx[ax] % per[ax] == col[ax] for ax in range(3)], axis=0)
+        for c in range(3):
+            x[:] = 0.0
+            x[c * N:(c + 1) * N][sel] = 1.0
+            y = apply(x)[:nu].reshape(3, N)
+            for rc in range(3):
+                rows.append(3 * np.flatnonzero(ok) + rc)
+                cols.append(3 * cnode[ok] + c)
+                vals.append(y[rc][ok])
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(nu, nu))
+    A.eliminate_zeros()
+    return A
+
+
+def _rigid_modes(shape):
+    import numpy as np
+    X = np.indices(shape).reshape(3, -1).T.astype(float)
+    X -= X.mean(axis=0)
+    B = np.zeros((3 * len(X), 6))
+    for c in range(3):
+        B[c::3, c] = 1.0
+    B[0::3, 3], B[1::3, 3] = -X[:, 1], X[:, 0]
+    B[1::3, 4], B[2::3, 4] = -X[:, 2], X[:, 1]
+    B[0::3, 5], B[2::3, 5] = X[:, 2], -X[:, 0]
+    return B
+
+
+def amg_diagnose(n=12, contrast=1e3, strains=(0.1, 0.2), timing_n=24):
+    """An algebraic multigrid displacement block (pyamg smoothed aggregation on the probed A_uu,
+    rigid-body near-null space, symmetric block Gauss-Seidel) against the FFT reference and the
+    exact block (sparse LU), at the converged 10 / 20 % states of the 20 % compression, pressure
+    filter on: CG on A_uu alone, and MINRES on the saddle point (the response to a 1 % jump of F33,
+    rtol 1e-6 in each preconditioner's own norm). Then the time per MINRES iteration of both blocks
+    at ``timing_n``^3 (5 % state). Needs pyamg (not an fftmre dependency)."""
+    import warnings
+
+    import numpy as np
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+    try:
+        import pyamg
+    except ImportError:
+        raise SystemExit("--amg needs pyamg (pip install pyamg); fftmre itself does not use it") from None
+    from bench.core import UNIAXIAL_F_GIVEN, build_problem, materials_for
+    import fftmre
+    from fftmre.solver.increment import NewtonOptions, newton_solve
+    from fftmre.solver.krylov import cg, minres
+    warnings.simplefilter("ignore")
+    free = ~np.array(UNIAXIAL_F_GIVEN)
+
+    def setup(nn):
+        pb, _ = build_problem(fftmre.lattice("sc", 0.2, nn), materials_for(contrast), planner="estimate", threads=1)
+        pb.set_control(free, np.zeros((3, 3)))
+        return pb
+
+    def blocks(pb):
+        N = pb.nv
+        shape = pb.grid.shape
+        A = probe_block(pb.apply, pb.size, 3 * N, shape)
+        ml = pyamg.smoothed_aggregation_solver(
+            sp.bsr_matrix(A, blocksize=(3, 3)), B=_rigid_modes(shape), symmetry="hermitian",
+            strength=("symmetric", {"theta": 0.0}), smooth="jacobi",
+            presmoother=("block_gauss_seidel", {"sweep": "symmetric", "iterations": 2}),
+            postsmoother=("block_gauss_seidel", {"sweep": "symmetric", "iterations": 2}),
+            max_coarse=100, coarse_solver="pinv")
+        V = ml.aspreconditioner(cycle="V")
+
+        def cycles(k):
+            def f(r):
+                x = V.matvec(r)
+                for _ in range(k - 1):
+                    x = x + V.matvec(r - A @ x)
+                return x
+            return f
+
+        def with_u(fu):  # node-major block inside the (component-major) block preconditioner
+            def M(r, out=None):
+                z = pb._block_preconditioner(r, out)
+                z[:3 * N] = fu(r[:3 * N].reshape(3, N).T.ravel()).reshape(N, 3).T.ravel()
+                return z
+            return M
+        return A, with_u, cycles
+
+    def jump_rhs(pb):
+        pb.evaluate(pb.u, pb.p, pb.Fbar)
+        jump = np.zeros((3, 3))
+        jump[2, 2] = -0.01
+        return -pb.apply(np.zeros(pb.size), dFbar_given=jump)
+
+    rows = []
+    pb = setup(n)
+    N, shape = pb.nv, pb.grid.shape
+    opts = NewtonOptions(max_krylov=20000, max_newton=40)
+    for k in range(1, 5):
+        F_t = np.eye(3)
+        F_t[2, 2] = 1.0 - 0.05 * k
+        newton_solve(pb, np.where(~free, F_t, pb.Fbar), opts)
+        if not any(abs(0.05 * k - s) < 1e-9 for s in strains):
+            continue
+        b = jump_rhs(pb)
+        A, with_u, cycles = blocks(pb)
+        row = {"strain": 0.05 * k}
+        # CG on A_uu alone (zero-mean random right-hand side)
+        bu = A @ np.random.default_rng(0).standard_normal(3 * N)
+        bu -= np.tile(bu.reshape(N, 3).mean(axis=0), N)
+
+        def fft_u(r):
+            z = np.empty((3,) + shape)
+            pb.precond.apply_u(r.reshape(N, 3).T.reshape((3,) + shape).copy(), z)
+            return z.reshape(3, N).T.ravel()
+        row["cg_fft"] = cg(lambda v: A @ v, bu, fft_u, rtol=1e-6, maxiter=5000)[1].iterations
+        row["cg_amg"] = cg(lambda v: A @ v, bu, cycles(1), rtol=1e-6, maxiter=5000)[1].iterations
+        lu = sla.splu((A + 1e-8 * abs(A).max() * sp.eye(3 * N)).tocsc())
+
+        def exact(r):
+            return lu.solve(r - np.tile(r.reshape(N, 3).mean(axis=0), N))
+        for key, M in (("fft", pb.apply_preconditioner), ("amg_v1", with_u(cycles(1))),
+                       ("amg_v4", with_u(cycles(4))), ("exact", with_u(exact))):
+            row["minres_" + key] = minres(pb.apply, b, M, rtol=1e-6, maxiter=20000)[1].iterations
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    pb = setup(timing_n)
+    F_t = np.eye(3)
+    F_t[2, 2] = 0.95
+    newton_solve(pb, np.where(~free, F_t, pb.Fbar), opts)
+    b = jump_rhs(pb)
+    t0 = time.perf_counter()
+    A, with_u, cycles = blocks(pb)
+    t_setup = time.perf_counter() - t0
+    timing = {"n": timing_n, "setup_s": t_setup, "nnz": int(A.nnz)}
+    for key, M in (("fft", pb.apply_preconditioner), ("amg_v1", with_u(cycles(1)))):
+        t0 = time.perf_counter()
+        info = minres(pb.apply, b, M, rtol=1e-6, maxiter=20000)[1]
+        timing[key + "_ms_per_it"] = 1e3 * (time.perf_counter() - t0) / max(info.iterations, 1)
+        timing[key + "_its"] = info.iterations
+    print(json.dumps(timing), flush=True)
+    return {"n": n, "contrast": contrast, "rows": rows, "timing": timing}
+
+
 def launch(n, contrast, variant, cap):
     env = dict(os.environ, NUMBA_NUM_THREADS="1", FFTMRE_FFT_PLANNER="estimate")
     cmd = ["nice", sys.executable, "-m", "bench.deformed_krylov", "--case", str(n), repr(contrast), variant]
@@ -264,6 +435,26 @@ def report(data):
             ev = ", ".join(f"{v:.3g}" for v in r.get("eig_K0invK", []))
             lines.append(f"| {r['strain']:.2f} | {r['spectral']} | {r['diagonal']} | {r['diagonal+tangent']} | "
                          f"{r.get('exact_u', '-')} | {r.get('exact_S', '-')} | {ev} |")
+    amg = data.get("amg")
+    if amg:
+        t = amg["timing"]
+        lines += ["", f"## An algebraic multigrid displacement block ({amg['n']}^3, contrast {amg['contrast']:.0e})", "",
+                  "`python -m bench.deformed_krylov --amg` (needs pyamg, which fftmre does not use). A_uu probed from "
+                  "the operator (27 colours x 3 components), pyamg smoothed aggregation with the rigid-body "
+                  "near-null space and symmetric block Gauss-Seidel (2 sweeps), pressure filter on. CG: on A_uu "
+                  "alone, random zero-mean right-hand side; MINRES: the saddle point, response to a 1 % jump of "
+                  "F33, displacement block = the FFT reference, one V-cycle, four V-cycles, or the exact block "
+                  "(sparse LU). rtol 1e-6 in each preconditioner's own norm.", "",
+                  "| strain | CG, FFT reference | CG, AMG | MINRES, FFT | MINRES, AMG V | MINRES, AMG 4 V | "
+                  "MINRES, exact block |", "|---|---|---|---|---|---|---|"]
+        for r in amg["rows"]:
+            lines.append(f"| {r['strain']:.2f} | {r['cg_fft']} | {r['cg_amg']} | {r['minres_fft']} | "
+                         f"{r['minres_amg_v1']} | {r['minres_amg_v4']} | {r['minres_exact']} |")
+        lines += ["", f"Cost at {t['n']}^3 (5 % state, one thread): {t['fft_ms_per_it']:.1f} ms per MINRES "
+                      f"iteration with the FFT block ({t['fft_its']} iterations), {t['amg_v1_ms_per_it']:.1f} ms "
+                      f"with one V-cycle ({t['amg_v1_its']} iterations), "
+                      f"{t['amg_v1_ms_per_it'] / t['fft_ms_per_it']:.1f}x; probing and AMG set-up "
+                      f"{t['setup_s']:.2f} s per tangent ({t['nnz']} non-zeros)."]
     lines += ["", "## Diagnosis", "", NOTES.strip(), ""]
     with open(REPORT, "w") as f:
         f.write("\n".join(lines))
@@ -279,10 +470,21 @@ def main(argv=None):
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--diagnose", action="store_true",
                     help="linear counts and dense block tests at deformed states (8^3, contrast 1e3)")
+    ap.add_argument("--amg", action="store_true",
+                    help="an algebraic multigrid displacement block against the FFT one (12^3, contrast 1e3; "
+                         "needs pyamg)")
     ap.add_argument("--case", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.case:
         run_case(int(args.case[0]), float(args.case[1]), args.case[2])
+        return
+    if args.amg:
+        out = amg_diagnose()
+        data = load()
+        data["amg"] = out
+        with open(RESULTS, "w") as f:
+            json.dump(data, f, indent=1)
+        report(data)
         return
     if args.diagnose:
         rows = diagnose()

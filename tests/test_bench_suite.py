@@ -69,3 +69,28 @@ def test_hard_case_evidence_tells_contact_from_a_narrowing_gap():
     start_contact = dict(start, contact_ratio_end=0.96, contact_ratio_by_increment=[1.1, 1.05, 0.99, 0.96])
     note = hard_cases.evidence(rec, [start_contact, newton], 0.5)
     assert "the load brings rigid particles into contact" in note and "narrows" not in note
+
+
+@pytest.mark.parametrize("n", [6, 8])
+def test_probed_displacement_block_is_the_operator(n):
+    """bench.deformed_krylov's coloured probing (period 3 at 6^3, 4 at 8^3) recovers A_uu exactly:
+    A x equals the operator's displacement rows for a random x, and A is symmetric."""
+    import numpy as np
+
+    import fftmre
+    from bench.core import build_problem, materials_for
+    from bench.deformed_krylov import probe_block
+    pb, _ = build_problem(fftmre.lattice("sc", 0.2, n), materials_for(1e3), threads=1, planner="estimate")
+    pb.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
+    rng = np.random.default_rng(1)
+    pb.u[...] = 0.02 * rng.standard_normal(pb.u.shape) / n  # a deformed, heterogeneous state
+    pb.evaluate(pb.u, pb.p, np.diag([1.05, 1.0, 1 / 1.05]))
+    N = pb.nv
+    A = probe_block(pb.apply, pb.size, 3 * N, pb.grid.shape)
+    x = np.zeros(pb.size)
+    x[:3 * N] = rng.standard_normal(3 * N)
+    y = pb.apply(x)[:3 * N]
+    yA = (A @ x[:3 * N].reshape(3, N).T.ravel()).reshape(N, 3).T.ravel()
+    assert np.abs(y - yA).max() <= 1e-12 * np.abs(y).max()
+    assert abs(A - A.T).max() <= 1e-12 * abs(A).max()
+    assert A.nnz <= 81 * 3 * N  # 27 neighbours x 3 components per row
