@@ -594,6 +594,40 @@ def _run_series(spec, cap, env=None):
     return results, killed, err, proc.returncode
 
 
+def _merge_cases(prev, new, rerun):
+    """Series ``new`` (only the contrasts ``rerun``) merged into the same series of section ``prev``:
+    its rows replace those contrasts, the other rows (and cap kills) are kept, each row with the command
+    and cap that made it; skips, the reference contrast and the P33 errors are recomputed."""
+    old = next((o for o in prev.get("series", []) if o["discretization"] == new["discretization"]
+                and o["incompressibility"] == new["incompressibility"]), None)
+    if old is None:
+        return new
+    for r in new["cases"]:
+        r.setdefault("command", new["command"])
+        r.setdefault("cap", new["cap"])
+    kept = [dict(r, command=r.get("command", old.get("command")), cap=r.get("cap", old.get("cap")))
+            for r in old["cases"] if r["contrast"] not in rerun]
+    cases = sorted(kept + new["cases"], key=lambda r: r["contrast"])
+    kills = {c: cap for c, cap in old.get("kills", {}).items()} if old.get("kills") else \
+        ({f"{old['killed']:g}": old.get("cap")} if old.get("killed") is not None else {})
+    kills = {c: cap for c, cap in kills.items() if float(c) not in rerun}
+    if new["killed"] is not None:
+        kills[f"{new['killed']:g}"] = new["cap"]
+    done = {r["contrast"] for r in cases} | {float(c) for c in kills}
+    conv = [r for r in cases if r["converged"] and r.get("P33") is not None]
+    ref = max(conv, key=lambda r: r["contrast"]) if conv else None
+    for r in cases:
+        r.pop("P33_rel_error_vs_ref", None)
+        if ref is not None and r.get("P33") is not None and r["converged"]:
+            r["P33_rel_error_vs_ref"] = r["P33"] / ref["P33"] - 1.0
+    stale = [f"contrast {c:g} " for c in rerun]  # the old run's word on a contrast run again is void
+    notes = [n for n in (old.get("note") or "").split("; ") if n and not any(t in n + " " for t in stale)]
+    notes += [new["note"]] if new["note"] else []
+    return dict(new, cases=cases, killed=min((float(c) for c in kills), default=None), kills=kills,
+                skipped=[c for c in CONTRASTS if c not in done], note="; ".join(notes),
+                reference_contrast=ref["contrast"] if ref else None, command=None, cap=None)
+
+
 def _say(msg):
     print(msg, flush=True)
 
@@ -751,7 +785,8 @@ def run_contrast(mode, cfg, command):
     for name in cfg.get("contrast_series", SERIES):
         disc, inc = name.split("/")
         _say(f"[contrast] {disc} {inc} {cfg['contrast_n']}^3 ...")
-        spec = {"n": cfg["contrast_n"], "contrasts": CONTRASTS, "discretization": disc, "incompressibility": inc,
+        spec = {"n": cfg["contrast_n"], "contrasts": cfg.get("contrasts", CONTRASTS), "discretization": disc,
+                "incompressibility": inc,
                 "strain": cfg["contrast_strain"], "increments": cfg["contrast_increments"], "cap": cap,
                 "max_krylov": 3000, "max_cutbacks": 2, "tol": 1e-8}
         res, killed, err, rc = _run_series(spec, cap, cfg.get("contrast_env"))
@@ -838,6 +873,9 @@ def main(argv=None):
     ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
     ap.add_argument("--series", default=None,
                     help=f"contrast part: comma list of {', '.join(SERIES)} (default all; the others are kept)")
+    ap.add_argument("--contrasts", default=None,
+                    help="contrast part: comma list of contrasts to (re)run, e.g. 8e7 (with --series; the other rows "
+                         "of those series are kept)")
     ap.add_argument("--report-only", action="store_true", help="only regenerate bench/CORE.md")
     args = ap.parse_args(argv)
     if args.report_only:
@@ -859,6 +897,15 @@ def main(argv=None):
         bad = [x for x in cfg["contrast_series"] if x not in SERIES]
         if bad:
             ap.error(f"unknown series {', '.join(bad)}; use {', '.join(SERIES)}")
+    if args.contrasts:
+        if not args.series:
+            ap.error("--contrasts needs --series")
+        try:
+            cfg["contrasts"] = sorted(float(x) for x in args.contrasts.split(","))
+        except ValueError:
+            ap.error(f"--contrasts must be a comma list of numbers, got {args.contrasts!r}")
+        if any(c not in CONTRASTS for c in cfg["contrasts"]):
+            ap.error(f"--contrasts must be among {', '.join(f'{c:g}' for c in CONTRASTS)}")
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     for p in parts:
         if p not in RUNNERS:
@@ -880,6 +927,8 @@ def main(argv=None):
             cmd += f" --cap {args.cap:g}"
         if p == "contrast" and args.series:
             cmd += f" --series {args.series}"
+        if p == "contrast" and args.contrasts:
+            cmd += f" --contrasts {args.contrasts}"
         t0 = time.perf_counter()
         if p == "memory":  # rows of smaller grids measured before predict what a bigger one needs
             known = [r for m in ("quick", "full") for r in data.get(m, {}).get("memory", {}).get("rows", [])]
@@ -917,6 +966,8 @@ def main(argv=None):
                 old.setdefault("command", prev.get("command"))
                 if f"{old['discretization']}/{old['incompressibility']}" not in cfg["contrast_series"]:
                     kept.append(old)
+            if args.contrasts:
+                out["series"] = [_merge_cases(prev, new, cfg["contrasts"]) for new in out["series"]]
             order = {name: i for i, name in enumerate(SERIES)}
             out["series"] = sorted(kept + out["series"],
                                    key=lambda x: order[f"{x['discretization']}/{x['incompressibility']}"])
@@ -1037,7 +1088,7 @@ def _report_compile(sec):
 
 
 def _report_contrast(sec):
-    L = [f"Command: `{sec['command']}`", "",
+    L = [f"Command: `{sec['command']}`" if sec.get("cap") is not None else "Commands: below the table.", "",
          f"SC lattice 20 %, {sec['n']}^3 voxels, matrix mu = {sec['matrix_mu']:g} Pa, both phases incompressible, "
          f"uniaxial compression {100 * sec['strain']:.0f} % in {sec['increments']} increment(s), tol 1e-8, "
          f"max_krylov 3000, max_cutbacks 2, per-case cap {_caps(sec)} (a series stops after a failure or a "
@@ -1050,9 +1101,11 @@ def _report_contrast(sec):
                          "yes" if r["converged"] else "**no**", _f(r.get("newton"), "d"), _f(r.get("krylov"), "d"),
                          _f(r.get("cutbacks"), "d"), _f(r.get("wall"), ".1f"), _f(r.get("P33"), ".5g"),
                          _f(r.get("P33_rel_error_vs_ref"), ".2e"), _f(r.get("max_J_error"), ".1e")])
-        if s["killed"] is not None:
-            rows.append([s["discretization"], s["incompressibility"], f"{s['killed']:.0e}", "**killed (cap)**",
-                         "", "", "", f"> {s.get('cap') or sec['cap']:.0f}", "", "", ""])
+        kills = s.get("kills") or ({f"{s['killed']:g}": s.get("cap") or sec["cap"]} if s["killed"] is not None
+                                   else {})
+        for c, cap in sorted(kills.items(), key=lambda kv: float(kv[0])):
+            rows.append([s["discretization"], s["incompressibility"], f"{float(c):.0e}", "**killed (cap)**",
+                         "", "", "", f"> {cap:.0f}", "", "", ""])
         for c in s["skipped"]:
             rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}", "skipped", "", "", "", "", "", "",
                          ""])
@@ -1082,14 +1135,21 @@ def _report_contrast(sec):
         L += ["", "Failures and stops:", ""] + notes
     cmds = {s.get("command") for s in sec["series"] if s.get("command")}
     if len(cmds) > 1 or sec.get("cap") is None:
-        L += ["", "Commands of the series:", ""] + [
-            f"- {s['discretization']}/{s['incompressibility']}: `{s.get('command') or sec['command']}`"
-            for s in sec["series"]]
+        L += ["", "Commands of the series (rows from separate runs: their contrast, command and cap):", ""]
+        for s in sec["series"]:
+            name = f"{s['discretization']}/{s['incompressibility']}"
+            if s.get("command"):
+                L.append(f"- {name}: `{s['command']}`")
+            else:
+                for r in s["cases"]:
+                    L.append(f"- {name} {r['contrast']:.0e}: `{r.get('command')}` (cap {r.get('cap'):.0f} s)")
     return L
 
 
 def _caps(sec):
     """The per-case cap of a contrast section, per series when they differ."""
+    if any(s.get("cap") is None and sec.get("cap") is None for s in sec["series"]):
+        return "as listed under the table"
     caps = {s.get("cap") or sec["cap"] for s in sec["series"]}
     if len(caps) == 1:
         return f"{caps.pop():.0f} s"
