@@ -9,6 +9,8 @@ the cap is reported with the increments it finished.
 
     python -m bench.deformed_krylov [--n 12] [--contrasts 1e1 1e3 1e5 8e7] [--cap 300] [--jobs 2]
     python -m bench.deformed_krylov --report-only
+    python -m bench.deformed_krylov --diagnose   # dense block tests at 8^3
+    python -m bench.deformed_krylov --amg        # an AMG displacement block (needs pyamg)
 
 Writes bench/results/deformed_krylov.json (merged by (n, contrast, variant)) and bench/DEFORMED_KRYLOV.md.
 """

@@ -56,6 +56,7 @@ import numpy as np
 
 from .loading import FREE_MARKS, LoadError, Step, validate_steps
 from .materials.material import LAWS, Material, paper_materials
+from .microstructure.contact import contact_message, first_contact
 
 __all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "PHASE_NAMES",
            "QUASI_STATIC_FACTOR"]
@@ -495,6 +496,13 @@ class Scene:
                     msg = f"step {index + 1}:" + msg[m.end():]
                 self._add_step_error(chk, LoadError(msg), index)
                 chk.check()
+        # what solve would warn of before solving (fftmre.microstructure.ContactWarning)
+        contact = first_contact(getattr(rve, "centres", None), getattr(rve, "radii", None), rve.size,
+                                validate_steps(steps), self.solver_materials())
+        if contact is not None:
+            known = list(getattr(self, "build_warnings", []))
+            msg = contact_message(*contact)
+            self.build_warnings = known + ([msg] if msg not in known else [])
         return self
 
     def _check_steps(self, chk):

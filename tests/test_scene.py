@@ -322,3 +322,16 @@ def test_switching_off_an_unneeded_effect_keeps_the_answer():
                       [fftmre.Step(F=F, P=P, duration=relaxed, increments=2)])
     assert any("viscosity" in x for x in on.info["physics"])
     assert np.allclose(on.P, off.P, rtol=1e-7, atol=1e-7 * abs(off.P[-1, 2, 2]))
+
+
+def test_validate_reports_the_contact_solve_would_warn_of():
+    """SC 30 % (2 r / a = 0.83) with near-rigid particles compressed to F33 = 0.8: validation names the
+    increment of contact, like solve's ContactWarning; soft particles or a milder load: nothing."""
+    text = sub("volume_fraction = 0.2", "volume_fraction = 0.3").replace("contrast = 10", "contrast = 1e5")
+    hard = Scene.from_toml(text.replace("[0, 0, 0.9]]", "[0, 0, 0.8]]").replace("increments = 1", "increments = 4"))
+    msgs = hard.validate().build_warnings
+    assert sum("near-rigid particles into contact at increment 4" in m for m in msgs) == 1
+    hard.validate()  # validating again does not repeat it
+    assert sum("into contact" in m for m in hard.build_warnings) == 1
+    for mild in (text, sub("volume_fraction = 0.2", "volume_fraction = 0.3").replace("[0, 0, 0.9]]", "[0, 0, 0.8]]")):
+        assert not any("into contact" in m for m in getattr(Scene.from_toml(mild).validate(), "build_warnings", []))

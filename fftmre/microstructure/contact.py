@@ -110,3 +110,10 @@ def describe_F(F):
     if np.allclose(F, np.diag(np.diag(F)), atol=5e-4):
         return "diag(" + ", ".join(f"{v:.3f}" for v in np.diag(F)) + ")"
     return "[" + ", ".join("[" + ", ".join(f"{v:.3f}" for v in row) + "]" for row in F) + "]"
+
+
+def contact_message(increment, ratio, F):
+    """The sentence a warning or an error gives for :func:`first_contact`'s answer."""
+    return (f"the load brings near-rigid particles into contact at increment {increment}: moved affinely with "
+            f"Fbar ~ {describe_F(F)} (incompressible, stress-free lateral faces) the closest pair would sit at "
+            f"{ratio:.3f} of its contact distance, leaving no matrix between them to carry the strain at J = 1")

@@ -22,7 +22,7 @@ from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
-from ..microstructure.contact import ContactWarning, describe_F, first_contact
+from ..microstructure.contact import ContactWarning, contact_message, first_contact
 from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
@@ -224,11 +224,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     _check_fully_prescribed(steps, materials, phase)
     contact = first_contact(particles[0], particles[1], size, steps, materials) if particles[0] is not None else None
     if contact is not None:
-        k_c, ratio, F_c = contact
-        contact = (k_c, f"the load brings near-rigid particles into contact at increment {k_c}: moved affinely "
-                        f"with Fbar ~ {describe_F(F_c)} (incompressible, stress-free lateral faces) the closest "
-                        f"pair would sit at {ratio:.3f} of its contact distance, leaving no matrix between them "
-                        "to carry the strain at J = 1")
+        contact = (contact[0], contact_message(*contact))
         warnings.warn(ContactWarning(contact[1] + "; expect the solve to stop there unless the particles leave "
                                      "the affine path (buckling, rotation)"), stacklevel=3)
     if verbose and not logger.handlers:
