@@ -497,8 +497,8 @@ class Scene:
                 self._add_step_error(chk, LoadError(msg), index)
                 chk.check()
         # what solve would warn of before solving (fftmre.microstructure.ContactWarning)
-        contact = first_contact(getattr(rve, "centres", None), getattr(rve, "radii", None), rve.size,
-                                validate_steps(steps), self.solver_materials())
+        contact = first_contact(getattr(rve, "centres", None), getattr(rve, "radii", None),
+                                getattr(rve, "size", (1.0, 1.0, 1.0)), validate_steps(steps), self.solver_materials())
         if contact is not None:
             known = list(getattr(self, "build_warnings", []))
             msg = contact_message(*contact)
