@@ -40,7 +40,8 @@ def candidate_pairs(centres, radii, size, reach):
     d = (c[j] - c[i])[:, None, :] + _SHIFTS[None, :, :] * L  # every image: a strong load reorders them
     s = np.repeat((r[i] + r[j])[:, None], len(_SHIFTS), axis=1)
     d, s = d.reshape(-1, 3), s.reshape(-1)
-    keep = (np.linalg.norm(d, axis=1) > 1e-12 * L.max()) & (np.linalg.norm(d, axis=1) < reach * s)
+    dist = np.linalg.norm(d, axis=1)
+    keep = (dist > 1e-12 * L.max()) & (dist < reach * s)
     return d[keep], s[keep]
 
 

@@ -222,7 +222,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     # only the effects the load calls for: no magnetic keyword in any step, no magnetic solve
     has_field = any(s.magnetic is not None for s in steps)
     _check_fully_prescribed(steps, materials, phase)
-    contact = first_contact(particles[0], particles[1], size, steps, materials) if particles[0] is not None else None
+    contact = first_contact(*particles, size, steps, materials)
     if contact is not None:
         contact = (contact[0], contact_message(*contact))
         warnings.warn(ContactWarning(contact[1] + "; expect the solve to stop there unless the particles leave "
