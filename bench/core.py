@@ -393,6 +393,7 @@ def contrast_case(n, contrast, discretization, incompressibility, strain, increm
     rec["max_J_error"] = float(res.max_J_error[-1]) if len(res.max_J_error) else None
     rec["setup_time"] = res.info.get("setup_time")
     rec["plan_time"] = res.info.get("plan_time")
+    rec["krylov_cap"] = res.info.get("krylov_cap")
     rec["loadavg"] = os.getloadavg()
     import numba
     rec["numba_threads"] = numba.get_num_threads()
@@ -1091,7 +1092,9 @@ def _report_contrast(sec):
     L = [f"Command: `{sec['command']}`" if sec.get("cap") is not None else "Commands: below the table.", "",
          f"SC lattice 20 %, {sec['n']}^3 voxels, matrix mu = {sec['matrix_mu']:g} Pa, both phases incompressible, "
          f"uniaxial compression {100 * sec['strain']:.0f} % in {sec['increments']} increment(s), tol 1e-8, "
-         f"max_krylov 3000, max_cutbacks 2, per-case cap {_caps(sec)} (a series stops after a failure or a "
+         f"max_krylov 3000 raised up to 4x after a capped solve that was still converging (solve's default "
+         "krylov_growth 4; `bound`: the last bound, `fixed` for rows run before the bound could grow), "
+         f"max_cutbacks 2, per-case cap {_caps(sec)} (a series stops after a failure or a "
          "case over the cap). P33 error = P33(contrast) / P33(largest converged contrast of the series) - 1. "
          f"Environment of the solve processes: {sec.get('env') or 'default (all cores)'}.", ""]
     rows = []
@@ -1100,17 +1103,18 @@ def _report_contrast(sec):
             rows.append([s["discretization"], s["incompressibility"], f"{r['contrast']:.0e}",
                          "yes" if r["converged"] else "**no**", _f(r.get("newton"), "d"), _f(r.get("krylov"), "d"),
                          _f(r.get("cutbacks"), "d"), _f(r.get("wall"), ".1f"), _f(r.get("P33"), ".5g"),
-                         _f(r.get("P33_rel_error_vs_ref"), ".2e"), _f(r.get("max_J_error"), ".1e")])
+                         _f(r.get("P33_rel_error_vs_ref"), ".2e"), _f(r.get("max_J_error"), ".1e"),
+                         _f(r.get("krylov_cap"), "d") if "krylov_cap" in r else f"{r.get('max_krylov', 3000)} fixed"])
         kills = s.get("kills") or ({f"{s['killed']:g}": s.get("cap") or sec["cap"]} if s["killed"] is not None
                                    else {})
         for c, cap in sorted(kills.items(), key=lambda kv: float(kv[0])):
             rows.append([s["discretization"], s["incompressibility"], f"{float(c):.0e}", "**killed (cap)**",
-                         "", "", "", f"> {cap:.0f}", "", "", ""])
+                         "", "", "", f"> {cap:.0f}", "", "", "", ""])
         for c in s["skipped"]:
             rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}", "skipped", "", "", "", "", "", "",
-                         ""])
+                         "", ""])
     L.append(_table(["disc.", "incompr.", "contrast", "converged", "Newton", "Krylov", "cut-backs", "wall (s)",
-                     "P33 (Pa)", "P33 error vs ref", "max abs(J-1)"], rows))
+                     "P33 (Pa)", "P33 error vs ref", "max abs(J-1)", "bound"], rows))
     # logarithmic growth = a bounded Krylov increase per decade of contrast
     growth = []
     for s in sec["series"]:

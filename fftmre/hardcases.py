@@ -478,12 +478,12 @@ def check_bounds(result, steps, options):
     separately. A cut-back halves the sub-increment and two successes double it back, so it never
     drops below dt_nom / 2^c, c = min(cut-backs so far in the step, max_cutbacks); an increment thus
     has at most S = 2^c converged sub-increments, each of at most max_newton Newton iterations, each
-    of which makes one Krylov solve of at most max_krylov iterations; and at most max_cutbacks + S
+    of which makes one Krylov solve of at most krylov_growth x max_krylov iterations; and at most max_cutbacks + S
     cut-backs (every halving beyond max_cutbacks needs a doubling, i.e. two successes). Also: no
     non-finite value in any history.
     """
     max_newton = options.get("max_newton", 30)
-    max_krylov = options.get("max_krylov", 2000)
+    max_krylov = int(options.get("krylov_growth", 4.0) * options.get("max_krylov", 2000))
     max_cut = options.get("max_cutbacks", 6)
     bad = []
     for key in result._HISTORY:
@@ -510,7 +510,8 @@ def check_bounds(result, steps, options):
             if newton[k] > max_newton * subs:
                 bad.append(f"increment {k}: {newton[k]} Newton iterations > {max_newton} x {subs} sub-increments")
             if krylov[k] > max_krylov * newton[k]:
-                bad.append(f"increment {k}: {krylov[k]} Krylov iterations > {max_krylov} x {newton[k]} Newton")
+                bad.append(f"increment {k}: {krylov[k]} Krylov iterations > {max_krylov} (the raised bound) x "
+                           f"{newton[k]} Newton")
             k += 1
     if k < len(newton):
         bad.append(f"{len(newton) - 1} increments recorded, the load has {k - 1}")

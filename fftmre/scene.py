@@ -70,7 +70,7 @@ FIELD_NAMES = ("F", "P", "P_mech", "pressure", "J", "phase", "u", "H", "B", "b",
 WAVEFORMS = ("linear", "sine")
 # solve() options that only steer the numerics (a resumed run may change them)
 NUMERICAL_CONTROLS = ("tol", "tol_J", "max_newton", "max_krylov", "max_cutbacks", "threads", "fft_backend",
-                      "planner", "verbose", "penalty", "max_wall_time")
+                      "planner", "verbose", "penalty", "max_wall_time", "krylov_growth")
 # solve() options the scene layer sets itself
 MANAGED_OPTIONS = ("fields", "on_increment", "restart")
 # A quasi-static step (duration = inf) in a run with an active viscous branch is given this many
@@ -1240,6 +1240,8 @@ def _check_solver(opts, chk):
             chk.add(p, f"must be a number > 0, got {v!r}")
         elif k in _SOLVER_INT and not (_is_int(v) and v >= _SOLVER_INT[k]):
             chk.add(p, f"must be an integer >= {_SOLVER_INT[k]}, got {v!r}")
+        elif k == "krylov_growth" and not (_is_number(v) and v >= 1):
+            chk.add(p, f"must be a number >= 1 (1: a fixed max_krylov), got {v!r}")
         out[k] = v
     return out
 

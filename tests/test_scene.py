@@ -152,6 +152,7 @@ BAD = [
     (BASE + "\n[solver]\nmagic = 2\n", "solver.magic", "magic = ", "unknown solver option"),
     (BASE + "\n[solver]\npressure_filter = 'on'\n", "solver.pressure_filter", "pressure_filter = ", "must be one of"),
     (BASE + "\n[solver]\npressure_filter = 1\n", "solver.pressure_filter", "pressure_filter = ", "must be one of"),
+    (BASE + "\n[solver]\nkrylov_growth = 0.5\n", "solver.krylov_growth", "krylov_growth = ", ">= 1"),
     (BASE + "\n[output]\nfields = ['F', 'Q']\n", "output.fields", "fields = ", "unknown field"),
     (sub("duration = 1.0", "duration = 1.0\nwaveform = 'sine'"), "steps[1].period", "[[steps]]", "period"),
 ]

@@ -153,3 +153,62 @@ def test_failed_newton_keeps_its_iterate_consistent():
     R, _ = pb.evaluate(pb.u, pb.p, pb.Fbar_iterate)
     eu = pb.norms(R, pb.metric(R))[0]
     assert eu == pytest.approx(logged, rel=1e-3)
+
+
+def _stiff_sc_compression(n=6, contrast=1e5):
+    rve = fftmre.lattice("sc", 0.2, n)
+    mats = [Material(mu=1030.0), Material(mu=contrast * 1030.0)]
+    steps = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.8]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                 duration=1.0, increments=4)
+    return rve, mats, [steps]
+
+
+@pytest.mark.filterwarnings("ignore:sc lattice:UserWarning")  # 6^3 voxelises 15 % for 20 %: a small hard cell
+def test_a_capped_krylov_solve_that_still_converges_raises_the_bound():
+    """SC 20 % at contrast 1e5 under 20 % compression: with a Krylov bound of 150 the Newton steps are
+    too inexact to converge in 30 iterations; doubling the bound after such solves (krylov_growth)
+    converges to the answer of an unstarved solve, and never past krylov_growth x max_krylov."""
+    from fftmre.hardcases import check_bounds
+
+    rve, mats, steps = _stiff_sc_compression()
+    common = dict(tol=1e-8, max_cutbacks=0, threads=1)
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=1, **common)
+    assert err.value.reason == "max_iterations"
+    assert err.value.result.info["krylov_cap"] == 150
+    raised = fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=4, **common)
+    assert raised.converged and 150 < raised.info["krylov_cap"] <= 600
+    assert check_bounds(raised, steps, dict(max_krylov=150, krylov_growth=4, max_cutbacks=0)) == []
+    # and it was used: some increment averaged more than 150 Krylov iterations per Newton step
+    assert any("Krylov iterations" in v for v in check_bounds(raised, steps, dict(max_krylov=150, krylov_growth=1,
+                                                                                  max_cutbacks=0)))
+    ref = fftmre.solve(rve, mats, steps, max_krylov=4000, krylov_growth=1, **common)
+    assert raised.P[-1][2, 2] == pytest.approx(ref.P[-1][2, 2], rel=1e-6)
+
+
+def test_krylov_bound_is_raised_only_after_progress_and_never_past_its_limit():
+    from fftmre.solver.increment import KRYLOV_PROGRESS, NewtonOptions, _raise_krylov_cap
+    from fftmre.solver.krylov import KrylovInfo
+
+    def info(iterations, reached, converged=False):
+        k = KrylovInfo()
+        k.iterations, k.initial, k.residual, k.converged = iterations, 1.0, reached, converged
+        return k
+
+    opts = NewtonOptions(max_krylov=100, krylov_growth=3)
+    _raise_krylov_cap(opts, info(100, KRYLOV_PROGRESS + 0.05))  # stalled: a longer solve would not help
+    assert opts.krylov_cap == 100
+    _raise_krylov_cap(opts, info(60, 0.1))  # stopped before its bound (negative curvature, breakdown)
+    assert opts.krylov_cap == 100
+    _raise_krylov_cap(opts, info(100, 1e-3, converged=True))
+    assert opts.krylov_cap == 100
+    _raise_krylov_cap(opts, info(100, 0.5))
+    assert opts.krylov_cap == 200
+    _raise_krylov_cap(opts, info(200, 0.5))
+    assert opts.krylov_cap == 300  # 3 x max_krylov, not 400
+    _raise_krylov_cap(opts, info(300, 0.5))
+    assert opts.krylov_cap == 300
+    _raise_krylov_cap(opts, info(300, float("nan")))
+    assert opts.krylov_cap == 300
+    with pytest.raises(ValueError, match="krylov_growth"):
+        NewtonOptions(krylov_growth=0.5)

@@ -490,7 +490,8 @@ class NewtonOptions:
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
-                 coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True):
+                 coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True,
+                 krylov_growth=4.0):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
@@ -499,6 +500,13 @@ class NewtonOptions:
         self.retry = False  # set by the stepping between a failed attempt and the end of its increment
         self.deadline = None  # time.perf_counter() value after which no Newton iteration starts
         self.max_krylov = int(max_krylov)
+        if not float(krylov_growth) >= 1.0:
+            raise ValueError(f"krylov_growth must be a number >= 1 (1: a fixed max_krylov), got {krylov_growth!r}")
+        # the bound of the next Krylov solve: starts at max_krylov, doubles (up to krylov_growth x
+        # max_krylov) after a solve that stopped at it while still converging, and stays raised for
+        # the rest of the solve (the increments after a hard one are as hard)
+        self.krylov_cap = self.max_krylov
+        self.krylov_cap_max = int(float(krylov_growth) * self.max_krylov)
         self.line_search = int(line_search)
         self.stagnation = int(stagnation)
         self.forcing_power = float(forcing_power)
@@ -520,6 +528,25 @@ class NewtonOptions:
         (FCC under 50 mT at 6^3: GMRES(40) stalled at 1e-1 after 2000 iterations, GMRES(2000)
         converged in about 100)."""
         return int(min(self.max_krylov, max(40, self.gmres_memory // (16.0 * n))))
+
+
+# a capped Krylov solve that got its residual below this fraction of its start was still converging:
+# a longer one gives Newton a better step (SC 20 %, 8^3, contrast 1e5, 20 % compression: max_krylov
+# 200 / 400 fail after 30 Newton steps at 1.3e-8 / 2.9e-8, 800 converges in 43 Newton / 29025 Krylov,
+# 2000 in 20 / 16222); one that did not (MINRES stalled at 0.92-0.96 on near-contact and sub-voxel
+# gaps, bench/STABILITY.md) would only spend the longer bound to the same end
+KRYLOV_PROGRESS = 0.9
+
+
+def _raise_krylov_cap(opts, kinfo, log=None):
+    """Double ``opts.krylov_cap`` (up to ``krylov_cap_max``) after a solve stopped at it while converging."""
+    if kinfo.converged or kinfo.iterations < opts.krylov_cap or opts.krylov_cap >= opts.krylov_cap_max:
+        return
+    reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
+    if reached <= KRYLOV_PROGRESS:
+        opts.krylov_cap = min(2 * opts.krylov_cap, opts.krylov_cap_max)
+        if log:
+            log(f"    krylov bound raised to {opts.krylov_cap} (the last solve stopped at {kinfo.residual / max(kinfo.initial, 1e-300):.1e} of its start)")
 
 
 def _worst_voxel(problem, values):
@@ -652,9 +679,9 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             M_op = _masked(problem.apply_preconditioner, keep)
             N_op = _masked(problem.metric, keep)
         if problem.split is None:
-            dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.max_krylov, **kw)
+            dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.krylov_cap, **kw)
         else:
-            dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.max_krylov, kw)
+            dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
         if kinfo.negative_curvature:
             stats["negative_curvature"] = stats.get("negative_curvature", 0) + 1
         stats["krylov"] += kinfo.iterations
@@ -664,6 +691,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                 + (" - negative curvature, truncated" if kinfo.negative_curvature else "")
                 + (" - Ritz |theta| {:.1e} to {:.1e}, {} negative".format(*kinfo.ritz) if kinfo.ritz else ""))
         stats["linear_rtol"].append(eta)
+        _raise_krylov_cap(opts, kinfo, log)
         if kinfo.breakdown:
             raise NewtonFailure("krylov", f"Krylov solver broke down: {kinfo.breakdown}", it)
         if not np.all(np.isfinite(dx)):

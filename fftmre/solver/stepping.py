@@ -81,7 +81,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
-          pressure_filter="auto"):
+          pressure_filter="auto", krylov_growth=4.0):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -98,6 +98,12 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     tol_J : float
         max |J - 1| in incompressible voxels.
     max_newton, max_krylov : iteration bounds per increment and per Newton step.
+    krylov_growth : float >= 1 (default 4)
+        A Krylov solve that stops at its bound while still converging (residual below 0.9 of its
+        start) doubles the bound of the next ones, up to ``krylov_growth * max_krylov``; the bound
+        stays raised for the rest of the solve (``result.info["krylov_cap"]``). A starved Newton step
+        costs more than a longer solve: SC 20 %, 8^3, contrast 1e5, 20 % compression fails with
+        max_krylov 400 and a fixed bound, converges with it and krylov_growth 4. 1: a fixed bound.
     penalty : float
         Augmented-Lagrangian modulus of the incompressibility constraint over the phase's shear
         modulus. It does not change the converged answer (J = 1 is imposed exactly by the
@@ -202,7 +208,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       penalty=penalty, viscous_update=viscous_update, restart=restart,
                       stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
                       reference_medium=reference_medium, max_wall_time=max_wall_time,
-                      particle_split=particle_split, pressure_filter=pressure_filter, particles=particles)
+                      particle_split=particle_split, pressure_filter=pressure_filter, particles=particles,
+                      krylov_growth=krylov_growth)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -212,7 +219,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
            reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto",
-           particles=(None, None)):
+           particles=(None, None), krylov_growth=4.0):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
@@ -264,7 +271,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
                           particle_split=bool(particle_split), pressure_filter=pressure_filter,
                           magnetic=magnetic, magnetic_precond=mprecond)
-    opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling)
+    opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling,
+                         krylov_growth=krylov_growth)
     if max_wall_time is not None:
         opts.deadline = t_setup + float(max_wall_time)
 
@@ -277,6 +285,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
         "contact_increment": contact[0] if contact is not None else None,
+        "krylov_cap": opts.krylov_cap,
     }
     units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
     n_total = sum(s.increments for s in steps)
@@ -365,6 +374,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 try:
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                 except NewtonFailure as fail:
+                    result.info["krylov_cap"] = opts.krylov_cap
                     _restore(problem, snapshot)
                     if fail.reason == "wall_time":  # no cut-back: a smaller increment is not cheaper
                         raise _stopped(result, t_setup, k_inc, fail,
@@ -386,6 +396,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
                                        f"{max_cutbacks} cut-backs: {fail.message}", hint) from None
                     continue
+                result.info["krylov_cap"] = opts.krylov_cap
                 t = t_next
                 model.accept()
                 if t >= t_goal - 1e-12 * dur:
