@@ -366,13 +366,15 @@ def contrast_case(n, contrast, discretization, incompressibility, strain, increm
     rve = fftmre.lattice("sc", 0.2, n)
     mats = materials_for(contrast)
     steps = uniaxial_steps(strain, increments)
+    formulation, _, variant = incompressibility.partition("+")
     rec = {"n": n, "contrast": contrast, "discretization": discretization, "incompressibility": incompressibility,
            "strain": strain, "increments": increments, "max_krylov": max_krylov, "max_cutbacks": max_cutbacks,
            "tol": tol}
     t0 = time.perf_counter()
     try:
-        res = fftmre.solve(rve, mats, steps, discretization=discretization, incompressibility=incompressibility,
-                           tol=tol, max_krylov=max_krylov, max_cutbacks=max_cutbacks)
+        res = fftmre.solve(rve, mats, steps, discretization=discretization, incompressibility=formulation,
+                           tol=tol, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
+                           particle_split=variant == "split")
         rec["converged"] = True
         rec["error"] = ""
     except fftmre.ConvergenceError as e:
@@ -777,13 +779,15 @@ def run_compile(mode, cfg, command):
     return {"command": command, "rows": rows}
 
 
-SERIES = ("fe/mixed", "fe/penalty", "fourier/mixed", "fourier/penalty")
+# "+split": the same with particle_split=True (the preconditioner for near-rigid particles under large strain)
+SERIES = ("fe/mixed", "fe/penalty", "fourier/mixed", "fourier/penalty", "fe/mixed+split")
+DEFAULT_SERIES = SERIES[:4]
 
 
 def run_contrast(mode, cfg, command):
     series = []
     cap = cfg["contrast_cap"]
-    for name in cfg.get("contrast_series", SERIES):
+    for name in cfg.get("contrast_series", DEFAULT_SERIES):
         disc, inc = name.split("/")
         _say(f"[contrast] {disc} {inc} {cfg['contrast_n']}^3 ...")
         spec = {"n": cfg["contrast_n"], "contrasts": cfg.get("contrasts", CONTRASTS), "discretization": disc,
@@ -1124,6 +1128,9 @@ def _report_contrast(sec):
                      for a, b in zip(ok, ok[1:])]
             growth.append(f"- {s['discretization']}/{s['incompressibility']} ({ok[0]['contrast']:.0e} to "
                           f"{ok[-1]['contrast']:.0e}): {', '.join(steps)}")
+    if any(s["incompressibility"].endswith("+split") for s in sec["series"]):
+        L += ["", "`mixed+split`: the same with `particle_split=True`, which leaves the preconditioner plain below "
+                  "a particle/matrix ratio of 1e5 (its rows there would repeat `mixed`)."]
     if growth:
         L += ["", "Krylov increase per decade of contrast between consecutive converged rows (the target, growth "
                   "no faster than logarithmic, is a bounded increase per decade):", ""] + growth

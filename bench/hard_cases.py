@@ -332,7 +332,9 @@ def evidence(rec, events, last_k):
     stalled = [e for e in kry if not e["converged"] and not e["negative_curvature"]]
     if stalled:
         worst = max(e["ratio"] for e in stalled)
-        notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt stopped at max_krylov "
+        notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt stopped at their bound "
+                     f"({max(e['iterations'] for e in stalled)} iterations at most; max_krylov, raised after solves "
+                     "that were still converging) "
                      + (f"(linear residual down only to {worst:.2g} of its start at worst)" if worst < 1 else
                         f"(linear residual {worst:.2g} x its start at worst)"))
         rz = [e["ritz"] for e in stalled if e.get("ritz")]

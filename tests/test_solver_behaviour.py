@@ -176,6 +176,8 @@ def test_a_capped_krylov_solve_that_still_converges_raises_the_bound():
         fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=1, **common)
     assert err.value.reason == "max_iterations"
     assert err.value.result.info["krylov_cap"] == 150
+    assert "stopped at their largest bound (150 iterations) while still converging" in str(err.value)
+    assert "raise max_krylov" in str(err.value)
     raised = fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=4, **common)
     assert raised.converged and 150 < raised.info["krylov_cap"] <= 600
     assert check_bounds(raised, steps, dict(max_krylov=150, krylov_growth=4, max_cutbacks=0)) == []
@@ -212,3 +214,15 @@ def test_krylov_bound_is_raised_only_after_progress_and_never_past_its_limit():
     assert opts.krylov_cap == 300
     with pytest.raises(ValueError, match="krylov_growth"):
         NewtonOptions(krylov_growth=0.5)
+
+
+def test_the_error_message_tells_a_stalled_krylov_solve_from_a_short_one():
+    from fftmre.solver.increment import krylov_hint
+
+    assert krylov_hint([], 800) == ""
+    assert krylov_hint([(400, 0.3)], 800) == ""  # the bound could still have grown
+    short = krylov_hint([(800, 0.3), (800, 0.5)], 800)
+    assert short.startswith("2 Krylov solves") and "raise max_krylov" in short and "0.5 of its start" in short
+    stalled = krylov_hint([(800, 0.3), (800, 0.96)], 800)
+    assert "stalled" in stalled and "near-singular" in stalled and "raise max_krylov" not in stalled
+    assert "stalled" in krylov_hint([(100, float("inf"))], 800)

@@ -507,6 +507,7 @@ class NewtonOptions:
         # the rest of the solve (the increments after a hard one are as hard)
         self.krylov_cap = self.max_krylov
         self.krylov_cap_max = int(float(krylov_growth) * self.max_krylov)
+        self.capped = []  # (iterations, residual ratio) of the solves that stopped at the bound, this attempt
         self.line_search = int(line_search)
         self.stagnation = int(stagnation)
         self.forcing_power = float(forcing_power)
@@ -539,14 +540,38 @@ KRYLOV_PROGRESS = 0.9
 
 
 def _raise_krylov_cap(opts, kinfo, log=None):
-    """Double ``opts.krylov_cap`` (up to ``krylov_cap_max``) after a solve stopped at it while converging."""
-    if kinfo.converged or kinfo.iterations < opts.krylov_cap or opts.krylov_cap >= opts.krylov_cap_max:
+    """Double ``opts.krylov_cap`` (up to ``krylov_cap_max``) after a solve stopped at it while converging;
+    record the stop in ``opts.capped`` (iterations, residual reached / initial) for the error message."""
+    if kinfo.converged or kinfo.iterations < opts.krylov_cap:
         return
     reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
+    opts.capped.append((kinfo.iterations, reached if math.isfinite(reached) else math.inf))
+    if opts.krylov_cap >= opts.krylov_cap_max:
+        return
     if reached <= KRYLOV_PROGRESS:
         opts.krylov_cap = min(2 * opts.krylov_cap, opts.krylov_cap_max)
         if log:
-            log(f"    krylov bound raised to {opts.krylov_cap} (the last solve stopped at {kinfo.residual / max(kinfo.initial, 1e-300):.1e} of its start)")
+            log(f"    krylov bound raised to {opts.krylov_cap} (the last solve stopped at {reached:.1e} of its start)")
+
+
+def krylov_hint(capped, cap_max):
+    """What the Krylov solves that stopped at their bound in a failed Newton attempt say, for the error
+    message ("" when none did, or when the bound could still grow).
+
+    capped: [(iterations, residual reached / initial)] of those solves; cap_max: the largest bound.
+    """
+    if not capped:
+        return ""
+    worst = max(r for _, r in capped)
+    its = max(k for k, _ in capped)
+    if worst > KRYLOV_PROGRESS:
+        return (f"{len(capped)} Krylov solves of the last attempt stalled (residual still at {worst:.2g} of its "
+                f"start after {its} iterations): a near-singular Newton system, e.g. particles in or near contact or closer "
+                "than a voxel, which longer solves do not mend; give the particles room or refine the grid, or ")
+    if its >= cap_max:
+        return (f"{len(capped)} Krylov solves of the last attempt stopped at their largest bound ({its} "
+                f"iterations) while still converging (residual at {worst:.2g} of its start at worst): raise max_krylov or krylov_growth, or ")
+    return ""
 
 
 def _worst_voxel(problem, values):
@@ -576,6 +601,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         H_target = problem.Hbar if magnetic else np.zeros(3)
     best = math.inf
     stalled = 0
+    opts.capped = []
     for it in range(opts.max_newton + 1):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:
             raise NewtonFailure("wall_time", "the wall-clock budget (max_wall_time) ran out", it)

@@ -26,7 +26,7 @@ from ..microstructure.contact import ContactWarning, contact_message, first_cont
 from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
-from .increment import CellProblem, NewtonOptions, newton_solve
+from .increment import CellProblem, NewtonOptions, krylov_hint, newton_solve
 
 logger = logging.getLogger("fftmre")
 
@@ -387,7 +387,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     if verbose:
                         logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
                     if dt_sub < dt_nom / 2 ** max_cutbacks:
-                        hint = "try smaller increments, a looser tol, or a capped particle stiffness."
+                        hint = (krylov_hint(opts.capped, opts.krylov_cap_max)
+                                + "try smaller increments, a looser tol, or a capped particle stiffness.")
                         if contact is not None and k_inc >= contact[0]:
                             hint = (f"{contact[1]}: end the load before increment {contact[0]} (smaller "
                                     "increments do not help), or give the particles room (a lower volume "
