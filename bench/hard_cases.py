@@ -333,10 +333,10 @@ def evidence(rec, events, last_k):
     if stalled:
         worst = max(e["ratio"] for e in stalled)
         notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt stopped at their bound "
-                     f"({max(e['iterations'] for e in stalled)} iterations at most; max_krylov, raised after solves "
-                     "that were still converging) "
-                     + (f"(linear residual down only to {worst:.2g} of its start at worst)" if worst < 1 else
-                        f"(linear residual {worst:.2g} x its start at worst)"))
+                     f"(max_krylov, raised after solves that were still converging: "
+                     f"{max(e['iterations'] for e in stalled)} iterations at most; "
+                     + (f"linear residual down only to {worst:.2g} of its start at worst)" if worst < 1 else
+                        f"linear residual {worst:.2g} x its start at worst)"))
         rz = [e["ritz"] for e in stalled if e.get("ritz")]
         if rz:
             lo = min(r[0] for r in rz)
