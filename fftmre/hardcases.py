@@ -478,8 +478,8 @@ def check_bounds(result, steps, options):
     separately. A cut-back halves the sub-increment and two successes double it back, so it never
     drops below dt_nom / 2^c, c = min(cut-backs so far in the step, max_cutbacks); an increment thus
     has at most S = 2^c converged sub-increments, each of at most max_newton Newton iterations, each
-    of which makes one Krylov solve of at most krylov_growth x max_krylov iterations; and at most max_cutbacks + S
-    cut-backs (every halving beyond max_cutbacks needs a doubling, i.e. two successes). Also: no
+    of which makes one Krylov solve of at most krylov_growth x max_krylov iterations; and at most
+    max_cutbacks + S cut-backs (every halving beyond max_cutbacks needs a doubling, i.e. two successes). Also: no
     non-finite value in any history.
     """
     max_newton = options.get("max_newton", 30)

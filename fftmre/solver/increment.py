@@ -556,7 +556,8 @@ def _raise_krylov_cap(opts, kinfo, log=None):
 
 def krylov_hint(capped, cap_max):
     """What the Krylov solves that stopped at their bound in a failed Newton attempt say, for the error
-    message ("" when none did, or when the bound could still grow).
+    message ("" when none did, or when the bound could still grow). One stalled solve (residual above
+    KRYLOV_PROGRESS of its start) makes the attempt a stalled one.
 
     capped: [(iterations, residual reached / initial)] of those solves; cap_max: the largest bound.
     """
@@ -566,11 +567,13 @@ def krylov_hint(capped, cap_max):
     its = max(k for k, _ in capped)
     if worst > KRYLOV_PROGRESS:
         return (f"{len(capped)} Krylov solves of the last attempt stalled (residual still at {worst:.2g} of its "
-                f"start after {its} iterations): a near-singular Newton system, e.g. particles in or near contact or closer "
-                "than a voxel, which longer solves do not mend; give the particles room or refine the grid, or ")
+                f"start after {its} iterations): a near-singular Newton system, e.g. particles in or near "
+                "contact or closer than a voxel, which longer solves do not mend; give the particles room or "
+                "refine the grid, or ")
     if its >= cap_max:
         return (f"{len(capped)} Krylov solves of the last attempt stopped at their largest bound ({its} "
-                f"iterations) while still converging (residual at {worst:.2g} of its start at worst): raise max_krylov or krylov_growth, or ")
+                f"iterations) while still converging (residual at {worst:.2g} of its start at worst): raise "
+                "max_krylov or krylov_growth, or ")
     return ""
 
 

@@ -97,7 +97,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         Equilibrium and stress-control tolerance: rms strain of the reference-medium correction (-).
     tol_J : float
         max |J - 1| in incompressible voxels.
-    max_newton, max_krylov : iteration bounds per increment and per Newton step.
+    max_newton, max_krylov : iteration bounds per increment and per Newton step (max_krylov: the
+        starting bound, see ``krylov_growth``).
     krylov_growth : float >= 1 (default 4)
         A Krylov solve that stops at its bound while still converging (residual below 0.9 of its
         start) doubles the bound of the next ones, up to ``krylov_growth * max_krylov``; the bound
@@ -153,8 +154,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
         (:class:`fftmre.preconditioner.ParticleSplit`). The preconditioned spectrum then no longer
         spreads with the contrast, and lattices under large strain need 2-5x fewer Krylov iterations
-        at 8e7 (SC 20 %, 20 % compression: 8^3 11165 vs 28170, 24^3 36660 vs 185392); on a cell at rest the plain preconditioner is faster, and random packings with
-        sub-voxel gaps gain nothing (bench/PARTICLE_SPLIT.md). MINRES falls back to the plain
+        at 8e7 (SC 20 %, 20 % compression: 8^3 11165 vs 28170, 24^3 36660 vs 185392); on a cell at
+        rest the plain preconditioner is faster, and random packings with sub-voxel gaps gain nothing
+        (bench/PARTICLE_SPLIT.md, bench/CORE.md). MINRES falls back to the plain
         preconditioner for the second half of its budget. The Newton norms are the same either way.
     pressure_filter : "auto" (default), True or False
         Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
