@@ -155,7 +155,7 @@ def test_failed_newton_keeps_its_iterate_consistent():
     assert eu == pytest.approx(logged, rel=1e-3)
 
 
-def _stiff_sc_compression(n=6, contrast=1e5):
+def _sc_compression(n=6, contrast=1e5):
     rve = fftmre.lattice("sc", 0.2, n)
     mats = [Material(mu=1030.0), Material(mu=contrast * 1030.0)]
     steps = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.8]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
@@ -170,7 +170,7 @@ def test_a_capped_krylov_solve_that_still_converges_raises_the_bound():
     converges to the answer of an unstarved solve, and never past krylov_growth x max_krylov."""
     from fftmre.hardcases import check_bounds
 
-    rve, mats, steps = _stiff_sc_compression()
+    rve, mats, steps = _sc_compression()
     common = dict(tol=1e-8, max_cutbacks=0, threads=1)
     with pytest.raises(fftmre.ConvergenceError) as err:
         fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=1, **common)
@@ -226,3 +226,21 @@ def test_the_error_message_tells_a_stalled_krylov_solve_from_a_short_one():
     stalled = krylov_hint([(800, 0.3), (800, 0.96)], 800)
     assert "stalled" in stalled and "near-singular" in stalled and "raise max_krylov" not in stalled
     assert "stalled" in krylov_hint([(100, float("inf"))], 800)
+
+
+def test_aitken_relaxed_multiplier_updates_converge_faster_to_the_same_answer(monkeypatch):
+    """Penalty formulation, SC 20 %, 12^3, contrast 10, 20 % compression: the Uzawa fixed point
+    contracts by only ~0.85 per update on its slow modes; Aitken's relaxation needs fewer Newton
+    iterations (each update costs one) for the same stress and J."""
+    import functools
+
+    import fftmre.solver.stepping as stepping
+
+    rve, mats, steps = _sc_compression(n=12, contrast=10.0)
+    common = dict(tol=1e-8, incompressibility="penalty", max_cutbacks=0, threads=1)
+    fast = fftmre.solve(rve, mats, steps, **common)
+    monkeypatch.setattr(stepping, "NewtonOptions", functools.partial(stepping.NewtonOptions, uzawa_aitken=False))
+    plain = fftmre.solve(rve, mats, steps, **common)
+    assert fast.newton_iterations.sum() < 0.9 * plain.newton_iterations.sum()
+    assert fast.P[-1][2, 2] == pytest.approx(plain.P[-1][2, 2], rel=1e-5)
+    assert fast.max_J_error[-1] < 1e-6 and plain.max_J_error[-1] < 1e-6

@@ -491,7 +491,7 @@ class NewtonOptions:
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
                  coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True,
-                 krylov_growth=4.0):
+                 krylov_growth=4.0, uzawa_aitken=True):
         self.tol = float(tol)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
@@ -513,6 +513,7 @@ class NewtonOptions:
         self.forcing_power = float(forcing_power)
         self.forcing_power_coef = float(forcing_power_coef)
         self.uzawa_ratio = float(uzawa_ratio)
+        self.uzawa_aitken = bool(uzawa_aitken)  # Aitken relaxation of the multiplier updates
         if coupling not in ("monolithic", "staggered"):
             raise ValueError(f"coupling must be 'monolithic' or 'staggered', got {coupling!r}")
         self.coupling = coupling
@@ -605,6 +606,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     best = math.inf
     stalled = 0
     opts.capped = []
+    uzawa_prev, omega = None, 1.0  # last multiplier update and its relaxation (Aitken)
     for it in range(opts.max_newton + 1):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:
             raise NewtonFailure("wall_time", "the wall-clock budget (max_wall_time) ran out", it)
@@ -631,9 +633,20 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         eq_ok = max(tol, opts.uzawa_ratio * ej)
         if (not has_jump and eu <= eq_ok and ef <= eq_ok and ej > opts.tol_J
                 and problem.has_constraint and not problem.has_p):
-            # equilibrium for the current multipliers: augmented-Lagrangian (Uzawa) update
+            # equilibrium for the current multipliers: augmented-Lagrangian (Uzawa) update, a fixed
+            # point p <- p + d(p) that contracts slowly on the modes the constraint barely sees (SC
+            # 20 %, 24^3, contrast 10, 20 % compression: |J-1| x0.85-0.9 per update, 23 updates did not
+            # reach 1e-6); Aitken's relaxation omega_k = -omega_(k-1) d_(k-1).(d_k - d_(k-1)) / |d_k -
+            # d_(k-1)|^2 extrapolates along that slow mode
             inc = problem.inc
-            problem.p[inc] -= problem.model.gamma[inc] * (problem.Jbar[inc] - 1.0)
+            d = -problem.model.gamma[inc] * (problem.Jbar[inc] - 1.0)
+            if uzawa_prev is not None and opts.uzawa_aitken:
+                dd = d - uzawa_prev
+                den = float(dd @ dd)
+                if den > 0.0:
+                    omega = min(max(-omega * float(uzawa_prev @ dd) / den, 0.1), 20.0)
+            problem.p[inc] += omega * d
+            uzawa_prev = d
             stats["uzawa"] = stats.get("uzawa", 0) + 1
             best, stalled = math.inf, 0
             R, info = problem.evaluate(problem.u, problem.p, Fbar)
