@@ -1115,8 +1115,9 @@ def _report_contrast(sec):
             rows.append([s["discretization"], s["incompressibility"], f"{float(c):.0e}", "**killed (cap)**",
                          "", "", "", f"> {cap:.0f}", "", "", "", ""])
         for c in s["skipped"]:
-            rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}", "skipped", "", "", "", "", "", "",
-                         "", ""])
+            plain = s["incompressibility"].endswith("+split") and c < 1e5  # the split is off there
+            rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}",
+                         "as `mixed` (no split below 1e5)" if plain else "skipped", "", "", "", "", "", "", "", ""])
     L.append(_table(["disc.", "incompr.", "contrast", "converged", "Newton", "Krylov", "cut-backs", "wall (s)",
                      "P33 (Pa)", "P33 error vs ref", "max abs(J-1)", "bound"], rows))
     # logarithmic growth = a bounded Krylov increase per decade of contrast
