@@ -71,11 +71,23 @@ def worker(name, size, path, threads=None):
     rve, materials, steps, opts = built
     if threads:
         opts["threads"] = threads
+    # closest pairs once: the gap at each converged Fbar is evidence for loads the affine end-of-load
+    # estimate does not cover (a field pulling the particles together, shear)
+    pairs, h = None, float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
+    if rve.centres is not None and len(rve.radii):
+        from fftmre.microstructure.contact import candidate_pairs, contact_ratio
+        pairs = candidate_pairs(rve.centres, rve.radii, rve.size, reach=3.0)
+
+    def gap_voxels(F):
+        """Closest surface gap (voxels) of the pairs moved affinely with F."""
+        return float(np.min(np.linalg.norm(pairs[0] @ np.asarray(F, float).T, axis=1) - pairs[1])) / h
+
     P13 = max((abs(float(s.P_value[0, 2])) for s in steps if not s.F_given[0, 2]), default=0.0)
     emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
          increments=sum(s.increments for s in steps), voxels=int(np.prod(rve.shape)), P13_target=P13,
          contact_ratio_end=contact_ratio_at_end(rve, steps),
          contact_ratio_by_increment=contact_ratios_by_increment(rve, steps),
+         rest_gap_voxels=gap_voxels(np.eye(3)) if pairs is not None and len(pairs[1]) else None,
          **_gap_geometry(rve))
 
     class Relay(logging.Handler):
@@ -141,10 +153,14 @@ def worker(name, size, path, threads=None):
 
     def on_increment(res, k):
         lo, hi = stretch_range(res)
+        cr = gap = None
+        if pairs is not None and len(pairs[1]):
+            cr, gap = contact_ratio(*pairs, res.F[-1]), gap_voxels(res.F[-1])
         emit(event="increment", k=k, stretch_min=lo, stretch_max=hi, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
              cutbacks=int(res.cutbacks[-1]), wall=float(res.wall_time[-1]), residual=float(res.residual[-1]),
              J=float(res.max_J_error[-1]), J_raw=float(res.info.get("max_J_raw", [res.max_J_error[-1]])[-1]),
-             F=np.asarray(res.F[-1]).tolist(), P=np.asarray(res.P[-1]).tolist())
+             F=np.asarray(res.F[-1]).tolist(), P=np.asarray(res.P[-1]).tolist(),
+             contact_ratio=cr, gap_voxels=gap)
 
     err = None
     try:
@@ -379,6 +395,17 @@ def evidence(rec, events, last_k):
                      f"distance: unless the particles leave the affine path sideways (buckling; no imperfection is applied "
                      f"here), the matrix alone cannot accommodate the strain and the near-rigid particles must "
                      f"deform (a contact problem at the particles' stiffness, not a solver failure)")
+    conv = [e for e in events if e["event"] == "increment" and e.get("contact_ratio") is not None]
+    if cr is None and conv:
+        g0 = start.get("rest_gap_voxels")
+        notes.append(f"closest surfaces, moved affinely with the converged Fbar of increments 1 to {len(conv)}: "
+                     + ", ".join(f"{e['gap_voxels']:.2f}" for e in conv) + " voxels apart"
+                     + (f" ({g0:.2f} at rest)" if g0 is not None else "")
+                     + f", {conv[-1]['contact_ratio']:.2f} of the contact distance at the last one"
+                     + (": under one voxel, the matrix between them is no longer resolved and the load is closing "
+                        "the gap (particles pulled into contact, not a solver failure)"
+                        if conv[-1]["gap_voxels"] < 1.0 and len(conv) > 1
+                        and conv[-1]["gap_voxels"] < conv[-2]["gap_voxels"] else ""))
     if start.get("pairs_under_one_voxel") and stalled:
         notes.append(f"the RVE has {start['pairs_under_one_voxel']} sphere pair(s) closer than one voxel (closest "
                      f"{start['min_gap_voxels']:.2f} voxel) and {start['locked_voxels']} matrix voxels whose 8 nodes all "

@@ -71,6 +71,24 @@ def test_hard_case_evidence_tells_contact_from_a_narrowing_gap():
     assert "the load brings rigid particles into contact" in note and "narrows" not in note
 
 
+
+def test_hard_case_evidence_follows_the_gap_a_field_closes():
+    """A load the end-of-load estimate does not cover (stress-free magnetostriction): the evidence
+    gives the closest gap at every converged Fbar and says when it has closed below one voxel."""
+    from bench import hard_cases
+
+    rec = {"status": "ConvergenceError", "options": {"tol": 1e-7}, "at_increment": 3}
+    start = {"event": "start", "t": 0.0, "rest_gap_voxels": 2.2, "contact_ratio_end": None}
+    inc = [{"event": "increment", "t": 1.0 + k, "k": k + 1, "contact_ratio": c, "gap_voxels": g}
+           for k, (c, g) in enumerate([(1.34, 1.98), (1.16, 0.95)])]
+    newton = {"event": "newton", "t": 4.0, "loading": False, "eq": 1e-1, "J": 1e-4, "stress": 1e-1}
+    note = hard_cases.evidence(rec, [start, *inc, newton], 2.0)
+    assert "1.98, 0.95 voxels apart (2.20 at rest), 1.16 of the contact distance" in note
+    assert "pulled into contact" in note
+    inc[1].update(gap_voxels=1.5)
+    assert "pulled into contact" not in hard_cases.evidence(rec, [start, *inc, newton], 2.0)
+
+
 @pytest.mark.parametrize("n", [6, 8])
 def test_probed_displacement_block_is_the_operator(n):
     """bench.deformed_krylov's coloured probing (period 3 at 6^3, 4 at 8^3) recovers A_uu exactly:

@@ -106,3 +106,43 @@ def test_solve_records_no_contact_when_there_is_none():
         warnings.simplefilter("error", ContactWarning)
         res = fftmre.solve(rve, [MATRIX, RIGID], uniaxial(0.97, 1), threads=1)
     assert res.info["contact_increment"] is None
+
+
+def test_closest_gap_of_the_sc_lattice_is_the_cell_length_along_the_load_minus_the_diameter():
+    from fftmre.microstructure.contact import closest_gap
+
+    rve = fftmre.lattice("sc", 0.2, 8)
+    F = np.diag([0.84 ** -0.5, 0.84 ** -0.5, 0.84])
+    assert closest_gap(rve.centres, rve.radii, rve.size, F) == pytest.approx(0.84 - 2.0 * rve.radii[0], rel=1e-12)
+    assert closest_gap(None, None, rve.size, F) is None
+
+
+def test_a_failure_after_the_gap_closed_below_a_voxel_says_so(monkeypatch):
+    """A solve that stops once the converged Fbar has left less than a voxel between two particles
+    (here forced at increment 3 of F33 -> 0.92, 0.84, 0.76 at 8^3: 0.92 voxel left after increment 2,
+    1.55 after increment 1) names that gap and its remedies rather than only smaller increments."""
+    import fftmre.solver.stepping as stepping
+    from fftmre.solver.errors import NewtonFailure
+
+    real, calls, fail_at = stepping.newton_solve, [0], [3]
+
+    def failing(*a, **k):
+        calls[0] += 1
+        if calls[0] == fail_at[0]:
+            raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(stepping, "newton_solve", failing)
+    rve = fftmre.lattice("sc", 0.2, 8)
+    args = (rve, [MATRIX, fftmre.Material(mu=1.0e6)], uniaxial(0.76, 3))
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(*args, max_cutbacks=0, threads=1)
+    msg = str(err.value)
+    gap = (0.84 - 2.0 * rve.radii[0]) / 0.125
+    assert f"increment 2) the closest particles" in msg and f"are {gap:.2f} voxel apart" in msg
+    assert "end the load earlier or refine the grid. Try smaller increments" in msg
+    assert err.value.result.n_increments == 2
+    calls[0], fail_at[0] = 0, 2  # 1.55 voxels left: nothing to say about the gap
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(*args, max_cutbacks=0, threads=1)
+    assert "voxel apart" not in str(err.value) and "; try smaller increments" in str(err.value)

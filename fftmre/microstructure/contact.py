@@ -52,6 +52,18 @@ def contact_ratio(d, s, F):
     return float(np.min(np.linalg.norm(d @ np.asarray(F, float).T, axis=1) / s))
 
 
+def closest_gap(centres, radii, size, F):
+    """Smallest surface gap (m) between two particles (periodic images included) whose centres
+    moved affinely with F, or None without spheres. Negative: they would overlap."""
+    centres = np.zeros((0, 3)) if centres is None else np.asarray(centres, float).reshape(-1, 3)
+    if centres.shape[0] == 0:
+        return None
+    d, s = candidate_pairs(centres, radii, size, reach=2.0 / float(np.linalg.svd(F, compute_uv=False).min()))
+    if len(s) == 0:
+        return None
+    return float(np.min(np.linalg.norm(d @ np.asarray(F, float).T, axis=1) - s))
+
+
 def estimated_F(F_given, F_value):
     """The macroscopic deformation gradient an incompressible cell takes under a mixed load, for the
     affine estimate: prescribed components as given, free off-diagonal ones 0 and free diagonal ones

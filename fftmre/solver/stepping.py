@@ -22,7 +22,7 @@ from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
-from ..microstructure.contact import ContactWarning, contact_message, first_contact
+from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
 from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
@@ -395,6 +395,9 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                             hint = (f"{contact[1]}: end the load before increment {contact[0]} (smaller "
                                     "increments do not help), or give the particles room (a lower volume "
                                     "fraction, or softer particles).")
+                        else:
+                            gap = _gap_hint(particles, grid, problem.Fbar, k_inc - 1)
+                            hint = gap + (hint[0].upper() + hint[1:] if gap else hint)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
                                        f"{max_cutbacks} cut-backs: {fail.message}", hint) from None
@@ -479,6 +482,21 @@ def _reference_lambda(materials, present, sigma0):
     soft = min((materials[i] for i in present), key=lambda m: m.rest_modulus)
     bulk = soft.K if soft.law == "svk" else soft.kappa
     return max(bulk - 2.0 * soft.mu / 3.0, 0.0) / sigma0
+
+
+def _gap_hint(particles, grid, Fbar, k_last):
+    """The start of a failure hint when the last converged state has left less than a voxel between two
+    particles (moved affinely with its Fbar): the load itself is closing a gap the grid cannot resolve
+    (a field pulling the particles together, a load the up-front contact estimate cannot foresee)."""
+    gap = closest_gap(*particles, grid.size, Fbar)
+    h = float(np.min(np.asarray(grid.size) / np.asarray(grid.shape)))
+    if gap is None or not gap < h:
+        return ""
+    where = f"increment {k_last}" if k_last > 0 else "the start"
+    return (f"at the last converged state ({where}) the closest particles, moved affinely with Fbar ~ "
+            f"{describe_F(Fbar)}, are {gap / h:.2f} voxel apart: the grid no longer resolves the matrix between "
+            "them and the load is closing that gap (particles pulled into contact): end the load earlier or "
+            "refine the grid. ")
 
 
 def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
