@@ -475,6 +475,19 @@ def _jcell(c):
     return _f(j)
 
 
+def _per_case(cases, key, default, fmt="{}"):
+    """'v' when every case has the same value of key, else 'v (most cases); w: case, case; ...'."""
+    by = {}
+    for name, c in cases.items():
+        v = c.get(key, default)
+        if key == "commit" and c.get("dirty"):
+            v = f"{v} + local changes"
+        by.setdefault(fmt.format(v) if v is not None else "?", []).append(name)
+    ranked = sorted(by.items(), key=lambda kv: -len(kv[1]))
+    head = ranked[0][0] + (" (the other cases)" if len(ranked) > 1 else "")
+    return "; ".join([head] + [f"{v}: {', '.join(ns)}" for v, ns in ranked[1:]])
+
+
 def write_report(data, path=REPORT):
     out = ["# Stability of the hard cases", "",
            "Issue #6: the hard cases of the reference study, each a named scene of `fftmre/hardcases.py` "
@@ -502,11 +515,11 @@ def write_report(data, path=REPORT):
         cases = run["cases"]
         green = sum(1 for c in cases.values() if c["converged"])
         out += [f"## Size `{size}`", "",
-                f"Command: `{run['command']}` - cap {run['cap']:g} s per case; {green} of {len(cases)} cases "
-                f"converged; {run.get('elapsed', 0):.0f} s in all. Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} "
-                f"cores (load average {_f(m.get('load_average_at_start'), '.1f')} at the start: shared with other "
-                f"jobs, wall times are upper bounds), commit {m.get('commit', '?')}"
-                f"{' + local changes' if m.get('fftmre_dirty') else ''}, {m.get('date', '')}.", "",
+                f"Command: `{run['command']}` - cap per case {_per_case(cases, 'cap', run.get('cap'), '{:g} s')}; "
+                f"{green} of {len(cases)} cases converged; {sum(c['wall'] for c in cases.values()):.0f} s of case wall "
+                f"time. Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores (load average "
+                f"{_f(m.get('load_average_at_start'), '.1f')} at the start of the last run: shared with other jobs, wall "
+                f"times are upper bounds); commit {_per_case(cases, 'commit', m.get('commit', '?'))}.", "",
                 "| case | converged | increments | cut-backs | Newton | Krylov | max abs(J-1) | residual (div P, div B) "
                 "| wall (s) | reason, where |",
                 "|---|---|---|---|---|---|---|---|---|---|"]
@@ -598,6 +611,9 @@ def main(argv=None):
     cases = {}
     for n in names:
         rec = run_case(n, size, cap, args.threads)
+        # per case: a partial rerun mixes caps and commits in one table
+        rec.update(cap=cap, commit=machine.get("commit"), dirty=bool(machine.get("fftmre_dirty")),
+                   date=machine.get("date"))
         cases[n] = rec
         kr = rec["krylov"] + rec.get("krylov_not_accepted", 0)
         _say(f"  {n:28s} {'ok  ' if rec['converged'] else 'FAIL'} {rec['increments_done']}/{rec['increments_total']} "

@@ -112,3 +112,13 @@ def test_probed_displacement_block_is_the_operator(n):
     assert np.abs(y - yA).max() <= 1e-12 * np.abs(y).max()
     assert abs(A - A.T).max() <= 1e-12 * abs(A).max()
     assert A.nnz <= 81 * 3 * N  # 27 neighbours x 3 components per row
+
+
+def test_stability_report_names_the_cap_and_commit_of_every_rerun_case():
+    from bench import hard_cases
+
+    cases = {"a": {"cap": 600.0, "commit": "abc"}, "b": {"cap": 600.0, "commit": "abc"},
+             "c": {"cap": 3600.0, "commit": "def", "dirty": True}}
+    assert hard_cases._per_case(cases, "cap", None, "{:g} s") == "600 s (the other cases); 3600 s: c"
+    assert hard_cases._per_case(cases, "commit", "?") == "abc (the other cases); def + local changes: c"
+    assert hard_cases._per_case({"a": {}}, "cap", 50.0, "{:g} s") == "50 s"
