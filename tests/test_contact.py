@@ -119,7 +119,7 @@ def test_closest_gap_of_the_sc_lattice_is_the_cell_length_along_the_load_minus_t
 
 def test_a_failure_after_the_gap_closed_below_a_voxel_says_so(monkeypatch):
     """A solve that stops once the converged Fbar has left less than a voxel between two particles
-    (here forced at increment 3 of F33 -> 0.92, 0.84, 0.76 at 8^3: 0.92 voxel left after increment 2,
+    (here forced at increment 3, t = 2/3 s of F33 -> 0.92, 0.84, 0.76 at 8^3: 0.92 voxel left after increment 2,
     1.55 after increment 1) names that gap and its remedies rather than only smaller increments."""
     import fftmre.solver.stepping as stepping
     from fftmre.solver.errors import NewtonFailure
@@ -139,7 +139,7 @@ def test_a_failure_after_the_gap_closed_below_a_voxel_says_so(monkeypatch):
         fftmre.solve(*args, max_cutbacks=0, threads=1)
     msg = str(err.value)
     gap = (0.84 - 2.0 * rve.radii[0]) / 0.125
-    assert f"increment 2) the closest particles" in msg and f"are {gap:.2f} voxel apart" in msg
+    assert "(t = 0.666667 s) the closest particles" in msg and f"are {gap:.2f} voxel apart" in msg
     assert "end the load earlier or refine the grid. Try smaller increments" in msg
     assert err.value.result.n_increments == 2
     calls[0], fail_at[0] = 0, 2  # 1.55 voxels left: nothing to say about the gap

@@ -396,7 +396,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                                     "increments do not help), or give the particles room (a lower volume "
                                     "fraction, or softer particles).")
                         else:
-                            gap = _gap_hint(particles, grid, problem.Fbar, k_inc - 1)
+                            gap = _gap_hint(particles, grid, problem.Fbar, t)
                             hint = gap + (hint[0].upper() + hint[1:] if gap else hint)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
@@ -484,7 +484,7 @@ def _reference_lambda(materials, present, sigma0):
     return max(bulk - 2.0 * soft.mu / 3.0, 0.0) / sigma0
 
 
-def _gap_hint(particles, grid, Fbar, k_last):
+def _gap_hint(particles, grid, Fbar, t):
     """The start of a failure hint when the last converged state has left less than a voxel between two
     particles (moved affinely with its Fbar): the load itself is closing a gap the grid cannot resolve
     (a field pulling the particles together, a load the up-front contact estimate cannot foresee)."""
@@ -492,8 +492,7 @@ def _gap_hint(particles, grid, Fbar, k_last):
     h = float(np.min(np.asarray(grid.size) / np.asarray(grid.shape)))
     if gap is None or not gap < h:
         return ""
-    where = f"increment {k_last}" if k_last > 0 else "the start"
-    return (f"at the last converged state ({where}) the closest particles, moved affinely with Fbar ~ "
+    return (f"at the last converged state (t = {t:.6g} s) the closest particles, moved affinely with Fbar ~ "
             f"{describe_F(Fbar)}, are {gap / h:.2f} voxel apart: the grid no longer resolves the matrix between "
             "them and the load is closing that gap (particles pulled into contact): end the load earlier or "
             "refine the grid. ")
