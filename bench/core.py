@@ -1093,6 +1093,7 @@ def _report_compile(sec):
 
 
 def _report_contrast(sec):
+    from fftmre.preconditioner import SPLIT_MIN_RATIO
     L = [f"Command: `{sec['command']}`" if sec.get("cap") is not None else "Commands: below the table.", "",
          f"SC lattice 20 %, {sec['n']}^3 voxels, matrix mu = {sec['matrix_mu']:g} Pa, both phases incompressible, "
          f"uniaxial compression {100 * sec['strain']:.0f} % in {sec['increments']} increment(s), tol 1e-8, "
@@ -1115,9 +1116,10 @@ def _report_contrast(sec):
             rows.append([s["discretization"], s["incompressibility"], f"{float(c):.0e}", "**killed (cap)**",
                          "", "", "", f"> {cap:.0f}", "", "", "", ""])
         for c in s["skipped"]:
-            plain = s["incompressibility"].endswith("+split") and c < 1e5  # the split is off there
+            plain = s["incompressibility"].endswith("+split") and c < SPLIT_MIN_RATIO  # the split is off there
             rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}",
-                         "as `mixed` (no split below 1e5)" if plain else "skipped", "", "", "", "", "", "", "", ""])
+                         f"as `mixed` (no split below {SPLIT_MIN_RATIO:.0e})" if plain else "skipped",
+                         "", "", "", "", "", "", "", ""])
     L.append(_table(["disc.", "incompr.", "contrast", "converged", "Newton", "Krylov", "cut-backs", "wall (s)",
                      "P33 (Pa)", "P33 error vs ref", "max abs(J-1)", "bound"], rows))
     # logarithmic growth = a bounded Krylov increase per decade of contrast
@@ -1131,7 +1133,7 @@ def _report_contrast(sec):
                           f"{ok[-1]['contrast']:.0e}): {', '.join(steps)}")
     if any(s["incompressibility"].endswith("+split") for s in sec["series"]):
         L += ["", "`mixed+split`: the same with `particle_split=True`, which leaves the preconditioner plain below "
-                  "a particle/matrix ratio of 1e5 (its rows there would repeat `mixed`)."]
+                  f"a particle/matrix ratio of {SPLIT_MIN_RATIO:.0e} (its rows there would repeat `mixed`)."]
     if growth:
         L += ["", "Krylov increase per decade of contrast between consecutive converged rows (the target, growth "
                   "no faster than logarithmic, is a bounded increase per decade):", ""] + growth

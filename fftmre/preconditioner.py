@@ -436,10 +436,11 @@ def subtract_affine(G, nodes, Y, out):
             out[i, n] -= G[i, 0] * Y[k, 0] + G[i, 1] * Y[k, 1] + G[i, 2] * Y[k, 2]
 
 
-#: clusters below this modulus ratio keep the plain reference: the split pays off from ~1e5 on (SC 20 %,
-#: 8^3, 20 % compression in 4 increments, Krylov iterations plain / split: 1e2 1493 / 7146,
-#: 1e4 10644 / 12002, 1e5 17759 / 12664, 1e6 20992 / 14207, 8e7 28170 / 11165; bench/PARTICLE_SPLIT.md)
-SPLIT_MIN_RATIO = 1e5
+#: clusters below this modulus ratio keep the plain reference: the split pays off from ~1e4 on (SC 20 %,
+#: 20 % compression in 4 increments, pressure filter on, Krylov iterations plain / split, 8^3: 1e2
+#: 1688 / 5025, 1e3 4816 / 6165, 1e4 10373 / 7486, 1e5 17848 / 7465, 1e6 24157 / 7685, 8e7 26043 / 6039;
+#: 24^3: 1e3 22813 / 33015, 1e4 66169 / 38062; bench/CORE.md)
+SPLIT_MIN_RATIO = 1e4
 
 
 class ParticleSplit:

@@ -163,6 +163,15 @@ def test_particle_split_removes_exactly_the_rigid_motions():
     np.testing.assert_allclose(EG[:, sp.nodes], -(sp.Y @ G.T).T)
 
 
+def test_particle_split_starts_at_its_modulus_ratio():
+    """Below SPLIT_MIN_RATIO (where the plain reference needs fewer iterations: SC 20 %, 24^3, 1e3:
+    22813 vs 33015) the particles keep the plain block; from it on (1e4: 66169 vs 38062) they split."""
+    from fftmre.preconditioner import SPLIT_MIN_RATIO
+
+    assert _split_problem(0.9 * SPLIT_MIN_RATIO).split is None
+    assert _split_problem(SPLIT_MIN_RATIO).split.n_clusters == 1
+
+
 def test_particle_split_preconditioner_is_spd_and_follows_the_macro_strain():
     pb = _split_problem(1e6)
     rng = np.random.default_rng(3)

@@ -149,7 +149,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         cell; on particle lattices it did not help, see bench/DEFORMED_KRYLOV.md). Mechanics only:
         ignored under a field.
     particle_split : bool (default False)
-        ``"fe"`` with particles stiffer than 1e5 x the matrix: the Krylov preconditioner splits each
+        ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
         own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
         (:class:`fftmre.preconditioner.ParticleSplit`). The preconditioned spectrum then no longer
