@@ -146,3 +146,25 @@ def test_a_failure_after_the_gap_closed_below_a_voxel_says_so(monkeypatch):
     with pytest.raises(fftmre.ConvergenceError) as err:
         fftmre.solve(*args, max_cutbacks=0, threads=1)
     assert "voxel apart" not in str(err.value) and "; try smaller increments" in str(err.value)
+
+
+def test_a_failure_on_particles_closer_than_a_voxel_at_rest_blames_the_geometry(monkeypatch):
+    """Two spheres 0.5 voxel apart from the start: the hint says the grid does not resolve the gap
+    (a remedy in the geometry), not that the load is closing it."""
+    import fftmre.solver.stepping as stepping
+    from fftmre.solver.errors import NewtonFailure
+
+    def failing(*a, **k):
+        raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
+
+    monkeypatch.setattr(stepping, "newton_solve", failing)
+    n, r = 16, 0.2
+    centres = np.array([[0.5 - r - 0.25 / n, 0.5, 0.5], [0.5 + r + 0.25 / n, 0.5, 0.5]])
+    from fftmre.microstructure.voxelize import voxelize_spheres
+
+    rve = fftmre.RVE(voxelize_spheres((n, n, n), (1.0, 1.0, 1.0), centres, np.array([r, r])), centres=centres,
+                     radii=np.array([r, r]))
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, [MATRIX, fftmre.Material(mu=1.0e6)], uniaxial(0.9, 1), max_cutbacks=0, threads=1)
+    msg = str(err.value)
+    assert "0.50 voxel apart at rest" in msg and "min_gap" in msg and "pulled into contact" not in msg
