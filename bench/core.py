@@ -1104,6 +1104,7 @@ def _report_contrast(sec):
          f"Environment of the solve processes: {sec.get('env') or 'default (all cores)'}.", ""]
     rows = []
     for s in sec["series"]:
+        first = len(rows)
         for r in s["cases"]:
             rows.append([s["discretization"], s["incompressibility"], f"{r['contrast']:.0e}",
                          "yes" if r["converged"] else "**no**", _f(r.get("newton"), "d"), _f(r.get("krylov"), "d"),
@@ -1120,17 +1121,28 @@ def _report_contrast(sec):
             rows.append([s["discretization"], s["incompressibility"], f"{c:.0e}",
                          f"as `mixed` (no split below {SPLIT_MIN_RATIO:.0e})" if plain else "skipped",
                          "", "", "", "", "", "", "", ""])
+        rows[first:] = sorted(rows[first:], key=lambda row: float(row[2]))
     L.append(_table(["disc.", "incompr.", "contrast", "converged", "Newton", "Krylov", "cut-backs", "wall (s)",
                      "P33 (Pa)", "P33 error vs ref", "max abs(J-1)", "bound"], rows))
     # logarithmic growth = a bounded Krylov increase per decade of contrast
     growth = []
+    by_name = {f"{s['discretization']}/{s['incompressibility']}": s for s in sec["series"]}
     for s in sec["series"]:
         ok = [r for r in s["cases"] if r["converged"] and r.get("krylov") is not None]
+        name = f"{s['discretization']}/{s['incompressibility']}"
+        lent = ""
+        if name.endswith("+split") and name[:-len("+split")] in by_name:
+            # below the threshold the split series is the plain one: its whole range, those rows lent
+            low = [r for r in by_name[name[:-len("+split")]]["cases"] if r["converged"] and r.get("krylov")
+                   is not None and r["contrast"] < SPLIT_MIN_RATIO and r["contrast"] in s["skipped"]]
+            if low:
+                ok = sorted(low + ok, key=lambda r: r["contrast"])
+                lent = f", the rows below {SPLIT_MIN_RATIO:.0e} from {name[:-len('+split')]}"
         if len(ok) >= 3:
             steps = [f"{(b['krylov'] - a['krylov']) / math.log10(b['contrast'] / a['contrast']):+.0f}"
                      for a, b in zip(ok, ok[1:])]
-            growth.append(f"- {s['discretization']}/{s['incompressibility']} ({ok[0]['contrast']:.0e} to "
-                          f"{ok[-1]['contrast']:.0e}): {', '.join(steps)}")
+            growth.append(f"- {name} ({ok[0]['contrast']:.0e} to {ok[-1]['contrast']:.0e}{lent}): "
+                          f"{', '.join(steps)}")
     if any(s["incompressibility"].endswith("+split") for s in sec["series"]):
         L += ["", "`mixed+split`: the same with `particle_split=True`, which leaves the preconditioner plain below "
                   f"a particle/matrix ratio of {SPLIT_MIN_RATIO:.0e} (its rows there would repeat `mixed`)."]
