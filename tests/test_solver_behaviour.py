@@ -200,8 +200,12 @@ def test_krylov_bound_is_raised_only_after_progress_and_never_past_its_limit():
     opts = NewtonOptions(max_krylov=100, krylov_growth=3)
     _raise_krylov_cap(opts, info(100, KRYLOV_PROGRESS + 0.05))  # stalled: a longer solve would not help
     assert opts.krylov_cap == 100
-    _raise_krylov_cap(opts, info(60, 0.1))  # stopped before its bound (negative curvature, breakdown)
-    assert opts.krylov_cap == 100
+    _raise_krylov_cap(opts, info(60, 0.1))  # quit before its bound: no progress over a cycle
+    assert opts.krylov_cap == 100 and opts.stalled == [(60, 0.1)]
+    curved = info(30, 0.2)
+    curved.negative_curvature = True  # truncated CG: neither stalled nor capped
+    _raise_krylov_cap(opts, curved)
+    assert opts.stalled == [(60, 0.1)] and opts.capped == [(100, KRYLOV_PROGRESS + 0.05)]
     _raise_krylov_cap(opts, info(100, 1e-3, converged=True))
     assert opts.krylov_cap == 100
     _raise_krylov_cap(opts, info(100, 0.5))
@@ -226,6 +230,10 @@ def test_the_error_message_tells_a_stalled_krylov_solve_from_a_short_one():
     stalled = krylov_hint([(800, 0.3), (800, 0.96)], 800)
     assert "stalled" in stalled and "near-singular" in stalled and "raise max_krylov" not in stalled
     assert "stalled" in krylov_hint([(100, float("inf"))], 800)
+    # a solve that quit before its bound for lack of progress is a stall, whatever it had reached
+    early = krylov_hint([(800, 0.3)], 800, stalled=[(450, 0.6)])
+    assert early.startswith("2 Krylov solves") and "stalled" in early and "after 800 iterations" in early
+    assert "stalled" in krylov_hint([], 800, stalled=[(450, 0.6)])
 
 
 def test_aitken_relaxed_multiplier_updates_converge_faster_to_the_same_answer(monkeypatch):

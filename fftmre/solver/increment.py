@@ -508,6 +508,7 @@ class NewtonOptions:
         self.krylov_cap = self.max_krylov
         self.krylov_cap_max = int(float(krylov_growth) * self.max_krylov)
         self.capped = []  # (iterations, residual ratio) of the solves that stopped at the bound, this attempt
+        self.stalled = []  # the same of those that quit before it, without converging (no progress)
         self.line_search = int(line_search)
         self.stagnation = int(stagnation)
         self.forcing_power = float(forcing_power)
@@ -543,10 +544,14 @@ KRYLOV_PROGRESS = 0.9
 def _raise_krylov_cap(opts, kinfo, log=None):
     """Double ``opts.krylov_cap`` (up to ``krylov_cap_max``) after a solve stopped at it while converging;
     record the stop in ``opts.capped`` (iterations, residual reached / initial) for the error message."""
-    if kinfo.converged or kinfo.iterations < opts.krylov_cap:
+    if kinfo.converged or kinfo.negative_curvature or kinfo.breakdown:
         return
     reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
-    opts.capped.append((kinfo.iterations, reached if math.isfinite(reached) else math.inf))
+    reached = reached if math.isfinite(reached) else math.inf
+    if kinfo.iterations < opts.krylov_cap:  # MINRES quit a restart cycle that gained less than 10 %
+        opts.stalled.append((kinfo.iterations, reached))
+        return
+    opts.capped.append((kinfo.iterations, reached))
     if opts.krylov_cap >= opts.krylov_cap_max:
         return
     if reached <= KRYLOV_PROGRESS:
@@ -555,20 +560,23 @@ def _raise_krylov_cap(opts, kinfo, log=None):
             log(f"    krylov bound raised to {opts.krylov_cap} (the last solve stopped at {reached:.1e} of its start)")
 
 
-def krylov_hint(capped, cap_max):
-    """What the Krylov solves that stopped at their bound in a failed Newton attempt say, for the error
-    message ("" when none did, or when the bound could still grow). One stalled solve (residual above
-    KRYLOV_PROGRESS of its start) makes the attempt a stalled one.
+def krylov_hint(capped, cap_max, stalled=()):
+    """What the Krylov solves that did not converge in a failed Newton attempt say, for the error
+    message ("" when none, or when the bound could still grow). One stalled solve (residual above
+    KRYLOV_PROGRESS of its start at the bound, or one that quit before it for lack of progress) makes
+    the attempt a stalled one.
 
-    capped: [(iterations, residual reached / initial)] of those solves; cap_max: the largest bound.
+    capped, stalled: [(iterations, residual reached / initial)] of the solves that stopped at their
+    bound and of those that quit before it; cap_max: the largest bound.
     """
-    if not capped:
+    if not capped and not stalled:
         return ""
-    worst = max(r for _, r in capped)
-    its = max(k for k, _ in capped)
-    if worst > KRYLOV_PROGRESS:
-        return (f"{len(capped)} Krylov solves of the last attempt stalled (residual still at {worst:.2g} of its "
-                f"start after {its} iterations): a near-singular Newton system, e.g. particles in or near "
+    worst = max(r for _, r in [*capped, *stalled])
+    its = max(k for k, _ in [*capped, *stalled])
+    if stalled or worst > KRYLOV_PROGRESS:
+        n = len(capped) + len(stalled)
+        return (f"{n} Krylov solves of the last attempt stalled (residual still at {worst:.2g} of its start "
+                f"after {its} iterations at worst): a near-singular Newton system, e.g. particles in or near "
                 "contact or closer than a voxel, which longer solves do not mend; give the particles room or "
                 "refine the grid, or ")
     if its >= cap_max:
@@ -605,7 +613,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         H_target = problem.Hbar if magnetic else np.zeros(3)
     best = math.inf
     stalled = 0
-    opts.capped = []
+    opts.capped, opts.stalled = [], []
     uzawa_prev, omega = None, 1.0  # last multiplier update and its relaxation (Aitken)
     for it in range(opts.max_newton + 1):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:

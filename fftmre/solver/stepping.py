@@ -389,7 +389,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     if verbose:
                         logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
                     if dt_sub < dt_nom / 2 ** max_cutbacks:
-                        hint = (krylov_hint(opts.capped, opts.krylov_cap_max)
+                        hint = (krylov_hint(opts.capped, opts.krylov_cap_max, opts.stalled)
                                 + "try smaller increments, a looser tol, or a capped particle stiffness.")
                         if contact is not None and k_inc >= contact[0]:
                             hint = (f"{contact[1]}: end the load before increment {contact[0]} (smaller "
