@@ -153,8 +153,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
         own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
         (:class:`fftmre.preconditioner.ParticleSplit`). The preconditioned spectrum then no longer
-        spreads with the contrast, and lattices under large strain need 2-5x fewer Krylov iterations
-        at 8e7 (SC 20 %, 20 % compression: 8^3 11165 vs 28170, 24^3 36660 vs 185392); on a cell at
+        spreads with the contrast, and lattices under large strain need 4-5x fewer Krylov iterations
+        at 8e7 (SC 20 %, 20 % compression: 8^3 6039 vs 26043, 24^3 36660 vs 185392); on a cell at
         rest the plain preconditioner is faster, and random packings with sub-voxel gaps gain nothing
         (bench/PARTICLE_SPLIT.md, bench/CORE.md). MINRES falls back to the plain
         preconditioner for the second half of its budget. The Newton norms are the same either way.
