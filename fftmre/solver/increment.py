@@ -543,7 +543,8 @@ KRYLOV_PROGRESS = 0.9
 
 def _raise_krylov_cap(opts, kinfo, log=None):
     """Double ``opts.krylov_cap`` (up to ``krylov_cap_max``) after a solve stopped at it while converging;
-    record the stop in ``opts.capped`` (iterations, residual reached / initial) for the error message."""
+    record an unconverged solve (iterations, residual reached / initial) for the error message, in
+    ``opts.capped`` if it stopped at the bound, in ``opts.stalled`` if it quit before it."""
     if kinfo.converged or kinfo.negative_curvature or kinfo.breakdown:
         return
     reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0

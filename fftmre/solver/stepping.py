@@ -496,7 +496,7 @@ def _gap_hint(particles, grid, Fbar, t):
     if rest < h:  # the geometry, not the load: Q1 voxels between such particles lock
         return (f"the closest particles are {rest / h:.2f} voxel apart at rest ({gap / h:.2f} at the last converged "
                 f"state, t = {t:.6g} s): the grid does not resolve the matrix between them, whose voxels then lock "
-                "between near-rigid particles: refine the grid or draw the particles at least a voxel apart "
+                "between the stiffer particles; refine the grid or draw the particles at least a voxel apart "
                 "(fftmre.random_spheres with min_gap >= voxel edge / radius). ")
     return (f"at the last converged state (t = {t:.6g} s) the closest particles, moved affinely with Fbar ~ "
             f"{describe_F(Fbar)}, are {gap / h:.2f} voxel apart: the grid no longer resolves the matrix between "
