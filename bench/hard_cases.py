@@ -514,9 +514,14 @@ def write_report(data, path=REPORT):
         m = run.get("machine", {})
         cases = run["cases"]
         green = sum(1 for c in cases.values() if c["converged"])
+        from fftmre import hardcases as hc
+        missing = [n for n in hc.names(size) if n not in cases]
         out += [f"## Size `{size}`", "",
                 f"Command: `{run['command']}` - cap per case {_per_case(cases, 'cap', run.get('cap'), '{:g} s')}; "
-                f"{green} of {len(cases)} cases converged; {sum(c['wall'] for c in cases.values()):.0f} s of case wall "
+                f"{green} of {len(cases)} cases converged"
+                + (f" ({len(missing)} of the {len(missing) + len(cases)} cases of this size not run yet: "
+                   f"{', '.join(missing)})" if missing else "")
+                + f"; {sum(c['wall'] for c in cases.values()):.0f} s of case wall "
                 f"time. Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores (load average "
                 f"{_f(m.get('load_average_at_start'), '.1f')} at the start of the last run: shared with other jobs, wall "
                 f"times are upper bounds); commit {_per_case(cases, 'commit', m.get('commit', '?'))}.", "",
