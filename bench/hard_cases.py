@@ -44,6 +44,7 @@ CAPS = {"ci": 120.0, "quick": 50.0, "paper": 7200.0}
 _NEWTON = re.compile(r"newton (\d+): equilibrium (\S+)\s+\|J-1\| (\S+)\s+stress (\S+)")
 _RITZ = re.compile(r"Ritz \|theta\| (\S+) to (\S+), (\d+) negative")
 _KRYLOV = re.compile(r"krylov: (\d+) iterations, rtol (\S+), (converged|NOT converged) \((\S+)\)(.*)")
+_BOUND = re.compile(r"krylov bound raised to (\d+)")
 
 
 def _say(msg):
@@ -97,6 +98,10 @@ def worker(name, size, path, threads=None):
             if m:
                 emit(event="newton", it=int(m.group(1)), eq=float(m.group(2)), J=float(m.group(3)),
                      stress=float(m.group(4)), loading="applying load" in msg)
+                return
+            m = _BOUND.search(msg)
+            if m:
+                emit(event="bound", value=int(m.group(1)))
                 return
             m = _KRYLOV.search(msg)
             if m:
@@ -348,8 +353,12 @@ def evidence(rec, events, last_k):
     stalled = [e for e in kry if not e["converged"] and not e["negative_curvature"]]
     if stalled:
         worst = max(e["ratio"] for e in stalled)
-        notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt stopped at their bound "
-                     f"(max_krylov, raised after solves that were still converging: "
+        bound = _bounds(events, rec["options"].get("max_krylov", 2000))
+        early = sum(1 for e in stalled if e["iterations"] < bound.get(id(e), 0))
+        notes.append(f"{len(stalled)} of {len(kry)} Krylov solves of the last attempt did not converge, "
+                     + (f"{len(stalled) - early} at their bound and {early} before it for lack of progress "
+                        if early else "all at their bound ")
+                     + f"(max_krylov, raised after solves that were still converging: "
                      f"{max(e['iterations'] for e in stalled)} iterations at most; "
                      + (f"linear residual down only to {worst:.2g} of its start at worst)" if worst < 1 else
                         f"linear residual {worst:.2g} x its start at worst)"))
@@ -369,7 +378,7 @@ def evidence(rec, events, last_k):
         if min(J) > tol_J and max(J) < 1.05 * min(J) and max(eq) < 100 * tol:
             why = ("locking of Q1-P0 voxels squeezed between near-rigid particles" if locked is None or locked > 0 else
                    "with no matrix voxel locked between particles, so not a resolution effect: the Newton "
-                   "corrections are no better than the Krylov solves that stopped at their bound")
+                   "corrections are no better than the Krylov solves that did not converge")
             notes.append(f"|J-1| stuck at {J[-1]:.2g} over the last 4 Newton iterations while equilibrium holds "
                          f"({eq[-1]:.1e}): the incompressibility constraint is not met ({why})")
         if all(y > x for x, y in zip(eq, eq[1:])) and eq[-1] > 1e-3:
@@ -427,6 +436,19 @@ def evidence(rec, events, last_k):
                      f"{rec['krylov'] + rec['krylov_not_accepted']} Krylov iterations "
                      f"({rec['krylov_not_accepted']} of them in the unfinished increment)")
     return "; ".join(notes + _shear_compliance(events, rec))
+
+
+def _bounds(events, start):
+    """{id(krylov event): the Krylov bound in force for that solve}, from the bound's start and the
+    "raised" events (logged after the solve that raised it; the bound persists over increments). Logs
+    from before the bound events were recorded give every solve the starting bound."""
+    bound, out = int(start), {}
+    for e in events:
+        if e["event"] == "bound":
+            bound = e["value"]
+        elif e["event"] == "krylov":
+            out[id(e)] = bound
+    return out
 
 
 def _shear_compliance(events, rec):

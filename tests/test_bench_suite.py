@@ -122,3 +122,20 @@ def test_stability_report_names_the_cap_and_commit_of_every_rerun_case():
     assert hard_cases._per_case(cases, "cap", None, "{:g} s") == "600 s (the other cases); 3600 s: c"
     assert hard_cases._per_case(cases, "commit", "?") == "abc (the other cases); def + local changes: c"
     assert hard_cases._per_case({"a": {}}, "cap", 50.0, "{:g} s") == "50 s"
+
+
+def test_hard_case_evidence_tells_solves_at_their_bound_from_early_stalls():
+    """The bound in force for each Krylov solve follows the logged raises: a solve under it that did not
+    converge quit early (no progress), one at it was cut off."""
+    from bench import hard_cases
+
+    rec = {"status": "ConvergenceError", "options": {"tol": 1e-7, "max_krylov": 100}, "at_increment": 1}
+    kry = lambda n, conv=False: {"event": "krylov", "t": 1.0, "iterations": n, "converged": conv, "ratio": 0.95,
+                                 "negative_curvature": False, "ritz": None}
+    newton = {"event": "newton", "t": 1.0, "loading": False, "eq": 1e-5, "J": 1e-6, "stress": 1e-6}
+    events = [{"event": "start", "t": 0.0}, newton, kry(100), {"event": "bound", "t": 1.0, "value": 200},
+              kry(200), kry(150), kry(40, conv=True)]
+    note = hard_cases.evidence(rec, events, 0.5)
+    assert "3 of 4 Krylov solves of the last attempt did not converge, 2 at their bound and 1 before it" in note
+    note = hard_cases.evidence(rec, events[:5], 0.5)
+    assert "2 of 2 Krylov solves of the last attempt did not converge, all at their bound" in note
