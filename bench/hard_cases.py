@@ -76,12 +76,11 @@ def worker(name, size, path, threads=None):
     # estimate does not cover (a field pulling the particles together, shear)
     pairs, h = None, float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
     if rve.centres is not None and len(rve.radii):
-        from fftmre.microstructure.contact import candidate_pairs, contact_ratio
+        from fftmre.microstructure.contact import candidate_pairs, contact_ratio, pair_gap
         pairs = candidate_pairs(rve.centres, rve.radii, rve.size, reach=3.0)
 
     def gap_voxels(F):
-        """Closest surface gap (voxels) of the pairs moved affinely with F."""
-        return float(np.min(np.linalg.norm(pairs[0] @ np.asarray(F, float).T, axis=1) - pairs[1])) / h
+        return pair_gap(*pairs, F) / h
 
     P13 = max((abs(float(s.P_value[0, 2])) for s in steps if not s.F_given[0, 2]), default=0.0)
     emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
@@ -530,13 +529,13 @@ def write_report(data, path=REPORT):
            "report them separately, so one column stands for both max abs(div P) and abs(div B); **wall**: process "
            "time of the case including start-up (imports, numba cache, FFT plans). For a failure: the "
            "ConvergenceError's reason and where it stopped, and the evidence read from the Newton log.", ""]
+    from fftmre import hardcases as hc
     order = [s for s in ("quick", "ci", "paper") if s in data.get("runs", {})]
     for size in order:
         run = data["runs"][size]
         m = run.get("machine", {})
         cases = run["cases"]
         green = sum(1 for c in cases.values() if c["converged"])
-        from fftmre import hardcases as hc
         missing = [n for n in hc.names(size) if n not in cases]
         out += [f"## Size `{size}`", "",
                 f"Command: `{run['command']}` - cap per case {_per_case(cases, 'cap', run.get('cap'), '{:g} s')}; "

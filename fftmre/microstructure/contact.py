@@ -52,6 +52,13 @@ def contact_ratio(d, s, F):
     return float(np.min(np.linalg.norm(d @ np.asarray(F, float).T, axis=1) / s))
 
 
+def pair_gap(d, s, F):
+    """min over pairs of |F d| - s (m): the surface gap of the closest pair moved affinely with F."""
+    if len(s) == 0:
+        return np.inf
+    return float(np.min(np.linalg.norm(d @ np.asarray(F, float).T, axis=1) - s))
+
+
 def closest_gap(centres, radii, size, F):
     """Smallest surface gap (m) between two particles (periodic images included) whose centres
     moved affinely with F, or None without spheres. Negative: they would overlap."""
@@ -59,9 +66,7 @@ def closest_gap(centres, radii, size, F):
     if centres.shape[0] == 0:
         return None
     d, s = candidate_pairs(centres, radii, size, reach=2.0 / float(np.linalg.svd(F, compute_uv=False).min()))
-    if len(s) == 0:
-        return None
-    return float(np.min(np.linalg.norm(d @ np.asarray(F, float).T, axis=1) - s))
+    return pair_gap(d, s, F) if len(s) else None
 
 
 def estimated_F(F_given, F_value):

@@ -489,7 +489,7 @@ def _gap_hint(particles, grid, Fbar, t):
     particles (moved affinely with its Fbar): the load itself is closing a gap the grid cannot resolve
     (a field pulling the particles together, a load the up-front contact estimate cannot foresee)."""
     gap = closest_gap(*particles, grid.size, Fbar)
-    h = float(np.min(np.asarray(grid.size) / np.asarray(grid.shape)))
+    h = float(np.min(grid.voxel_size))
     if gap is None or not gap < h:
         return ""
     rest = closest_gap(*particles, grid.size, np.eye(3))
