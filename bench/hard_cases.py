@@ -1,4 +1,4 @@
-"""Stability report of the hard cases (issue #6): every named case of fftmre.hardcases, each in its
+"""Stability report of the hard cases (issue #6): every named case of bench.cases, each in its
 own subprocess under a wall-clock cap.
 
     python -m bench.hard_cases --quick                 # quick size, 50 s cap per case (< 15 min)
@@ -59,7 +59,7 @@ def worker(name, size, path, threads=None):
     import numpy as np
 
     import fftmre
-    from fftmre import hardcases as hc
+    from bench import cases as hc
 
     fh = open(path, "a", buffering=1)
     t0 = time.perf_counter()
@@ -185,7 +185,7 @@ def worker(name, size, path, threads=None):
 def _gap_geometry(rve):
     """Closest surface gap (voxels), pairs under one voxel and locked matrix voxels of a sphere RVE."""
     import numpy as np
-    from fftmre import hardcases as hc
+    from bench import cases as hc
     if rve.centres is None or len(rve.radii) < 2:
         return {}
     from fftmre.microstructure.random import closest_pair
@@ -511,8 +511,8 @@ def _per_case(cases, key, default, fmt="{}"):
 
 def write_report(data, path=REPORT):
     out = ["# Stability of the hard cases", "",
-           "Issue #6: the hard cases of the reference study, each a named scene of `fftmre/hardcases.py` "
-           "(`fftmre.hardcases.case(name, size)`), run by `bench/hard_cases.py`, each case in its own process "
+           "Issue #6: the hard cases of the reference study, each a named scene of `bench/cases.py` "
+           "(`bench.cases.case(name, size)`), run by `bench/hard_cases.py`, each case in its own process "
            "under a wall-clock cap. CI runs the `ci` size of every case in `tests/hard` (converges or stops "
            "with a documented `ConvergenceError`; no NaN; no counter past its bound; thread-count "
            "independence).", "",
@@ -529,7 +529,7 @@ def write_report(data, path=REPORT):
            "report them separately, so one column stands for both max abs(div P) and abs(div B); **wall**: process "
            "time of the case including start-up (imports, numba cache, FFT plans). For a failure: the "
            "ConvergenceError's reason and where it stopped, and the evidence read from the Newton log.", ""]
-    from fftmre import hardcases as hc
+    from bench import cases as hc
     order = [s for s in ("quick", "ci", "paper") if s in data.get("runs", {})]
     for size in order:
         run = data["runs"][size]
@@ -605,7 +605,7 @@ def main(argv=None):
         _say(f"wrote {args.report}")
         return 0
     size = args.size or ("quick" if args.quick else "paper")
-    from fftmre import hardcases as hc
+    from bench import cases as hc
     names = hc.names(size)
     if args.cases:
         want = [c.strip() for c in args.cases.split(",") if c.strip()]

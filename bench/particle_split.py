@@ -37,9 +37,9 @@ AT_REST = ("contrast8e7_sc_20", "contrast8e7_random_20", "contrast8e7_random_res
 
 def _solve(name, split, contrast=None):
     import fftmre
-    from fftmre import hardcases
+    from bench import cases
 
-    rve, mats, steps, opts = hardcases.case(name, "quick", contrast=contrast)
+    rve, mats, steps, opts = cases.case(name, "quick", contrast=contrast)
     opts["particle_split"] = split
     opts["pressure_filter"] = False  # what this page measures is the split alone (bench/PRESSURE_FILTER.md)
     t0 = time.perf_counter()
@@ -71,13 +71,13 @@ def lattices():
 
 def at_rest():
     """MINRES iterations for the first linear system of a 5 % compression jump (from rest)."""
-    from fftmre import hardcases
+    from bench import cases
     from fftmre.solver.increment import _solve_in_metric
     from fftmre.solver.krylov import minres
 
     rows = []
     for name in AT_REST:
-        rve, mats, steps, opts = hardcases.case(name, "quick")
+        rve, mats, steps, opts = cases.case(name, "quick")
         step = steps[0]
         given = np.asarray(step.F_given, bool)
         jump = np.zeros((3, 3))

@@ -4,7 +4,7 @@
     python -m bench.pressure_filter --cases contrast8e7_sc_20,random_gap_1voxel
     python -m bench.pressure_filter --report-only
 
-Each hard case of the quick size (fftmre.hardcases) is solved twice, ``pressure_filter=False`` and
+Each hard case of the quick size (bench.cases) is solved twice, ``pressure_filter=False`` and
 ``True``, its other options as the case gives them (the real-contrast lattices use the particle
 split in both runs). Reported: Newton / Krylov iterations / wall time, the final P33, the
 controlled max |J - 1| (``Result.max_J_error``: what the constraint enforces with the filter) and
@@ -29,11 +29,11 @@ CASES = ("contrast8e7_sc_10", "contrast8e7_sc_20", "contrast8e7_bcc_20", "contra
 
 def _solve(name, on, cap):
     import fftmre
-    from fftmre import hardcases
+    from bench import cases
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rve, mats, steps, opts = hardcases.case(name, "quick")
+        rve, mats, steps, opts = cases.case(name, "quick")
     opts = dict(opts, pressure_filter=on, threads=1, max_wall_time=cap)
     t0 = time.perf_counter()
     try:
@@ -89,7 +89,7 @@ def write_report(data):
           "- `contrast8e7_random_resolved` (20^3, no locked voxel; bench/STABILITY.md, 1200 s cap): without the "
           "filter it never finished its first increment; with it the first two of four converge (6 Newton / 10384 "
           "Krylov and 17 / 34000) and the third runs out of time in its cut-backs. With the particles capped at 1e4 "
-          "(`hardcases.case(\"contrast8e7_random_resolved\", \"quick\", 1e4)`, one thread) all four converge with "
+          "(`bench.cases.case(\"contrast8e7_random_resolved\", \"quick\", 1e4)`, one thread) all four converge with "
           "the filter (5 / 5773, 7 / 12092, 22 / 43015, 23 / 42751; 481 s, P33 -1724.43 Pa, raw J 4.6e-3), where "
           "without it the first increment did not converge in 40 Newton iterations.",
           "- Why it is the default: in no case does it cost more than 0.5 % more Krylov iterations (the "

@@ -3,7 +3,7 @@
     python -m bench.spectrum                     # random 20 % and SC 20 % at 8e7 (quick sizes), ~5 min
     python -m bench.spectrum --cases contrast8e7_random_20 --newton 6 --scale-locked 1e3,1e5
 
-A case (fftmre.hardcases, quick size) is taken to the state after ``--newton`` Newton iterations of
+A case (bench.cases, quick size) is taken to the state after ``--newton`` Newton iterations of
 the first attempt of its first increment (``newton_solve`` as ``fftmre.solve`` runs it; SC converges
 before). There the Newton operator A and a preconditioner M are assembled column by column
 (one operator application per unknown: small grids only) and the eigenvalues theta of
@@ -43,10 +43,10 @@ DECADES = [0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 1e1, 1e3, 1e5, np.inf]
 def newton_state(name, newton):
     """(problem, rve, text): the case's quick-size problem after ``newton`` Newton iterations of its
     first increment (or converged earlier)."""
-    from fftmre import hardcases
+    from bench import cases
     from fftmre.solver.increment import NewtonFailure, NewtonOptions, newton_solve
 
-    rve, materials, steps, opts = hardcases.case(name, "quick")
+    rve, materials, steps, opts = cases.case(name, "quick")
     step = steps[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -144,7 +144,7 @@ def _describe(theta, X, s, rigid):
 def analyse(name, newton, scale_locked=()):
     """The spectrum with the block-diagonal preconditioner (the Newton metric) and, where the case has
     stiff clusters, with the particle split the Krylov solver uses."""
-    from fftmre.hardcases import rigid_node_count
+    from bench.cases import rigid_node_count
 
     t0 = time.perf_counter()
     problem, rve, state = newton_state(name, newton)

@@ -92,8 +92,8 @@ def test_odd_axes_pairs_have_no_modes():
 
 def _lattice_compression(pressure_filter):
     """SC 20 % at the paper's contrast, 20 % compression in 4 increments, with the particle split."""
-    from fftmre import hardcases
-    rve, mats, steps, opts = hardcases.case("contrast8e7_sc_20", "quick")
+    from bench import cases
+    rve, mats, steps, opts = cases.case("contrast8e7_sc_20", "quick")
     opts = dict(opts, pressure_filter=pressure_filter, particle_split=True, threads=1)
     return fftmre.solve(rve, mats, steps, **opts)
 
@@ -111,9 +111,9 @@ def test_filter_halves_the_krylov_work_of_a_real_contrast_lattice_and_keeps_its_
 
 def _locked_draw(pressure_filter):
     """12^3, 4 spheres at contrast 1e3 whose sub-voxel gaps lock 26 matrix voxels; 5 % compression."""
-    from fftmre import hardcases
+    from bench import cases
     rve = fftmre.random_spheres(12, 4, 0.2, min_gap=0.3, seed=3)
-    assert hardcases.locked_voxels(rve) == 26
+    assert cases.locked_voxels(rve) == 26
     mats = [Material(mu=1.0), Material(mu=1e3)]
     steps = [fftmre.Step(F=[["x", 0, 0], [0, "x", 0], [0, 0, 0.95]], P=[[0, "x", "x"], ["x", 0, "x"], ["x", "x", "x"]],
                          duration=1.0, increments=1)]

@@ -148,7 +148,7 @@ def test_no_warning_for_adequate_grid():
 
 def test_gap_under_one_voxel_is_reported_with_the_grid_that_resolves_it():
     from fftmre.microstructure import UnresolvedGapWarning
-    from fftmre.hardcases import min_surface_gap
+    from bench.cases import min_surface_gap
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         coarse = random_spheres(12, 5, 0.2, min_gap=0.1, seed=1)
@@ -171,7 +171,7 @@ def test_gap_under_one_voxel_is_reported_with_the_grid_that_resolves_it():
 
 @pytest.mark.parametrize("g1, g2", [(1, 2), (2, 2), (1, 1), (2, 3)])
 def test_locked_voxels_counts_matrix_voxels_with_every_node_on_particles(g1, g2):
-    from fftmre.hardcases import locked_voxels
+    from bench.cases import locked_voxels
     from fftmre.microstructure import RVE
     n = 8
     phase = np.ones((n, n, n), dtype=np.int8)  # stiff everywhere but two matrix layers normal to x3
@@ -184,7 +184,7 @@ def test_locked_voxels_counts_matrix_voxels_with_every_node_on_particles(g1, g2)
 def test_rigid_node_count_around_one_particle_voxel():
     """Around a single particle voxel: face neighbours share 4 of their corner nodes with it, edge
     neighbours 2, corner neighbours 1, every other matrix voxel none; the particle voxel is -1."""
-    from fftmre.hardcases import rigid_node_count
+    from bench.cases import rigid_node_count
     from fftmre.microstructure import RVE
     phase = np.zeros((6, 6, 6), dtype=np.int8)
     phase[2, 3, 4] = 1
@@ -220,13 +220,13 @@ def test_dense_preconditioned_spectrum_matches_the_eigenvalues_of_MA():
 def test_resolved_random_hard_case_has_no_locked_voxel():
     """The resolved random RVE of the hard-case suite: every gap >= 2 voxels and no matrix voxel
     with all 8 nodes on particles, at 20 % (voxelised) particles; it has no CI size."""
-    from fftmre import hardcases
-    rve, mats, steps, opts = hardcases.case("contrast8e7_random_resolved", "quick")
+    from bench import cases
+    rve, mats, steps, opts = cases.case("contrast8e7_random_resolved", "quick")
     assert rve.shape == (20, 20, 20)
     assert rve.info["min_gap_voxels"] >= 2.0
-    assert hardcases.locked_voxels(rve) == 0
+    assert cases.locked_voxels(rve) == 0
     assert abs(rve.volume_fraction - 0.2) < 0.01
-    assert mats[1].mu / mats[0].mu == pytest.approx(hardcases.PAPER_CONTRAST)
-    assert "contrast8e7_random_resolved" not in hardcases.names("ci")
+    assert mats[1].mu / mats[0].mu == pytest.approx(cases.PAPER_CONTRAST)
+    assert "contrast8e7_random_resolved" not in cases.names("ci")
     with pytest.raises(ValueError, match="no CI size"):
-        hardcases.case("contrast8e7_random_resolved", "ci")
+        cases.case("contrast8e7_random_resolved", "ci")

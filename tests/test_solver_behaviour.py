@@ -168,7 +168,7 @@ def test_a_capped_krylov_solve_that_still_converges_raises_the_bound():
     """SC 20 % at contrast 1e5 under 20 % compression: with a Krylov bound of 150 the Newton steps are
     too inexact to converge in 30 iterations; doubling the bound after such solves (krylov_growth)
     converges to the answer of an unstarved solve, and never past krylov_growth x max_krylov."""
-    from fftmre.hardcases import check_bounds
+    from bench.cases import check_bounds
 
     rve, mats, steps = _sc_compression()
     common = dict(tol=1e-8, max_cutbacks=0, threads=1)

@@ -1,8 +1,8 @@
-"""Hard cases at CI size (issue #6): every named case of fftmre.hardcases converges or stops with a
+"""Hard cases at CI size (issue #6): every named case of bench.cases converges or stops with a
 documented ConvergenceError; no history holds a NaN, no counter runs past its bound; the answer
 does not depend on the thread count.
 
-The cases, their CI loads and their bounds are in fftmre/hardcases.py; bench/hard_cases.py runs
+The cases, their CI loads and their bounds are in bench/cases.py; bench/hard_cases.py runs
 the same cases at larger sizes and writes bench/STABILITY.md.
 """
 import inspect
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import fftmre
-from fftmre import hardcases as hc
+from bench import cases as hc
 
 CI = hc.names("ci")
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -108,7 +108,7 @@ def test_every_case_builds(size):
 
 _THREADS_SCRIPT = """
 import json, sys, numba, numpy as np, fftmre
-from fftmre import hardcases as hc
+from bench import cases as hc
 name = sys.argv[1]
 out = {"before": numba.get_num_threads(), "runs": []}
 for t in (1, 2):

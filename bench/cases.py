@@ -1,5 +1,6 @@
 """Named hard cases of the coupled solver (issue #6): the stress suite behind ``tests/hard`` and
-``bench/hard_cases.py``.
+``bench/hard_cases.py``. A test and benchmark registry, kept out of the installed package: import it
+as ``bench.cases`` with the repository root on the path (``python -m pytest`` from the root does so).
 
 Every case is built by ``case(name, size)``, which returns ``(rve, materials, steps, options)``
 ready for ``fftmre.solve(rve, materials, steps, **options)``. Three sizes:
@@ -36,11 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .discretization.fe import corner_sum, node_max
-from .loading import Step, validate_steps
-from .materials.material import paper_materials
-from .microstructure import RVE, lattice, particle_chain, random_spheres
-from .microstructure.random import closest_pair
+from fftmre.discretization.fe import corner_sum, node_max
+from fftmre.loading import Step, validate_steps
+from fftmre.materials.material import paper_materials
+from fftmre.microstructure import RVE, lattice, particle_chain, random_spheres
+from fftmre.microstructure.random import closest_pair
 
 __all__ = ["CASES", "HardCase", "case", "names", "describe", "SIZES", "PAPER_CONTRAST", "REASONS",
            "real_contrast", "close_particles", "viscous_compression", "sc_buckling", "magnetostriction",
