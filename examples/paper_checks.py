@@ -287,7 +287,7 @@ def study_fig8(ctx):
 
 
 def _gauge_free(P):
-    """Gauge-invariant axial stress P33 - (P11 + P22) / 2 (physics.md section 5, F fully prescribed)."""
+    """Gauge-invariant axial stress P33 - (P11 + P22) / 2 (docs/physics.md section 4.4, F fully prescribed)."""
     P = np.asarray(P)
     return P[..., 2, 2] - 0.5 * (P[..., 0, 0] + P[..., 1, 1])
 

@@ -42,7 +42,7 @@ related by ``t_relax = tau ln(|s0 - s_inf| / (tolerance |s_inf|))`` (``0`` if th
 signal starts inside the band), e.g. ``tau ln(100 |s0 - s_inf| / |s_inf|)`` at 1 %.
 
 For the matrix of fftmre (neo-Hookean plus one Maxwell branch ``mu_v``, viscosity
-``tau_v`` in Pa s, flow rule of physics.md section 3) held at fixed strain, at small
+``tau_v`` in Pa s, flow rule of docs/physics.md section 3) held at fixed strain, at small
 strain ``tau = tau_v / (sqrt(2) mu_v)`` independently of ``mu`` (~0.102 s for Table 1);
 at finite strain the decay is not exactly exponential and ``tau`` drifts from it.
 

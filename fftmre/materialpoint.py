@@ -1,7 +1,7 @@
 """Homogeneous material point of the matrix under uniaxial loading.
 
 Incompressible visco-hyperelastic neo-Hookean solid (elastic ``mu`` plus one Maxwell
-branch ``mu_v``, ``tau_v``; physics.md sections 2-3) stretched along axis 3 with
+branch ``mu_v``, ``tau_v``; docs/physics.md sections 2-3) stretched along axis 3 with
 stress-free lateral faces::
 
     F   = diag(lambda^-1/2, lambda^-1/2, lambda)          (J = 1, transverse isotropy)

@@ -15,7 +15,7 @@ METHODS = ["backward_euler", "exponential"]
 
 
 def spec_rate(F, Fv):
-    """dFv/dt = Fe^-1 D_v Fe Fv written as in physics.md section 3 (no simplification)."""
+    """dFv/dt = Fe^-1 D_v Fe Fv written as in docs/physics.md section 3 (no simplification)."""
     J = np.linalg.det(F)
     Fe = F @ np.linalg.inv(Fv)
     sig = MU_V / J * Fe @ Fe.T
@@ -128,7 +128,7 @@ def test_first_order_in_dt():
 
 @pytest.mark.parametrize("case", ["compression", "shear"])
 def test_det_fv(case):
-    """0.1 s ramp + 2 s hold at dt = 0.005 s (physics.md section 3)."""
+    """0.1 s ramp + 2 s hold at dt = 0.005 s (docs/physics.md section 3)."""
     dt = 0.005
     times = np.arange(0.0, 2.1 + 1e-12, dt)
 

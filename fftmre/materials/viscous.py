@@ -1,7 +1,7 @@
 """Maxwell branch of the matrix: implicit update of ``Fv`` and its consistent tangent.
 
 Branch energy ``mu_v/2 (tr(Fe Fe^T) - 3)`` with ``F = Fe Fv``; its stress and flow rule
-(physics.md section 3, paper eqs. 21-22 and 33)::
+(docs/physics.md section 3, paper eqs. 21-22 and 33)::
 
     P_v     = mu_v Fe Fv^-T = mu_v F Cv^-1
     sigma_v = J^-1 mu_v Fe Fe^T,   D_v = dev(sigma_v) / (sqrt(2) tau_v)

@@ -250,7 +250,7 @@ class CellProblem:
         return R, info
 
     def _mechanical_measure(self, Pbar, Pmech_bar, Fbar, Bbar):
-        """The average stress the mechanical control acts on (physics.md section 5)."""
+        """The average stress the mechanical control acts on (docs/physics.md section 6)."""
         if self.stress_measure == "paper":
             return Pmech_bar
         # "danas": total average stress minus the Maxwell stress of bbar in the surrounding vacuum

@@ -130,8 +130,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         (volume preserving). Used only in phases with mu_v > 0.
     stress_measure : "paper" (default) | "danas"
         The average stress that ``Step(P=...)`` prescribes and ``Result.P_mech`` reports under a
-        field: "paper", <P_mech>, the average of the pointwise mechanical stress (physics.md
-        section 5); "danas", the total average stress minus the Maxwell stress of bbar in the
+        field: "paper", <P_mech>, the average of the pointwise mechanical stress (docs/physics.md
+        section 6); "danas", the total average stress minus the Maxwell stress of bbar in the
         surrounding vacuum, J (bbar (x) bbar - |bbar|^2 I / 2) / mu0 Fbar^-T. Without a field both
         equal the total average stress.
     coupling : "monolithic" (default) | "staggered"
