@@ -14,6 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 FREE_MARKS = ("x", "X", "*", None)
+# Principal stretches (and det F) a load step may prescribe. Elastomers break at stretches of 1.5-10;
+# at the bounds an incompressible cell's voxels have an aspect ratio of 20^1.5 = 0.05^-1.5 = 89, which
+# neither the grid resolves nor Newton reaches from the undeformed state.
+STRETCH_RANGE = (0.05, 20.0)
 
 
 class LoadError(ValueError):
@@ -61,6 +65,46 @@ def _parse_vector(name, value, step_no):
     if not np.all(np.isfinite(arr)):
         raise LoadError(f"step {step_no}: {name} = {value} is not finite")
     return arr
+
+
+def _check_reachable(Fv, Fg, step_no):
+    """A target F the cell cannot reach: det F <= 0 (the cell turned inside out) or a stretch outside
+    STRETCH_RANGE. With mixed control only the prescribed components are known: a diagonal component is
+    the stretch of a cell edge, and any component is a lower bound of the largest principal stretch."""
+    lo, hi = STRETCH_RANGE
+    where = f"step {step_no}"
+    for i in range(3):
+        c = f"F{i + 1}{i + 1}"
+        if Fg[i, i] and Fv[i, i] <= 0:
+            raise LoadError(
+                f"{where}: {c} = {Fv[i, i]:g} <= 0 turns the cell inside out (det F passes 0 as {c} does); "
+                f"a stretch is > 0: compression is 0 < {c} < 1, tension {c} > 1")
+    if Fg.all():
+        det = float(np.linalg.det(Fv))
+        if det <= 0:
+            raise LoadError(f"{where}: the prescribed F has det F = {det:.4g} <= 0 (the cell turned inside out); "
+                            f"change F so that det F > 0, e.g. diagonal components > 0")
+        stretches = np.linalg.svd(Fv, compute_uv=False)
+        if not (lo <= det <= hi):
+            raise LoadError(f"{where}: the prescribed F has det F = {det:.4g}, a volume change outside "
+                            f"[{lo:g}, {hi:g}] that no elastomer cell can follow; give a milder F")
+        if stretches.min() < lo or stretches.max() > hi:
+            raise LoadError(f"{where}: the prescribed F has principal stretches {stretches.min():.4g} .. "
+                            f"{stretches.max():.4g}, outside [{lo:g}, {hi:g}] (the reach of an elastomer and "
+                            f"of a voxel grid); give a milder F")
+        return
+    for i in range(3):
+        for j in range(3):
+            if not Fg[i, j]:
+                continue
+            c, v = f"F{i + 1}{j + 1}", Fv[i, j]
+            if i == j and not (lo <= v <= hi):
+                raise LoadError(f"{where}: {c} = {v:g} is a stretch outside [{lo:g}, {hi:g}], beyond the reach of "
+                                f"an elastomer and of a voxel grid (at {c} = {lo:g} an incompressible cell "
+                                f"widens {lo ** -0.5:.1f}-fold across it); give {c} within that range")
+            if i != j and abs(v) > hi:
+                raise LoadError(f"{where}: {c} = {v:g} is a shear whose principal stretch (at least |{c}|) exceeds "
+                                f"{hi:g}, beyond the reach of an elastomer and of a voxel grid; give |{c}| <= {hi:g}")
 
 
 @dataclass
@@ -124,8 +168,7 @@ class Step:
             raise LoadError(f"step {step_no}: give at most one magnetic control, got {', '.join(mags)}")
         for k in mags:
             _parse_vector(k, getattr(self, k), step_no)
-        if Fg.all() and np.any(np.diag(Fv) <= 0):
-            raise LoadError(f"step {step_no}: prescribed F has a non-positive diagonal {np.diag(Fv)}")
+        _check_reachable(Fv, Fg, step_no)
         self.F_value, self.F_given, self.P_value = Fv, Fg, Pv
         return self
 

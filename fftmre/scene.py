@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import hashlib
 import inspect
 import json
@@ -385,7 +386,7 @@ class Scene:
     """
 
     rve: object
-    materials: list = field(default_factory=_default_materials)
+    materials: list | dict | None = None
     steps: list = field(default_factory=list)
     solver: dict = field(default_factory=dict)
     output: dict = field(default_factory=dict)
@@ -395,12 +396,18 @@ class Scene:
     path: str | None = None                                 # the file it was read from
 
     def __post_init__(self):
+        # phase ids whose material nobody gave: they take the paper's, which validation warns of
+        self.default_phases = []
+        if self.materials is None:
+            self.materials = {}
         if isinstance(self.materials, dict):
             extra = set(self.materials) - set(PHASE_NAMES)
             if extra:
-                raise SceneError([(f"materials.{sorted(extra)[0]}", None,
-                                   f"unknown phase; phases are {', '.join(PHASE_NAMES)}")])
+                nm = sorted(extra)[0]
+                raise SceneError([(f"materials.{nm}", None, f"unknown phase{_did_you_mean(nm, PHASE_NAMES)}; "
+                                                            f"phases are {', '.join(PHASE_NAMES)}")])
             base = _default_materials()
+            self.default_phases = [i for i, nm in enumerate(PHASE_NAMES) if nm not in self.materials]
             self.materials = [self.materials.get(nm, base[i]) for i, nm in enumerate(PHASE_NAMES)]
         self.materials = list(self.materials)
         if isinstance(self.steps, Step):
@@ -426,7 +433,7 @@ class Scene:
             raise SceneError([(None, None, "a scene is a table of sections")], file)
         for k in data:
             if k not in TOP_KEYS:
-                chk.add((k,), f"unknown key; a scene has {', '.join(TOP_KEYS)}")
+                chk.add((k,), f"unknown key{_did_you_mean(k, TOP_KEYS)}; a scene has {', '.join(TOP_KEYS)}")
         for k in ("name", "description"):
             if k in data and not isinstance(data[k], str):
                 chk.add((k,), f"must be a string, got {data[k]!r}")
@@ -445,6 +452,9 @@ class Scene:
                     output=data.get("output", {}), name=data.get("name", ""),
                     description=data.get("description", "").strip(), source=source,
                     path=str(file) if file else None)
+        mats = data.get("materials", {})
+        scene.default_phases = [i for i, nm in enumerate(PHASE_NAMES)
+                                if not (isinstance(mats, dict) and nm in mats)]
         scene._validate(chk)
         return scene
 
@@ -496,6 +506,8 @@ class Scene:
                     msg = f"step {index + 1}:" + msg[m.end():]
                 self._add_step_error(chk, LoadError(msg), index)
                 chk.check()
+        known = list(getattr(self, "build_warnings", []))
+        self.build_warnings = known + [w for w in self.default_warnings(ids) if w not in known]
         # what solve would warn of before solving (fftmre.microstructure.ContactWarning)
         contact = first_contact(getattr(rve, "centres", None), getattr(rve, "radii", None),
                                 getattr(rve, "size", (1.0, 1.0, 1.0)), validate_steps(steps), self.solver_materials())
@@ -632,6 +644,54 @@ class Scene:
             reasons["pressure"] = "off: every phase is compressible"
         return ActivePhysics(magnetic=magnetic, viscous=viscous, viscous_phases=viscous_ph if viscous else (),
                              pressure_phases=pressure, magnetizable_phases=magnetizable, reasons=reasons)
+
+    def default_warnings(self, present=None):
+        """One warning per phase of the RVE (ids ``present``, default: all) whose material the scene
+        does not give and which therefore takes the paper's (its moduli and contrast named)."""
+        present = set(int(i) for i in (present if present is not None else range(len(self.materials))))
+        out = []
+        for i in getattr(self, "default_phases", []):
+            if i not in present or i >= len(self.materials):
+                continue
+            nm = PHASE_NAMES[i]
+            m = self.materials[i]
+            what = _describe_material(m)
+            if i > 0:
+                what += f"; contrast {m.mu / self.materials[0].mu:.3g} over the matrix"
+            keys = "contrast = ... or mu = ..." if i > 0 else "mu, mu_v, tau_v"
+            out.append(f"no [materials.{nm}]: phase {i} falls back to the paper's {nm} ({what}); set it with "
+                       f"[materials.{nm}] {keys} (an empty table keeps these values)")
+        return out
+
+    def materials_report(self, physics=None):
+        """Human-readable table of the materials the run uses: per phase its moduli, which phases are
+        incompressible, viscous or magnetic, the particle/matrix contrast, and the phases that fall
+        back to the paper's material."""
+        rve = self.build_rve()
+        fr = rve.phase_fractions
+        names = self.phase_names()
+        physics = physics or self.active_physics()
+        rows = ["  materials:"]
+        width = max(len(names[i]) for i in fr)
+        for i in fr:
+            m = self.materials[i]
+            tag = "  (default)" if i in getattr(self, "default_phases", []) else ""
+            off = []
+            if m.viscous and not physics.viscous:
+                off.append("viscous branch off for this run")
+            if m.magnetizable and not physics.magnetic:
+                off.append("chi off for this run")
+            rows.append(f"    {names[i]:<{width}}  phase {i}, {fr[i]:.3f} of the cell: {_describe_material(m)}"
+                        + (f" ({'; '.join(off)})" if off else "") + tag)
+        if 0 in fr and len(fr) > 1:
+            mu0 = self.materials[0].mu
+            rows.append("    contrast (shear modulus over the matrix's): "
+                        + ", ".join(f"{names[i]} {self.materials[i].mu / mu0:.3g}" for i in fr if i != 0))
+        for label, test in (("incompressible", lambda m: m.incompressible), ("viscous", lambda m: m.viscous),
+                            ("magnetizable", lambda m: m.magnetizable)):
+            which = [names[i] for i in fr if test(self.materials[i])]
+            rows.append(f"    {label + ':':<16}{', '.join(which) if which else 'none'}")
+        return "\n".join(rows)
 
     def solver_materials(self, physics=None):
         """Materials as passed to solve: effects the scene does not need switched off."""
@@ -777,6 +837,7 @@ class Scene:
             if not s.magnetic and any(t.magnetic for t in self.steps[:i - 1]):
                 mag = ", holds the field of the step before"
             lines.append(f"    {i}. {s.label or 'step'}: {dur}, {s.increments} increments{extra}{mag}")
+        lines.append(self.materials_report())
         return "\n".join(lines)
 
     # ---- writing ------------------------------------------------------------------------------
@@ -881,6 +942,8 @@ class Scene:
         """A copy with some attributes changed (the RVE is rebuilt)."""
         new = dataclasses.replace(self, **changes)
         new.rve = copy.deepcopy(new.rve) if isinstance(new.rve, dict) else new.rve
+        if "materials" not in changes:
+            new.default_phases = list(getattr(self, "default_phases", []))
         return new
 
 
@@ -891,19 +954,24 @@ def load_scene(source, *, overrides=None):
         "steps[1].increments": 4}; values may be TOML text ("[1, 2, 3]").
     """
     file = None
-    if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source
-                                           and source.strip().lower().endswith(".toml")):
+    one_line = isinstance(source, str) and "\n" not in source
+    if isinstance(source, os.PathLike) or (one_line and (source.strip().lower().endswith(".toml")
+                                                         or Path(source).is_file())):
         file = Path(source)
         try:
-            text = file.read_text()
+            raw = file.read_bytes()
         except OSError as exc:
             raise SceneError([(None, None, f"cannot read the scene file: {exc.strerror or exc}")], file) from None
+        text = _scene_text(raw, file)
     else:
         text = str(source)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         m = re.search(r"line (\d+)", str(exc))
+        if file is None and one_line and "=" not in text and "[" not in text:  # meant as a file name
+            raise SceneError([(None, None, f"no scene file {text.strip()!r} (and not TOML text either); "
+                                           "give the path of a .toml scene")]) from None
         raise SceneError([(None, int(m.group(1)) if m else None, f"not valid TOML: {exc}")], file) from None
     overridden = []
     for key, value in (overrides or {}).items():
@@ -911,6 +979,29 @@ def load_scene(source, *, overrides=None):
         _set_path(data, path, _parse_override_value(value), file)
         overridden.append(path)
     return Scene.from_dict(data, lines=key_lines(text), file=file, source=text, overridden=overridden)
+
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def _scene_text(raw, file):
+    """The text of a scene file; SceneError for a binary one (e.g. a result file given as the scene)."""
+    # HDF5 puts its signature at 0, or after a user block of 512, 1024, 2048, ... bytes
+    offsets = [0] + [512 * 2 ** k for k in range(20) if 512 * 2 ** k < len(raw)]
+    if any(raw[o:o + 8] == HDF5_SIGNATURE for o in offsets):
+        raise SceneError([(None, None, "is an HDF5 file (an fftmre result?), not a TOML scene: `fftmre info FILE` "
+                                       "summarizes a result; run and validate read the .toml scene it came from "
+                                       "(`fftmre info FILE --scene` prints it)")], file)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SceneError([(None, None, f"not a TOML scene: a binary file (byte {exc.start} is not UTF-8 text); "
+                                       "give the scene's .toml file (`fftmre example` prints one)")],
+                         file) from None
+    if "\0" in text:
+        raise SceneError([(None, None, f"not a TOML scene: a binary file (a NUL byte at {text.index(chr(0))}); "
+                                       "give the scene's .toml file (`fftmre example` prints one)")], file)
+    return text
 
 
 def _parse_override_key(key, file):
@@ -959,6 +1050,12 @@ def _set_path(data, path, value, file):
 # --------------------------------------------------------------------------- section checkers
 
 
+def _did_you_mean(key, allowed):
+    """' (did you mean X?)' for a key close to one of ``allowed`` (a typo), else ''."""
+    close = difflib.get_close_matches(str(key), [str(a) for a in allowed], n=1)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
 def _is_number(v):
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
@@ -980,16 +1077,23 @@ def _check_rve(spec, chk):
         return spec
     required, optional = RVE_KINDS[kind]
     allowed = ("kind",) + required + tuple(optional)
-    for k in spec:
-        if k not in allowed:
-            chk.add(where + (k,), f"unknown key for kind = {kind!r}; allowed: {', '.join(allowed)}")
+    unknown = [k for k in spec if k not in allowed]
+    for k in unknown:
+        chk.add(where + (k,), f"unknown key for kind = {kind!r}{_did_you_mean(k, allowed)}; "
+                              f"allowed: {', '.join(allowed)}")
     for k in required:
         if k not in spec:
-            chk.add(where + (k,), f"missing key {k} (needed by kind = {kind!r})")
+            typo = [u for u in unknown if difflib.get_close_matches(u, [k], n=1)]
+            seen = ""
+            if typo:
+                line = chk.line_of(where + (typo[0],))
+                seen = f"; {typo[0]}{f' (line {line})' if line else ''} looks like a misspelling of it"
+            chk.add(where + (k,), f"missing key {k} (needed by kind = {kind!r}){seen}")
     out = {"kind": kind}
     for k in required + tuple(optional):
         if k not in spec:
-            out[k] = copy.deepcopy(optional[k])
+            if k in optional:  # a missing required key is reported above; the RVE is never built
+                out[k] = copy.deepcopy(optional[k])
             continue
         v = spec[k]
         out[k] = v
@@ -1102,6 +1206,19 @@ def _read_phase_map(spec, scene_path):
     raise ValueError(f"phase map file {str(p)!r}: use a .npy or HDF5 (.h5, .hdf5) file")
 
 
+def _describe_material(m):
+    """Moduli of a Material in one line (SI units)."""
+    if m.law == "svk":
+        parts = [f"Saint-Venant-Kirchhoff, mu = {m.mu:.4g} Pa, K = {m.K:.4g} Pa"]
+    else:
+        parts = [f"mu = {m.mu:.4g} Pa", "incompressible" if m.kappa is None else f"bulk kappa = {m.kappa:.4g} Pa"]
+    if m.viscous:
+        parts.append(f"viscous branch mu_v = {m.mu_v:.4g} Pa, viscosity tau_v = {m.tau_v:.4g} Pa s")
+    if m.magnetizable:
+        parts.append(f"magnetic chi = {m.chi:.4g}, saturation mu0_ms = {m.mu0_ms:.4g} T")
+    return ", ".join(parts)
+
+
 def _materials_from_data(data, chk):
     base = {"paper": paper_materials(True), "paper_unrounded": paper_materials(False)}
     where = ("materials",)
@@ -1110,7 +1227,7 @@ def _materials_from_data(data, chk):
         return _default_materials()
     for nm in data:
         if nm not in PHASE_NAMES:
-            chk.add(where + (nm,), f"unknown phase; phases are {', '.join(PHASE_NAMES)} (phase ids 0, 1)")
+            chk.add(where + (nm,), f"unknown phase{_did_you_mean(nm, PHASE_NAMES)}; phases are {', '.join(PHASE_NAMES)} (phase ids 0, 1)")
     out = []
     for i, nm in enumerate(PHASE_NAMES):
         d = data.get(nm, {})
@@ -1121,7 +1238,7 @@ def _materials_from_data(data, chk):
             continue
         for k in d:
             if k not in MATERIAL_KEYS:
-                chk.add(p + (k,), f"unknown material parameter; allowed: {', '.join(MATERIAL_KEYS)}")
+                chk.add(p + (k,), f"unknown material parameter{_did_you_mean(k, MATERIAL_KEYS)}; allowed: {', '.join(MATERIAL_KEYS)}")
         b = d.get("base", "paper")
         if b not in base:
             chk.add(p + ("base",), f"unknown base {b!r}; use 'paper' or 'paper_unrounded'")
@@ -1183,7 +1300,7 @@ def _steps_from_data(data, chk):
         bad = False
         for k in d:
             if k not in STEP_KEYS:
-                chk.add(p + (k,), f"unknown key in a step; allowed: {', '.join(STEP_KEYS)}")
+                chk.add(p + (k,), f"unknown key in a step{_did_you_mean(k, STEP_KEYS)}; allowed: {', '.join(STEP_KEYS)}")
                 bad = True
         if "duration" in d and not _is_number(d["duration"]):
             chk.add(p + ("duration",), f"must be a number of seconds (inf: quasi-static), got {d['duration']!r}")
@@ -1251,7 +1368,7 @@ def _check_output(opts, chk):
     for k, v in opts.items():
         p = ("output", k)
         if k not in OUTPUT_KEYS:
-            chk.add(p, f"unknown output option; allowed: {', '.join(OUTPUT_KEYS)}")
+            chk.add(p, f"unknown output option{_did_you_mean(k, OUTPUT_KEYS)}; allowed: {', '.join(OUTPUT_KEYS)}")
             continue
         if k == "fields":
             if v == "all":
