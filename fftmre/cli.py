@@ -121,9 +121,6 @@ def cmd_run(args):
     try:
         res = run_scene(scene, out, resume=args.resume, overwrite=args.force, echo=echo, progress=progress,
                         command=["fftmre"] + sys.argv[1:])
-    except FileExistsError as exc:
-        _err(str(exc))
-        return EXIT_BAD_INPUT
     except ConvergenceError as exc:
         if progress:
             progress.close()
@@ -133,19 +130,6 @@ def cmd_run(args):
         print(f"results up to the last converged increment ({kept} in this run) are kept in {out}",
               file=sys.stderr)
         return EXIT_NOT_CONVERGED
-    except NotImplementedError as exc:
-        if progress:
-            progress.close()
-        _err(f"this version of fftmre cannot run this scene: {exc}")
-        return EXIT_BAD_INPUT
-    except ValueError as exc:  # the solver's own input checks (LoadError and SceneError included)
-        if progress:
-            progress.close()
-        if type(exc).__name__ == "SceneError":
-            print(str(exc), file=sys.stderr)
-        else:
-            _err(str(exc))
-        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         if progress:
             progress.close()
@@ -490,29 +474,63 @@ def _version():
         return "unknown"
 
 
+def _raised_by_fftmre(exc):
+    """Whether the innermost Python frame of ``exc`` is fftmre's own code (not a library it calls)."""
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    package = Path(__file__).resolve().parent
+    try:
+        return Path(tb.tb_frame.f_code.co_filename).resolve().is_relative_to(package)
+    except (OSError, ValueError):
+        return False
+
+
+def bad_input_message(exc):
+    """The message of an exception that is the user's input at fault (exit code 2), or None for a bug
+    (exit code 3, traceback shown). This is the one place that maps exceptions to exit codes.
+
+    Bad input: a scene or load that fails its checks (SceneError, LoadError), an output file that
+    exists, what this version cannot run (NotImplementedError), a file the system will not read or
+    create (an OSError naming it), and a ValueError raised by fftmre's own input checks. A ValueError
+    raised inside numpy, h5py, ... is a bug of fftmre's and stays an internal error.
+    """
+    from .loading import LoadError
+    from .scene import SceneError
+
+    if isinstance(exc, SceneError):
+        return str(exc)
+    if isinstance(exc, NotImplementedError):
+        return f"fftmre: error: this version of fftmre cannot run this scene: {exc}"
+    if isinstance(exc, (LoadError, FileExistsError)):
+        return f"fftmre: error: {exc}"
+    if isinstance(exc, OSError) and getattr(exc, "filename", None) is not None:
+        return f"fftmre: error: {exc.filename}: {exc.strerror or exc}"
+    if isinstance(exc, ValueError) and _raised_by_fftmre(exc):
+        return f"fftmre: error: {exc}"
+    return None
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return EXIT_BAD_INPUT
-    from .loading import LoadError
-    from .scene import SceneError
-
     try:
         return args.func(args)
-    except SceneError as exc:
-        print(str(exc), file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except LoadError as exc:
-        _err(str(exc))
-        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         _err("interrupted")
         return EXIT_INTERRUPTED
     except BrokenPipeError:  # e.g. `fftmre example x | head`
         return EXIT_OK
-    except Exception:  # noqa: BLE001 - a bug: show it, but with a code scripts can tell apart
+    except Exception as exc:  # noqa: BLE001 - bad input, or a bug: show it with a code scripts can tell apart
+        msg = bad_input_message(exc)
+        if msg is not None:
+            print(msg, file=sys.stderr)
+            return EXIT_BAD_INPUT
         traceback.print_exc()
         _err("internal error (exit code 3); please report the traceback above")
         return EXIT_INTERNAL

@@ -27,6 +27,7 @@ from the last checkpoint.
 from __future__ import annotations
 
 import datetime
+import errno
 import json
 import os
 import sys
@@ -37,7 +38,7 @@ import h5py
 import numpy as np
 
 __all__ = ["ResultWriter", "read_history", "read_attrs", "read_snapshot", "list_snapshots", "read_result",
-           "read_checkpoint", "write_xdmf", "run_scene", "xdmf_path", "FORMAT"]
+           "read_checkpoint", "write_xdmf", "run_scene", "xdmf_path", "FORMAT", "OutputError"]
 
 FORMAT = "fftmre-result"
 FORMAT_VERSION = 1
@@ -486,6 +487,33 @@ def write_xdmf(path):
 # ---------------------------------------------------------------------------------- running
 
 
+class OutputError(ValueError):
+    """An output file that cannot be created or written (a missing or read-only directory, a virtual
+    file system such as /proc), found before any solving."""
+
+
+def _check_writable(out, keep):
+    """Raise OutputError unless ``out`` can be created (or, with ``keep``, an existing one written)."""
+    out = Path(out)
+    fix = "choose a writable path (--out FILE, [output] file, or out= of Scene.run)"
+    try:
+        if keep and out.exists():
+            if out.is_dir() or not os.access(out, os.W_OK):
+                raise PermissionError(errno.EACCES, "not a writable file", str(out))
+            return
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:  # some part of the directory path is a file
+            raise NotADirectoryError(errno.ENOTDIR, f"{out.parent} is not a directory", str(out)) from None
+        existed = out.exists()
+        with open(out, "ab"):
+            pass
+        if not existed:
+            out.unlink()
+    except OSError as exc:
+        raise OutputError(f"cannot create the output file {out}: {exc.strerror or exc}; {fix}") from None
+
+
 def run_scene(scene, out=None, *, resume=False, overwrite=False, echo=print, progress=None, command=None,
               **options):
     """Run a :class:`fftmre.scene.Scene`, writing ``out`` (HDF5) increment by increment.
@@ -509,6 +537,8 @@ def run_scene(scene, out=None, *, resume=False, overwrite=False, echo=print, pro
     restart, offset, writer = None, 0, None
     if out is not None and Path(out).exists() and not (resume or overwrite):
         raise FileExistsError(f"{out} exists; continue it with --resume or replace it with --force")
+    if out is not None:
+        _check_writable(out, keep=resume or overwrite)
     if echo:
         echo(scene.summary())
         for w in getattr(scene, "build_warnings", []):

@@ -73,3 +73,59 @@ def test_paper_materials():
     assert (p.mu, p.chi, p.mu0_ms) == (81.78e9, 30.0, 2.5)
     assert m.incompressible and p.incompressible and m.viscous and p.magnetizable
     assert p.mu / m.mu == pytest.approx(7.94e7, rel=1e-3)
+
+
+def _mixed(F33=0.9, F12=0):
+    return [["x", F12, "x"], [0, "x", "x"], [0, 0, F33]]
+
+
+@pytest.mark.parametrize("F,msg", [
+    (_mixed(F33=-0.5), r"step 1: F33 = -0.5 <= 0 turns the cell inside out"),
+    (_mixed(F33=0), r"step 1: F33 = 0 <= 0 turns the cell inside out"),
+    (_mixed(F33=0.01), r"step 1: F33 = 0.01 is a stretch outside \[0.05, 20\]"),
+    (_mixed(F33=25.0), r"step 1: F33 = 25 is a stretch outside \[0.05, 20\]"),
+    (_mixed(F12=-30.0), r"step 1: F12 = -30 is a shear whose principal stretch"),
+])
+def test_unreachable_mixed_target_is_named_before_solving(F, msg):
+    P = [[0, "x", 0], ["x", 0, 0], ["x", "x", "x"]]
+    with pytest.raises(LoadError, match=msg):
+        solve(Step(F=F, P=P))
+    # the same target in a later step names that step
+    with pytest.raises(LoadError, match=msg.replace("step 1", "step 2")):
+        solve([Step(F=_mixed(), P=P), Step(F=F, P=P)])
+
+
+def test_stretch_bounds_are_inclusive():
+    P = [[0, "x", 0], ["x", 0, 0], ["x", "x", "x"]]
+    lo, hi = fftmre.loading.STRETCH_RANGE
+    for F in (_mixed(F33=lo), _mixed(F33=hi), _mixed(F12=hi), _mixed(F12=-hi)):
+        Step(F=F, P=P).validate()
+    with pytest.raises(LoadError):
+        Step(F=_mixed(F33=lo * (1 - 1e-12)), P=P).validate()
+
+
+@pytest.mark.parametrize("F,msg", [
+    ([[1, 0, 0], [0, 1, 0], [0, 0, -0.5]], r"F33 = -0.5 <= 0"),
+    ([[0.5, 0.6, 0], [1.0, 0.5, 0], [0, 0, 1]], r"det F = -0.35 <= 0"),      # positive diagonal, inverted
+    ([[4, 0, 0], [0, 4, 0], [0, 0, 4]], r"det F = 64, a volume change outside \[0.05, 20\]"),
+    ([[10, 0, 0], [0, 0.04, 0], [0, 0, 2.5]], r"principal stretches 0.04 .. 10, outside \[0.05, 20\]"),  # det 1
+])
+def test_fully_prescribed_target_checks_det_and_principal_stretches(F, msg):
+    with pytest.raises(LoadError, match=r"step 1: .*" + msg):
+        solve(Step(F=F, P=[["x"] * 3] * 3), [Material(mu=1e3, kappa=3e3)])
+
+
+def test_material_count_must_match_the_phase_map():
+    from fftmre.solver.stepping import _check_materials
+
+    phase = np.zeros((4, 4, 4), np.int8)
+    phase[:2] = 1
+    m = Material(mu=1e3)
+    with pytest.raises(ValueError, match=r"3 materials for a phase map with ids \[0, 1\]: materials\[2:\] match no "
+                                         r"phase"):
+        fftmre.solve(phase, [m, m, m], Step(F=OK_F, P=OK_P))
+    with pytest.raises(ValueError, match=r"ids \[0, 1\] but only 1 materials"):
+        fftmre.solve(phase, [m], Step(F=OK_F, P=OK_P))
+    # a (matrix, particle) pair on a cell without particles stays allowed (calibration uses it)
+    assert len(_check_materials([m, m], np.zeros((4, 4, 4), np.int8))) == 2
+    assert len(_check_materials([m, m], phase)) == 2

@@ -155,6 +155,14 @@ BAD = [
     (BASE + "\n[solver]\nkrylov_growth = 0.5\n", "solver.krylov_growth", "krylov_growth = ", ">= 1"),
     (BASE + "\n[output]\nfields = ['F', 'Q']\n", "output.fields", "fields = ", "unknown field"),
     (sub("duration = 1.0", "duration = 1.0\nwaveform = 'sine'"), "steps[1].period", "[[steps]]", "period"),
+    (sub("volume_fraction = 0.2", "volum_fraction = 0.2"), "rve.volum_fraction", "volum_fraction",
+     "(did you mean volume_fraction?)"),
+    (sub('lattice = "sc"', 'lattic = "sc"'), "rve.lattic", "lattic", "(did you mean lattice?)"),
+    (sub("[materials.particle]", "[materials.particles]"), "materials.particles", "[materials.particles]",
+     "(did you mean particle?)"),
+    (sub("[0, 0, 0.9]]", "[0, 0, -0.5]]"), "steps[1].F", "F = ", "F33 = -0.5 <= 0 turns the cell inside out"),
+    (sub("[0, 0, 0.9]]", "[0, 0, 0]]"), "steps[1].F", "F = ", "F33 = 0 <= 0"),
+    (sub("[0, 0, 0.9]]", "[0, 0, 0.01]]"), "steps[1].F", "F = ", "F33 = 0.01 is a stretch outside [0.05, 20]"),
 ]
 
 
@@ -336,3 +344,95 @@ def test_validate_reports_the_contact_solve_would_warn_of():
     assert sum("into contact" in m for m in hard.build_warnings) == 1
     for mild in (text, sub("volume_fraction = 0.2", "volume_fraction = 0.3").replace("[0, 0, 0.9]]", "[0, 0, 0.8]]")):
         assert not any("into contact" in m for m in getattr(Scene.from_toml(mild).validate(), "build_warnings", []))
+
+
+@pytest.mark.parametrize("old,new,missing", [("volume_fraction = 0.2", "volum_fraction = 0.2", "volume_fraction"),
+                                             ('lattice = "sc"', 'lattic = "sc"', "lattice")])
+def test_misspelt_required_rve_key_names_both_keys(old, new, missing):
+    text = sub(old, new)
+    with pytest.raises(SceneError) as e:
+        load_scene(text)
+    typo = new.split(" =")[0]
+    problems = {k: (line, msg) for k, line, msg in e.value.problems}
+    assert set(problems) == {f"rve.{typo}", f"rve.{missing}"}
+    line, msg = problems[f"rve.{missing}"]
+    assert msg.startswith(f"missing key {missing} ") and f"{typo} (line {line_of(text, typo)}) looks like a " \
+                                                         f"misspelling" in msg
+
+
+def test_binary_file_is_not_a_scene(tmp_path):
+    import h5py
+
+    junk = bytes(range(256)) * 4
+    for name in ("scene.toml", "scene.dat"):
+        (tmp_path / name).write_bytes(junk)
+        with pytest.raises(SceneError, match=r"not a TOML scene: a binary file") as e:
+            load_scene(str(tmp_path / name))
+        assert str(e.value).startswith(str(tmp_path / name))
+    with h5py.File(tmp_path / "result.h5", "w") as f:
+        f.attrs["format"] = "fftmre-result"
+    with pytest.raises(SceneError, match=r"is an HDF5 file \(an fftmre result\?\), not a TOML scene"):
+        load_scene(str(tmp_path / "result.h5"))
+    (tmp_path / "nul.toml").write_bytes(BASE.encode() + b"\0")
+    with pytest.raises(SceneError, match="a NUL byte"):
+        load_scene(tmp_path / "nul.toml")
+    # a one-line string that names no file and is no TOML: said so, not a TOML syntax error
+    with pytest.raises(SceneError, match="no scene file 'nosuch_scene'"):
+        load_scene("nosuch_scene")
+
+
+def test_sampled_sine_path_is_checked_too():
+    # its end value 1.99 is fine, but the sine about F33 = 1 reaches 2 - 1.99 = 0.01 on the way
+    text = sub("[0, 0, 0.9]]", "[0, 0, 1.99]]").replace(
+        "increments = 1", "increments = 8\nwaveform = 'sine'\nperiod = 1.0")
+    with pytest.raises(SceneError, match=r"step 1: F33 = 0.01 is a stretch outside") as e:
+        load_scene(text)
+    assert e.value.key == "steps[1].F"
+
+
+def _materials_table(scene):
+    return scene.materials_report().splitlines()
+
+
+def test_missing_material_table_falls_back_with_a_warning():
+    no_particle = sub("[materials.particle]\ncontrast = 10\n", "")
+    s = load_scene(no_particle)
+    m, p = fftmre.paper_materials()
+    assert s.materials[1] == p and s.default_phases == [1]
+    warned = [w for w in s.build_warnings if w.startswith("no [materials.particle]")]
+    assert len(warned) == 1
+    assert f"mu = {p.mu:.4g} Pa" in warned[0] and f"contrast {p.mu / m.mu:.3g} over the matrix" in warned[0]
+    assert not any("[materials.matrix]" in w for w in s.build_warnings)
+    assert any(r.endswith("(default)") and "particle" in r for r in _materials_table(s))
+    # an explicit (even empty) table is the user's choice: no warning
+    s = load_scene(sub("[materials.particle]\ncontrast = 10", "[materials.particle]"))
+    assert s.materials[1] == p and s.default_phases == []
+    assert not any("falls back" in w for w in s.build_warnings)
+    # the API: a materials dict without the particle, and no materials at all
+    rve = {"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 8}
+    step = fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])
+    s = Scene(rve=rve, materials={"matrix": m}, steps=[step]).validate()
+    assert s.default_phases == [1] and sum("falls back" in w for w in s.build_warnings) == 1
+    s = Scene(rve=rve, steps=[step]).validate()
+    assert s.default_phases == [0, 1] and sum("falls back" in w for w in s.build_warnings) == 2
+    assert s.with_(name="copy").default_phases == [0, 1]
+    # a defaulted phase absent from the cell is not warned of
+    s = Scene(rve=RVE.from_phase_map(np.zeros((4, 4, 4), np.int8)), materials={"matrix": m}, steps=[step]).validate()
+    assert s.default_phases == [1] and not any("falls back" in w for w in s.build_warnings)
+
+
+def test_materials_report_lists_moduli_contrast_and_kinds():
+    s = load_scene(sub("[materials.particle]\ncontrast = 10", "[materials.particle]\ncontrast = 10\nkappa = 3e4"))
+    rows = _materials_table(s)
+    matrix = next(r for r in rows if r.lstrip().startswith("matrix"))
+    particle = next(r for r in rows if r.lstrip().startswith("particle"))
+    assert "mu = 1030 Pa, incompressible" in matrix and "viscous" not in matrix   # mu_v = 0 in BASE
+    assert "mu = 1.03e+04 Pa, bulk kappa = 3e+04 Pa" in particle
+    assert "magnetic chi = 30, saturation mu0_ms = 2.5 T (chi off for this run)" in particle
+    assert rows[-4].strip() == "contrast (shear modulus over the matrix's): particle 10"
+    assert rows[-3].split() == ["incompressible:", "matrix"]
+    assert rows[-2].split() == ["viscous:", "none"]
+    assert rows[-1].split() == ["magnetizable:", "particle"]
+    assert s.materials_report() in s.summary()
+    v = load_scene(BASE.replace("mu_v = 0.0", "mu_v = 1520.0"))
+    assert "viscous branch mu_v = 1520 Pa, viscosity tau_v = 220 Pa s" in v.materials_report()

@@ -49,7 +49,15 @@ def _check_materials(materials, phase):
             raise TypeError(f"materials[{i}] is a {type(m).__name__}, expected fftmre.Material")
     ids = np.unique(phase)
     if ids.min() < 0 or ids.max() >= len(materials):
-        raise ValueError(f"phase map uses ids {ids.tolist()} but only {len(materials)} materials were given")
+        raise ValueError(f"phase map uses ids {ids.tolist()} but only {len(materials)} materials were given; "
+                         "pass one Material per phase id (materials[i] for phase i)")
+    # a (matrix, particle) pair always fits (a cell may hold no particle); a material beyond the
+    # largest id is a mistake (e.g. a mix-up of the phase map), never used
+    n_used = max(int(ids.max()) + 1, 2)
+    if len(materials) > n_used:
+        raise ValueError(f"{len(materials)} materials for a phase map with ids {ids.tolist()}: "
+                         f"materials[{n_used}:] match no phase and would never be used; pass one Material per "
+                         "phase id (materials[i] for phase i), or check the phase map")
     return materials
 
 
