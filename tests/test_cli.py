@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -243,3 +244,118 @@ def test_run_on_a_dask_scheduler(reference):
                          cluster.scheduler_address])
     assert code == 0
     assert_same_histories(d / "dask.h5", res)
+
+
+# ------------------------------------------------------------------- bad input: exit code 2, no traceback
+
+
+def _bad(capsys, *argv):
+    code = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    assert code == cli.EXIT_BAD_INPUT, err
+    assert "Traceback" not in err and "internal error" not in err
+    return out, err
+
+
+@pytest.mark.parametrize("old,new,typo,missing", [("volume_fraction = 0.2", "volum_fraction = 0.2", "volum_fraction",
+                                                   "volume_fraction"),
+                                                  ('lattice = "sc"', 'lattic = "sc"', "lattic", "lattice")])
+def test_misspelt_rve_key_exit_2(tmp_path, capsys, old, new, typo, missing):
+    f = tmp_path / "typo.toml"
+    f.write_text(TINY.replace(old, new))
+    for argv in (["validate", str(f)], ["run", str(f), "--out", str(tmp_path / "typo.h5")]):
+        out, err = _bad(capsys, *argv)
+        assert f"rve.{typo}: unknown key for kind = 'lattice' (did you mean {missing}?)" in err
+        assert f"rve.{missing}: missing key {missing}" in err and "scene:" not in out
+
+
+def test_binary_scene_exit_2(tmp_path, capsys):
+    f = tmp_path / "scene.toml"
+    f.write_bytes(bytes(range(256)) * 8)
+    for argv in (["run", str(f), "--out", str(tmp_path / "x.h5")], ["validate", str(f)], ["info", str(f)]):
+        _, err = _bad(capsys, *argv)
+        assert f"{f}: not a TOML scene: a binary file" in err
+    assert not (tmp_path / "x.h5").exists()
+    # a binary file named like a result: info says it is none
+    g = tmp_path / "junk.h5"
+    g.write_bytes(bytes(range(256)) * 8)
+    _, err = _bad(capsys, "info", str(g))
+    assert "not a readable fftmre result" in err
+
+
+def test_uncreatable_output_exit_2_before_solving(tmp_path, capsys, monkeypatch):
+    import fftmre.solver
+
+    def no_solve(*a, **k):
+        raise AssertionError("solve must not be called")
+
+    monkeypatch.setattr(fftmre.solver, "solve", no_solve)
+    (tmp_path / "tiny.toml").write_text(TINY)
+    targets = [tmp_path / "tiny.toml" / "out.h5"]          # a directory that is a file
+    if Path("/proc/self").is_dir():
+        targets.append(Path("/proc/fftmre_out.h5"))          # a virtual file system
+    for out in targets:
+        stdout, err = _bad(capsys, "run", str(tmp_path / "tiny.toml"), "--out", str(out))
+        assert f"cannot create the output file {out}:" in err and "choose a writable path" in err
+        assert "scene:" not in stdout
+    # through the API the same error class, a ValueError
+    with pytest.raises(output.OutputError, match="is not a directory"):
+        load_scene(tmp_path / "tiny.toml").run(targets[0], echo=None)
+
+
+def test_unreachable_target_exit_2_at_validation(tmp_path, capsys):
+    for F33, msg in (("-0.5", "F33 = -0.5 <= 0 turns the cell inside out"), ("0", "F33 = 0 <= 0"),
+                     ("0.01", "F33 = 0.01 is a stretch outside [0.05, 20]")):
+        f = tmp_path / "far.toml"
+        f.write_text(TINY.replace("[0, 0, 0.95]]", f"[0, 0, {F33}]]", 1))
+        line = f.read_text().splitlines().index(f'F = [["x", "x", "x"], [0, "x", "x"], [0, 0, {F33}]]') + 1
+        _, err = _bad(capsys, "validate", str(f))
+        assert f"{f}:{line}: steps[1].F: step 1: {msg}" in err
+
+
+def test_missing_particle_warns_at_validate_and_run(tmp_path, capsys, monkeypatch):
+    import fftmre.solver
+
+    f = tmp_path / "nop.toml"
+    f.write_text(TINY.replace("[materials.particle]\ncontrast = 10\n", ""))
+    assert cli.main(["validate", str(f)]) == 0
+    out = capsys.readouterr().out
+    warning = "warning: no [materials.particle]: phase 1 falls back to the paper's particle (mu = 8.178e+10 Pa"
+    assert warning in out and "contrast 7.94e+07 over the matrix" in out
+    assert "  materials:" in out and "contrast (shear modulus over the matrix's): particle 7.94e+07" in out
+
+    def stop(*a, **k):
+        raise NotImplementedError("stopped by the test")
+
+    monkeypatch.setattr(fftmre.solver, "solve", stop)
+    assert cli.main(["run", str(f), "--out", str(tmp_path / "nop.h5")]) == cli.EXIT_BAD_INPUT
+    out, err = capsys.readouterr()
+    assert warning in out and "cannot run this scene: stopped by the test" in err
+
+
+def test_exit_codes_are_mapped_in_one_place(tmp_path, capsys, monkeypatch):
+    """2 for input the user can mend (fftmre's own checks, a file the system refuses), 3 for a bug."""
+    import fftmre.solver
+
+    (tmp_path / "tiny.toml").write_text(TINY)
+    argv = ["run", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "t.h5"), "--force", "-q"]
+
+    def raising(exc):
+        def f(*a, **k):
+            if exc == "numpy":
+                np.reshape(np.arange(3), (2, 2))     # a ValueError inside numpy: a bug of the caller's
+            raise exc
+        return f
+
+    for exc, code in ((fftmre.LoadError("step 1: made up"), 2), (PermissionError(13, "Permission denied", "/x.h5"), 2),
+                      (KeyError("oops"), 3), ("numpy", 3)):
+        monkeypatch.setattr(fftmre.solver, "solve", raising(exc))
+        assert cli.main(argv) == code, exc
+        err = capsys.readouterr().err
+        assert ("Traceback" in err and "internal error (exit code 3)" in err) == (code == 3)
+    assert "/x.h5: Permission denied" in cli.bad_input_message(PermissionError(13, "Permission denied", "/x.h5"))
+    with pytest.raises(ValueError) as e:      # raised by fftmre's own check: bad input
+        fftmre.solve(np.zeros((4, 4, 4), np.int8), [fftmre.Material(mu=1.0)] * 3,
+                     fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]],
+                                 P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]))
+    assert cli.bad_input_message(e.value) == f"fftmre: error: {e.value}"
