@@ -114,7 +114,9 @@ class Step:
     Parameters
     ----------
     F : 3x3 nested list
-        End-of-step average deformation gradient components (-), "x" where free.
+        End-of-step average deformation gradient components (-), "x" where free. A prescribed
+        diagonal component (a stretch) lies in :data:`STRETCH_RANGE`, [0.05, 20], any other within
+        +-20; a fully prescribed F has det F and principal stretches in that range.
     P : 3x3 nested list
         End-of-step average mechanical first Piola-Kirchhoff stress components (Pa), "x" where free.
     duration : float

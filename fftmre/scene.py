@@ -13,12 +13,13 @@ A scene file has these sections (all SI units; ``fftmre validate FILE`` checks o
 
     [materials.matrix]                      # phase 0; paper Table 1 values unless set here
     mu_v = 1520.0
-    [materials.particle]                    # phase 1
+    [materials.particle]                    # phase 1; a missing table falls back to the paper's
     contrast = 1000                         # mu = contrast * matrix mu (or give mu itself)
 
     [[steps]]                               # one table per load step, in order
     F = [["x", "x", "x"], [0, "x", "x"], [0, 0, 0.8]]     # "x" = free component
     P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]         # each component in exactly one of F, P
+                                            # stretches (F11, F22, F33) within [0.05, 20]
     duration = 2.0                          # s; inf = quasi-static (fully relaxed)
     increments = 10
     label = "ramp"                          # optional, shown in plots

@@ -129,3 +129,30 @@ def test_material_count_must_match_the_phase_map():
     # a (matrix, particle) pair on a cell without particles stays allowed (calibration uses it)
     assert len(_check_materials([m, m], np.zeros((4, 4, 4), np.int8))) == 2
     assert len(_check_materials([m, m], phase)) == 2
+
+
+def test_stop_names_how_far_the_step_got_towards_its_target():
+    from fftmre.solver.stepping import _progress_note
+
+    phase = np.zeros((4, 4, 4), np.int8)
+    phase[:2] = 1
+    step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.5]], P=OK_P, increments=2)
+    with pytest.raises(fftmre.ConvergenceError) as e:
+        fftmre.solve(phase, [Material(mu=1e3), Material(mu=1e5)], step, max_newton=1, max_cutbacks=1)
+    # increment 1 is half the step, its one cut-back a quarter: F33 = 1 - 0.5 / 4
+    assert ("nothing of the step converged, not even its first 25 % (F33 1 -> 0.875 on the way to the target "
+            "F33 = 0.5)") in str(e.value)
+    assert e.value.increment == 1
+    # part of the way: the component that moves the most, where it got, and the failed try
+    step.validate()
+    F_end = np.where(step.F_given, step.F_value, 0.0)
+    note = _progress_note(step, np.eye(3), F_end, np.zeros((3, 3)), np.zeros((3, 3)), np.diag([1.1, 1.1, 0.8]),
+                          np.zeros((3, 3)), 0.4, 0.05)
+    assert note == "F33 got from 1 to 0.8 (40 % of the step) on the way to the target 0.5; the last try, 5 % of " \
+                   "the step, failed"
+    # a stress-controlled step: the stress component is named, in Pa
+    sp = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", -500.0]])
+    sp.validate()
+    note = _progress_note(sp, np.eye(3), np.zeros((3, 3)), np.zeros((3, 3)), np.where(sp.F_given, 0.0, sp.P_value),
+                          np.eye(3), np.diag([0.0, 0.0, -200.0]), 0.4, 0.1)
+    assert note.startswith("P33 got from 0 to -200 Pa (40 % of the step) on the way to the target -500 Pa")

@@ -406,9 +406,12 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                         else:
                             gap = _gap_hint(particles, grid, problem.Fbar, t)
                             hint = gap + (hint[0].upper() + hint[1:] if gap else hint)
+                        reach = _progress_note(step, F_start, F_end, P_start * sigma0, P_end * sigma0,
+                                               problem.Fbar, result.P_mech[-1], (t - t0) / dur,
+                                               (t_next - t) / dur)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
-                                       f"{max_cutbacks} cut-backs: {fail.message}", hint) from None
+                                       f"{max_cutbacks} cut-backs: {fail.message}; {reach}", hint) from None
                     continue
                 result.info["krylov_cap"] = opts.krylov_cap
                 t = t_next
@@ -437,6 +440,30 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         result.info["max_det_Fv_error"] = model.max_det_Fv_error()
     result.info["total_time"] = time.perf_counter() - t_setup
     return result.finalize()
+
+
+def _progress_note(step, F_start, F_end, P_start, P_end, F_now, P_now, done, last_try):
+    """How far the step got towards its target when it stopped, for the error message: the prescribed
+    component that moves the most, its start, reached and end values, and the sub-increment that
+    failed last. With nothing of the step converged, even the smallest sub-increment failed: the
+    target is out of reach from the step's start, not merely too far for one increment."""
+    dF = np.where(step.F_given, np.abs(F_end - F_start), -1.0)
+    i, j = np.unravel_index(int(np.argmax(dF)), (3, 3))
+    if dF[i, j] > 0:
+        name, a, now, b, unit = f"F{i + 1}{j + 1}", F_start[i, j], F_now[i, j], F_end[i, j], ""
+    else:
+        dP = np.where(step.F_given, -1.0, np.abs(P_end - P_start))
+        i, j = np.unravel_index(int(np.argmax(dP)), (3, 3))
+        if not dP[i, j] > 0:
+            return f"the step holds its mechanical targets (at {100 * done:.3g} % of its duration)"
+        name, a, now, b, unit = f"P{i + 1}{j + 1}", P_start[i, j], P_now[i, j], P_end[i, j], " Pa"
+    step_to = a + (b - a) * last_try
+    if done <= 0:
+        return (f"nothing of the step converged, not even its first {100 * last_try:.2g} % ({name} {a:.6g} -> "
+                f"{step_to:.6g}{unit} on the way to the target {name} = {b:.6g}{unit}): the target is out of reach "
+                "from the step's start state with these solver settings")
+    return (f"{name} got from {a:.6g} to {now:.6g}{unit} ({100 * done:.3g} % of the step) on the way to the target "
+            f"{b:.6g}{unit}; the last try, {100 * last_try:.2g} % of the step, failed")
 
 
 def _stopped(result, t_setup, k_inc, fail, error, hint):
