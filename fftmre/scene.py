@@ -487,6 +487,12 @@ class Scene:
             chk.add(("rve",), f"the phase map uses ids {ids.tolist()} but the scene defines "
                               f"{len(self.materials)} materials ({', '.join(PHASE_NAMES)})")
             chk.check()
+        n_used = max(int(ids.max()) + 1, len(PHASE_NAMES))
+        if len(self.materials) > n_used:  # as solve checks: a material no phase id selects
+            chk.add(("materials",), f"{len(self.materials)} materials for a phase map with ids {ids.tolist()}: "
+                                    f"materials[{n_used}:] match no phase and would never be used; give one "
+                                    "material per phase id (0 = matrix, 1 = particle)")
+            chk.check()
         try:
             steps = self.solver_steps()
         except LoadError as exc:
@@ -658,7 +664,7 @@ class Scene:
             m = self.materials[i]
             what = _describe_material(m)
             if i > 0:
-                what += f"; contrast {m.mu / self.materials[0].mu:.3g} over the matrix"
+                what += f"; contrast {m.mu / self.materials[0].mu:.4g} over the matrix"
             keys = "contrast = ... or mu = ..." if i > 0 else "mu, mu_v, tau_v"
             out.append(f"no [materials.{nm}]: phase {i} falls back to the paper's {nm} ({what}); set it with "
                        f"[materials.{nm}] {keys} (an empty table keeps these values)")
@@ -687,7 +693,7 @@ class Scene:
         if 0 in fr and len(fr) > 1:
             mu0 = self.materials[0].mu
             rows.append("    contrast (shear modulus over the matrix's): "
-                        + ", ".join(f"{names[i]} {self.materials[i].mu / mu0:.3g}" for i in fr if i != 0))
+                        + ", ".join(f"{names[i]} {self.materials[i].mu / mu0:.4g}" for i in fr if i != 0))
         for label, test in (("incompressible", lambda m: m.incompressible), ("viscous", lambda m: m.viscous),
                             ("magnetizable", lambda m: m.magnetizable)):
             which = [names[i] for i in fr if test(self.materials[i])]

@@ -401,7 +401,7 @@ def test_missing_material_table_falls_back_with_a_warning():
     assert s.materials[1] == p and s.default_phases == [1]
     warned = [w for w in s.build_warnings if w.startswith("no [materials.particle]")]
     assert len(warned) == 1
-    assert f"mu = {p.mu:.4g} Pa" in warned[0] and f"contrast {p.mu / m.mu:.3g} over the matrix" in warned[0]
+    assert f"mu = {p.mu:.4g} Pa" in warned[0] and f"contrast {p.mu / m.mu:.4g} over the matrix" in warned[0]
     assert not any("[materials.matrix]" in w for w in s.build_warnings)
     assert any(r.endswith("(default)") and "particle" in r for r in _materials_table(s))
     # an explicit (even empty) table is the user's choice: no warning
@@ -436,3 +436,13 @@ def test_materials_report_lists_moduli_contrast_and_kinds():
     assert s.materials_report() in s.summary()
     v = load_scene(BASE.replace("mu_v = 0.0", "mu_v = 1520.0"))
     assert "viscous branch mu_v = 1520 Pa, viscosity tau_v = 220 Pa s" in v.materials_report()
+
+
+def test_more_materials_than_phases_is_an_error():
+    m, p = fftmre.paper_materials()
+    rve = {"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 8}
+    step = fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])
+    with pytest.raises(SceneError, match=r"materials: 3 materials for a phase map with ids \[0, 1\]: materials\[2:\] "
+                                         r"match no phase"):
+        Scene(rve=rve, materials=[m, p, p], steps=[step]).validate()
+    assert len(Scene(rve=rve, materials=[m, p], steps=[step]).validate().materials) == 2
