@@ -380,7 +380,9 @@ class Scene:
     rve : dict or RVE
         A spec like ``{"kind": "lattice", "lattice": "sc", "volume_fraction": 0.2, "n": 12}`` (see the
         module docstring and :data:`RVE_KINDS`), or a ready :class:`fftmre.RVE` (not writable to TOML).
-    materials : list of Material (phase 0, 1, ...) or {"matrix": ..., "particle": ...}
+    materials : list of Material (phase 0, 1, ...) or {"matrix": ..., "particle": ...}; a phase not
+        given (None: neither) takes the paper's material, which validation warns of
+        (``build_warnings``, :meth:`default_warnings`)
     steps : list of Step / SceneStep
     solver : dict of keyword options of :func:`fftmre.solve`
     output : dict with "fields", "every", "checkpoint_every", "file"
@@ -1234,7 +1236,8 @@ def _materials_from_data(data, chk):
         return _default_materials()
     for nm in data:
         if nm not in PHASE_NAMES:
-            chk.add(where + (nm,), f"unknown phase{_did_you_mean(nm, PHASE_NAMES)}; phases are {', '.join(PHASE_NAMES)} (phase ids 0, 1)")
+            chk.add(where + (nm,), f"unknown phase{_did_you_mean(nm, PHASE_NAMES)}; phases are "
+                                   f"{', '.join(PHASE_NAMES)} (phase ids 0, 1)")
     out = []
     for i, nm in enumerate(PHASE_NAMES):
         d = data.get(nm, {})
@@ -1245,7 +1248,8 @@ def _materials_from_data(data, chk):
             continue
         for k in d:
             if k not in MATERIAL_KEYS:
-                chk.add(p + (k,), f"unknown material parameter{_did_you_mean(k, MATERIAL_KEYS)}; allowed: {', '.join(MATERIAL_KEYS)}")
+                chk.add(p + (k,), f"unknown material parameter{_did_you_mean(k, MATERIAL_KEYS)}; "
+                                  f"allowed: {', '.join(MATERIAL_KEYS)}")
         b = d.get("base", "paper")
         if b not in base:
             chk.add(p + ("base",), f"unknown base {b!r}; use 'paper' or 'paper_unrounded'")
@@ -1307,7 +1311,8 @@ def _steps_from_data(data, chk):
         bad = False
         for k in d:
             if k not in STEP_KEYS:
-                chk.add(p + (k,), f"unknown key in a step{_did_you_mean(k, STEP_KEYS)}; allowed: {', '.join(STEP_KEYS)}")
+                chk.add(p + (k,), f"unknown key in a step{_did_you_mean(k, STEP_KEYS)}; "
+                                  f"allowed: {', '.join(STEP_KEYS)}")
                 bad = True
         if "duration" in d and not _is_number(d["duration"]):
             chk.add(p + ("duration",), f"must be a number of seconds (inf: quasi-static), got {d['duration']!r}")
