@@ -23,6 +23,7 @@ from ..materials.material import MU0, Material
 from ..materials.magnetic_model import MagneticModel
 from ..materials.model import MechanicsModel
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
+from ..options import validate_options
 from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
@@ -200,10 +201,12 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     its own periodic image at F33 = 2 r / a = 0.83). ``Result.info["contact_increment"]`` holds that
     increment (None without one); a ConvergenceError at or after it says so.
     """
+    # every keyword above, checked against the one table of options before anything is built
+    options = validate_options(**{k: v for k, v in locals().items() if k not in ("rve", "materials", "steps")})
     steps = validate_steps(steps)
     phase, size = _phase_map(rve)
     particles = (getattr(rve, "centres", None), getattr(rve, "radii", None))
-    n_threads = threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
+    n_threads = options.run.threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
     previous = numba.get_num_threads()
     # small grids: one thread; a parallel region costs more to synchronise than it saves there
     numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
@@ -211,31 +214,21 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     # (measured 2-11x slower with multithreaded OpenBLAS) and make the last bits thread dependent
     blas = threadpool_limits(limits=1, user_api="blas")
     try:
-        return _solve(phase, size, materials, steps, discretization=discretization, tol=tol, tol_J=tol_J,
-                      max_newton=max_newton, max_krylov=max_krylov, max_cutbacks=max_cutbacks,
-                      threads=threads, fft_backend=fft_backend, planner=planner, fields=fields,
-                      verbose=verbose, on_increment=on_increment, incompressibility=incompressibility,
-                      penalty=penalty, viscous_update=viscous_update, restart=restart,
-                      stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
-                      reference_medium=reference_medium, max_wall_time=max_wall_time,
-                      particle_split=particle_split, pressure_filter=pressure_filter, particles=particles,
-                      krylov_growth=krylov_growth)
+        return _solve(phase, size, materials, steps, options, particles=particles)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
 
 
-def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_newton, max_krylov, max_cutbacks,
-           threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
-           viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
-           reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto",
-           particles=(None, None), krylov_growth=4.0):
+def _solve(phase, size, materials, steps, options, particles=(None, None)):
+    """The solve of :func:`solve` with its ``options`` (fftmre.options.SolverOptions) checked."""
+    form, nopt, kopt, run = options.formulation, options.newton, options.krylov, options.run
+    discretization, incompressibility = form.discretization, form.incompressibility
+    stress_measure, viscous_update = form.stress_measure, form.viscous_update
+    reference_medium, max_cutbacks = kopt.reference_medium, nopt.max_cutbacks
+    threads, verbose, on_increment, restart = run.threads, run.verbose, run.on_increment, run.restart
     t_setup = time.perf_counter()
-    if max_wall_time is not None and not (float(max_wall_time) > 0):
-        raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
     materials = _check_materials(materials, phase)
-    if stress_measure not in ("paper", "danas"):
-        raise ValueError(f"stress_measure must be 'paper' or 'danas', got {stress_measure!r}")
     # only the effects the load calls for: no magnetic keyword in any step, no magnetic solve
     has_field = any(s.magnetic is not None for s in steps)
     _check_fully_prescribed(steps, materials, phase)
@@ -253,38 +246,30 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
 
     present = np.unique(phase)
     sigma0 = min(materials[i].rest_modulus for i in present)  # stress unit: the softest phase
-    grid = Grid(phase.shape, size, threads=threads, backend=fft_backend, planner=planner)
+    grid = Grid(phase.shape, size, threads=threads, backend=run.fft_backend, planner=run.planner)
     if grid.backend == "pyfftw":
         grid.prepare(*((1, 3) if discretization == "fe" else (1, 3, 9)))  # fe never transforms 9 components
     disc = make_discretization(discretization, grid)
-    if incompressibility not in ("mixed", "penalty"):
-        raise ValueError(f"incompressibility must be 'mixed' or 'penalty', got {incompressibility!r}")
-    beta = float(penalty)
-    if not beta > 0:
-        raise ValueError(f"penalty must be > 0 (augmentation modulus / shear modulus), got {penalty}")
+    beta = nopt.penalty
     model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,
                            viscous_update=viscous_update)
     if model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
         lam0, gamma0 = -2.0 / 3.0, beta
     else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
         lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
-    if reference_medium not in ("isotropic", "tangent"):
-        raise ValueError(f"reference_medium must be 'isotropic' or 'tangent', got {reference_medium!r}")
     precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
-                                       lam0=lam0, gamma0=gamma0, pressure_block=pressure_block)
+                                       lam0=lam0, gamma0=gamma0, pressure_block=kopt.pressure_block)
     magnetic = mprecond = None
     if has_field:
         magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
         mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
-    if not (pressure_filter is True or pressure_filter is False or pressure_filter == "auto"):
-        raise ValueError(f"pressure_filter must be 'auto', True or False, got {pressure_filter!r}")
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
-                          particle_split=bool(particle_split), pressure_filter=pressure_filter,
+                          particle_split=kopt.particle_split, pressure_filter=form.pressure_filter,
                           magnetic=magnetic, magnetic_precond=mprecond)
-    opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling,
-                         krylov_growth=krylov_growth)
-    if max_wall_time is not None:
-        opts.deadline = t_setup + float(max_wall_time)
+    opts = NewtonOptions(tol=nopt.tol, tol_J=nopt.tol_J, max_newton=nopt.max_newton, max_krylov=kopt.max_krylov,
+                         coupling=nopt.coupling, krylov_growth=kopt.krylov_growth)
+    if run.max_wall_time is not None:
+        opts.deadline = t_setup + run.max_wall_time
 
     result = Result()
     result.info = {
@@ -434,7 +419,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                             f"|J-1| {agg['norms'][1]:.1e}")
             if on_increment is not None:
                 on_increment(result, k_inc)
-    if fields:
+    if run.fields:
         result.fields = _fields(problem, sigma0, phase, units)
     if model.has_state:
         result.info["max_det_Fv_error"] = model.max_det_Fv_error()
