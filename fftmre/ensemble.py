@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .options import CONTROL_OPTIONS, validate_options
+
 __all__ = ["ensemble", "EnsembleResult", "Realisation", "default_seeds", "statistics",
            "CONVERGED", "FAILED", "CRASHED"]
 
@@ -67,9 +69,10 @@ CRASHED = "crashed"
 FORMAT = "fftmre.ensemble"
 FORMAT_VERSION = 1
 
-# solve() options that change only round-off, logging or the time allowed, not the physics of a
-# converged realisation: a file may be resumed with different values of these
-_NON_PHYSICAL_OPTIONS = ("verbose", "on_increment", "planner", "fft_backend", "max_wall_time")
+# solve() options that do not change the answer of a converged realisation, only how it is
+# reached (fftmre.options): a file may be resumed with other values of these, e.g. a larger
+# max_krylov to retry the realisations that stopped at their bound
+_NON_PHYSICAL_OPTIONS = CONTROL_OPTIONS
 
 # BLAS libraries thread 1-D dot products above ~1e4 entries, and a threaded sum rounds
 # differently; one BLAS thread per worker (Dask's nanny sets the same) keeps results identical
@@ -445,6 +448,21 @@ def _fingerprint(generator, materials, steps, solve_options):
     }
 
 
+def _same_physical_options(stored, requested):
+    """Whether two stored solve_options texts agree on the options that change the answer: a file
+    written while the fingerprint still held tolerances and iteration bounds is the same ensemble."""
+    import ast
+
+    try:
+        a, b = ast.literal_eval(str(stored)), ast.literal_eval(str(requested))
+    except (ValueError, SyntaxError):
+        return False
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return False
+    physical = lambda d: {k: v for k, v in d.items() if k not in _NON_PHYSICAL_OPTIONS}  # noqa: E731
+    return physical(a) == physical(b)
+
+
 def _check_format(f, path):
     if f.attrs.get("format") != FORMAT:
         raise ValueError(f"{path} is not an fftmre ensemble file (no format attribute {FORMAT!r})")
@@ -477,7 +495,7 @@ def _open_store(path, fingerprint):
             _check_format(f, path)
             for k, v in fingerprint.items():
                 old = f.attrs.get(k)
-                if old != v:
+                if old != v and not (k == "solve_options" and _same_physical_options(old, v)):
                     raise ValueError(
                         f"{path} holds an ensemble with a different {k}:\n  stored:    {old}\n  requested: {v}\n"
                         "resuming would mix two ensembles; use another out file")
@@ -777,6 +795,8 @@ def ensemble(generator, materials, steps, realisations=None, seeds=None, executo
     validate_steps(copy.deepcopy(steps_list))
     fingerprint = _fingerprint(generator, materials, steps_list, opts)
     payload = _serialise((generator, _takes_seed_keyword(generator), list(materials), steps_list, opts))
+    # a bad option would fail identically in every worker: refuse it here, as solve would
+    validate_options(**opts)
     dask_path = executor is not None
     if dask_path and not (isinstance(executor, str) or _is_dask_client(executor)
                           or isinstance(getattr(executor, "scheduler_address", None), str)):

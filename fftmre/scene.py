@@ -27,7 +27,7 @@ A scene file has these sections (all SI units; ``fftmre validate FILE`` checks o
     # waveform = "sine"; period = 1.0       # targets follow start + (end - start) sin(2 pi t / period)
     # growth = 1.5                          # each increment 1.5 x longer than the one before
 
-    [solver]                                # any keyword option of fftmre.solve
+    [solver]                                # any keyword option of fftmre.solve (fftmre.options)
     tol = 1e-8
 
     [output]
@@ -44,7 +44,6 @@ import copy
 import dataclasses
 import difflib
 import hashlib
-import inspect
 import json
 import math
 import os
@@ -59,6 +58,7 @@ import numpy as np
 from .loading import FREE_MARKS, LoadError, Step, validate_steps
 from .materials.material import LAWS, Material, paper_materials
 from .microstructure.contact import contact_message, first_contact
+from .options import CONTROL_OPTIONS, OPTIONS, SCENE_MANAGED, OptionError, check_option
 
 __all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "PHASE_NAMES",
            "QUASI_STATIC_FACTOR"]
@@ -70,11 +70,11 @@ MATERIAL_KEYS = ("base", "mu", "mu_v", "tau_v", "chi", "mu0_ms", "kappa", "law",
 OUTPUT_KEYS = ("fields", "every", "checkpoint_every", "file")
 FIELD_NAMES = ("F", "P", "P_mech", "pressure", "J", "phase", "u", "H", "B", "b", "h", "m", "Fv")
 WAVEFORMS = ("linear", "sine")
-# solve() options that only steer the numerics (a resumed run may change them)
-NUMERICAL_CONTROLS = ("tol", "tol_J", "max_newton", "max_krylov", "max_cutbacks", "threads", "fft_backend",
-                      "planner", "verbose", "penalty", "max_wall_time", "krylov_growth")
+# solve() options that do not change the answer, only how it is reached (a resumed run may
+# change them; fftmre.options holds the table)
+NUMERICAL_CONTROLS = CONTROL_OPTIONS
 # solve() options the scene layer sets itself
-MANAGED_OPTIONS = ("fields", "on_increment", "restart")
+MANAGED_OPTIONS = SCENE_MANAGED
 # A quasi-static step (duration = inf) in a run with an active viscous branch is given this many
 # times the longest relaxation time tau_v / mu_v of the phases: the backward-Euler branch then
 # relaxes fully within each increment (1e9: relaxed to ~1e-9; much larger loses the time resolution
@@ -932,8 +932,8 @@ class Scene:
 
     def digest(self):
         """A hash of what determines the solution: RVE, materials, load and the solver options that
-        change the discrete problem (not tolerances, iteration limits or threads, which a resumed run
-        may change)."""
+        change the discrete problem (``fftmre.options.ANSWER_OPTIONS``; not tolerances, iteration
+        limits, preconditioner choices or threads, which a resumed run may change)."""
         h = hashlib.sha256()
         if isinstance(self.rve, dict):
             h.update(json.dumps({k: _plain(v) for k, v in self.rve.items()}, sort_keys=True).encode())
@@ -1332,45 +1332,22 @@ def _steps_from_data(data, chk):
     return out
 
 
-def _solve_parameters():
-    from .solver import solve
-
-    sig = inspect.signature(solve)
-    names = [n for n, p in sig.parameters.items()
-             if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and n not in ("rve", "materials", "steps")]
-    var_kw = any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values())
-    return names, var_kw
-
-
-_SOLVER_CHOICES = {"discretization": ("fe", "fourier"), "incompressibility": ("mixed", "penalty"),
-                   "viscous_update": ("backward_euler", "exponential"), "verbose": (0, 1, 2),
-                   "stress_measure": ("paper", "danas"), "pressure_filter": ("auto", True, False),
-                   "particle_split": (True, False)}
-_SOLVER_POSITIVE = ("tol", "tol_J", "penalty", "max_wall_time")
-_SOLVER_INT = {"max_newton": 1, "max_krylov": 1, "max_cutbacks": 0, "threads": 1}
-
-
 def _check_solver(opts, chk):
-    names, var_kw = _solve_parameters()
+    """The [solver] table checked by fftmre.options, the option (its TOML key) named in each problem."""
     out = {}
     for k, v in opts.items():
         p = ("solver", k)
         if k in MANAGED_OPTIONS:
             chk.add(p, "is set by the scene layer (see [output]); remove it")
             continue
-        if k not in names and not var_kw:
+        if k not in OPTIONS:
             chk.add(p, f"unknown solver option; fftmre.solve accepts "
-                       f"{', '.join(n for n in names if n not in MANAGED_OPTIONS)}")
+                       f"{', '.join(n for n in OPTIONS if n not in MANAGED_OPTIONS)}")
             continue
-        # by value and type: True == 1, but verbose = true or pressure_filter = 1 is a mistake
-        if k in _SOLVER_CHOICES and not any(v == c and type(v) is type(c) for c in _SOLVER_CHOICES[k]):
-            chk.add(p, f"must be one of {', '.join(map(repr, _SOLVER_CHOICES[k]))}, got {v!r}")
-        elif k in _SOLVER_POSITIVE and not (_is_number(v) and v > 0):
-            chk.add(p, f"must be a number > 0, got {v!r}")
-        elif k in _SOLVER_INT and not (_is_int(v) and v >= _SOLVER_INT[k]):
-            chk.add(p, f"must be an integer >= {_SOLVER_INT[k]}, got {v!r}")
-        elif k == "krylov_growth" and not (_is_number(v) and v >= 1):
-            chk.add(p, f"must be a number >= 1 (1: a fixed max_krylov), got {v!r}")
+        try:
+            check_option(k, v)
+        except OptionError as exc:
+            chk.add(p, exc.requirement)
         out[k] = v
     return out
 

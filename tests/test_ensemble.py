@@ -238,7 +238,8 @@ def test_failures_and_worker_death_are_recorded_and_the_others_finish(tmp_path):
 
 def test_non_convergence_is_recorded_with_the_reason_and_retried_on_request(tmp_path):
     path = tmp_path / "stuck.h5"
-    opts = dict(OPTIONS, max_newton=0)
+    # one Newton step per attempt cannot reach 1e-12 (max_newton = 0 is refused before solving)
+    opts = dict(OPTIONS, max_newton=1, tol=1e-12)
     res = ensemble(GENERATOR, MATERIALS, STEPS, realisations=2, out=path, solve_options=opts, workers=1)
     assert res.status == [FAILED, FAILED]
     assert {r.reason for r in res.realisations} == {"max_iterations"}
