@@ -57,7 +57,7 @@ MODES = {
 
 
 # ----------------------------------------------------------------------------------------------
-# problem set-up (mirrors fftmre.solver.stepping.solve; fftmre itself is not modified)
+# problem set-up (fftmre.cell.build_cell_problem, the set-up fftmre.solve runs)
 # ----------------------------------------------------------------------------------------------
 
 def materials_for(contrast, matrix_mu=MATRIX_MU):
@@ -73,35 +73,16 @@ def uniaxial_steps(strain, increments):
 
 def build_problem(rve, materials, discretization="fe", incompressibility="mixed", penalty=50.0,
                   threads=None, planner=None, particle_split=False, pressure_filter="auto"):
-    """CellProblem exactly as ``fftmre.solve`` builds it (same lines as in stepping.py), the pressure
-    filter included where it applies (``solve``'s default)."""
+    """(CellProblem, stress unit sigma0 in Pa) of ``fftmre.solve`` with these options at rest, built by
+    the package's own set-up (the pressure filter included where it applies, ``solve``'s default)."""
     import numpy as np
-    from fftmre.discretization import make_discretization
-    from fftmre.grid import Grid
-    from fftmre.materials.model import MechanicsModel
-    from fftmre.preconditioner import MechanicalPreconditioner
-    from fftmre.solver.increment import CellProblem
-    from fftmre.solver.stepping import _reference_lambda
+    from fftmre.cell import build_cell_problem
 
-    phase = np.asarray(rve.phase)
-    size = rve.size
-    present = np.unique(phase)
-    sigma0 = min(materials[i].rest_modulus for i in present)
-    grid = Grid(phase.shape, size, threads=threads, planner=planner)
-    if grid.backend == "pyfftw":
-        grid.prepare(1, 3, 9)
-    disc = make_discretization(discretization, grid)
-    beta = float(penalty)
-    model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta)
-    if model.inc_vox.size:
-        lam0, gamma0 = -2.0 / 3.0, beta
-    else:
-        lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
-    precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
-                                       lam0=lam0, gamma0=gamma0)
-    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
-                          particle_split=particle_split, pressure_filter=pressure_filter)
-    return problem, sigma0
+    problem = build_cell_problem(np.asarray(rve.phase), rve.size, materials,
+                                 dict(discretization=discretization, incompressibility=incompressibility,
+                                      penalty=penalty, threads=threads, planner=planner,
+                                      particle_split=particle_split, pressure_filter=pressure_filter))
+    return problem, problem.model.scale
 
 
 def compressed_state(problem, lam=0.9, seed=0):

@@ -16,18 +16,14 @@ import numba
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ..discretization import make_discretization
-from ..grid import Grid
+from ..cell import build_cell_problem
 from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
-from ..materials.magnetic_model import MagneticModel
-from ..materials.model import MechanicsModel
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
 from ..options import validate_options
-from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
-from .increment import CellProblem, NewtonOptions, krylov_hint, newton_solve
+from .increment import NewtonOptions, krylov_hint, newton_solve
 
 logger = logging.getLogger("fftmre")
 
@@ -223,10 +219,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
 def _solve(phase, size, materials, steps, options, particles=(None, None)):
     """The solve of :func:`solve` with its ``options`` (fftmre.options.SolverOptions) checked."""
     form, nopt, kopt, run = options.formulation, options.newton, options.krylov, options.run
-    discretization, incompressibility = form.discretization, form.incompressibility
-    stress_measure, viscous_update = form.stress_measure, form.viscous_update
+    discretization, stress_measure, viscous_update = form.discretization, form.stress_measure, form.viscous_update
     reference_medium, max_cutbacks = kopt.reference_medium, nopt.max_cutbacks
-    threads, verbose, on_increment, restart = run.threads, run.verbose, run.on_increment, run.restart
+    verbose, on_increment, restart = run.verbose, run.on_increment, run.restart
     t_setup = time.perf_counter()
     materials = _check_materials(materials, phase)
     # only the effects the load calls for: no magnetic keyword in any step, no magnetic solve
@@ -244,28 +239,9 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         logger.setLevel(logging.INFO)
     log = logger.info if verbose else None
 
-    present = np.unique(phase)
-    sigma0 = min(materials[i].rest_modulus for i in present)  # stress unit: the softest phase
-    grid = Grid(phase.shape, size, threads=threads, backend=run.fft_backend, planner=run.planner)
-    if grid.backend == "pyfftw":
-        grid.prepare(*((1, 3) if discretization == "fe" else (1, 3, 9)))  # fe never transforms 9 components
-    disc = make_discretization(discretization, grid)
-    beta = nopt.penalty
-    model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,
-                           viscous_update=viscous_update)
-    if model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
-        lam0, gamma0 = -2.0 / 3.0, beta
-    else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
-        lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
-    precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
-                                       lam0=lam0, gamma0=gamma0, pressure_block=kopt.pressure_block)
-    magnetic = mprecond = None
-    if has_field:
-        magnetic = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
-        mprecond = MagneticPreconditioner(disc, magnetic.reference_permeability())
-    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
-                          particle_split=kopt.particle_split, pressure_filter=form.pressure_filter,
-                          magnetic=magnetic, magnetic_precond=mprecond)
+    problem = build_cell_problem(phase, size, materials, options, magnetic=has_field)
+    grid, model, precond, magnetic = problem.grid, problem.model, problem.precond, problem.magnetic
+    sigma0 = model.scale
     opts = NewtonOptions(tol=nopt.tol, tol_J=nopt.tol_J, max_newton=nopt.max_newton, max_krylov=kopt.max_krylov,
                          coupling=nopt.coupling, krylov_growth=kopt.krylov_growth)
     if run.max_wall_time is not None:
@@ -495,13 +471,6 @@ def _apply_restart(problem, model, restart, n_total):
         problem.Hbar = np.array(restart["Hbar"], dtype=float)
     model.set_state(restart)
     return int(restart["increment"])
-
-
-def _reference_lambda(materials, present, sigma0):
-    """Lame lambda (scaled) of the softest present phase, as the reference medium's."""
-    soft = min((materials[i] for i in present), key=lambda m: m.rest_modulus)
-    bulk = soft.K if soft.law == "svk" else soft.kappa
-    return max(bulk - 2.0 * soft.mu / 3.0, 0.0) / sigma0
 
 
 def _gap_hint(particles, grid, Fbar, t):
