@@ -252,3 +252,29 @@ def test_ensemble_refuses_a_bad_option_before_running(tmp_path):
             fftmre.ensemble(functools.partial(fftmre.random_spheres, 8, 3, 0.2), MATERIALS, STEPS, realisations=1,
                             solve_options=bad, out=out)
     assert not out.exists()
+
+
+# ---- the one set-up path -----------------------------------------------------------------------
+
+def test_bench_builds_the_cell_problem_solve_solves(monkeypatch):
+    """bench.core.build_problem and solve share fftmre.cell.build_cell_problem: the same options give
+    the same residual, bit for bit, at the same (random) state."""
+    from bench.core import build_problem
+    from fftmre import cell
+
+    calls = []
+    monkeypatch.setattr(stepping, "build_cell_problem",
+                        lambda *a, **k: calls.append((a, k)) or cell.build_cell_problem(*a, **k))
+    rve = fftmre.lattice("sc", 0.2, 6)
+    mats = [fftmre.Material(mu=1.0), fftmre.Material(mu=1e3)]
+    fftmre.solve(rve, mats, STEPS, threads=1, penalty=20.0, max_newton=40)
+    assert len(calls) == 1
+    theirs = cell.build_cell_problem(*calls[0][0], **calls[0][1])  # what solve started from, afresh
+    mine, sigma0 = build_problem(rve, mats, penalty=20.0, threads=1)
+    assert sigma0 == theirs.model.scale == 1.0
+    assert (mine.pfilter is None) == (theirs.pfilter is None) and mine.has_p == theirs.has_p
+    u = np.random.default_rng(3).standard_normal(mine.u.shape) * 1e-3
+    Fbar = np.diag([1.01, 1.01, 0.98])
+    R1 = mine.evaluate(u, np.zeros_like(mine.p), Fbar)[0].copy()
+    R2 = theirs.evaluate(u, np.zeros_like(theirs.p), Fbar)[0].copy()
+    assert np.array_equal(R1, R2) and np.abs(R1).max() > 0

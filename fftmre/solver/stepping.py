@@ -1,9 +1,9 @@
 """The time loop: increments, automatic cut-back and regrowth, accepted history.
 
-``solve`` reads top to bottom: set up the grid, discretization, materials and
-preconditioner once; then for every nominal increment, interpolate the targets,
-run Newton (cutting the increment back on failure) and record the converged
-state. Whatever was accepted stays in the result even when a later increment
+``solve`` reads top to bottom: check the options (:mod:`fftmre.options`), set up the grid,
+discretization, materials and preconditioner once (:func:`fftmre.cell.build_cell_problem`); then
+for every nominal increment, interpolate the targets, run Newton (cutting the increment back on
+failure) and record the converged state. Whatever was accepted stays in the result even when a later increment
 fails for good.
 """
 from __future__ import annotations
@@ -181,6 +181,10 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         +7.3 % at 8^3, +2.9 % at 12^3, where the 8^3 -> 12^3 change is +17-22 %).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
+
+    Every keyword is checked against :data:`fftmre.options.OPTIONS` (allowed values, defaults, and
+    whether the option changes the answer) before anything is built: a value outside them raises
+    :class:`fftmre.options.OptionError`, a ValueError naming the option, the value and what is allowed.
 
     Returns
     -------
