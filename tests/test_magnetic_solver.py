@@ -5,7 +5,7 @@ from scipy.optimize import brentq
 
 import fftmre
 from fftmre import MU0, Material, Step
-from fftmre.solver import stepping
+from fftmre import cell
 
 MATRIX = Material(mu=1.0e3)
 PARTICLE = Material(mu=1.0e5, chi=30.0, mu0_ms=2.5)
@@ -107,7 +107,7 @@ def test_no_field_means_no_magnetic_solve(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("a magnetic model was built for a load without a field")
 
-    monkeypatch.setattr(stepping, "MagneticModel", refuse)
+    monkeypatch.setattr(cell, "MagneticModel", refuse)  # the set-up solve runs (fftmre.cell)
     rve = fftmre.lattice("sc", 0.2, 6)
     res = fftmre.solve(rve, [MATRIX, PARTICLE], [Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]],
                                                       P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])])
