@@ -20,15 +20,17 @@ Deformations F = R1 diag(lambda) R2 with stretches lambda in [0.3, 3] (drawn bef
 isochoric scaling) and rotations from scipy's Rotation.random seeded by hypothesis, or
 F = I + eps G with eps <= 1e-3 (including F = I exactly).  Isochoric F, for the incompressible
 kernels, are scaled by det^(-1/3) and carry |J - 1| <= 1e-8.  Fields are drawn as their
-Eulerian value h = F^-T H with chi |h|/ms in [0, 5] (the knee of tanh at 1), zero and tiny
-included, then H = F^T h.  Runs are derandomized (reproducible in CI).
+Eulerian value h = F^-T H with chi |h|/ms exactly 0 or in [1e-12, 5] (the knee of tanh at 1), then
+H = F^T h: physical ranges only, no subnormal numbers (a field of 1e-309 A/m is no field).  Bounds
+carry an absolute floor, so that a tiny scale cannot underflow them.  Runs are derandomized with the
+profile of tests/conftest.py (reproducible in CI).
 """
 import math
 
 import numba
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -49,6 +51,9 @@ FD_REL = 1e-6          # central-difference step, relative
 FD_TOL = 2e-6          # relative tolerance of a tangent action against central differences
 VISCOUS_FD_TOL = 1e-5  # the return map converges to ~1e-13 relative, which FD divides by the step
 ROUND = 1e-12          # relative tolerance of identities that hold up to round-off
+# absolute round-off of one operation near underflow (the spacing of subnormal numbers): the floor of
+# every bound below, so that a bound rtol x scale with a tiny scale does not round to zero
+UNDERFLOW = np.finfo(float).smallest_subnormal
 
 PROPS = settings(max_examples=300, deadline=None, derandomize=True)
 FEW = settings(max_examples=150, deadline=None, derandomize=True)
@@ -85,14 +90,15 @@ def deformations(draw, isochoric, lo=0.3, hi=3.0):
         F = rotation(draw(seeds)) @ np.diag(lam) @ rotation(draw(seeds))
     if isochoric:
         F = F * np.linalg.det(F) ** (-1.0 / 3.0)
-        F = F * (1.0 + draw(st.floats(-1e-8, 1e-8))) ** (1.0 / 3.0)
+        F = F * (1.0 + draw(st.floats(-1e-8, 1e-8, allow_subnormal=False))) ** (1.0 / 3.0)
     return F
 
 
 @st.composite
 def eulerian_fields(draw, knee):
-    """h with chi |h|/ms in [0, 5], zero and tiny values included (knee = ms/chi)."""
-    x = draw(st.one_of(st.just(0.0), st.floats(1e-12, 1e-6), st.floats(0.0, 5.0)))
+    """h with chi |h|/ms exactly 0, small (1e-12 to 1e-6) or in [1e-6, 5] (knee = ms/chi): physical
+    magnitudes only, never a subnormal one."""
+    x = draw(st.one_of(st.just(0.0), st.floats(1e-12, 1e-6), st.floats(1e-6, 5.0)))
     d = Rotation.random(rng=np.random.default_rng(draw(seeds))).apply([0.0, 0.0, 1.0])
     return x * knee * d
 
@@ -109,13 +115,14 @@ def general_F():
 
 
 def close(a, b, rtol, scale=None):
-    """max |a - b| <= rtol * scale (default: the largest entry of a or b, or 1e-300)."""
+    """max |a - b| <= rtol * scale + UNDERFLOW (scale: the largest entry of a or b by default, at least
+    1e-300)."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     if scale is None:
         scale = max(np.max(np.abs(a)), np.max(np.abs(b)))
     err = np.max(np.abs(a - b))
-    return err <= rtol * max(scale, 1e-300), (err, scale)
+    return err <= rtol * max(scale, 1e-300) + UNDERFLOW, (err, scale)
 
 
 def assert_close(a, b, rtol, scale=None, what=""):
@@ -126,9 +133,10 @@ def assert_close(a, b, rtol, scale=None, what=""):
 def assert_fd(action, plus, minus, h, rtol, scale, what):
     """Tangent action against the central difference (plus - minus)/(2h), allowing for its
     truncation (rtol x scale, scale = size of the tangent block times that of the direction)
-    and for its round-off, ~eps max|plus, minus| / h."""
+    and for its round-off, ~(eps max|plus, minus| + UNDERFLOW) / h: the absolute floor keeps the
+    bound from underflowing with the values (a field near zero makes them tiny)."""
     fd = (np.asarray(plus) - np.asarray(minus)) / (2.0 * h)
-    roundoff = 50.0 * EPS * max(np.max(np.abs(plus)), np.max(np.abs(minus))) / h
+    roundoff = 50.0 * (EPS * max(np.max(np.abs(plus)), np.max(np.abs(minus))) + UNDERFLOW) / h
     err = np.max(np.abs(np.asarray(action) - fd))
     assert err <= rtol * scale + roundoff, f"{what}: max error {err:.3e} > {rtol:.1e} x {scale:.3e} + {roundoff:.1e}"
 
@@ -365,8 +373,15 @@ def magnetic_states(draw):
     return F, H, chi, ms, mu0, knee
 
 
+# a subnormal field (mu0 ms = 2.5 T in SI, chi = 0.5): outside the drawn, physical range, it is here to keep
+# the bounds' absolute floor (without it the FD bound rtol x scale underflowed to below the round-off)
+_KNEE = UNITS[0][1] / 0.5
+SUBNORMAL_FIELD = (I3, 5e-324 * _KNEE * np.array([0.0, 0.6, 0.8]), 0.5, UNITS[0][1], UNITS[0][0], _KNEE)
+
+
 @PROPS
 @given(state=magnetic_states(), d=seeds)
+@example(state=SUBNORMAL_FIELD, d=1)
 def test_magnetic_finite_symmetric_consistent(state, d):
     F, H, chi, ms, mu0, knee = state
     (P1, B1), (P, B, dPdF, dPdH, dBdH) = magnetic(F, H, chi, ms, mu0)
@@ -379,7 +394,7 @@ def test_magnetic_finite_symmetric_consistent(state, d):
     assert np.array_equal(M, M.T), "dP/dF major symmetry"
     assert np.array_equal(dBdH, dBdH.T), "dB/dH symmetry"
     # B . H >= 0 and dB/dH positive definite (psi_m convex increasing in |h|)
-    assert B @ H >= -1e-15 * np.linalg.norm(B) * np.linalg.norm(H)
+    assert B @ H >= -1e-15 * np.linalg.norm(B) * np.linalg.norm(H) - UNDERFLOW
     assert np.all(np.linalg.eigvalsh(dBdH) > 0.0)
 
     rng = np.random.default_rng(d)
@@ -626,3 +641,11 @@ def test_kernels_touch_only_their_points(pl):
     for n in (0, idx.size - 1):
         Fv1, P1, A1, _ = isochoric_branch(F[idx[n]], I3.copy(), RELAX, "backward_euler")
         assert np.array_equal(Fv[n], Fv1) and np.array_equal(P[idx[n]], P1) and np.array_equal(A[n], A1)
+
+
+def test_hypothesis_profile_is_the_reproducible_one():
+    """tests/conftest.py loads one profile for every test: derandomized, no example database (nothing
+    carried over from an earlier run), failing examples printed with their blob."""
+    current = settings()
+    assert current.derandomize and current.database is None and current.print_blob
+    assert PROPS.derandomize and PROPS.database is None

@@ -133,7 +133,7 @@ CASES = [(CHI, lvl) for lvl in FIELD_LEVELS] + [(0.0, 1.0), (0.7, 2.0)]
 
 
 def test_scalar_functions_against_high_precision():
-    mp = pytest.importorskip("mpmath")
+    import mpmath as mp  # in the test extras (pyproject.toml): CI runs this test, never skips it
     mp.mp.dps = 40
     branch_points = [1e-4, 1e-3, 1.0]
     xs = list(np.logspace(-12, 3, 300))
@@ -437,7 +437,7 @@ def test_shape_mismatch_raises():
 # property tests
 # ---------------------------------------------------------------------------
 
-unit_quat = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
+unit_quat = st.lists(st.floats(-1, 1, allow_subnormal=False), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
 stretch = st.floats(0.3, 3.0)
 
 
@@ -448,7 +448,7 @@ def deformations(draw):
     if draw(st.booleans()):
         l3 = 1.0 / (l1 * l2)
         assume(0.3 <= l3 <= 3.0)
-        lam = (1.0 + draw(st.floats(-1e-8, 1e-8))) ** (1.0 / 3.0) * np.array([l1, l2, l3])
+        lam = (1.0 + draw(st.floats(-1e-8, 1e-8, allow_subnormal=False))) ** (1.0 / 3.0) * np.array([l1, l2, l3])
     else:
         lam = np.array([l1, l2, draw(stretch)])
     return rotation(draw(unit_quat)) @ np.diag(lam) @ rotation(draw(unit_quat))
@@ -456,10 +456,12 @@ def deformations(draw):
 
 @st.composite
 def fields(draw, hc):
+    """A field of magnitude exactly 0, small (1e-12 to 1e-6 hc) or up to 10 hc: physical magnitudes
+    only, never a subnormal one (whose few significant bits break bounds relative to the field)."""
     d = np.array(draw(unit_quat)[:3])
     if np.linalg.norm(d) < 1e-3:
         d = np.array([0.0, 0.0, 1.0])
-    level = draw(st.one_of(st.just(0.0), st.floats(0.0, 1e-6), st.floats(0.0, 10.0)))
+    level = draw(st.one_of(st.just(0.0), st.floats(1e-12, 1e-6), st.floats(1e-6, 10.0)))
     return level * hc * d / np.linalg.norm(d)
 
 
