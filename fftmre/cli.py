@@ -5,6 +5,7 @@ import argparse
 import json
 import math
 import sys
+import textwrap
 import time
 import traceback
 from pathlib import Path
@@ -54,12 +55,21 @@ def _fmt_time(s):
 class Progress:
     """One status line per increment (increment, Newton / Krylov iterations, ETA), rewritten in place."""
 
-    def __init__(self, stream=None, width=20):
+    def __init__(self, stream=None, width=20, note=""):
         self.stream = stream or sys.stderr
         self.width = width
+        self.note = note  # shown on the line before the first increment, e.g. that the kernels compile
         self.t0 = time.monotonic()
         self.k0 = None
         self.shown = False
+
+    def start(self, k, n_total):
+        """The line shown while increment k (1-based), the first of this run, is solved."""
+        fill = int(round(self.width * (k - 1) / max(n_total, 1)))
+        self.stream.write(f"\r[{'#' * fill}{'.' * (self.width - fill)}] increment {k}/{n_total}"
+                          + (f"  {self.note}" if self.note else "") + "\x1b[K")
+        self.stream.flush()
+        self.shown = True
 
     def __call__(self, result, k, n_total):
         now = time.monotonic()
@@ -103,6 +113,38 @@ def _default_out(scene, scene_path):
 
 # ------------------------------------------------------------------------------------- run
 
+# kernels every run calls (finite-strain mechanics, Krylov); numba compiles each on its first call
+# unless its on-disk cache (fftmre's __pycache__, or NUMBA_CACHE_DIR) holds a build for this source
+# and this numba, which then loads in well under a second
+_CORE_KERNELS = (("fftmre.materials.neohooke", "neohooke_stress"), ("fftmre.materials.neohooke", "pressure_stress"),
+                 ("fftmre.discretization.fe", "q1_gradient"), ("fftmre.solver.krylov", "_minres_step"))
+
+
+def _kernels_cached():
+    """True if numba's cache holds the core kernels, False if one is missing or stale, None if unknown."""
+    import importlib
+
+    try:
+        for module, name in _CORE_KERNELS:
+            dispatcher = getattr(importlib.import_module(module), name)
+            # numba's own index of the cached builds: empty when absent or made from another source
+            if not dispatcher._cache._cache_file._load_index():
+                return False
+        return True
+    except Exception:  # noqa: BLE001 - numba internals moved: say the cost may come rather than guess
+        return None
+
+
+def _compile_note():
+    """What the wait before the first increment is, when it is the one-off compilation of the kernels."""
+    cached = _kernels_cached()
+    if cached:
+        return ""
+    if cached is None:
+        return "a first run compiles the numba kernels (~30 s, cached afterwards)"
+    return "first run: compiling the numba kernels (~30 s, cached afterwards)"
+
+
 
 def cmd_run(args):
     from .output import run_scene, xdmf_path
@@ -116,7 +158,10 @@ def cmd_run(args):
     quiet = args.quiet
     echo = None if quiet else print
     show = args.progress if args.progress is not None else sys.stderr.isatty()
-    progress = Progress() if (show and not quiet) else None
+    note = _compile_note()
+    progress = Progress(note=note) if (show and not quiet) else None
+    if progress is None and echo and note:
+        echo(f"note: {note}")
     t0 = time.monotonic()
     try:
         res = run_scene(scene, out, resume=args.resume, overwrite=args.force, echo=echo, progress=progress,
@@ -262,7 +307,8 @@ def cmd_info(args):
         if k in reasons:
             print(f"  {k:<9} {reasons[k]}")
     n_total = attrs.get("n_total")
-    print(f"  increments: {max(n_rows - 1, 0)} of {n_total} written")
+    complete = attrs.get("status") == "completed"
+    print(f"  increments: {max(n_rows - 1, 0)} of {n_total} written" + (" (complete)" if complete else ""))
     if n_rows:
         t = h["time"]
         F, P = h["F"][-1], h.get("P_mech", h["P"])[-1]
@@ -275,8 +321,11 @@ def cmd_info(args):
         if "wall_time" in h:
             stats.append(f"solver time {_fmt_time(float(h['wall_time'].sum()))}")
         print(f"  solver: {', '.join(stats)}")
+        # the magnetic histories are written for every run (zeros without a field): list them only
+        # when the run solved the magnetic problem
+        magnetic = ("H", "B", "b", "h", "m") if not ph.get("magnetic", True) else ()
         extra = [k for k in h if k not in ("time", "F", "P", "P_mech", "newton_iterations", "krylov_iterations",
-                                           "cutbacks", "wall_time", "max_J_error", "residual", "step")]
+                                           "cutbacks", "wall_time", "max_J_error", "residual", "step") + magnetic]
         if extra:
             print(f"  other histories: {', '.join(extra)}")
     snaps = list_snapshots(path)
@@ -286,8 +335,12 @@ def cmd_info(args):
         print(f"  field snapshots: {len(snaps)} (increments {shown}): {', '.join(snaps[-1][2])}")
     else:
         print("  field snapshots: none")
-    if "checkpoint_increment" in attrs:
-        print(f"  checkpoint: after increment {attrs['checkpoint_increment']}")
+    # a completed run needs no restart (its last checkpoint is of an earlier increment): say so only
+    # for a run that can be continued
+    if "checkpoint_increment" in attrs and not complete:
+        scene_path = attrs.get("scene_path") or "SCENE"
+        print(f"  checkpoint: after increment {attrs['checkpoint_increment']} of {n_total}; continue with "
+              f"`fftmre run {scene_path} --out {path} --resume`")
     if args.scene:
         print("\n" + attrs.get("scene", ""))
     return EXIT_OK
@@ -351,17 +404,19 @@ def cmd_calibrate(args):
         _err(str(exc))
         return EXIT_NOT_CONVERGED
     if args.json:
+        # eta_v is the viscosity's documented name; tau_v (the same number) stays for existing scripts
         print(json.dumps({"mu": cal.mu, "mu_v": cal.mu_v, "tau_v": cal.tau_v, "mu_se": cal.mu_se,
-                          "mu_v_se": cal.mu_v_se, "tau_v_se": cal.tau_v_se, "rms": cal.rms,
+                          "mu_v_se": cal.mu_v_se, "tau_v_se": cal.tau_v_se, "eta_v": cal.tau_v,
+                          "eta_v_se": cal.tau_v_se, "rms": cal.rms,
                           "relaxation_time": cal.relaxation_time, "nfev": cal.nfev}))
     else:
         print(f"fitted to {len(args.files)} curve(s) ({args.model} model), RMS misfit {cal.rms:.4g} Pa:")
         print(f"  mu    = {cal.mu:.5g} +- {cal.mu_se:.2g} Pa")
         print(f"  mu_v  = {cal.mu_v:.5g} +- {cal.mu_v_se:.2g} Pa")
-        print(f"  tau_v = {cal.tau_v:.5g} +- {cal.tau_v_se:.2g} Pa s")
-        print(f"  relaxation time tau_v / (sqrt(2) mu_v) = {cal.relaxation_time:.4g} s")
+        print(f"  eta_v = {cal.tau_v:.5g} +- {cal.tau_v_se:.2g} Pa s (viscosity of the branch)")
+        print(f"  relaxation time eta_v / (sqrt(2) mu_v) = {cal.relaxation_time:.4g} s")
         print("for a scene file:\n  [materials.matrix]\n"
-              f"  mu = {cal.mu:.6g}\n  mu_v = {cal.mu_v:.6g}\n  tau_v = {cal.tau_v:.6g}")
+              f"  mu = {cal.mu:.6g}\n  mu_v = {cal.mu_v:.6g}\n  eta_v = {cal.tau_v:.6g}")
     if args.plot:
         print(f"wrote {cal.plot(args.plot)}")
     return EXIT_OK
@@ -376,8 +431,12 @@ def cmd_example(args):
     catalogue = scenes.all_scenes(full=args.full)
     if not args.name:
         print("ready-made scenes (fftmre example NAME [--full] > scene.toml):")
+        indent = " " * 27
         for name, s in catalogue.items():
-            print(f"  {name:<24} {s.description.splitlines()[0][:90]}")
+            # the first line of the description in full, wrapped between words under its column
+            first = s.description.splitlines()[0] if s.description else ""
+            print(textwrap.fill(first, width=110, initial_indent=f"  {name:<24} ", subsequent_indent=indent,
+                                break_long_words=False, break_on_hyphens=False))
         return EXIT_OK
     key = args.name + ("_full" if args.full and not args.name.endswith("_full") else "")
     if key not in catalogue:
@@ -461,13 +520,14 @@ def build_parser():
     pl.add_argument("--format", default="png", choices=("png", "pdf", "svg"))
     pl.set_defaults(func=cmd_plot)
 
-    c = sub.add_parser("calibrate", help="fit the matrix parameters mu, mu_v, tau_v to uniaxial test curves",
-                       description="Fit mu, mu_v, tau_v of the viscoelastic matrix to uniaxial compression "
+    c = sub.add_parser("calibrate", help="fit the matrix parameters mu, mu_v, eta_v to uniaxial test curves",
+                       description="Fit the moduli mu, mu_v (Pa) and the viscosity eta_v (Pa s) of the "
+                                   "viscoelastic matrix to uniaxial compression "
                                    "curves (CSV files with a header naming time, stretch and stress columns; "
                                    "several rates) with the homogeneous material-point model.")
     c.add_argument("files", metavar="FILE", nargs="+", help="CSV tables: time [s], stretch [-], nominal stress [Pa]")
     c.add_argument("--model", default="ode", choices=("ode", "backward_euler", "exponential"))
-    c.add_argument("--x0", nargs=3, type=float, metavar=("MU", "MU_V", "TAU_V"), help="starting point")
+    c.add_argument("--x0", nargs=3, type=float, metavar=("MU", "MU_V", "ETA_V"), help="starting point (Pa, Pa, Pa s)")
     c.add_argument("--max-dt", type=float, help="refine stepped models to this time step (s)")
     c.add_argument("--plot", metavar="PNG", help="write a figure of the fit against the data")
     c.add_argument("--json", action="store_true", help="print the fit as JSON")

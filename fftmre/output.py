@@ -567,6 +567,8 @@ def run_scene(scene, out=None, *, resume=False, overwrite=False, echo=print, pro
     from .result import Result
 
     final_fields = writer is not None and bool(names) and not hasattr(Result, "current_fields")
+    if progress is not None and hasattr(progress, "start"):
+        progress.start(offset + 1, n_total)  # a line from the start: the first increment may wait for compilation
     try:
         res = solve(rve, materials, steps, fields=final_fields, on_increment=on_increment, **kwargs)
     except ConvergenceError as exc:

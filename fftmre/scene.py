@@ -12,7 +12,8 @@ A scene file has these sections (all SI units; ``fftmre validate FILE`` checks o
     n = 12                                  # voxels per edge (or [n1, n2, n3])
 
     [materials.matrix]                      # phase 0; paper Table 1 values unless set here
-    mu_v = 1520.0
+    mu_v = 1520.0                           # Pa, modulus of the viscous branch
+    eta_v = 220.0                           # Pa s, its viscosity (tau_v, its former name, is read too)
     [materials.particle]                    # phase 1
     contrast = 1000                         # mu = contrast * matrix mu (or give mu itself)
 
@@ -64,7 +65,8 @@ __all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "P
 PHASE_NAMES = ("matrix", "particle")
 TOP_KEYS = ("name", "description", "rve", "materials", "steps", "solver", "output")
 STEP_KEYS = ("F", "P", "duration", "increments", "H", "B", "b", "label", "waveform", "period", "growth")
-MATERIAL_KEYS = ("base", "mu", "mu_v", "tau_v", "chi", "mu0_ms", "kappa", "law", "K", "name", "contrast")
+# eta_v is the viscosity of the viscous branch (Pa s); tau_v, its former name, is still read
+MATERIAL_KEYS = ("base", "mu", "mu_v", "eta_v", "tau_v", "chi", "mu0_ms", "kappa", "law", "K", "name", "contrast")
 OUTPUT_KEYS = ("fields", "every", "checkpoint_every", "file")
 FIELD_NAMES = ("F", "P", "P_mech", "pressure", "J", "phase", "u", "H", "B", "b", "h", "m", "Fv")
 WAVEFORMS = ("linear", "sine")
@@ -748,7 +750,8 @@ class Scene:
         resume : continue ``out`` from its last checkpoint (a fresh run if it has none).
         overwrite : replace an existing ``out`` (otherwise an existing file is an error).
         echo : callable for the start-of-run report (scene, active physics); None for silence.
-        progress : callable(result, k, n_total) after every increment.
+        progress : callable(result, k, n_total) after every increment; if it has a method
+            start(k, n_total), that is called once before the first increment k of this run.
         options : override [solver] options.
         Returns the Result; raises ConvergenceError (results kept in ``out``) when the solve stops.
         """
@@ -801,7 +804,9 @@ class Scene:
             for f in dataclasses.fields(Material):
                 v, r = getattr(m, f.name), getattr(ref, f.name)
                 if v != r:
-                    diff[f.name] = "incompressible" if (f.name == "kappa" and v is None) else _plain(v)
+                    # the viscosity under its documented name
+                    key = "eta_v" if f.name == "tau_v" else f.name
+                    diff[key] = "incompressible" if (f.name == "kappa" and v is None) else _plain(v)
             data["materials"][nm] = diff
         data["steps"] = []
         for s in self.steps:
@@ -1128,8 +1133,12 @@ def _materials_from_data(data, chk):
             b = "paper"
         mat = base[b][i]
         changes = {}
+        if "eta_v" in d and "tau_v" in d:
+            chk.add(p + ("tau_v",), "give the viscosity once: eta_v (Pa s); tau_v is its former name")
         for k, v in d.items():
             if k in ("base",) or k not in MATERIAL_KEYS:
+                continue
+            if k == "tau_v" and "eta_v" in d:
                 continue
             if k in ("law", "name"):
                 if not isinstance(v, str) or (k == "law" and v not in LAWS):
@@ -1153,15 +1162,19 @@ def _materials_from_data(data, chk):
             elif not math.isfinite(v):
                 chk.add(p + (k,), f"must be finite, got {v}")
             else:
-                changes[k] = float(v)
+                changes["tau_v" if k == "eta_v" else k] = float(v)
         try:
             out.append(mat.with_(**changes))
         except ValueError as exc:
             msg = str(exc)
-            hits = [(m.start(), k) for k in MATERIAL_KEYS if (m := re.search(rf"\b{k}\b", msg))]
+            # the key is named after the material's label ("Material(mu=... Pa): ..." names mu itself)
+            body = msg.split(": ", 1)[-1]
+            hits = [(m.start(), k) for k in MATERIAL_KEYS if (m := re.search(rf"\b{k}\b", body))]
             key = min(hits)[1] if hits else None
             if key == "mu" and "contrast" in d:
                 key = "contrast"
+            if key == "eta_v" and "eta_v" not in d and "tau_v" in d:
+                key = "tau_v"  # the viscosity under the name the file gives it
             chk.add(p + ((key,) if key else ()), msg)
             out.append(mat)
     return out

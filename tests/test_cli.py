@@ -243,3 +243,81 @@ def test_run_on_a_dask_scheduler(reference):
                          cluster.scheduler_address])
     assert code == 0
     assert_same_histories(d / "dask.h5", res)
+
+
+# ------------------------------------------------------------------------------- newcomer friction
+
+
+def test_first_run_says_the_kernels_compile(reference, capsys, monkeypatch):
+    d, _ = reference
+    # the reference solve in this process has compiled (and cached) the kernels every run calls
+    assert cli._kernels_cached() is True
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "warm.h5"), "--no-progress"]) == 0
+    assert "compil" not in capsys.readouterr().out
+    # not cached: the run's first line says where the wait comes from, and so does the progress line
+    monkeypatch.setattr(cli, "_kernels_cached", lambda: False)
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "cold.h5"), "--no-progress"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("note: first run: compiling the numba kernels") and "~30 s" in first
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(d / "cold.h5"), "--force", "--progress"]) == 0
+    cap = capsys.readouterr()
+    assert cap.err.startswith("\r[....................] increment 1/4  first run: compiling the numba kernels")
+    assert "compil" not in cap.out                  # said once, on the line in view
+    # when numba's cache cannot be inspected the cost is still announced
+    monkeypatch.setattr(cli, "_kernels_cached", lambda: None)
+    assert "compiles the numba kernels" in cli._compile_note()
+
+
+def test_example_list_wraps_between_words(capsys):
+    assert cli.main(["example"]) == 0
+    lines = capsys.readouterr().out.splitlines()[1:]
+    entries = {}
+    for ln in lines:
+        assert len(ln) <= 110, ln
+        if ln.startswith("   "):
+            entries[name].append(ln.strip())
+        else:
+            name, _, rest = ln.strip().partition(" ")
+            entries[name] = [rest.strip()]
+    for name, s in fftmre.scenes.all_scenes().items():
+        # every word of the first line of the description, whole and in order
+        assert " ".join(entries[name]).split() == s.description.splitlines()[0].split(), name
+
+
+def _edited_copy(src, dst, **attrs):
+    import shutil
+
+    import h5py
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "a") as f:
+        for k, v in attrs.items():
+            f.attrs[k] = v
+    return dst
+
+
+def test_info_lists_what_the_run_computed(reference, capsys, tmp_path):
+    d, _ = reference
+    out = d / "what.h5"
+    assert cli.main(["run", str(d / "tiny.toml"), "--out", str(out), "-q"]) == 0
+    assert cli.main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    # a field-free run: no magnetic histories (they hold zeros), although the file has them
+    assert {"H", "B", "b", "h", "m"} <= set(output.read_history(out))
+    assert "other histories" not in text and "magnetic  off" in text
+    # complete: 4 of 4, and no checkpoint line (its last checkpoint is of increment 3)
+    assert "increments: 4 of 4 written (complete)" in text
+    assert output.read_attrs(out)["checkpoint_increment"] == 3 and "checkpoint" not in text
+    # the same file as a magnetic run: its magnetic histories are listed
+    physics = dict(output.read_attrs(out)["physics"], magnetic=True)
+    mag = _edited_copy(out, tmp_path / "mag.h5", physics=json.dumps(physics))
+    assert cli.main(["info", str(mag)]) == 0
+    listed = next(ln for ln in capsys.readouterr().out.splitlines() if "other histories:" in ln)
+    assert set(listed.split(":", 1)[1].replace(",", " ").split()) == {"H", "B", "b", "h", "m"}
+    # stopped before its end: the checkpoint it can be continued from, and how
+    stopped = _edited_copy(out, tmp_path / "stopped.h5", status="interrupted")
+    assert cli.main(["info", str(stopped)]) == 0
+    text = capsys.readouterr().out
+    assert "(complete)" not in text
+    assert f"checkpoint: after increment 3 of 4; continue with `fftmre run {d / 'tiny.toml'} --out {stopped} " \
+           f"--resume`" in text

@@ -336,3 +336,51 @@ def test_validate_reports_the_contact_solve_would_warn_of():
     assert sum("into contact" in m for m in hard.build_warnings) == 1
     for mild in (text, sub("volume_fraction = 0.2", "volume_fraction = 0.3").replace("[0, 0, 0.9]]", "[0, 0, 0.8]]")):
         assert not any("into contact" in m for m in getattr(Scene.from_toml(mild).validate(), "build_warnings", []))
+
+
+# ------------------------------------------------------------------------- material names
+
+
+def test_material_errors_name_the_material():
+    from fftmre import Material
+
+    with pytest.raises(ValueError) as e:
+        Material(mu=-5.0)
+    assert str(e.value).startswith("Material(mu=-5 Pa): shear modulus mu must be > 0")
+    with pytest.raises(ValueError) as e:
+        Material(mu=1e3, mu_v=2e3, tau_v=0.0)
+    assert str(e.value).startswith("Material(mu=1000 Pa, mu_v=2000 Pa): viscosity eta_v")
+    with pytest.raises(ValueError) as e:
+        Material(mu=1e3, chi=-1.0, name="filler")
+    assert str(e.value).startswith("Material filler: susceptibility chi")
+
+
+def test_viscosity_is_eta_v_with_tau_v_as_its_former_name():
+    from fftmre import Material
+
+    m = Material(mu=1e3, mu_v=2e3, eta_v=300.0)
+    assert m.eta_v == m.tau_v == 300.0
+    assert m == Material(mu=1e3, mu_v=2e3, tau_v=300.0) == Material(1e3, 2e3, 300.0)
+    assert hash(m) == hash(Material(mu=1e3, mu_v=2e3, tau_v=300.0))
+    assert m.with_(eta_v=50.0).tau_v == 50.0 and m.with_(tau_v=60.0).eta_v == 60.0
+    assert Material(mu=1e3).tau_v == 1.0                          # the former default
+    for bad in (lambda: Material(mu=1e3, mu_v=2e3, eta_v=1.0, tau_v=2.0), lambda: m.with_(eta_v=1.0, tau_v=2.0)):
+        with pytest.raises(ValueError, match="give the viscosity once, as eta_v"):
+            bad()
+    with pytest.raises(ValueError, match="viscosity eta_v"):
+        Material(mu=1e3, mu_v=2e3, eta_v=-1.0)
+    # scene files: eta_v, or tau_v as before; both is an error naming the line
+    new = load_scene(sub("mu_v = 0.0", "mu_v = 2000.0\neta_v = 300.0"))
+    old = load_scene(sub("mu_v = 0.0", "mu_v = 2000.0\ntau_v = 300.0"))
+    assert new.materials[0].tau_v == old.materials[0].tau_v == 300.0 and new.digest() == old.digest()
+    text = sub("mu_v = 0.0", "mu_v = 2000.0\neta_v = 300.0\ntau_v = 300.0")
+    with pytest.raises(SceneError) as e:
+        load_scene(text)
+    assert f":{line_of(text, 'tau_v')}: materials.matrix.tau_v" in str(e.value) and "give the viscosity once" in str(e.value)
+    text = sub("mu_v = 0.0", "mu_v = 2000.0\ntau_v = -3.0")
+    with pytest.raises(SceneError) as e:
+        load_scene(text)
+    assert f":{line_of(text, 'tau_v')}: materials.matrix.tau_v" in str(e.value)
+    # written under its documented name, and read back the same
+    assert "eta_v = 300.0" in new.to_toml() and "tau_v" not in new.to_toml()
+    assert load_scene(new.to_toml()).digest() == new.digest()

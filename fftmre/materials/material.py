@@ -9,7 +9,7 @@ MU0 = 4.0e-7 * math.pi  # vacuum permeability (H/m)
 LAWS = ("neohooke", "svk")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Material:
     """One phase of the composite.
 
@@ -19,8 +19,12 @@ class Material:
         Elastic shear modulus (Pa).
     mu_v : float
         Shear modulus of the viscous (Maxwell) branch (Pa); 0 means no branch.
-    tau_v : float
-        Viscosity of the branch (Pa s).
+    eta_v : float
+        Viscosity of the branch (Pa s), a viscosity and not a time: the branch relaxes in
+        eta_v / (sqrt(2) mu_v) seconds at small strain. Default 1 Pa s (only used when mu_v > 0).
+        ``tau_v`` is its former name: ``Material(tau_v=...)`` still works (giving both is an
+        error), and the value is stored, compared and hashed as the attribute ``tau_v``
+        (``m.eta_v`` and ``m.tau_v`` are the same number).
     chi : float
         Magnetic susceptibility (-); 0 means non-magnetizable (vacuum permeability only).
     mu0_ms : float
@@ -35,7 +39,7 @@ class Material:
     K : float or None
         Bulk modulus for the "svk" law (Pa).
     name : str
-        Label used in logs and files.
+        Label used in logs, files and error messages.
     """
 
     mu: float
@@ -48,9 +52,27 @@ class Material:
     K: float | None = None
     name: str = ""
 
+    # written by hand (init=False) to take the viscosity as eta_v or by its former name tau_v; the
+    # positional order of the generated one (mu, mu_v, tau_v, chi, ...) is kept for existing calls
+    def __init__(self, mu, mu_v=0.0, tau_v=None, chi=0.0, mu0_ms=0.0, kappa=None, law="neohooke", K=None,
+                 name="", *, eta_v=None):
+        if eta_v is not None and tau_v is not None:
+            raise ValueError(f"{_label(name, mu, mu_v)}: give the viscosity once, as eta_v (Pa s); tau_v is "
+                             f"its former name (got eta_v = {eta_v!r} and tau_v = {tau_v!r})")
+        visc = eta_v if eta_v is not None else (tau_v if tau_v is not None else 1.0)
+        for key, v in (("mu", mu), ("mu_v", mu_v), ("tau_v", visc), ("chi", chi), ("mu0_ms", mu0_ms),
+                       ("kappa", kappa), ("law", law), ("K", K), ("name", name)):
+            object.__setattr__(self, key, v)
+        self.__post_init__()
+
+    @property
+    def eta_v(self) -> float:
+        """Viscosity of the viscous branch (Pa s); the same number as ``tau_v``, its former name."""
+        return self.tau_v
+
     def __post_init__(self):
         def bad(msg):
-            raise ValueError(f"Material {self.name or ''}: {msg}".replace("  ", " "))
+            raise ValueError(f"{_label(self.name, self.mu, self.mu_v)}: {msg}")
 
         for key in ("mu", "mu_v", "tau_v", "chi", "mu0_ms"):
             v = getattr(self, key)
@@ -63,7 +85,7 @@ class Material:
         if self.mu_v < 0:
             bad(f"viscous modulus mu_v must be >= 0 Pa, got {self.mu_v}")
         if self.mu_v > 0 and self.tau_v <= 0:
-            bad(f"viscosity tau_v must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
+            bad(f"viscosity eta_v (tau_v) must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
         if self.chi < 0:
             bad(f"susceptibility chi must be >= 0, got {self.chi}")
         if self.chi > 0 and self.mu0_ms <= 0:
@@ -99,20 +121,35 @@ class Material:
         return self.mu + self.mu_v
 
     def with_(self, **changes) -> "Material":
-        """A copy with some parameters changed."""
+        """A copy with some parameters changed (the viscosity as ``eta_v`` or ``tau_v``)."""
+        if "eta_v" in changes:
+            if "tau_v" in changes:
+                raise ValueError(f"{_label(self.name, self.mu, self.mu_v)}: give the viscosity once, as eta_v "
+                                 f"(Pa s); tau_v is its former name")
+            changes["tau_v"] = changes.pop("eta_v")
         return replace(self, **changes)
+
+
+def _label(name, mu, mu_v):
+    """How an error names a material: its name, else its moduli (a Material made in Python often has none)."""
+    if name:
+        return f"Material {name}"
+    try:
+        return f"Material(mu={float(mu):g} Pa" + (f", mu_v={float(mu_v):g} Pa" if mu_v else "") + ")"
+    except (TypeError, ValueError):
+        return f"Material(mu={mu!r})"
 
 
 def paper_materials(rounded: bool = True):
     """(matrix, particle) of the reference study's Table 1.
 
-    PDMS matrix: mu = 1.03 kPa, mu_v = 1.52 kPa, tau_v = 0.22 kPa s, chi = 0.
+    PDMS matrix: mu = 1.03 kPa, mu_v = 1.52 kPa, viscosity eta_v = 0.22 kPa s, chi = 0.
     CIP particles: mu = 81.78 GPa, chi = 30, mu0 ms = 2.5 T; both incompressible.
     ``rounded=False`` gives the unrounded matrix values 1.034, 1.515, 0.217 kPa (s).
     """
     if rounded:
-        matrix = Material(mu=1.03e3, mu_v=1.52e3, tau_v=0.22e3, name="matrix")
+        matrix = Material(mu=1.03e3, mu_v=1.52e3, eta_v=0.22e3, name="matrix")
     else:
-        matrix = Material(mu=1.034e3, mu_v=1.515e3, tau_v=0.217e3, name="matrix")
+        matrix = Material(mu=1.034e3, mu_v=1.515e3, eta_v=0.217e3, name="matrix")
     particle = Material(mu=81.78e9, chi=30.0, mu0_ms=2.5, name="particle")
     return matrix, particle
