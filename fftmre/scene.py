@@ -1162,7 +1162,7 @@ def _materials_from_data(data, chk):
             elif not math.isfinite(v):
                 chk.add(p + (k,), f"must be finite, got {v}")
             else:
-                changes["tau_v" if k == "eta_v" else k] = float(v)
+                changes[k] = float(v)
         try:
             out.append(mat.with_(**changes))
         except ValueError as exc:
@@ -1173,8 +1173,6 @@ def _materials_from_data(data, chk):
             key = min(hits)[1] if hits else None
             if key == "mu" and "contrast" in d:
                 key = "contrast"
-            if key == "eta_v" and "eta_v" not in d and "tau_v" in d:
-                key = "tau_v"  # the viscosity under the name the file gives it
             chk.add(p + ((key,) if key else ()), msg)
             out.append(mat)
     return out

@@ -349,7 +349,7 @@ def test_material_errors_name_the_material():
     assert str(e.value).startswith("Material(mu=-5 Pa): shear modulus mu must be > 0")
     with pytest.raises(ValueError) as e:
         Material(mu=1e3, mu_v=2e3, tau_v=0.0)
-    assert str(e.value).startswith("Material(mu=1000 Pa, mu_v=2000 Pa): viscosity eta_v")
+    assert str(e.value).startswith("Material(mu=1000 Pa, mu_v=2000 Pa): viscosity tau_v must be > 0")
     with pytest.raises(ValueError) as e:
         Material(mu=1e3, chi=-1.0, name="filler")
     assert str(e.value).startswith("Material filler: susceptibility chi")
@@ -367,8 +367,10 @@ def test_viscosity_is_eta_v_with_tau_v_as_its_former_name():
     for bad in (lambda: Material(mu=1e3, mu_v=2e3, eta_v=1.0, tau_v=2.0), lambda: m.with_(eta_v=1.0, tau_v=2.0)):
         with pytest.raises(ValueError, match="give the viscosity once, as eta_v"):
             bad()
-    with pytest.raises(ValueError, match="viscosity eta_v"):
+    with pytest.raises(ValueError, match="viscosity eta_v must be > 0 Pa s"):
         Material(mu=1e3, mu_v=2e3, eta_v=-1.0)
+    with pytest.raises(ValueError, match="viscosity eta_v must be > 0 Pa s"):
+        m.with_(eta_v=0.0)
     # scene files: eta_v, or tau_v as before; both is an error naming the line
     new = load_scene(sub("mu_v = 0.0", "mu_v = 2000.0\neta_v = 300.0"))
     old = load_scene(sub("mu_v = 0.0", "mu_v = 2000.0\ntau_v = 300.0"))
@@ -377,10 +379,11 @@ def test_viscosity_is_eta_v_with_tau_v_as_its_former_name():
     with pytest.raises(SceneError) as e:
         load_scene(text)
     assert f":{line_of(text, 'tau_v')}: materials.matrix.tau_v" in str(e.value) and "give the viscosity once" in str(e.value)
-    text = sub("mu_v = 0.0", "mu_v = 2000.0\ntau_v = -3.0")
-    with pytest.raises(SceneError) as e:
-        load_scene(text)
-    assert f":{line_of(text, 'tau_v')}: materials.matrix.tau_v" in str(e.value)
+    for name in ("eta_v", "tau_v"):                               # a bad value: the key as written
+        text = sub("mu_v = 0.0", f"mu_v = 2000.0\n{name} = -3.0")
+        with pytest.raises(SceneError) as e:
+            load_scene(text)
+        assert f":{line_of(text, name)}: materials.matrix.{name}" in str(e.value)
     # written under its documented name, and read back the same
     assert "eta_v = 300.0" in new.to_toml() and "tau_v" not in new.to_toml()
     assert load_scene(new.to_toml()).digest() == new.digest()

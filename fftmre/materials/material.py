@@ -22,9 +22,9 @@ class Material:
     eta_v : float
         Viscosity of the branch (Pa s), a viscosity and not a time: the branch relaxes in
         eta_v / (sqrt(2) mu_v) seconds at small strain. Default 1 Pa s (only used when mu_v > 0).
-        ``tau_v`` is its former name: ``Material(tau_v=...)`` still works (giving both is an
-        error), and the value is stored, compared and hashed as the attribute ``tau_v``
-        (``m.eta_v`` and ``m.tau_v`` are the same number).
+        ``tau_v`` is its former name: ``Material(tau_v=...)`` and the third positional argument
+        still set it (giving both names is an error), and the value is stored, compared and hashed
+        as the attribute ``tau_v`` (``m.eta_v`` and ``m.tau_v`` are the same number).
     chi : float
         Magnetic susceptibility (-); 0 means non-magnetizable (vacuum permeability only).
     mu0_ms : float
@@ -63,21 +63,22 @@ class Material:
         for key, v in (("mu", mu), ("mu_v", mu_v), ("tau_v", visc), ("chi", chi), ("mu0_ms", mu0_ms),
                        ("kappa", kappa), ("law", law), ("K", K), ("name", name)):
             object.__setattr__(self, key, v)
-        self.__post_init__()
+        # errors name the viscosity as the caller did
+        self._validate("tau_v" if tau_v is not None else "eta_v")
 
     @property
     def eta_v(self) -> float:
         """Viscosity of the viscous branch (Pa s); the same number as ``tau_v``, its former name."""
         return self.tau_v
 
-    def __post_init__(self):
+    def _validate(self, viscosity_name):
         def bad(msg):
             raise ValueError(f"{_label(self.name, self.mu, self.mu_v)}: {msg}")
 
         for key in ("mu", "mu_v", "tau_v", "chi", "mu0_ms"):
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
-                bad(f"{key} must be a finite number, got {v!r}")
+                bad(f"{viscosity_name if key == 'tau_v' else key} must be a finite number, got {v!r}")
         if self.law not in LAWS:
             bad(f"unknown law {self.law!r}: use one of {LAWS}")
         if self.mu <= 0:
@@ -85,7 +86,7 @@ class Material:
         if self.mu_v < 0:
             bad(f"viscous modulus mu_v must be >= 0 Pa, got {self.mu_v}")
         if self.mu_v > 0 and self.tau_v <= 0:
-            bad(f"viscosity eta_v (tau_v) must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
+            bad(f"viscosity {viscosity_name} must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
         if self.chi < 0:
             bad(f"susceptibility chi must be >= 0, got {self.chi}")
         if self.chi > 0 and self.mu0_ms <= 0:
@@ -126,7 +127,8 @@ class Material:
             if "tau_v" in changes:
                 raise ValueError(f"{_label(self.name, self.mu, self.mu_v)}: give the viscosity once, as eta_v "
                                  f"(Pa s); tau_v is its former name")
-            changes["tau_v"] = changes.pop("eta_v")
+            # passed under its name, so that an error names the viscosity as the caller did
+            return replace(self, tau_v=None, **changes)
         return replace(self, **changes)
 
 
