@@ -145,7 +145,6 @@ def _compile_note():
     return "first run: compiling the numba kernels (~30 s, cached afterwards)"
 
 
-
 def cmd_run(args):
     from .output import run_scene, xdmf_path
     from .scene import load_scene

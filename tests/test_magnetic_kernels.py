@@ -437,7 +437,8 @@ def test_shape_mismatch_raises():
 # property tests
 # ---------------------------------------------------------------------------
 
-unit_quat = st.lists(st.floats(-1, 1, allow_subnormal=False), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
+unit_quat = st.lists(st.floats(-1, 1, allow_subnormal=False), min_size=4, max_size=4).filter(
+    lambda q: np.linalg.norm(q) > 0.1)
 stretch = st.floats(0.3, 3.0)
 
 

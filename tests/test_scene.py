@@ -378,7 +378,8 @@ def test_viscosity_is_eta_v_with_tau_v_as_its_former_name():
     text = sub("mu_v = 0.0", "mu_v = 2000.0\neta_v = 300.0\ntau_v = 300.0")
     with pytest.raises(SceneError) as e:
         load_scene(text)
-    assert f":{line_of(text, 'tau_v')}: materials.matrix.tau_v" in str(e.value) and "give the viscosity once" in str(e.value)
+    msg = str(e.value)
+    assert f":{line_of(text, 'tau_v')}: materials.matrix.tau_v" in msg and "give the viscosity once" in msg
     for name in ("eta_v", "tau_v"):                               # a bad value: the key as written
         text = sub("mu_v = 0.0", f"mu_v = 2000.0\n{name} = -3.0")
         with pytest.raises(SceneError) as e:
