@@ -1227,7 +1227,7 @@ def _describe_material(m):
     else:
         parts = [f"mu = {m.mu:.4g} Pa", "incompressible" if m.kappa is None else f"bulk kappa = {m.kappa:.4g} Pa"]
     if m.viscous:
-        parts.append(f"viscous branch mu_v = {m.mu_v:.4g} Pa, viscosity tau_v = {m.tau_v:.4g} Pa s")
+        parts.append(f"viscous branch mu_v = {m.mu_v:.4g} Pa, viscosity eta_v = {m.tau_v:.4g} Pa s")
     if m.magnetizable:
         parts.append(f"magnetic chi = {m.chi:.4g}, saturation mu0_ms = {m.mu0_ms:.4g} T")
     return ", ".join(parts)

@@ -435,7 +435,7 @@ def test_materials_report_lists_moduli_contrast_and_kinds():
     assert rows[-1].split() == ["magnetizable:", "particle"]
     assert s.materials_report() in s.summary()
     v = load_scene(BASE.replace("mu_v = 0.0", "mu_v = 1520.0"))
-    assert "viscous branch mu_v = 1520 Pa, viscosity tau_v = 220 Pa s" in v.materials_report()
+    assert "viscous branch mu_v = 1520 Pa, viscosity eta_v = 220 Pa s" in v.materials_report()
 
 
 def test_more_materials_than_phases_is_an_error():
