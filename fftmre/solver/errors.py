@@ -28,9 +28,10 @@ class ConvergenceError(RuntimeError):
 class NewtonFailure(Exception):
     """One Newton solve failed (internal: triggers a cut-back)."""
 
-    def __init__(self, reason, message, iteration, voxel=None):
+    def __init__(self, reason, message, iteration, voxel=None, hint=None):
         super().__init__(message)
         self.reason = reason
         self.message = message
         self.iteration = iteration
         self.voxel = voxel
+        self.hint = hint  # what to change when it is not a smaller increment (None: the generic advice)

@@ -592,6 +592,68 @@ def _worst_voxel(problem, values):
     return tuple(int(v) for v in np.unravel_index(i, problem.grid.shape))
 
 
+# safety factor of the round-off floor over the estimate c ~ 1 of equilibrium_floor
+ROUNDOFF_FACTOR = 50.0
+
+
+def equilibrium_floor(problem):
+    """The round-off floor of the equilibrium and stress-control norms at the last evaluated state
+    (dimensionless, the units of ``tol``); ``newton_solve`` uses ``max(tol, floor)``.
+
+    The exact discrete solution, stored and evaluated in float64, does not give R = 0. Its state
+    (u, p, Fbar) is only known to relative round-off eps ~ 2.2e-16, and each stress component is
+    a sum of terms whose size is that of the stress and of the tangent reached, not of the
+    result (at 8e7, P11 = 0 in a compressed stiff layer is the difference of two terms ~ 1e8
+    matrix moduli): an error eps |F| in F changes P by eps C |F|, C ~ mu_max (1 + |F|^2); the
+    pressure term p J F^-T is rounded to eps |p| |F|^2; and so to the largest of
+
+        T = max(mu_max, max|p|) * max(1, max|F|)^2,  max|P|
+
+    per point. These errors are uncorrelated from point to point. G^T (w P) gathers them into
+    nodal forces of the same size, and the Newton norm (:meth:`CellProblem.norms`, the reference
+    Green operator of modulus mu0, divided by N mu0) of such a white noise is sqrt(g) eps T / mu0
+    with g ~ 0.25 the lattice Green function at the origin (the N and sqrt(N) cancel: the norm is
+    an rms). The stress-control norm |<P> - P_target| / mu0 is smaller, eps T / mu0 / sqrt(N).
+
+        floor = ROUNDOFF_FACTOR * eps * T / mu0
+
+    with the factor 50 covering the sums of a few dozen terms per node (8 elements x their
+    points) and their non-random part. At rest T = mu_max, the stiffest phase's modulus; it grows
+    with the stretch and the pressure the load forces on the stiff phase."""
+    eps = np.finfo(float).eps
+    F = problem.F
+    fmax = max(1.0, float(np.abs(F).max()))
+    pmax = float(np.abs(problem.p).max()) if problem.p.size else 0.0
+    T = max(problem.model.max_modulus, pmax) * fmax * fmax
+    T = max(T, float(np.abs(problem.P).max()))
+    return ROUNDOFF_FACTOR * eps * T / problem.mu0
+
+
+def stagnation_message(eu, ej, ef, tol, opts, floor, best_J):
+    """Why a stalled Newton solve failed: (message, hint). The message names each quantity that did
+    not meet its tolerance, with its value and its tolerance; the hint (or None) says what to change
+    when that is not a smaller increment."""
+    unmet, met = [], []
+    (unmet if eu > tol else met).append(f"equilibrium residual {eu:.2e} (tolerance {tol:.1e})")
+    (unmet if ej > opts.tol_J else met).append(f"|J-1| {ej:.2e} (tol_J {opts.tol_J:.1e})")
+    if ef:
+        (unmet if ef > tol else met).append(f"stress-control residual {ef:.2e} (tolerance {tol:.1e})")
+    msg = "Newton stagnated above tolerance: " + ", ".join(unmet)
+    if tol == floor and tol > opts.tol and (eu > tol or ef > tol):
+        msg += (f" (the equilibrium tolerance is the round-off floor of the stress and tangent reached, "
+                f"above tol = {opts.tol:.1e})")
+    if met:
+        msg += "; met: " + ", ".join(met)
+    hint = None
+    if ej > opts.tol_J and eu <= tol and ef <= tol:
+        # equilibrium reached and J stopped moving: the constraint asks for more than the Newton-Krylov
+        # corrections resolve on this grid and contrast (J itself is computed to ~1e-15)
+        msg += (f"; |J-1| did not go below {best_J:.1e} in this attempt: tol_J = {opts.tol_J:.1e} is below what "
+                "the solve reaches on this grid and contrast")
+        hint = f"raise tol_J above {best_J:.1e}, or soften the stiffest phase."
+    return msg, hint
+
+
 def newton_solve(problem, F_target, opts, log=None, H_target=None):
     """Solve one increment in place: problem.u, p, Fbar (and phi, Hbar) move to the converged state.
 
@@ -603,16 +665,13 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     t0 = time.perf_counter()
     free = problem.free
     given = ~free
-    # rounding floor: the stiffest phase's stress is only known to eps * its modulus
-    floor = 50.0 * np.finfo(float).eps * problem.model.max_modulus / problem.mu0
-    tol = max(opts.tol, floor)
-    stats = {"newton": 0, "krylov": 0, "residual": [], "linear_rtol": []}
+    stats = {"newton": 0, "krylov": 0, "residual": [], "linear_rtol": [], "floor": 0.0}
     Fbar = problem.Fbar.copy()
     magnetic = problem.has_phi
     H_given = ~problem.H_free if magnetic else np.zeros(3, bool)
     if H_target is None:
         H_target = problem.Hbar if magnetic else np.zeros(3)
-    best = math.inf
+    best = best_J = math.inf
     stalled = 0
     opts.capped, opts.stalled = [], []
     uzawa_prev, omega = None, 1.0  # last multiplier update and its relaxation (Aitken)
@@ -630,9 +689,15 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                                 f"{problem.model.failed_points} points", it)
         MR = problem.metric(R)
         eu, ej, ef, merit = problem.norms(R, MR)
+        # the residual of this state is only known to round-off: no tolerance below that
+        floor = equilibrium_floor(problem)
+        stats["floor"] = max(stats["floor"], floor)
+        tol = max(opts.tol, floor)
         jump = np.where(given, F_target - Fbar, 0.0)
         hjump = np.where(H_given, H_target - problem.Hbar, 0.0) if magnetic else None
         has_jump = bool(np.any(jump != 0.0)) or magnetic and bool(np.any(hjump != 0.0))
+        if not has_jump:  # the start state of a load jump is not a state of this increment
+            best_J = min(best_J, ej)
         stats["residual"].append((eu, ej, ef))
         if log:
             log(f"  newton {it}: equilibrium {eu:.3e}  |J-1| {ej:.3e}  stress {ef:.3e}"
@@ -669,6 +734,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             stats["time"] = time.perf_counter() - t0
             stats["norms"] = (eu, ej, ef)
             stats["J_raw"] = problem.J_raw
+            stats["floor"] = floor  # the one the accepted state met
             stats["Pbar"] = info["Pbar"]
             stats["Pmech"] = info["Pmech"]
             if magnetic:
@@ -687,10 +753,11 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             stalled += 1
             if stalled >= opts.stagnation:
                 nc = stats.get("negative_curvature", 0)
-                raise NewtonFailure("stagnation", f"Newton stagnated at equilibrium residual {eu:.2e} "
-                                    f"(tolerance {tol:.1e})"
+                msg, hint = stagnation_message(eu, ej, ef, tol, opts, floor, best_J)
+                raise NewtonFailure("stagnation", msg
                                     + (f"; the tangent had negative curvature in {nc} Newton steps (a loss of "
-                                       "stability: buckling, or an increment too large)" if nc else ""), it)
+                                       "stability: buckling, or an increment too large)" if nc else ""), it,
+                                    hint=hint)
         # right-hand side: -R minus the linear response to the remaining prescribed jump
         b = -R
         x_jump = np.zeros(problem.size)

@@ -26,7 +26,7 @@ from ..microstructure.contact import ContactWarning, closest_gap, contact_messag
 from ..preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
-from .increment import CellProblem, NewtonOptions, krylov_hint, newton_solve
+from .increment import CellProblem, NewtonOptions, equilibrium_floor, krylov_hint, newton_solve
 
 logger = logging.getLogger("fftmre")
 
@@ -95,6 +95,10 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         Trilinear voxel elements (default; robust at high contrast) or trigonometric collocation.
     tol : float
         Equilibrium and stress-control tolerance: rms strain of the reference-medium correction (-).
+        An increment converges at ``max(tol, floor)``, the floor being the round-off of the
+        residual at the stress and tangent the state reaches (50 eps max(mu_max, |p|) |F|^2 / mu0,
+        :func:`fftmre.solver.increment.equilibrium_floor`; 8.8e-7 at rest at contrast 8e7):
+        ``result.info["equilibrium_floor"]`` holds, per row, the largest floor that applied.
     tol_J : float
         max |J - 1| in incompressible voxels.
     max_newton, max_krylov : iteration bounds per increment and per Newton step (max_krylov: the
@@ -302,7 +306,8 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     f"set-up {result.info['setup_time']:.2f} s (FFT plans {grid.plan_time:.2f} s)")
     t = float(restart["t"]) if restart is not None else 0.0
     P0 = np.asarray(restart["P_mech"]) if restart is not None else info0["Pmech"] * sigma0
-    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0)),
+    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0),
+                                         floor=equilibrium_floor(problem)),
             units, info0, np.asarray(restart["P"]) if restart is not None else info0["Pbar"] * sigma0)
     here = {"F_start": problem.Fbar.copy(), "P_start": P0.copy(), "k": k_restart}
     result._fields_fn = lambda: _fields(problem, sigma0, phase, units)
@@ -344,7 +349,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
             if k_inc <= k_restart:
                 continue
             t_goal = t0 + dur * i / step.increments
-            agg = dict(newton=0, krylov=0, cutbacks=0, time=0.0)
+            agg = dict(newton=0, krylov=0, cutbacks=0, time=0.0, floor=0.0)
             while t < t_goal - 1e-12 * dur:
                 t_next = min(t + dt_sub, t_goal)
                 frac = (t_next - t0) / dur
@@ -389,8 +394,9 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                     if verbose:
                         logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
                     if dt_sub < dt_nom / 2 ** max_cutbacks:
-                        hint = (krylov_hint(opts.capped, opts.krylov_cap_max, opts.stalled)
-                                + "try smaller increments, a looser tol, or a capped particle stiffness.")
+                        hint = fail.hint or (krylov_hint(opts.capped, opts.krylov_cap_max, opts.stalled)
+                                             + "try smaller increments, a looser tol, or a capped particle "
+                                             "stiffness.")
                         if contact is not None and k_inc >= contact[0]:
                             hint = (f"{contact[1]}: end the load before increment {contact[0]} (smaller "
                                     "increments do not help), or give the particles room (a lower volume "
@@ -410,6 +416,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                 for key in ("newton", "krylov", "time"):
                     agg[key] += st[key]
                 agg["norms"] = st["norms"]
+                agg["floor"] = max(agg["floor"], st["floor"])
                 last_st = st
                 successes += 1
                 if successes >= 2 and dt_sub < dt_nom:
@@ -512,6 +519,7 @@ def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
                cutbacks=agg["cutbacks"], wall_time=agg["time"], max_J_error=agg["norms"][1],
                residual=agg["norms"][0])
     result.info.setdefault("max_J_raw", []).append(float((st or {}).get("J_raw", agg["norms"][1])))
+    result.info.setdefault("equilibrium_floor", []).append(float(agg.get("floor", 0.0)))
     if problem.has_phi and st is not None and "Bbar" in st:
         Fb = problem.Fbar
         J = np.linalg.det(Fb)
