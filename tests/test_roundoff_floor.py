@@ -85,32 +85,39 @@ def test_laminate_normal_compression_8e7_newton_with_exact_linear_solves(monkeyp
     assert res.max_J_error[-1] <= 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="MINRES with the block preconditioner cannot resolve the mean matrix "
-                   "pressure mode that only the stiff layers' in-plane stretch resists (preconditioned "
-                   "eigenvalue ~1.4e-6 against ~1e8): |J-1| stalls at 3.4e-4 in the matrix layers")
-def test_laminate_normal_compression_8e7_closed_form():
+@pytest.mark.parametrize("increments", [1, 2])
+def test_laminate_normal_compression_8e7_closed_form(increments):
+    """MINRES alone stalls here (the matrix's mean pressure is resisted only by the stiff layers'
+    in-plane stretch: a preconditioned eigenvalue ~1.4e-6 against ~1e8); the coarse pressure
+    correction, switched on by that stall, resolves it."""
     mats = _materials()
     rve = fftmre.laminate(0.25, 8, normal=2)
     lam = 0.9
-    res = fftmre.solve(rve, mats, _compression(lam, 1), max_cutbacks=0)
+    res = fftmre.solve(rve, mats, _compression(lam, increments), max_cutbacks=0)
+    assert res.converged and res.n_increments == increments
     assert res.P[-1][2, 2] == pytest.approx(_exact_P33(mats, rve.phase, lam), rel=1e-6)
+    np.testing.assert_allclose(np.diag(res.F[-1])[:2], lam ** -0.5, rtol=1e-8)
+    assert np.abs(res.P[-1] - np.diag(np.diag(res.P[-1]))).max() < 1e-6 * abs(res.P[-1][2, 2])
+    assert res.info["coarse_pressure"] is True
+    assert np.all(res.residual[1:] <= np.asarray(res.info["equilibrium_floor"][1:]))
 
 
-def test_laminate_normal_compression_8e7_no_wrong_state_accepted():
-    """Far from round-off (|J-1| 3e-4, the layers' lateral stresses +-6e6 matrix moduli where the
-    exact ones are 0) a stall is reported, naming the quantity above its tolerance; a converged
-    answer must be the closed form."""
+def test_laminate_normal_compression_8e7_stalls_without_coarse_pressure(monkeypatch):
+    """The stall the coarse correction mends is reported, not accepted: far from round-off (|J-1|
+    ~3e-4 in the matrix layers, their lateral stresses ~ +-6e6 matrix moduli where the exact ones
+    are 0), the message names |J-1| above tol_J."""
+    orig = increment.NewtonOptions.__init__
+    monkeypatch.setattr(increment.NewtonOptions, "__init__",
+                        lambda self, *a, **k: orig(self, *a, **{**k, "coarse_pressure": False}))
     mats = _materials()
     rve = fftmre.laminate(0.25, 8, normal=2)
-    lam = 0.9
-    try:
-        res = fftmre.solve(rve, mats, _compression(lam, 1), max_cutbacks=0)
-    except fftmre.ConvergenceError as e:
-        assert e.reason == "stagnation"
-        assert "|J-1|" in str(e).split("; met:")[0].split("tolerance:")[1]
-        assert e.result.n_increments == 0
-        return
-    assert res.P[-1][2, 2] == pytest.approx(_exact_P33(mats, rve.phase, lam), rel=1e-6)
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, mats, _compression(0.9, 1), max_cutbacks=0)
+    assert err.value.reason == "stagnation"
+    unmet = str(err.value).split("above tolerance: ")[1].split("; met:")[0]
+    J = float(re.search(r"\|J-1\| ([0-9.e+-]+) \(tol_J", unmet).group(1))
+    assert J > 1e-5
+    assert err.value.result.n_increments == 0
 
 
 @pytest.mark.parametrize("n, lam", [(8, 0.8), (12, 0.9)])

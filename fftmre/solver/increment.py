@@ -114,6 +114,11 @@ class CellProblem:
                 locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
             self.pfilter = SpuriousPressureFilter(g.shape, exclude=locked)
         self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
+        # coarse pressure correction (coarse_pressure): voxels of each incompressible phase, and the
+        # inverse of the Schur complement on their uniform pressures (None: off)
+        self._coarse_vox = [vox for _, mat, vox, _ in model.phases if mat.incompressible and len(vox)]
+        self._coarse_C = None
+        self.coarse_on = False
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
 
     def use_particle_split(self, on=True):
@@ -354,7 +359,75 @@ class CellProblem:
 
     def metric(self, r, out=None):
         """The block-diagonal preconditioner M0 r, which defines the Newton norms (:meth:`norms`)."""
-        return self._block_preconditioner(r, out)
+        return self._block_preconditioner(r, out, coarse=False)
+
+    @property
+    def coarse_applicable(self):
+        """Whether :meth:`coarse_pressure` can act: mechanics with pressure unknowns (mixed), free
+        Fbar components (otherwise the uniform pressure is the gauge) and no field (whose potential
+        makes the displacement block indefinite)."""
+        return self.has_p and not self.has_phi and not self.gauge and bool(self._coarse_vox)
+
+    def coarse_pressure(self, maxiter=50, log=None):
+        """Add to the Krylov preconditioner's pressure block the exact inverse of the Schur complement
+        on the uniform pressure of each incompressible phase, at the current linearization:
+
+            M_p = D^-1 + Z (Z^T S Z)^-1 Z^T,   S = B A^-1 B^T,
+
+        Z the phase indicators, A the (u, Fbar) block, B the pressure rows. The local scaling D^-1 sees
+        each voxel's own stiffness; a phase's mean pressure may be resisted instead by a stiffer
+        phase: in an incompressible laminate at contrast 8e7 compressed normal to its layers the
+        matrix's mean pressure can change its volume only by stretching the stiff layers in plane
+        (the lateral stretch is shared), and Z^T S Z is 1e-6 of what D^-1 assumes. That one isolated
+        eigenvalue, 1e-14 of the largest, is beyond any Krylov method in float64 (MINRES stalls at
+        the start residual, and |J - 1| with it); with the coarse term it is O(1) (8^3, 8e7:
+        MINRES on the stalled system, 450 iterations and no progress before, 19 to 2e-5 after).
+        Costs one CG solve on A per phase (a few iterations unless the phases interlock), so it is
+        switched on only after a Krylov solve that made no progress (:func:`newton_solve`) and
+        updated at every Newton step from then on. The Newton norms (:meth:`metric`) do not use it.
+        Returns whether the correction is in force."""
+        self._coarse_C = None
+        if not self.coarse_applicable:
+            return False
+        s1 = self.slices[1]
+
+        def A_q(v):
+            x = v.copy()
+            x[s1] = 0.0
+            y = self.apply(x)
+            y[s1] = 0.0
+            return y
+
+        def M_q(r):
+            x = r.copy()
+            x[s1] = 0.0
+            z = self._block_preconditioner(x, coarse=False)
+            z[s1] = 0.0
+            return z
+
+        k = len(self._coarse_vox)
+        g, y = [], []
+        for vox in self._coarse_vox:
+            x = np.zeros(self.size)
+            x[s1][vox] = 1.0
+            gi = self.apply(x)
+            gi[s1] = 0.0
+            yi, info = cg(A_q, gi, M_q, rtol=1e-6, maxiter=maxiter)
+            if info.breakdown or not np.all(np.isfinite(yi)):
+                if log:
+                    log(f"    coarse pressure: CG on the displacement block failed ({info.breakdown or 'non-finite'})")
+                return False
+            g.append(gi)
+            y.append(yi)
+        Sc = np.array([[float(g[i] @ y[j]) for j in range(k)] for i in range(k)])
+        Sc = 0.5 * (Sc + Sc.T)
+        w, V = np.linalg.eigh(Sc)
+        if not np.all(np.isfinite(w)) or w.min() <= 1e-12 * max(w.max(), 0.0):
+            return False
+        self._coarse_C = (V / w) @ V.T
+        if log:
+            log(f"    coarse pressure: Schur complement of the phases' mean pressures {np.diag(Sc)}")
+        return True
 
     def apply_preconditioner(self, r, out=None):
         """M r for the Krylov solver (into ``out`` if given, which must not be ``r``): the block-diagonal
@@ -386,7 +459,7 @@ class CellProblem:
             sp.add_affine(G.reshape(3, 3), zu)
         return z
 
-    def _block_preconditioner(self, r, out=None, pdiag=None):
+    def _block_preconditioner(self, r, out=None, pdiag=None, coarse=True):
         s = self.slices
         z = np.empty_like(r) if out is None else out
         zu = z[s[0]].reshape(3, *self.grid.shape)
@@ -401,6 +474,11 @@ class CellProblem:
                 self.pfilter.correct(self.precond.pdiag if pdiag is None else pdiag, r[s[1]], z[s[1]])
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure
                 z[s[1]] -= z[s[1]].mean()
+            if coarse and self._coarse_C is not None:
+                rp, zp = r[s[1]], z[s[1]]
+                t = self._coarse_C @ np.array([rp[vox].sum() for vox in self._coarse_vox])
+                for vox, ti in zip(self._coarse_vox, t):
+                    zp[vox] += ti
         z[s[2]] = self.Cff_inv @ r[s[2]]
         if self.has_phi:
             self.mprecond.apply(r[s[3]], self.zphi)
@@ -491,8 +569,10 @@ class NewtonOptions:
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
                  coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True,
-                 krylov_growth=4.0, uzawa_aitken=True):
+                 krylov_growth=4.0, uzawa_aitken=True, coarse_pressure=True):
         self.tol = float(tol)
+        # switch the coarse pressure correction on after a Krylov solve without progress (CellProblem.coarse_pressure)
+        self.coarse_pressure = bool(coarse_pressure)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
         self.krylov_tol_max = float(krylov_tol_max)
@@ -539,6 +619,7 @@ class NewtonOptions:
 # 2000 in 20 / 16222); one that did not (MINRES stalled at 0.92-0.96 on near-contact and sub-voxel
 # gaps, bench/STABILITY.md) would only spend the longer bound to the same end
 KRYLOV_PROGRESS = 0.9
+COARSE_ETA = 1e-6
 
 
 def _raise_krylov_cap(opts, kinfo, log=None):
@@ -654,6 +735,10 @@ def stagnation_message(eu, ej, ef, tol, opts, floor, best_J):
     return msg, hint
 
 
+class _CoarseRestart(Exception):
+    """The coarse pressure correction was switched on: start the increment again (newton_solve)."""
+
+
 def newton_solve(problem, F_target, opts, log=None, H_target=None):
     """Solve one increment in place: problem.u, p, Fbar (and phi, Hbar) move to the converged state.
 
@@ -662,6 +747,25 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     the components that are not free (magnetic problems only). Returns a stats dict; raises
     NewtonFailure.
     """
+    t0 = time.perf_counter()
+    u0, p0 = problem.u.copy(), problem.p.copy()
+    spent = 0
+    while True:
+        try:
+            stats = _newton_attempt(problem, F_target, opts, log, H_target)
+        except _CoarseRestart as restart:
+            problem.u[...], problem.p[...] = u0, p0
+            spent += restart.args[0]
+            continue
+        stats["krylov"] += spent
+        stats["time"] = time.perf_counter() - t0
+        if problem.coarse_on:
+            stats["coarse_pressure"] = True
+        return stats
+
+
+def _newton_attempt(problem, F_target, opts, log=None, H_target=None):
+    """The Newton iterations of :func:`newton_solve` from the current state."""
     t0 = time.perf_counter()
     free = problem.free
     given = ~free
@@ -785,6 +889,8 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         cap = min(opts.krylov_tol_max, opts.retry_krylov_tol_max) if opts.retry else opts.krylov_tol_max
         target = max(0.1 * tol, min(cap * e_ref, opts.forcing_power_coef * e_ref ** opts.forcing_power))
         eta = min(0.5, target / max(eb, 1e-300))
+        if problem.coarse_on:
+            eta = min(eta, COARSE_ETA)
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
         kw = {"truncate": True} if krylov is cg else {"restart": opts.restart(problem.size)} if krylov is gmres else {}
         A_op, M_op, N_op = problem.apply, problem.apply_preconditioner, problem.metric
@@ -796,10 +902,29 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             A_op = _masked(problem.apply, keep)
             M_op = _masked(problem.apply_preconditioner, keep)
             N_op = _masked(problem.metric, keep)
+        coarse_ok = krylov is minres and opts.coarse_pressure and problem.coarse_applicable and opts.coupling == "monolithic"
+        if problem.coarse_on and coarse_ok:
+            problem.coarse_pressure(log=log)  # at this Newton step's linearization
         if problem.split is None:
+            # with the coarse pressure term, in its norm: there the mean-pressure residual weighs what
+            # its (small) Schur complement says, so that the step resolves it before the iterate drifts
             dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.krylov_cap, **kw)
         else:
             dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
+        reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
+        if (coarse_ok and not problem.coarse_on and not kinfo.converged and not kinfo.negative_curvature
+                and not reached <= KRYLOV_PROGRESS):
+            # no progress at all: a near-singular mean-pressure mode (coarse_pressure)? The iterate has
+            # drifted along it already (an error the residual barely sees, and Newton's quadratic
+            # terms along it are large): start the increment again with the correction in force
+            stats["krylov"] += kinfo.iterations
+            problem.coarse_on = problem.coarse_pressure(log=log)
+            if log:
+                log(f"    krylov: {kinfo.iterations} iterations without progress ({reached:.1e}); "
+                    + ("the increment starts again with the coarse pressure correction" if problem.coarse_on
+                       else "the coarse pressure correction does not apply"))
+            if problem.coarse_on:
+                raise _CoarseRestart(stats["krylov"])
         if kinfo.negative_curvature:
             stats["negative_curvature"] = stats.get("negative_curvature", 0) + 1
         stats["krylov"] += kinfo.iterations

@@ -100,7 +100,11 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         :func:`fftmre.solver.increment.equilibrium_floor`; 8.8e-7 at rest at contrast 8e7):
         ``result.info["equilibrium_floor"]`` holds, per row, the largest floor that applied.
     tol_J : float
-        max |J - 1| in incompressible voxels.
+        max |J - 1| in incompressible voxels. A MINRES solve that makes no progress at all switches
+        on a coarse correction of the phases' mean pressures in the preconditioner for the rest of
+        the solve and starts its increment again (``result.info["coarse_pressure"]``; e.g. an
+        incompressible laminate at contrast 8e7 compressed normal to its layers, where the stiff
+        layers alone resist the matrix's mean pressure; :meth:`fftmre.solver.increment.CellProblem.coarse_pressure`).
     max_newton, max_krylov : iteration bounds per increment and per Newton step (max_krylov: the
         starting bound, see ``krylov_growth``).
     krylov_growth : float >= 1 (default 4)
@@ -292,6 +296,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         "pressure_filter": problem.pfilter is not None,
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
+        "coarse_pressure": False,
     }
     units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
     n_total = sum(s.increments for s in steps)
@@ -409,6 +414,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                                        f"{max_cutbacks} cut-backs: {fail.message}", hint) from None
                     continue
                 result.info["krylov_cap"] = opts.krylov_cap
+                result.info["coarse_pressure"] = problem.coarse_on
                 t = t_next
                 model.accept()
                 if t >= t_goal - 1e-12 * dur:

@@ -23,8 +23,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 
 def _floor(materials, rve):
-    """The solver's rounding floor on the equilibrium tolerance (increment.newton_solve): 50 eps
-    times the stiffest present phase's rest modulus over the softest's."""
+    """The solver's rounding floor on the equilibrium tolerance at rest (increment.equilibrium_floor):
+    50 eps times the stiffest present phase's rest modulus over the softest's."""
     present = np.unique(rve.phase)
     mod = [materials[i].mu + materials[i].mu_v for i in present]
     return 50.0 * np.finfo(float).eps * max(mod) / min(mod)
@@ -69,8 +69,11 @@ def test_hard_case_converges_or_fails_documented(name):
         assert err.iteration is None or 0 <= err.iteration <= opts["max_newton"]
         if err.voxel is not None:
             assert len(err.voxel) == 3 and all(0 <= v < n for v, n in zip(err.voxel, rve.shape))
-    # every accepted increment met the tolerances
-    tol = max(opts["tol"], _floor(materials, rve)) * (1 + 1e-9)
+    # every accepted increment met the tolerances: tol, or the round-off floor that applied, which
+    # is never below the stiffest modulus's (its value at rest)
+    floor = np.asarray(res.info["equilibrium_floor"])
+    assert np.all(floor >= _floor(materials, rve) * (1 - 1e-9)), floor
+    tol = np.maximum(opts["tol"], floor[1:]) * (1 + 1e-9)
     assert np.all(res.residual[1:] <= tol), res.residual
     assert np.all(res.max_J_error[1:] <= opts["tol_J"] * (1 + 1e-9)), res.max_J_error
 
