@@ -380,11 +380,15 @@ class CellProblem:
         matrix's mean pressure can change its volume only by stretching the stiff layers in plane
         (the lateral stretch is shared), and Z^T S Z is 1e-6 of what D^-1 assumes. That one isolated
         eigenvalue, 1e-14 of the largest, is beyond any Krylov method in float64 (MINRES stalls at
-        the start residual, and |J - 1| with it); with the coarse term it is O(1) (8^3, 8e7:
-        MINRES on the stalled system, 450 iterations and no progress before, 19 to 2e-5 after).
+        the start residual, and |J - 1| with it); with the coarse term it is gone (a 4x4x8 such
+        laminate compressed to F33 = 0.9, the stalled Newton system: MINRES 450 iterations without
+        progress before, 19 iterations to 2e-5 after).
         Costs one CG solve on A per phase (a few iterations unless the phases interlock), so it is
         switched on only after a Krylov solve that made no progress (:func:`newton_solve`) and
-        updated at every Newton step from then on. The Newton norms (:meth:`metric`) do not use it.
+        updated at every Newton step from then on; those steps' Krylov solves then go to COARSE_ETA,
+        since an inexact step leaves the iterate off along the mode, where Newton's quadratic terms are
+        large (the same laminate in two increments stalls again in the second with the usual forcing,
+        converges in 4 Newton steps with COARSE_ETA). The Newton norms (:meth:`metric`) do not use it.
         Returns whether the correction is in force."""
         self._coarse_C = None
         if not self.coarse_applicable:
