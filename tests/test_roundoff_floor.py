@@ -127,6 +127,7 @@ def test_column_compressed_along_axis_8e7(n, lam):
     phase = _column(n)
     res = fftmre.solve(phase, mats, _compression(lam, 2))
     assert res.converged and res.n_increments == 2
+    assert res.info["coarse_pressure"] is False  # the matrix deforms around the column: no mode to mend
     assert res.P[-1][2, 2] == pytest.approx(_exact_P33(mats, phase, lam), rel=1e-6)
     np.testing.assert_allclose(np.diag(res.F[-1])[:2], lam ** -0.5, rtol=1e-8)
     floor = np.asarray(res.info["equilibrium_floor"])

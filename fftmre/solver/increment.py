@@ -389,7 +389,8 @@ class CellProblem:
         since an inexact step leaves the iterate off along the mode, where Newton's quadratic terms are
         large (the same laminate in two increments stalls again in the second with the usual forcing,
         converges in 4 Newton steps with COARSE_ETA). The Newton norms (:meth:`metric`) do not use it.
-        Returns whether the correction is in force."""
+        Returns whether the correction is in force: only where a mean-pressure mode is near-singular
+        (COARSE_RATIO)."""
         self._coarse_C = None
         if not self.coarse_applicable:
             return False
@@ -428,9 +429,15 @@ class CellProblem:
         w, V = np.linalg.eigh(Sc)
         if not np.all(np.isfinite(w)) or w.min() <= 1e-12 * max(w.max(), 0.0):
             return False
-        self._coarse_C = (V / w) @ V.T
+        # what the local scaling assumes on the same modes: Z^T diag(1/pdiag) Z; their ratio is the
+        # preconditioned eigenvalue of each mean-pressure mode
+        d = np.array([float((1.0 / self.precond.pdiag.ravel()[vox]).sum()) for vox in self._coarse_vox])
+        ratio = float(np.linalg.eigvalsh(Sc / np.sqrt(np.outer(d, d))).min())
         if log:
-            log(f"    coarse pressure: Schur complement of the phases' mean pressures {np.diag(Sc)}")
+            log(f"    coarse pressure: the phases' mean pressures at {ratio:.1e} of the local scaling")
+        if not ratio < COARSE_RATIO:  # no near-singular mean-pressure mode: nothing to mend
+            return False
+        self._coarse_C = (V / w) @ V.T
         return True
 
     def apply_preconditioner(self, r, out=None):
@@ -623,6 +630,11 @@ class NewtonOptions:
 # 2000 in 20 / 16222); one that did not (MINRES stalled at 0.92-0.96 on near-contact and sub-voxel
 # gaps, bench/STABILITY.md) would only spend the longer bound to the same end
 KRYLOV_PROGRESS = 0.9
+# coarse pressure correction (CellProblem.coarse_pressure): in force when a phase's mean pressure sits
+# below COARSE_RATIO of the local scaling's estimate (1.4e-6 in the laminate at 8e7 compressed normal
+# to its layers; O(0.1-1) where the matrix can deform around the particles), and the linear
+# tolerance of the Newton steps while it is
+COARSE_RATIO = 1e-3
 COARSE_ETA = 1e-6
 
 
@@ -753,23 +765,20 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     """
     t0 = time.perf_counter()
     u0, p0 = problem.u.copy(), problem.p.copy()
-    spent = 0
-    while True:
-        try:
-            stats = _newton_attempt(problem, F_target, opts, log, H_target)
-        except _CoarseRestart as restart:
-            problem.u[...], problem.p[...] = u0, p0
-            spent += restart.args[0]
-            continue
-        stats["krylov"] += spent
-        stats["time"] = time.perf_counter() - t0
-        if problem.coarse_on:
-            stats["coarse_pressure"] = True
-        return stats
+    try:
+        return _newton_attempt(problem, F_target, opts, log, H_target, may_restart=True)
+    except _CoarseRestart as restart:  # once: the correction stays in force from here on
+        problem.u[...], problem.p[...] = u0, p0
+        spent = restart.args[0]
+    stats = _newton_attempt(problem, F_target, opts, log, H_target, may_restart=False)
+    stats["krylov"] += spent
+    stats["time"] = time.perf_counter() - t0
+    return stats
 
 
-def _newton_attempt(problem, F_target, opts, log=None, H_target=None):
-    """The Newton iterations of :func:`newton_solve` from the current state."""
+def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restart=False):
+    """The Newton iterations of :func:`newton_solve` from the current state; raises _CoarseRestart
+    (if ``may_restart``) when a stalled Krylov solve switches the coarse pressure correction on."""
     t0 = time.perf_counter()
     free = problem.free
     given = ~free
@@ -893,8 +902,6 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None):
         cap = min(opts.krylov_tol_max, opts.retry_krylov_tol_max) if opts.retry else opts.krylov_tol_max
         target = max(0.1 * tol, min(cap * e_ref, opts.forcing_power_coef * e_ref ** opts.forcing_power))
         eta = min(0.5, target / max(eb, 1e-300))
-        if problem.coarse_on:
-            eta = min(eta, COARSE_ETA)
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
         kw = {"truncate": True} if krylov is cg else {"restart": opts.restart(problem.size)} if krylov is gmres else {}
         A_op, M_op, N_op = problem.apply, problem.apply_preconditioner, problem.metric
@@ -906,9 +913,14 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None):
             A_op = _masked(problem.apply, keep)
             M_op = _masked(problem.apply_preconditioner, keep)
             N_op = _masked(problem.metric, keep)
-        coarse_ok = krylov is minres and opts.coarse_pressure and problem.coarse_applicable and opts.coupling == "monolithic"
-        if problem.coarse_on and coarse_ok:
-            problem.coarse_pressure(log=log)  # at this Newton step's linearization
+        coarse_ok = krylov is minres and opts.coarse_pressure and problem.coarse_applicable
+        if problem.coarse_on:
+            # at this Newton step's linearization; off again once no mean-pressure mode needs it
+            problem.coarse_on = coarse_ok and problem.coarse_pressure(log=log)
+            if not problem.coarse_on:
+                problem._coarse_C = None
+            else:
+                eta = min(eta, COARSE_ETA)
         if problem.split is None:
             # with the coarse pressure term, in its norm: there the mean-pressure residual weighs what
             # its (small) Schur complement says, so that the step resolves it before the iterate drifts
@@ -916,8 +928,8 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None):
         else:
             dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
         reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
-        if (coarse_ok and not problem.coarse_on and not kinfo.converged and not kinfo.negative_curvature
-                and not reached <= KRYLOV_PROGRESS):
+        if (may_restart and coarse_ok and not problem.coarse_on and not kinfo.converged
+                and not kinfo.negative_curvature and not reached <= KRYLOV_PROGRESS):
             # no progress at all: a near-singular mean-pressure mode (coarse_pressure)? The iterate has
             # drifted along it already (an error the residual barely sees, and Newton's quadratic
             # terms along it are large): start the increment again with the correction in force
