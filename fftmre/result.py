@@ -28,7 +28,9 @@ class Result:
     converged : bool, False if the solve stopped early (then ``error`` says why)
     info : dict, solver set-up (discretization, active physics, plan and compile times, whether the
         pressure filter ran: ``info["pressure_filter"]``, the increment at which near-rigid particles
-        would touch if they moved affinely: ``info["contact_increment"]``, ...)
+        would touch if they moved affinely: ``info["contact_increment"]``, the round-off floor of the
+        equilibrium tolerance that applied per row: ``info["equilibrium_floor"]``, whether the coarse
+        pressure correction was in force at the end: ``info["coarse_pressure"]``, ...)
     """
 
     time: list = field(default_factory=list)
