@@ -114,6 +114,11 @@ class CellProblem:
                 locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
             self.pfilter = SpuriousPressureFilter(g.shape, exclude=locked)
         self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
+        # coarse pressure correction (coarse_pressure): voxels of each incompressible phase, and the
+        # inverse of the Schur complement on their uniform pressures (None: off)
+        self._coarse_vox = [vox for _, mat, vox, _ in model.phases if mat.incompressible and len(vox)]
+        self._coarse_C = None
+        self.coarse_on = False
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
 
     def use_particle_split(self, on=True):
@@ -354,7 +359,86 @@ class CellProblem:
 
     def metric(self, r, out=None):
         """The block-diagonal preconditioner M0 r, which defines the Newton norms (:meth:`norms`)."""
-        return self._block_preconditioner(r, out)
+        return self._block_preconditioner(r, out, coarse=False)
+
+    @property
+    def coarse_applicable(self):
+        """Whether :meth:`coarse_pressure` can act: mechanics with pressure unknowns (mixed), free
+        Fbar components (otherwise the uniform pressure is the gauge) and no field (whose potential
+        makes the displacement block indefinite)."""
+        return self.has_p and not self.has_phi and not self.gauge and bool(self._coarse_vox)
+
+    def coarse_pressure(self, maxiter=50, log=None):
+        """Add to the Krylov preconditioner's pressure block the exact inverse of the Schur complement
+        on the uniform pressure of each incompressible phase, at the current linearization:
+
+            M_p = D^-1 + Z (Z^T S Z)^-1 Z^T,   S = B A^-1 B^T,
+
+        Z the phase indicators, A the (u, Fbar) block, B the pressure rows. The local scaling D^-1 sees
+        each voxel's own stiffness; a phase's mean pressure may be resisted instead by a stiffer
+        phase: in an incompressible laminate at contrast 8e7 compressed normal to its layers the
+        matrix's mean pressure can change its volume only by stretching the stiff layers in plane
+        (the lateral stretch is shared), and Z^T S Z is 1e-6 of what D^-1 assumes. That one isolated
+        eigenvalue, 1e-14 of the largest, is beyond any Krylov method in float64 (MINRES stalls at
+        the start residual, and |J - 1| with it); with the coarse term it is gone (a 4x4x8 such
+        laminate compressed to F33 = 0.9, the stalled Newton system: MINRES 450 iterations without
+        progress before, 19 iterations to 2e-5 after).
+        Costs one CG solve on A per phase (a few iterations unless the phases interlock), so it is
+        switched on only after a Krylov solve that made no progress (:func:`newton_solve`) and
+        updated at every Newton step from then on; those steps' Krylov solves then go to COARSE_ETA,
+        since an inexact step leaves the iterate off along the mode, where Newton's quadratic terms are
+        large (the same laminate in two increments stalls again in the second with the usual forcing,
+        converges in 4 Newton steps with COARSE_ETA). The Newton norms (:meth:`metric`) do not use it.
+        Returns whether the correction is in force: only where a mean-pressure mode is near-singular
+        (COARSE_RATIO)."""
+        self._coarse_C = None
+        if not self.coarse_applicable:
+            return False
+        s1 = self.slices[1]
+
+        def A_q(v):
+            x = v.copy()
+            x[s1] = 0.0
+            y = self.apply(x)
+            y[s1] = 0.0
+            return y
+
+        def M_q(r):
+            x = r.copy()
+            x[s1] = 0.0
+            z = self._block_preconditioner(x, coarse=False)
+            z[s1] = 0.0
+            return z
+
+        k = len(self._coarse_vox)
+        g, y = [], []
+        for vox in self._coarse_vox:
+            x = np.zeros(self.size)
+            x[s1][vox] = 1.0
+            gi = self.apply(x)
+            gi[s1] = 0.0
+            yi, info = cg(A_q, gi, M_q, rtol=1e-6, maxiter=maxiter)
+            if info.breakdown or not np.all(np.isfinite(yi)):
+                if log:
+                    log(f"    coarse pressure: CG on the displacement block failed ({info.breakdown or 'non-finite'})")
+                return False
+            g.append(gi)
+            y.append(yi)
+        Sc = np.array([[float(g[i] @ y[j]) for j in range(k)] for i in range(k)])
+        Sc = 0.5 * (Sc + Sc.T)
+        w, V = np.linalg.eigh(Sc)
+        if not np.all(np.isfinite(w)) or w.min() <= 1e-12 * max(w.max(), 0.0):
+            return False
+        # what the local scaling assumes on the same modes: Z^T diag(1/pdiag) Z; their ratio is the
+        # preconditioned eigenvalue of each mean-pressure mode
+        d = np.array([float((1.0 / self.precond.pdiag.ravel()[vox]).sum()) for vox in self._coarse_vox])
+        ratio = float(np.linalg.eigvalsh(Sc / np.sqrt(np.outer(d, d))).min())
+        if log:
+            log(f"    coarse pressure: the phases' mean pressures at {ratio:.1e} of the local scaling")
+        if not ratio < COARSE_RATIO:  # no near-singular mean-pressure mode: nothing to mend
+            return False
+        self._coarse_C = (V / w) @ V.T
+        return True
 
     def apply_preconditioner(self, r, out=None):
         """M r for the Krylov solver (into ``out`` if given, which must not be ``r``): the block-diagonal
@@ -386,7 +470,7 @@ class CellProblem:
             sp.add_affine(G.reshape(3, 3), zu)
         return z
 
-    def _block_preconditioner(self, r, out=None, pdiag=None):
+    def _block_preconditioner(self, r, out=None, pdiag=None, coarse=True):
         s = self.slices
         z = np.empty_like(r) if out is None else out
         zu = z[s[0]].reshape(3, *self.grid.shape)
@@ -401,6 +485,11 @@ class CellProblem:
                 self.pfilter.correct(self.precond.pdiag if pdiag is None else pdiag, r[s[1]], z[s[1]])
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure
                 z[s[1]] -= z[s[1]].mean()
+            if coarse and self._coarse_C is not None:
+                rp, zp = r[s[1]], z[s[1]]
+                t = self._coarse_C @ np.array([rp[vox].sum() for vox in self._coarse_vox])
+                for vox, ti in zip(self._coarse_vox, t):
+                    zp[vox] += ti
         z[s[2]] = self.Cff_inv @ r[s[2]]
         if self.has_phi:
             self.mprecond.apply(r[s[3]], self.zphi)
@@ -491,8 +580,10 @@ class NewtonOptions:
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
                  coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True,
-                 krylov_growth=4.0, uzawa_aitken=True):
+                 krylov_growth=4.0, uzawa_aitken=True, coarse_pressure=True):
         self.tol = float(tol)
+        # switch the coarse pressure correction on after a Krylov solve without progress (CellProblem.coarse_pressure)
+        self.coarse_pressure = bool(coarse_pressure)
         self.tol_J = float(tol_J)
         self.max_newton = int(max_newton)
         self.krylov_tol_max = float(krylov_tol_max)
@@ -539,6 +630,12 @@ class NewtonOptions:
 # 2000 in 20 / 16222); one that did not (MINRES stalled at 0.92-0.96 on near-contact and sub-voxel
 # gaps, bench/STABILITY.md) would only spend the longer bound to the same end
 KRYLOV_PROGRESS = 0.9
+# coarse pressure correction (CellProblem.coarse_pressure): in force when a phase's mean pressure sits
+# below COARSE_RATIO of the local scaling's estimate (1.4e-6 in the laminate at 8e7 compressed normal
+# to its layers; O(0.1-1) where the matrix can deform around the particles), and the linear
+# tolerance of the Newton steps while it is
+COARSE_RATIO = 1e-3
+COARSE_ETA = 1e-6
 
 
 def _raise_krylov_cap(opts, kinfo, log=None):
@@ -592,6 +689,72 @@ def _worst_voxel(problem, values):
     return tuple(int(v) for v in np.unravel_index(i, problem.grid.shape))
 
 
+# safety factor of the round-off floor over the estimate c ~ 1 of equilibrium_floor
+ROUNDOFF_FACTOR = 50.0
+
+
+def equilibrium_floor(problem):
+    """The round-off floor of the equilibrium and stress-control norms at the last evaluated state
+    (dimensionless, the units of ``tol``); ``newton_solve`` uses ``max(tol, floor)``.
+
+    The exact discrete solution, stored and evaluated in float64, does not give R = 0. Its state
+    (u, p, Fbar) is only known to relative round-off eps ~ 2.2e-16, and each stress component is
+    a sum of terms whose size is that of the stress and of the tangent reached, not of the
+    result (at 8e7, P11 = 0 in a compressed stiff layer is the difference of two terms ~ 1e8
+    matrix moduli): an error eps |F| in F changes P by eps C |F|, C ~ mu_max (1 + |F|^2); the
+    pressure term p J F^-T is rounded to eps |p| |F|^2; and so to the largest of
+
+        T = max(mu_max, max|p|) * max(1, max|F|)^2,  max|P|
+
+    per point. These errors are uncorrelated from point to point. G^T (w P) gathers them into
+    nodal forces of the same size, and the Newton norm (:meth:`CellProblem.norms`, the reference
+    Green operator of modulus mu0, divided by N mu0) of such a white noise is sqrt(g) eps T / mu0
+    with g ~ 0.25 the lattice Green function at the origin (the N and sqrt(N) cancel: the norm is
+    an rms). The stress-control norm |<P> - P_target| / mu0 is smaller, eps T / mu0 / sqrt(N).
+
+        floor = ROUNDOFF_FACTOR * eps * T / mu0
+
+    with the factor 50 covering the sums of a few dozen terms per node (8 elements x their
+    points) and their non-random part. At rest T = mu_max, the stiffest phase's modulus; it grows
+    with the stretch and the pressure the load forces on the stiff phase."""
+    eps = np.finfo(float).eps
+    F = problem.F
+    fmax = max(1.0, float(np.abs(F).max()))
+    pmax = float(np.abs(problem.p).max()) if problem.p.size else 0.0
+    T = max(problem.model.max_modulus, pmax) * fmax * fmax
+    T = max(T, float(np.abs(problem.P).max()))
+    return ROUNDOFF_FACTOR * eps * T / problem.mu0
+
+
+def stagnation_message(eu, ej, ef, tol, opts, floor, best_J):
+    """Why a stalled Newton solve failed: (message, hint). The message names each quantity that did
+    not meet its tolerance, with its value and its tolerance; the hint (or None) says what to change
+    when that is not a smaller increment."""
+    unmet, met = [], []
+    (unmet if eu > tol else met).append(f"equilibrium residual {eu:.2e} (tolerance {tol:.1e})")
+    (unmet if ej > opts.tol_J else met).append(f"|J-1| {ej:.2e} (tol_J {opts.tol_J:.1e})")
+    if ef:
+        (unmet if ef > tol else met).append(f"stress-control residual {ef:.2e} (tolerance {tol:.1e})")
+    msg = "Newton stagnated above tolerance: " + ", ".join(unmet)
+    if tol == floor and tol > opts.tol and (eu > tol or ef > tol):
+        msg += (f" (the equilibrium tolerance is the round-off floor of the stress and tangent reached, "
+                f"above tol = {opts.tol:.1e})")
+    if met:
+        msg += "; met: " + ", ".join(met)
+    hint = None
+    if ej > opts.tol_J and eu <= tol and ef <= tol:
+        # equilibrium reached and J stopped moving: the constraint asks for more than the Newton-Krylov
+        # corrections resolve on this grid and contrast (J itself is computed to ~1e-15)
+        msg += (f"; |J-1| did not go below {best_J:.1e} in this attempt: tol_J = {opts.tol_J:.1e} is below what "
+                "the solve reaches on this grid and contrast")
+        hint = f"raise tol_J above {best_J:.1e}, or soften the stiffest phase."
+    return msg, hint
+
+
+class _CoarseRestart(Exception):
+    """The coarse pressure correction was switched on: start the increment again (newton_solve)."""
+
+
 def newton_solve(problem, F_target, opts, log=None, H_target=None):
     """Solve one increment in place: problem.u, p, Fbar (and phi, Hbar) move to the converged state.
 
@@ -601,18 +764,31 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     NewtonFailure.
     """
     t0 = time.perf_counter()
+    u0, p0 = problem.u.copy(), problem.p.copy()
+    try:
+        return _newton_attempt(problem, F_target, opts, log, H_target, may_restart=True)
+    except _CoarseRestart as restart:  # once: the correction stays in force from here on
+        problem.u[...], problem.p[...] = u0, p0
+        spent = restart.args[0]
+    stats = _newton_attempt(problem, F_target, opts, log, H_target, may_restart=False)
+    stats["krylov"] += spent
+    stats["time"] = time.perf_counter() - t0
+    return stats
+
+
+def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restart=False):
+    """The Newton iterations of :func:`newton_solve` from the current state; raises _CoarseRestart
+    (if ``may_restart``) when a stalled Krylov solve switches the coarse pressure correction on."""
+    t0 = time.perf_counter()
     free = problem.free
     given = ~free
-    # rounding floor: the stiffest phase's stress is only known to eps * its modulus
-    floor = 50.0 * np.finfo(float).eps * problem.model.max_modulus / problem.mu0
-    tol = max(opts.tol, floor)
-    stats = {"newton": 0, "krylov": 0, "residual": [], "linear_rtol": []}
+    stats = {"newton": 0, "krylov": 0, "residual": [], "linear_rtol": [], "floor": 0.0}
     Fbar = problem.Fbar.copy()
     magnetic = problem.has_phi
     H_given = ~problem.H_free if magnetic else np.zeros(3, bool)
     if H_target is None:
         H_target = problem.Hbar if magnetic else np.zeros(3)
-    best = math.inf
+    best = best_J = math.inf
     stalled = 0
     opts.capped, opts.stalled = [], []
     uzawa_prev, omega = None, 1.0  # last multiplier update and its relaxation (Aitken)
@@ -630,9 +806,15 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                                 f"{problem.model.failed_points} points", it)
         MR = problem.metric(R)
         eu, ej, ef, merit = problem.norms(R, MR)
+        # the residual of this state is only known to round-off: no tolerance below that
+        floor = equilibrium_floor(problem)
+        stats["floor"] = max(stats["floor"], floor)
+        tol = max(opts.tol, floor)
         jump = np.where(given, F_target - Fbar, 0.0)
         hjump = np.where(H_given, H_target - problem.Hbar, 0.0) if magnetic else None
         has_jump = bool(np.any(jump != 0.0)) or magnetic and bool(np.any(hjump != 0.0))
+        if not has_jump:  # the start state of a load jump is not a state of this increment
+            best_J = min(best_J, ej)
         stats["residual"].append((eu, ej, ef))
         if log:
             log(f"  newton {it}: equilibrium {eu:.3e}  |J-1| {ej:.3e}  stress {ef:.3e}"
@@ -669,6 +851,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             stats["time"] = time.perf_counter() - t0
             stats["norms"] = (eu, ej, ef)
             stats["J_raw"] = problem.J_raw
+            stats["floor"] = floor  # the one the accepted state met
             stats["Pbar"] = info["Pbar"]
             stats["Pmech"] = info["Pmech"]
             if magnetic:
@@ -687,10 +870,11 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             stalled += 1
             if stalled >= opts.stagnation:
                 nc = stats.get("negative_curvature", 0)
-                raise NewtonFailure("stagnation", f"Newton stagnated at equilibrium residual {eu:.2e} "
-                                    f"(tolerance {tol:.1e})"
+                msg, hint = stagnation_message(eu, ej, ef, tol, opts, floor, best_J)
+                raise NewtonFailure("stagnation", msg
                                     + (f"; the tangent had negative curvature in {nc} Newton steps (a loss of "
-                                       "stability: buckling, or an increment too large)" if nc else ""), it)
+                                       "stability: buckling, or an increment too large)" if nc else ""), it,
+                                    hint=hint)
         # right-hand side: -R minus the linear response to the remaining prescribed jump
         b = -R
         x_jump = np.zeros(problem.size)
@@ -729,10 +913,34 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             A_op = _masked(problem.apply, keep)
             M_op = _masked(problem.apply_preconditioner, keep)
             N_op = _masked(problem.metric, keep)
+        coarse_ok = krylov is minres and opts.coarse_pressure and problem.coarse_applicable
+        if problem.coarse_on:
+            # at this Newton step's linearization; off again once no mean-pressure mode needs it
+            problem.coarse_on = coarse_ok and problem.coarse_pressure(log=log)
+            if not problem.coarse_on:
+                problem._coarse_C = None
+            else:
+                eta = min(eta, COARSE_ETA)
         if problem.split is None:
+            # with the coarse pressure term, in its norm: there the mean-pressure residual weighs what
+            # its (small) Schur complement says, so that the step resolves it before the iterate drifts
             dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.krylov_cap, **kw)
         else:
             dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
+        reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
+        if (may_restart and coarse_ok and not problem.coarse_on and not kinfo.converged
+                and not kinfo.negative_curvature and not reached <= KRYLOV_PROGRESS):
+            # no progress at all: a near-singular mean-pressure mode (coarse_pressure)? The iterate has
+            # drifted along it already (an error the residual barely sees, and Newton's quadratic
+            # terms along it are large): start the increment again with the correction in force
+            stats["krylov"] += kinfo.iterations
+            problem.coarse_on = problem.coarse_pressure(log=log)
+            if log:
+                log(f"    krylov: {kinfo.iterations} iterations without progress ({reached:.1e}); "
+                    + ("the increment starts again with the coarse pressure correction" if problem.coarse_on
+                       else "the coarse pressure correction does not apply"))
+            if problem.coarse_on:
+                raise _CoarseRestart(stats["krylov"])
         if kinfo.negative_curvature:
             stats["negative_curvature"] = stats.get("negative_curvature", 0) + 1
         stats["krylov"] += kinfo.iterations

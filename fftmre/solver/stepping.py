@@ -23,7 +23,7 @@ from ..microstructure.contact import ContactWarning, closest_gap, contact_messag
 from ..options import validate_options
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure
-from .increment import NewtonOptions, krylov_hint, newton_solve
+from .increment import NewtonOptions, equilibrium_floor, krylov_hint, newton_solve
 
 logger = logging.getLogger("fftmre")
 
@@ -100,8 +100,16 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         Trilinear voxel elements (default; robust at high contrast) or trigonometric collocation.
     tol : float
         Equilibrium and stress-control tolerance: rms strain of the reference-medium correction (-).
+        An increment converges at ``max(tol, floor)``, the floor being the round-off of the
+        residual at the stress and tangent the state reaches (50 eps max(mu_max, |p|) |F|^2 / mu0,
+        :func:`fftmre.solver.increment.equilibrium_floor`; 8.8e-7 at rest at contrast 8e7):
+        ``result.info["equilibrium_floor"]`` holds, per row, the largest floor that applied.
     tol_J : float
-        max |J - 1| in incompressible voxels.
+        max |J - 1| in incompressible voxels. A MINRES solve that makes no progress at all switches
+        on a coarse correction of the phases' mean pressures in the preconditioner for the rest of
+        the solve and starts its increment again (``result.info["coarse_pressure"]``; e.g. an
+        incompressible laminate at contrast 8e7 compressed normal to its layers, where the stiff
+        layers alone resist the matrix's mean pressure; :meth:`fftmre.solver.increment.CellProblem.coarse_pressure`).
     max_newton, max_krylov : iteration bounds per increment and per Newton step (max_krylov: the
         starting bound, see ``krylov_growth``).
     krylov_growth : float >= 1 (default 4)
@@ -261,6 +269,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         "pressure_filter": problem.pfilter is not None,
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
+        "coarse_pressure": False,
     }
     units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
     n_total = sum(s.increments for s in steps)
@@ -275,7 +284,8 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     f"set-up {result.info['setup_time']:.2f} s (FFT plans {grid.plan_time:.2f} s)")
     t = float(restart["t"]) if restart is not None else 0.0
     P0 = np.asarray(restart["P_mech"]) if restart is not None else info0["Pmech"] * sigma0
-    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0)),
+    _record(result, problem, t, P0, dict(newton=0, krylov=0, cutbacks=0, time=0.0, norms=(0.0, 0.0, 0.0),
+                                         floor=equilibrium_floor(problem)),
             units, info0, np.asarray(restart["P"]) if restart is not None else info0["Pbar"] * sigma0)
     here = {"F_start": problem.Fbar.copy(), "P_start": P0.copy(), "k": k_restart}
     result._fields_fn = lambda: _fields(problem, sigma0, phase, units)
@@ -317,7 +327,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
             if k_inc <= k_restart:
                 continue
             t_goal = t0 + dur * i / step.increments
-            agg = dict(newton=0, krylov=0, cutbacks=0, time=0.0)
+            agg = dict(newton=0, krylov=0, cutbacks=0, time=0.0, floor=0.0)
             while t < t_goal - 1e-12 * dur:
                 t_next = min(t + dt_sub, t_goal)
                 frac = (t_next - t0) / dur
@@ -362,8 +372,9 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     if verbose:
                         logger.info(f"increment {k_inc}: {fail.message}; cutting back to dt = {dt_sub:.3g} s")
                     if dt_sub < dt_nom / 2 ** max_cutbacks:
-                        hint = (krylov_hint(opts.capped, opts.krylov_cap_max, opts.stalled)
-                                + "try smaller increments, a looser tol, or a capped particle stiffness.")
+                        hint = fail.hint or (krylov_hint(opts.capped, opts.krylov_cap_max, opts.stalled)
+                                             + "try smaller increments, a looser tol, or a capped particle "
+                                             "stiffness.")
                         if contact is not None and k_inc >= contact[0]:
                             hint = (f"{contact[1]}: end the load before increment {contact[0]} (smaller "
                                     "increments do not help), or give the particles room (a lower volume "
@@ -379,6 +390,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                                        f"{max_cutbacks} cut-backs: {fail.message}; {reach}", hint) from None
                     continue
                 result.info["krylov_cap"] = opts.krylov_cap
+                result.info["coarse_pressure"] = problem.coarse_on
                 t = t_next
                 model.accept()
                 if t >= t_goal - 1e-12 * dur:
@@ -386,6 +398,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 for key in ("newton", "krylov", "time"):
                     agg[key] += st[key]
                 agg["norms"] = st["norms"]
+                agg["floor"] = max(agg["floor"], st["floor"])
                 last_st = st
                 successes += 1
                 if successes >= 2 and dt_sub < dt_nom:
@@ -505,6 +518,7 @@ def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
                cutbacks=agg["cutbacks"], wall_time=agg["time"], max_J_error=agg["norms"][1],
                residual=agg["norms"][0])
     result.info.setdefault("max_J_raw", []).append(float((st or {}).get("J_raw", agg["norms"][1])))
+    result.info.setdefault("equilibrium_floor", []).append(float(agg.get("floor", 0.0)))
     if problem.has_phi and st is not None and "Bbar" in st:
         Fb = problem.Fbar
         J = np.linalg.det(Fb)
