@@ -102,14 +102,14 @@ def deformed_state(kind, n, contrast, log=print):
     pb, given = _build(kind, n, contrast)
     pb.use_particle_split(contrast >= 1e4)  # the faster of the two on a deforming cell
     o = NewtonOptions(tol=1e-8, tol_J=1e-6, max_newton=40, max_krylov=2000)
-    t0, newton, krylov = time.perf_counter(), 0, 0
+    t0, newton, krylov = time.process_time(), 0, 0
     for F33 in np.linspace(1.0, DEFORMED, DEFORM_INCREMENTS + 1)[1:]:
         Fg = np.eye(3)
         Fg[2, 2] = F33
         st = newton_solve(pb, np.where(given, Fg, pb.Fbar), o)
         newton += st["newton"]
         krylov += st["krylov"]
-    sec = time.perf_counter() - t0
+    sec = time.process_time() - t0
     log(f"  state {kind} {n}^3 {contrast:.0e} F33={DEFORMED}: {newton} Newton, {krylov} Krylov, {sec:.0f} s")
     os.makedirs(STATES, exist_ok=True)
     np.savez(path, u=pb.u, p=pb.p, Fbar=pb.Fbar, newton=newton, krylov=krylov, seconds=sec)
@@ -257,7 +257,7 @@ class RigidSpace:
         """The exact coarse space of the rigid unknowns: columns of the displacement block of Z^T A Z
         on them and the Cholesky factor of Ec. Returns seconds spent."""
         from scipy.linalg import cho_factor
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         s = self.sl
         nq = 6 * self.np_
         cols = np.zeros((self.size, nq))
@@ -274,7 +274,7 @@ class RigidSpace:
         self.Ec_eigs = (float(ev.min()), float(ev.max()))
         self._cols = cols
         self._cho = cho_factor(Ec)
-        return time.perf_counter() - t0
+        return time.process_time() - t0
 
     def _Qsolve(self, v):
         from scipy.linalg import cho_solve
@@ -311,11 +311,19 @@ def _minres_to(A, b, M, N, target, maxiter):
     from fftmre.solver.krylov import minres
     nb = math.sqrt(max(float(b @ N(b)), 0.0))
     eta = target / max(nb, 1e-300)
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # one thread: CPU time is what a quiet machine's wall time would be
     if eta >= 1.0:
         return np.zeros_like(b), None, 0.0
     x, info = _solve_in_metric(minres, A, b, M, N, eta, maxiter, {}, fallback=0)
-    return x, info, time.perf_counter() - t0
+    return x, info, time.process_time() - t0
+
+
+def _ritz(A, b, M, iterations):
+    """(min |theta|, max |theta|, distinct negatives) of the Ritz values of ``iterations`` MINRES steps:
+    estimates of the extreme eigenvalues of the preconditioned operator."""
+    from fftmre.solver.krylov import minres
+    _, info = minres(A, b, M, rtol=1e-300, maxiter=iterations, check=0)
+    return info.ritz
 
 
 def _row(info, sec, nb_over):
@@ -347,7 +355,7 @@ def _response(pb, R, x, jump, clusters):
     return float(dF[0]), float(dP[2, 2])
 
 
-def measure(kind, n, contrast, which, maxiter, log=print):
+def measure(kind, n, contrast, which, maxiter, log=print, ritz=0):
     """One system (``which``: rest | deformed) solved by every method to both targets."""
     state = None
     row = {"kind": kind, "n": n, "contrast": contrast, "which": which}
@@ -382,9 +390,9 @@ def measure(kind, n, contrast, which, maxiter, log=print):
                 full_tight = x + xj
         pb.use_particle_split(False)
     # rigid particles
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     rs = RigidSpace(pb)
-    t_space = time.perf_counter() - t0
+    t_space = time.process_time() - t0
     t_coarse = rs.coarse()
     xj = rs.affine_jump(jump)
     br = rs.ZT(-R - pb.apply(xj, dFbar_given=jump))
@@ -399,6 +407,8 @@ def measure(kind, n, contrast, which, maxiter, log=print):
             if name == "rigidB" and tag == "tight" and info is not None and info.converged:
                 rigid_tight = xj + rs.Z(x)
     row["results"] = res
+    if ritz:
+        row["ritz_rigidB"] = _ritz(rs.A, br, rs.B_balanced, ritz)
     # what the rigid system changes in the step
     if full_tight is not None and rigid_tight is not None:
         cl = [(flat, X) for flat, X, _, _ in rs.cl]
@@ -480,9 +490,130 @@ def write_report(data, command):
                       + "; ".join(f"{r['n']}^3 {r['contrast']:.0e}: {r['state']['newton']} Newton / "
                                   f"{r['state']['krylov']} Krylov / {r['state']['seconds']:.0f} s"
                                   for r in sel if "state" in r), ""]
-    if data.get("conclusion"):
-        L += ["## Conclusion", ""] + data["conclusion"] + [""]
+    if data.get("costs"):
+        c = data["costs"]
+        keys = [k for k in c[0] if k not in ("kind", "n")]
+        L += ["## Cost of one application (CPU ms, one thread, cell at rest, contrast 8e7)", "",
+              "| cell | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        L += [f"| {q['kind'].upper()} {q['n']}^3 | " + " | ".join(f"{q[k]:.2f}" for k in keys) + " |" for q in c]
+        L += ["", "A plain iteration is one A and one M0, a rigid one one Z^T A Z and one B0 (or B): the "
+              "rigid maps are numpy gathers and `np.cross` over the particle nodes here, about 1 ms at 24^3, "
+              "which numba kernels like `rigid_remainder` would make a few percent of A.", ""]
+    L += _conclusion(rows)
     write_markdown(L, REPORT, data.get("_meta"))
+
+
+def costs(kind, n, contrast=7.94e7, repeat=20):
+    """CPU ms per application of the pieces of one MINRES iteration, on the cell at rest."""
+    pb, _ = _problem_at(kind, n, contrast, None)
+    rs = RigidSpace(pb)
+    rs.coarse()
+    rng = np.random.default_rng(0)
+    xi, x = rng.standard_normal(rs.size), rng.standard_normal(pb.size)
+    ru, zu = pb.grid.empty_real(3), pb.grid.empty_real(3)
+    ru[...] = rng.standard_normal(ru.shape)
+
+    def ms(f, *a):
+        f(*a)
+        t0 = time.process_time()
+        for _ in range(repeat):
+            f(*a)
+        return (time.process_time() - t0) / repeat * 1e3
+    out = {"kind": kind, "n": n, "operator A": ms(pb.apply, x), "block preconditioner M0": ms(pb.metric, x),
+           "FFT reference inverse K0^-1 alone": ms(pb.precond.apply_u, ru, zu),
+           "Z": ms(rs.Z, xi), "Z^T": ms(rs.ZT, x), "Z^T A Z": ms(rs.A, xi), "B0": ms(rs.B0, xi),
+           "balanced B (B0 + coarse)": ms(rs.B_balanced, xi)}
+    print(out)
+    return out
+
+
+def _its_of(r, m, tag):
+    q = r["results"].get(f"{m}_{tag}")
+    return None if q is None or not q["converged"] else q["iterations"]
+
+
+def _conclusion(rows):
+    """The summary, computed from the rows: flatness in contrast, growth with the grid, the change in
+    the answer, the cost; then what the package would need (prose)."""
+    if not rows:
+        return []
+    L = ["## Conclusion", ""]
+    real = [r for r in rows if r["contrast"] >= 1e4]
+    for kind in sorted({r["kind"] for r in rows}):
+        for which in ("rest", "deformed"):
+            sel = [r for r in real if r["kind"] == kind and r["which"] == which]
+            if not sel:
+                continue
+            grids = sorted({r["n"] for r in sel})
+            parts = []
+            for n in grids:
+                at = [r for r in sel if r["n"] == n]
+                rb = [(_its_of(r, "rigidB", "first"), _its_of(r, "rigidB", "tight")) for r in at]
+                pl = [_its_of(r, "plain", "tight") for r in at]
+                sp = [_its_of(r, "split", "tight") for r in at]
+                worst = lambda v: "not converged" if any(x is None for x in v) else str(max(v))
+                parts.append(f"{n}^3: rigid {min(a for a, _ in rb)}-{max(a for a, _ in rb)} (first target) / "
+                             f"{min(b for _, b in rb)}-{max(b for _, b in rb)} (tight), plain up to {worst(pl)}, "
+                             f"split up to {worst(sp)} (tight)")
+            ends = [r for r in sel if r["contrast"] > 1e7]
+            grow = ""
+            if len({r["n"] for r in ends}) > 1:
+                a = min(ends, key=lambda r: r["n"])
+                b = max(ends, key=lambda r: r["n"])
+                ta, tb = _its_of(a, "rigidB", "tight"), _its_of(b, "rigidB", "tight")
+                if ta and tb:
+                    grow = (f"; at 8e7 the tight count grows from {ta} to {tb} from {a['n']}^3 to {b['n']}^3, "
+                            f"like n^{math.log(tb / ta) / math.log(b['n'] / a['n']):.1f}")
+            L.append(f"- {kind.upper()} {which}, contrast 1e4..8e7: " + "; ".join(parts) + grow + ".")
+    ch = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and r["contrast"] > 1e7]
+    ch4 = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and 1e3 < r["contrast"] < 1e5]
+    ch2 = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and r["contrast"] < 1e3]
+    L.append(f"- Change in the step's average-stress response dP33 from making the particles rigid: "
+             f"{min(ch2):.1e}..{max(ch2):.1e} at 1e2, {min(ch4):.1e}..{max(ch4):.1e} at 1e4, "
+             f"{min(ch):.1e}..{max(ch):.1e} at 8e7 (there the tight target's own accuracy, 1e-7): "
+             "about 10 / contrast, so the rigid model is the 8e7 answer, not the 1e2 one."
+             if ch and ch4 and ch2 else "- (answer change: not all contrasts measured)")
+    rel = [r["results"]["rigidB_tight"]["per_iteration"] / r["results"]["plain_tight"]["per_iteration"]
+           for r in rows if r["results"].get("rigidB_tight", {}).get("per_iteration")
+           and r["results"]["plain_tight"].get("per_iteration") and r["n"] >= 16]
+    big = [r["rigid"]["setup_coarse_s"] for r in rows]
+    if rel:
+        L.append(f"- Cost: a rigid iteration took {min(rel):.2f}-{max(rel):.2f} x a plain one (16^3 and up, CPU "
+                 "time; numpy gathers over the particle nodes and allocations in this prototype, the FFT pair "
+                 f"being the same); the coarse space costs 6 N_p operator applications and a 6 N_p Cholesky "
+                 f"factor, at most {max(big):.2f} s here.")
+    L += ["",
+          "**Does it work?** In contrast, yes: with every particle an exact rigid body the Newton system "
+          "no longer contains the particle modulus, and the MINRES counts are the same from 1e4 to 8e7 "
+          "(and at 1e2, where the rigid model is no longer the right answer) — at rest and in the deformed "
+          "cell, where the plain block needs thousands of iterations or does not converge and the particle "
+          "split needs 5-20x more. The exact coarse space on the 6 N_p rigid unknowns adds nothing "
+          "measurable (`rigid0` = `rigidB` within a few iterations): once the particles' deformation "
+          "modes are gone, the rigid motions are no outliers of the fictitious-extension preconditioner, "
+          "so the package needs no coarse factorization. In the grid, no: the counts grow with n, at rest "
+          "and faster in the deformed cell, about as the plain block's do at contrast 1e2 — that growth "
+          "is the Q1-P0 pressure band (bench/SPECTRUM.md, issue #21's small-strain rows), which the rigid "
+          "space leaves as it is. Item 1 of issue #21 (<= 200 at 32^3 and 64^3, 64^3 / 16^3 <= 1.3) "
+          "therefore needs this *and* a stable or better-preconditioned pressure space.",
+          "",
+          "**What it takes in the package.** (1) `fftmre/solver/rigid.py`: the map x = Z xi and its "
+          "transpose, the spreading W and the rigid fit W^T (numba kernels over the cluster nodes, like "
+          "`rigid_remainder` in fftmre/preconditioner.py), the dropped pressures; built from "
+          "`RigidClusters` at each Newton state (y = current node offsets). (2) `CellProblem` "
+          "(fftmre/solver/increment.py): a rigid mode whose `apply`, `apply_preconditioner` and `metric` "
+          "act on xi (Z^T A Z, W^T M0 W), and `newton_solve` maps the step back, x = x_jump + Z xi with "
+          "x_jump = -jump (X - X_c) on the particles (what the split already does); the line search's "
+          "finite rotation (`RigidClusters.correction`) then keeps the particles exactly rigid, so their "
+          "stress is zero and their residual is the constraint force. (3) Norms and the stress control "
+          "on the reduced residual Z^T R (net force and torque per particle; the Fbar rows include "
+          "- sum r (X - X_c)^T, the particles' multiplier stress), and `Result.P` from the same average; "
+          "the round-off floor 50 eps x contrast on the tolerance goes away. (4) The choice from the "
+          "scene: rigid above a contrast of ~1e6 (answer change ~1e-5), the plain block below. (5) Not "
+          "covered here: particles sharing nodes (gaps below a voxel: merge them into one body, or "
+          "keep them deformable), percolating clusters, the `fourier` scheme (no nodes), and the "
+          "field-coupled system (phi unknowns pass through Z unchanged; untested).",
+          ""]
+    return L
 
 
 def main(argv=None):
@@ -491,8 +622,9 @@ def main(argv=None):
     ap.add_argument("--kind", default="sc")
     ap.add_argument("--grids", default="12,16,24")
     ap.add_argument("--contrasts", default=",".join(f"{c:g}" for c in CONTRASTS))
-    ap.add_argument("--part", default="rest,deformed")
+    ap.add_argument("--part", default="rest,deformed,cost")
     ap.add_argument("--maxiter", type=int, default=4000)
+    ap.add_argument("--ritz", type=int, default=0, help="MINRES steps of the rigid system's Ritz estimate (0: none)")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
     command = "python -m bench.studies.rigid_coarse " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -500,13 +632,19 @@ def main(argv=None):
     if not a.report_only:
         grids = [12, 16] if a.quick else [int(v) for v in a.grids.split(",")]
         contrasts = [1e2, 7.94e7] if a.quick else [float(v) for v in a.contrasts.split(",")]
-        rows = data.setdefault("rows", [])
         for which in a.part.split(","):
+            if which == "cost":
+                c = [costs(a.kind, n) for n in grids]
+                data = load_json(RESULTS)
+                data["costs"] = [q for q in data.get("costs", []) if (q["kind"], q["n"]) not in
+                                 {(v["kind"], v["n"]) for v in c}] + c
+                store_results(data, RESULTS)
+                continue
             for n in grids:
-                if which == "deformed" and n > 16:
-                    continue  # the state alone would take more than this run's budget
                 for c in contrasts:
-                    r = measure(a.kind, n, c, which, a.maxiter)
+                    r = measure(a.kind, n, c, which, a.maxiter, ritz=a.ritz)
+                    data = load_json(RESULTS)  # another run may have stored rows meanwhile
+                    rows = data.setdefault("rows", [])
                     rows[:] = [q for q in rows if (q["kind"], q["n"], q["contrast"], q["which"])
                                != (r["kind"], r["n"], r["contrast"], r["which"])] + [r]
                     store_results(data, RESULTS)
