@@ -21,9 +21,11 @@ e = 0.02 the jump, as ``newton_solve`` sets it) and to a tight target (1e-7, wha
 steps of an increment ask for), by
 
 - ``plain``: the block preconditioner ``fftmre.solve`` uses by default (FFT inverse of the
-  matrix-like reference medium, per-voxel pressure block, pressure filter);
+  matrix-like reference medium, per-voxel pressure block, pressure filter), one minres call as
+  ``newton_solve`` makes it (minres accepts a true residual within 10x of its target);
 - ``split``: :class:`fftmre.preconditioner.ParticleSplit` (``particle_split=True``; active from
-  contrast 1e4), its half-budget fallback to ``plain`` switched off;
+  contrast 1e4) through ``_solve_in_metric`` as ``newton_solve`` runs it (passes until the
+  Newton-metric target is met), its half-budget fallback to ``plain`` switched off;
 - ``rigid``: every stiff cluster (:class:`fftmre.solver.rotation.RigidClusters`) made an exact
   rigid body. The unknowns are xi = (u on the matrix nodes, (t, w) per particle, the pressures of
   the voxels not inside one particle, the free components of Fbar); x = Z xi puts, on a particle's
@@ -37,7 +39,7 @@ steps of an increment ask for), by
   ``rigid0`` B0 alone, ``rigid+`` B0 + Qc (additive), ``rigidB`` the balancing form
   (I - Qc A) B0 (I - A Qc) + Qc (SPD; Tang, Nabben, Vuik, Erlangga 2009), Qc = R^T Ec^-1 R.
   The stopping norm of the rigid systems is B0's (the reference-medium metric restricted to the
-  rigid space), the target the same absolute number.
+  rigid space), the target the same absolute number, through ``_solve_in_metric`` like the split.
 
 What the rigid system changes in the answer: the step's lateral stretch dFbar11 and the linear
 response dP33 of the average stress, against the full system at the same contrast solved to the
@@ -305,8 +307,12 @@ class RigidSpace:
 
 # ------------------------------------------------------------------------------ the measurements
 
-def _minres_to(A, b, M, N, target, maxiter):
-    """MINRES preconditioned by M until ||b - A x||_N <= target (absolute); (x, info, seconds)."""
+def _minres_to(A, b, M, N, target, maxiter, direct=False):
+    """MINRES preconditioned by M until ||b - A x||_N <= target (absolute); (x, info, seconds).
+
+    ``direct``: one call of minres with M = N, as newton_solve makes it for the block preconditioner
+    (minres accepts a true residual within 10x of its target); otherwise _solve_in_metric, as
+    newton_solve does with the particle split, which adds passes until the N-norm target is met."""
     from fftmre.solver.increment import _solve_in_metric
     from fftmre.solver.krylov import minres
     nb = math.sqrt(max(float(b @ N(b)), 0.0))
@@ -314,7 +320,10 @@ def _minres_to(A, b, M, N, target, maxiter):
     t0 = time.process_time()  # one thread: CPU time is what a quiet machine's wall time would be
     if eta >= 1.0:
         return np.zeros_like(b), None, 0.0
-    x, info = _solve_in_metric(minres, A, b, M, N, eta, maxiter, {}, fallback=0)
+    if direct:
+        x, info = minres(A, b, M, rtol=eta, maxiter=maxiter)
+    else:
+        x, info = _solve_in_metric(minres, A, b, M, N, eta, maxiter, {}, fallback=0)
     return x, info, time.process_time() - t0
 
 
@@ -326,12 +335,13 @@ def _ritz(A, b, M, iterations):
     return info.ritz
 
 
-def _row(info, sec, nb_over):
+def _row(info, sec, target):
+    """What a solve did; ``reached``: its final residual in the Newton metric over the target."""
     if info is None:
         return {"iterations": 0, "converged": True, "seconds": 0.0, "reached": 0.0}
     return {"iterations": int(info.iterations), "converged": bool(info.converged), "seconds": sec,
             "per_iteration": sec / max(info.iterations, 1),
-            "reached": float(info.residual) / nb_over}
+            "reached": float(info.residual) / target}
 
 
 def _response(pb, R, x, jump, clusters):
@@ -374,7 +384,7 @@ def measure(kind, n, contrast, which, maxiter, log=print, ritz=0):
     # plain block
     b = -R - pb.apply(np.zeros(pb.size), dFbar_given=jump)
     for tag, tgt in (("first", first), ("tight", tight)):
-        x, info, sec = _minres_to(pb.apply, b, pb.metric, N, tgt, maxiter)
+        x, info, sec = _minres_to(pb.apply, b, pb.metric, N, tgt, maxiter, direct=True)
         res[f"plain_{tag}"] = _row(info, sec, tgt)
         if tag == "tight" and info is not None and info.converged:
             full_tight = x
