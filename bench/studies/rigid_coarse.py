@@ -38,6 +38,8 @@ steps of an increment ask for), by
   unknowns, Ec = (Z^T A_uu Z) on them (dense, factorized once):
   ``rigid0`` B0 alone, ``rigid+`` B0 + Qc (additive), ``rigidB`` the balancing form
   (I - Qc A) B0 (I - A Qc) + Qc (SPD; Tang, Nabben, Vuik, Erlangga 2009), Qc = R^T Ec^-1 R.
+  ``rigidT`` (deformed cells only): ``rigid0`` with the reference medium rebuilt from the deformed
+  matrix's tangent (``MechanicalPreconditioner.update_reference``) for the preconditioner only.
   The stopping norm of the rigid systems is B0's (the reference-medium metric restricted to the
   rigid space), the target the same absolute number, through ``_solve_in_metric`` like the split.
 
@@ -69,7 +71,7 @@ JUMP = -0.02            # F33 step of the measured system
 DEFORMED = 0.90         # F33 of the deformed state
 DEFORM_INCREMENTS = 2
 TIGHT = 1e-7            # absolute target (strain) of the tight solves
-METHODS = ("plain", "split", "rigid0", "rigid+", "rigidB")
+METHODS = ("plain", "split", "rigid0", "rigid+", "rigidB", "rigidT")
 CONTRASTS = (1e2, 1e4, 7.94e7)
 
 
@@ -221,10 +223,13 @@ class RigidSpace:
         xi[s[3]] = x[pb.slices[2]] - mom.ravel()[pb.free_idx]
         return xi
 
-    def B0(self, r):
+    def B0(self, r, precond=None, Cff_inv=None):
         """W^T M0 W r: the block preconditioner, a particle's net force and torque spread over its
-        nodes (W) and the rigid least-squares fit of the FFT response taken back (W^T)."""
+        nodes (W) and the rigid least-squares fit of the FFT response taken back (W^T). ``precond``,
+        ``Cff_inv``: another reference medium than the problem's (and its macroscopic block)."""
         pb, s = self.pb, self.sl
+        precond = pb.precond if precond is None else precond
+        Cff_inv = pb.Cff_inv if Cff_inv is None else Cff_inv
         z = np.empty(self.size)
         ru = np.zeros((3, self.nn))
         ru[:, self.free] = r[s[0]].reshape(3, -1)
@@ -233,7 +238,7 @@ class RigidSpace:
             F, tau = q[6 * c:6 * c + 3], q[6 * c + 3:6 * c + 6]
             ru[:, flat] = (F / flat.size + np.cross(Iinv @ tau, y)).T
         zu3 = self._zu
-        pb.precond.apply_u(ru.reshape(3, *pb.grid.shape), zu3)
+        precond.apply_u(ru.reshape(3, *pb.grid.shape), zu3)
         zu = zu3.reshape(3, -1)
         z[s[0]] = zu[:, self.free].ravel()
         zq = z[s[1]]
@@ -245,12 +250,23 @@ class RigidSpace:
             rp, zp = self._rp, self._zp
             rp[:] = 0.0
             rp[self.keep_p] = r[s[2]]
-            pb.precond.apply_p(rp, zp, None)
+            precond.apply_p(rp, zp, None)
             if pb.pfilter is not None:
-                pb.pfilter.correct(pb.precond.pdiag, rp, zp)
+                pb.pfilter.correct(precond.pdiag, rp, zp)
             z[s[2]] = zp[self.keep_p]
-        z[s[3]] = pb.Cff_inv @ r[s[3]]
+        z[s[3]] = Cff_inv @ r[s[3]]
         return z
+
+    def tangent_reference(self):
+        """B0 with the reference medium rebuilt from the current matrix tangent
+        (MechanicalPreconditioner.update_reference), the problem's own left as it is."""
+        from fftmre.preconditioner import MechanicalPreconditioner
+        pb, p0 = self.pb, self.pb.precond
+        p1 = MechanicalPreconditioner(pb.disc, p0.mu0, pb.model.ref_modulus * pb.model.incompressible_mask,
+                                      lam0=p0.lam0, gamma0=p0.gamma0)
+        p1.update_reference(pb)
+        cff = p1.macro_inverse(pb.free_idx) / pb.nv
+        return lambda r: self.B0(r, p1, cff)
 
     def A(self, xi):
         return self.ZT(self.pb.apply(self.Z(xi)))
@@ -365,8 +381,8 @@ def _response(pb, R, x, jump, clusters):
     return float(dF[0]), float(dP[2, 2])
 
 
-def measure(kind, n, contrast, which, maxiter, log=print, ritz=0):
-    """One system (``which``: rest | deformed) solved by every method to both targets."""
+def measure(kind, n, contrast, which, maxiter, log=print, ritz=0, methods=METHODS):
+    """One system (``which``: rest | deformed) solved by the ``methods`` to both targets."""
     state = None
     row = {"kind": kind, "n": n, "contrast": contrast, "which": which}
     if which == "deformed":
@@ -383,13 +399,13 @@ def measure(kind, n, contrast, which, maxiter, log=print, ritz=0):
     full_tight = None
     # plain block
     b = -R - pb.apply(np.zeros(pb.size), dFbar_given=jump)
-    for tag, tgt in (("first", first), ("tight", tight)):
+    for tag, tgt in (("first", first), ("tight", tight)) if "plain" in methods else ():
         x, info, sec = _minres_to(pb.apply, b, pb.metric, N, tgt, maxiter, direct=True)
         res[f"plain_{tag}"] = _row(info, sec, tgt)
         if tag == "tight" and info is not None and info.converged:
             full_tight = x
     # particle split (active from SPLIT_MIN_RATIO)
-    if pb.use_particle_split(True):
+    if "split" in methods and pb.use_particle_split(True):
         xj = np.zeros(pb.size)
         pb.split.add_affine(jump, xj[pb.slices[0]].reshape(3, -1))
         bs = -R - pb.apply(xj, dFbar_given=jump)
@@ -410,7 +426,12 @@ def measure(kind, n, contrast, which, maxiter, log=print, ritz=0):
                     "dropped_pressures": rs.dropped_p, "setup_space_s": t_space, "setup_coarse_s": t_coarse,
                     "coarse_applies": 6 * rs.np_, "Ec_eigs": rs.Ec_eigs, "Ec_asym": rs.asym}
     rigid_tight = None
-    for name, M in (("rigid0", rs.B0), ("rigid+", rs.B_additive), ("rigidB", rs.B_balanced)):
+    variants = [("rigid0", rs.B0), ("rigid+", rs.B_additive), ("rigidB", rs.B_balanced)]
+    if which == "deformed" and "rigidT" in methods:
+        variants.append(("rigidT", rs.tangent_reference()))
+    for name, M in variants:
+        if name not in methods:
+            continue
         for tag, tgt in (("first", first), ("tight", tight)):
             x, info, sec = _minres_to(rs.A, br, M, rs.B0, tgt, maxiter)
             res[f"{name}_{tag}"] = _row(info, sec, tgt)
@@ -481,7 +502,7 @@ def write_report(data, command):
                   "rel. change dP33 | rel. change dF11 |", "|---|---|---|---|---|---|---|---|---|"]
             for r in sel:
                 res = r["results"]
-                base = res["plain_tight"].get("per_iteration")
+                base = res.get("plain_tight", {}).get("per_iteration")
 
                 def rel(m):
                     q = res.get(m + "_tight")
@@ -538,8 +559,18 @@ def costs(kind, n, contrast=7.94e7, repeat=20):
 
 
 def _its_of(r, m, tag):
+    """Iterations of a solve, inf if it did not converge, None if it was not run."""
     q = r["results"].get(f"{m}_{tag}")
-    return None if q is None or not q["converged"] else q["iterations"]
+    return None if q is None else q["iterations"] if q["converged"] else math.inf
+
+
+def _span(v):
+    v = [x for x in v if x is not None]
+    if not v:
+        return "not run"
+    lo, hi = min(v), max(v)
+    f = (lambda x: "not converged" if x == math.inf else str(x))
+    return f(hi) if lo == hi else f"{f(lo)}-{f(hi)}"
 
 
 def _conclusion(rows):
@@ -561,20 +592,28 @@ def _conclusion(rows):
                 rb = [(_its_of(r, "rigidB", "first"), _its_of(r, "rigidB", "tight")) for r in at]
                 pl = [_its_of(r, "plain", "tight") for r in at]
                 sp = [_its_of(r, "split", "tight") for r in at]
-                worst = lambda v: "not converged" if any(x is None for x in v) else str(max(v))
-                parts.append(f"{n}^3: rigid {min(a for a, _ in rb)}-{max(a for a, _ in rb)} (first target) / "
-                             f"{min(b for _, b in rb)}-{max(b for _, b in rb)} (tight), plain up to {worst(pl)}, "
-                             f"split up to {worst(sp)} (tight)")
+                rt = [_its_of(r, "rigidT", "tight") for r in at]
+                parts.append(f"{n}^3: rigidB {_span([a for a, _ in rb])} (first target) / "
+                             f"{_span([b for _, b in rb])} (tight)"
+                             + (f", rigidT {_span([_its_of(r, 'rigidT', 'first') for r in at])} / {_span(rt)}"
+                                if any(v is not None for v in rt) else "")
+                             + f"; plain {_span(pl)}, split {_span(sp)} (tight)")
             ends = [r for r in sel if r["contrast"] > 1e7]
             grow = ""
             if len({r["n"] for r in ends}) > 1:
                 a = min(ends, key=lambda r: r["n"])
                 b = max(ends, key=lambda r: r["n"])
                 ta, tb = _its_of(a, "rigidB", "tight"), _its_of(b, "rigidB", "tight")
-                if ta and tb:
+                if ta and tb and max(ta, tb) < math.inf:
                     grow = (f"; at 8e7 the tight count grows from {ta} to {tb} from {a['n']}^3 to {b['n']}^3, "
                             f"like n^{math.log(tb / ta) / math.log(b['n'] / a['n']):.1f}")
             L.append(f"- {kind.upper()} {which}, contrast 1e4..8e7: " + "; ".join(parts) + grow + ".")
+    ratio = [_its_of(r, "split", "tight") / _its_of(r, "rigidB", "tight") for r in rows
+             if r["contrast"] > 1e7 and _its_of(r, "split", "tight") and _its_of(r, "rigidB", "tight")
+             and _its_of(r, "split", "tight") < math.inf]
+    if ratio:
+        L.append(f"- At 8e7 the particle split needed {min(ratio):.0f}-{max(ratio):.0f} x the iterations of "
+                 "`rigidB` (tight target, where both converged).")
     ch = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and r["contrast"] > 1e7]
     ch4 = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and 1e3 < r["contrast"] < 1e5]
     ch2 = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and r["contrast"] < 1e3]
@@ -585,7 +624,7 @@ def _conclusion(rows):
              if ch and ch4 and ch2 else "- (answer change: not all contrasts measured)")
     rel = [r["results"]["rigidB_tight"]["per_iteration"] / r["results"]["plain_tight"]["per_iteration"]
            for r in rows if r["results"].get("rigidB_tight", {}).get("per_iteration")
-           and r["results"]["plain_tight"].get("per_iteration") and r["n"] >= 16]
+           and r["results"].get("plain_tight", {}).get("per_iteration") and r["n"] >= 16]
     big = [r["rigid"]["setup_coarse_s"] for r in rows]
     if rel:
         L.append(f"- Cost: a rigid iteration took {min(rel):.2f}-{max(rel):.2f} x a plain one (16^3 and up, CPU "
@@ -597,13 +636,14 @@ def _conclusion(rows):
           "no longer contains the particle modulus, and the MINRES counts are the same from 1e4 to 8e7 "
           "(and at 1e2, where the rigid model is no longer the right answer) — at rest and in the deformed "
           "cell, where the plain block needs thousands of iterations or does not converge and the particle "
-          "split needs 5-20x more. The exact coarse space on the 6 N_p rigid unknowns adds nothing "
+          "split needs several times more. The exact coarse space on the 6 N_p rigid unknowns adds nothing "
           "measurable (`rigid0` = `rigidB` within a few iterations): once the particles' deformation "
           "modes are gone, the rigid motions are no outliers of the fictitious-extension preconditioner, "
           "so the package needs no coarse factorization. In the grid, no: the counts grow with n, at rest "
           "and faster in the deformed cell, about as the plain block's do at contrast 1e2 — that growth "
           "is the Q1-P0 pressure band (bench/SPECTRUM.md, issue #21's small-strain rows), which the rigid "
-          "space leaves as it is. Item 1 of issue #21 (<= 200 at 32^3 and 64^3, 64^3 / 16^3 <= 1.3) "
+          "space leaves as it is. Rebuilding the reference medium from the deformed matrix's tangent "
+          "(`rigidT`) takes 15-25 % off the deformed counts without changing their growth. Item 1 of issue #21 (<= 200 at 32^3 and 64^3, 64^3 / 16^3 <= 1.3) "
           "therefore needs this *and* a stable or better-preconditioned pressure space.",
           "",
           "**What it takes in the package.** (1) `fftmre/solver/rigid.py`: the map x = Z xi and its "
@@ -634,6 +674,7 @@ def main(argv=None):
     ap.add_argument("--contrasts", default=",".join(f"{c:g}" for c in CONTRASTS))
     ap.add_argument("--part", default="rest,deformed,cost")
     ap.add_argument("--maxiter", type=int, default=4000)
+    ap.add_argument("--methods", default=",".join(METHODS), help="a subset of " + ",".join(METHODS))
     ap.add_argument("--ritz", type=int, default=0, help="MINRES steps of the rigid system's Ritz estimate (0: none)")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
@@ -652,11 +693,15 @@ def main(argv=None):
                 continue
             for n in grids:
                 for c in contrasts:
-                    r = measure(a.kind, n, c, which, a.maxiter, ritz=a.ritz)
+                    r = measure(a.kind, n, c, which, a.maxiter, ritz=a.ritz, methods=a.methods.split(","))
                     data = load_json(RESULTS)  # another run may have stored rows meanwhile
                     rows = data.setdefault("rows", [])
-                    rows[:] = [q for q in rows if (q["kind"], q["n"], q["contrast"], q["which"])
-                               != (r["kind"], r["n"], r["contrast"], r["which"])] + [r]
+                    key = (r["kind"], r["n"], r["contrast"], r["which"])
+                    old = [q for q in rows if (q["kind"], q["n"], q["contrast"], q["which"]) == key]
+                    if old:  # a run of some methods only keeps the others' results
+                        old[0]["results"].update(r["results"])
+                        r = {**old[0], **r, "results": old[0]["results"]}
+                    rows[:] = [q for q in rows if (q["kind"], q["n"], q["contrast"], q["which"]) != key] + [r]
                     store_results(data, RESULTS)
     write_report(data, command)
     print(f"wrote {REPORT}")
