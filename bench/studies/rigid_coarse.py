@@ -40,6 +40,8 @@ steps of an increment ask for), by
   (I - Qc A) B0 (I - A Qc) + Qc (SPD; Tang, Nabben, Vuik, Erlangga 2009), Qc = R^T Ec^-1 R.
   ``rigidT`` (deformed cells only): ``rigid0`` with the reference medium rebuilt from the deformed
   matrix's tangent (``MechanicalPreconditioner.update_reference``) for the preconditioner only.
+  ``rigidP`` (deformed cells only): ``rigid0`` with the pressure block of each voxel multiplied by
+  8 / (8 - k), k its corner nodes on particles.
   The stopping norm of the rigid systems is B0's (the reference-medium metric restricted to the
   rigid space), the target the same absolute number, through ``_solve_in_metric`` like the split.
 
@@ -71,7 +73,7 @@ JUMP = -0.02            # F33 step of the measured system
 DEFORMED = 0.90         # F33 of the deformed state
 DEFORM_INCREMENTS = 2
 TIGHT = 1e-7            # absolute target (strain) of the tight solves
-METHODS = ("plain", "split", "rigid0", "rigid+", "rigidB", "rigidT")
+METHODS = ("plain", "split", "rigid0", "rigid+", "rigidB", "rigidT", "rigidP")
 CONTRASTS = (1e2, 1e4, 7.94e7)
 
 
@@ -142,6 +144,16 @@ def _targets(pb):
 
 
 # ------------------------------------------------------------------------------ the rigid space
+
+def corner_count(node_field):
+    """Per voxel, the sum of a nodal field over its 8 corners (node (i, j, k) = corner (0, 0, 0))."""
+    out = np.zeros(node_field.shape)
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                out += np.roll(node_field, (-a, -b, -c), axis=(0, 1, 2))
+    return out
+
 
 class RigidSpace:
     """x = Z xi: the particles of a CellProblem made exact rigid bodies at its current state."""
@@ -268,6 +280,26 @@ class RigidSpace:
         cff = p1.macro_inverse(pb.free_idx) / pb.nv
         return lambda r: self.B0(r, p1, cff)
 
+    def locked_pressure_block(self):
+        """B0 with the pressure block of each kept voxel multiplied by 8 / (8 - k), k its corner nodes
+        on particles: more weight where the rigid motions leave the voxel's J less freedom."""
+        pb = self.pb
+        on = np.zeros(self.nn)
+        for flat, *_ in self.cl:
+            on[flat] = 1.0
+        k = corner_count(on.reshape(pb.grid.shape)).ravel()
+        p0 = pb.precond
+        scaled = p0.pdiag * 8.0 / np.maximum(8.0 - k, 1.0)
+
+        def apply(r):
+            keep = p0.pdiag
+            p0.pdiag = scaled
+            try:
+                return self.B0(r)
+            finally:
+                p0.pdiag = keep
+        return apply
+
     def A(self, xi):
         return self.ZT(self.pb.apply(self.Z(xi)))
 
@@ -343,14 +375,6 @@ def _minres_to(A, b, M, N, target, maxiter, direct=False):
     return x, info, time.process_time() - t0
 
 
-def _ritz(A, b, M, iterations):
-    """(min |theta|, max |theta|, distinct negatives) of the Ritz values of ``iterations`` MINRES steps:
-    estimates of the extreme eigenvalues of the preconditioned operator."""
-    from fftmre.solver.krylov import minres
-    _, info = minres(A, b, M, rtol=1e-300, maxiter=iterations, check=0)
-    return info.ritz
-
-
 def _row(info, sec, target):
     """What a solve did; ``reached``: its final residual in the Newton metric over the target."""
     if info is None:
@@ -381,7 +405,7 @@ def _response(pb, R, x, jump, clusters):
     return float(dF[0]), float(dP[2, 2])
 
 
-def measure(kind, n, contrast, which, maxiter, log=print, ritz=0, methods=METHODS):
+def measure(kind, n, contrast, which, maxiter, log=print, methods=METHODS):
     """One system (``which``: rest | deformed) solved by the ``methods`` to both targets."""
     state = None
     row = {"kind": kind, "n": n, "contrast": contrast, "which": which}
@@ -429,6 +453,8 @@ def measure(kind, n, contrast, which, maxiter, log=print, ritz=0, methods=METHOD
     variants = [("rigid0", rs.B0), ("rigid+", rs.B_additive), ("rigidB", rs.B_balanced)]
     if which == "deformed" and "rigidT" in methods:
         variants.append(("rigidT", rs.tangent_reference()))
+    if which == "deformed" and "rigidP" in methods:
+        variants.append(("rigidP", rs.locked_pressure_block()))
     for name, M in variants:
         if name not in methods:
             continue
@@ -438,8 +464,6 @@ def measure(kind, n, contrast, which, maxiter, log=print, ritz=0, methods=METHOD
             if name == "rigidB" and tag == "tight" and info is not None and info.converged:
                 rigid_tight = xj + rs.Z(x)
     row["results"] = res
-    if ritz:
-        row["ritz_rigidB"] = _ritz(rs.A, br, rs.B_balanced, ritz)
     # what the rigid system changes in the step
     if full_tight is not None and rigid_tight is not None:
         cl = [(flat, X) for flat, X, _, _ in rs.cl]
@@ -479,7 +503,7 @@ def write_report(data, command):
          "(bench/studies/rigid_coarse.py). MINRES iterations to the solver's first-step target / to the "
          "tight target (1e-7); `*` = not converged within the bound. `split` is inactive below contrast "
          "1e4 (`fftmre.preconditioner.SPLIT_MIN_RATIO`).", ""]
-    for kind in sorted({r["kind"] for r in rows}):
+    for kind in sorted({r["kind"] for r in rows}, key=lambda k: (k != "sc", k)):
         for which in ("rest", "deformed"):
             sel = [r for r in rows if r["kind"] == kind and r["which"] == which]
             if not sel:
@@ -519,7 +543,7 @@ def write_report(data, command):
             if which == "deformed":
                 L += ["States (solver with the particle split from 1e4, two increments): "
                       + "; ".join(f"{r['n']}^3 {r['contrast']:.0e}: {r['state']['newton']} Newton / "
-                                  f"{r['state']['krylov']} Krylov / {r['state']['seconds']:.0f} s"
+                                  f"{r['state']['krylov']} Krylov / {r['state']['seconds']:.0f} s CPU"
                                   for r in sel if "state" in r), ""]
     if data.get("costs"):
         c = data["costs"]
@@ -580,7 +604,7 @@ def _conclusion(rows):
         return []
     L = ["## Conclusion", ""]
     real = [r for r in rows if r["contrast"] >= 1e4]
-    for kind in sorted({r["kind"] for r in rows}):
+    for kind in sorted({r["kind"] for r in rows}, key=lambda k: (k != "sc", k)):
         for which in ("rest", "deformed"):
             sel = [r for r in real if r["kind"] == kind and r["which"] == which]
             if not sel:
@@ -632,19 +656,26 @@ def _conclusion(rows):
                  f"being the same); the coarse space costs 6 N_p operator applications and a 6 N_p Cholesky "
                  f"factor, at most {max(big):.2f} s here.")
     L += ["",
-          "**Does it work?** In contrast, yes: with every particle an exact rigid body the Newton system "
-          "no longer contains the particle modulus, and the MINRES counts are the same from 1e4 to 8e7 "
-          "(and at 1e2, where the rigid model is no longer the right answer) — at rest and in the deformed "
-          "cell, where the plain block needs thousands of iterations or does not converge and the particle "
-          "split needs several times more. The exact coarse space on the 6 N_p rigid unknowns adds nothing "
-          "measurable (`rigid0` = `rigidB` within a few iterations): once the particles' deformation "
-          "modes are gone, the rigid motions are no outliers of the fictitious-extension preconditioner, "
-          "so the package needs no coarse factorization. In the grid, no: the counts grow with n, at rest "
-          "and faster in the deformed cell, about as the plain block's do at contrast 1e2 — that growth "
-          "is the Q1-P0 pressure band (bench/SPECTRUM.md, issue #21's small-strain rows), which the rigid "
-          "space leaves as it is. Rebuilding the reference medium from the deformed matrix's tangent "
-          "(`rigidT`) takes 15-25 % off the deformed counts without changing their growth. Item 1 of issue #21 (<= 200 at 32^3 and 64^3, 64^3 / 16^3 <= 1.3) "
-          "therefore needs this *and* a stable or better-preconditioned pressure space.",
+          "**Does it work?** *Flat in contrast: yes.* With every particle an exact rigid body the Newton "
+          "system no longer contains the particle modulus: the counts at 1e4 and 8e7 agree within a few "
+          "iterations, SC and BCC, at rest and deformed (and at 1e2, where the rigid model is no longer "
+          "the answer), while the plain block needs thousands of iterations or does not converge at 8e7 "
+          "and the particle split several times more (bullets above). *At rest <= ~200: yes* on every "
+          "grid measured. *Bounded when deformed: in contrast yes, in the grid no*: the deformed counts "
+          "grow faster than n (exponents above), about as the plain block's do at contrast 1e2, so the "
+          "rigid space alone does not meet issue #21's <= 200 at 32^3 and 64^3. That growth is the "
+          "incompressible matrix's (Q1-P0 pressure band, bench/SPECTRUM.md; issue #21's small-strain "
+          "rows), which the rigid space leaves as it is; scaling the pressure block of the interface "
+          "voxels up by their number of rigid corners (`rigidP`) makes it worse, and rebuilding the reference medium from the "
+          "deformed matrix's tangent (`rigidT`) takes 15-25 % off without changing the growth. "
+          "The exact coarse space on the 6 N_p rigid unknowns adds nothing measurable (`rigid0` = "
+          "`rigidB` within a few iterations): once the particles' deformation modes are gone, the "
+          "rigid motions are no outliers of the fictitious-extension preconditioner B0, whose rigid "
+          "block (the least-squares rigid fit of the FFT response to the net force and torque) is "
+          "already close to exact; the package needs no coarse factorization. Verdict: the rigid "
+          "elimination is the treatment of the particles to put in the package (it removes the "
+          "contrast and the particles' pressures, at the cost of about one plain iteration); the grid "
+          "growth that is left belongs to the pressure space, the next target of issue #21.",
           "",
           "**What it takes in the package.** (1) `fftmre/solver/rigid.py`: the map x = Z xi and its "
           "transpose, the spreading W and the rigid fit W^T (numba kernels over the cluster nodes, like "
@@ -675,7 +706,6 @@ def main(argv=None):
     ap.add_argument("--part", default="rest,deformed,cost")
     ap.add_argument("--maxiter", type=int, default=4000)
     ap.add_argument("--methods", default=",".join(METHODS), help="a subset of " + ",".join(METHODS))
-    ap.add_argument("--ritz", type=int, default=0, help="MINRES steps of the rigid system's Ritz estimate (0: none)")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
     command = "python -m bench.studies.rigid_coarse " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -693,7 +723,7 @@ def main(argv=None):
                 continue
             for n in grids:
                 for c in contrasts:
-                    r = measure(a.kind, n, c, which, a.maxiter, ritz=a.ritz, methods=a.methods.split(","))
+                    r = measure(a.kind, n, c, which, a.maxiter, methods=a.methods.split(","))
                     data = load_json(RESULTS)  # another run may have stored rows meanwhile
                     rows = data.setdefault("rows", [])
                     key = (r["kind"], r["n"], r["contrast"], r["which"])
