@@ -597,6 +597,23 @@ def _span(v):
     return f(hi) if lo == hi else f"{f(lo)}-{f(hi)}"
 
 
+def _rest_sentence(rows):
+    """At rest: the largest rigidB count over all cells for the first-step target, and per grid the
+    largest for the tight one."""
+    rest = [r for r in rows if r["which"] == "rest" and r["contrast"] >= 1e4]
+    first = [v for r in rest for v in [_its_of(r, "rigidB", "first")] if v is not None]
+    tight = {}
+    for r in rest:
+        v = _its_of(r, "rigidB", "tight")
+        if v is not None:
+            tight[r["n"]] = max(tight.get(r["n"], 0), v)
+    if not first:
+        return "not measured."
+    return (f"for the solver's first-step target yes, at most {max(first)} on every cell and grid measured "
+            f"({min(tight)}^3 to {max(tight)}^3); for the tight target at most "
+            + ", ".join(f"{tight[n]} at {n}^3" for n in sorted(tight)) + ".")
+
+
 def _conclusion(rows):
     """The summary, computed from the rows: flatness in contrast, growth with the grid, the change in
     the answer, the cost; then what the package would need (prose)."""
@@ -631,6 +648,12 @@ def _conclusion(rows):
                 if ta and tb and max(ta, tb) < math.inf:
                     grow = (f"; at 8e7 the tight count grows from {ta} to {tb} from {a['n']}^3 to {b['n']}^3, "
                             f"like n^{math.log(tb / ta) / math.log(b['n'] / a['n']):.1f}")
+            low = sorted((r for r in rows if r["kind"] == kind and r["which"] == which and r["contrast"] < 1e3
+                          and _its_of(r, "plain", "tight") not in (None, math.inf)), key=lambda r: r["n"])
+            if len(low) > 1 and low[-1]["n"] > low[0]["n"]:
+                pa, pb_ = _its_of(low[0], "plain", "tight"), _its_of(low[-1], "plain", "tight")
+                grow += (f" (the plain block at contrast 1e2: {pa} to {pb_} from {low[0]['n']}^3 to "
+                         f"{low[-1]['n']}^3, like n^{math.log(pb_ / pa) / math.log(low[-1]['n'] / low[0]['n']):.1f})")
             L.append(f"- {kind.upper()} {which}, contrast 1e4..8e7: " + "; ".join(parts) + grow + ".")
     ratio = [_its_of(r, "split", "tight") / _its_of(r, "rigidB", "tight") for r in rows
              if r["contrast"] > 1e7 and _its_of(r, "split", "tight") and _its_of(r, "rigidB", "tight")
@@ -638,6 +661,11 @@ def _conclusion(rows):
     if ratio:
         L.append(f"- At 8e7 the particle split needed {min(ratio):.0f}-{max(ratio):.0f} x the iterations of "
                  "`rigidB` (tight target, where both converged).")
+    gain = [1.0 - _its_of(r, "rigidT", "tight") / _its_of(r, "rigid0", "tight") for r in rows
+            if _its_of(r, "rigidT", "tight") and _its_of(r, "rigid0", "tight") and r["contrast"] >= 1e4]
+    if gain:
+        L.append(f"- The reference medium rebuilt from the deformed matrix's tangent (`rigidT`) takes "
+                 f"{100 * min(gain):.0f}-{100 * max(gain):.0f} % off the tight counts of `rigid0` in the deformed cells.")
     ch = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and r["contrast"] > 1e7]
     ch4 = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and 1e3 < r["contrast"] < 1e5]
     ch2 = [r["answer"]["rel_dP33"] for r in rows if r.get("answer") and r["contrast"] < 1e3]
@@ -660,21 +688,24 @@ def _conclusion(rows):
           "system no longer contains the particle modulus: the counts at 1e4 and 8e7 agree within a few "
           "iterations, SC and BCC, at rest and deformed (and at 1e2, where the rigid model is no longer "
           "the answer), while the plain block needs thousands of iterations or does not converge at 8e7 "
-          "and the particle split several times more (bullets above). *At rest <= ~200: yes* on every "
-          "grid measured. *Bounded when deformed: in contrast yes, in the grid no*: the deformed counts "
-          "grow faster than n (exponents above), about as the plain block's do at contrast 1e2, so the "
-          "rigid space alone does not meet issue #21's <= 200 at 32^3 and 64^3. That growth is the "
-          "incompressible matrix's (Q1-P0 pressure band, bench/SPECTRUM.md; issue #21's small-strain "
-          "rows), which the rigid space leaves as it is; scaling the pressure block of the interface "
-          "voxels up by their number of rigid corners (`rigidP`) makes it worse, and rebuilding the reference medium from the "
-          "deformed matrix's tangent (`rigidT`) takes 15-25 % off without changing the growth. "
+          "and the particle split several times more (bullets above). *At rest <= ~200:* "
+          + _rest_sentence(rows) + " *Bounded when deformed: in contrast yes, in the grid no*: the deformed counts "
+          "grow faster than n (exponents above, beside those of the plain block at contrast 1e2), so the "
+          "rigid space alone does not meet issue #21's <= 200 at 32^3 and 64^3. What is left has no "
+          "particle modulus in it: an incompressible matrix around rigid inclusions on Q1-P0, whose "
+          "near-null pressure band shrinks with h (bench/SPECTRUM.md; issue #21's small-strain rows) - "
+          "the likely cause, not measured here. Scaling the pressure block of the interface voxels up by "
+          "their number of rigid corners (`rigidP`) makes it worse; rebuilding the reference medium from "
+          "the deformed matrix's tangent (`rigidT`) helps a little (bullet above) without changing the "
+          "growth. "
           "The exact coarse space on the 6 N_p rigid unknowns adds nothing measurable (`rigid0` = "
           "`rigidB` within a few iterations): once the particles' deformation modes are gone, the "
           "rigid motions are no outliers of the fictitious-extension preconditioner B0, whose rigid "
           "block (the least-squares rigid fit of the FFT response to the net force and torque) is "
           "already close to exact; the package needs no coarse factorization. Verdict: the rigid "
           "elimination is the treatment of the particles to put in the package (it removes the "
-          "contrast and the particles' pressures, at the cost of about one plain iteration); the grid "
+          "contrast and the particles' pressures; an iteration is one plain iteration plus O(particle "
+          "nodes) gathers); the grid "
           "growth that is left belongs to the pressure space, the next target of issue #21.",
           "",
           "**What it takes in the package.** (1) `fftmre/solver/rigid.py`: the map x = Z xi and its "
