@@ -61,6 +61,7 @@ import tempfile
 import time
 import warnings
 
+import numba
 import numpy as np
 
 from bench.core import build_problem, load_json, store_results, write_markdown
@@ -145,6 +146,100 @@ def _targets(pb):
 
 # ------------------------------------------------------------------------------ the rigid space
 
+@numba.njit(cache=True)
+def rigid_to_nodes(q, G, nodes, ptr, X, Y, out):
+    """out[:, node] = t + w x y - G X on each particle's nodes, q = (t, w) per particle; out (3, n_nodes)."""
+    for c in range(ptr.size - 1):
+        t0, t1, t2 = q[6 * c], q[6 * c + 1], q[6 * c + 2]
+        w0, w1, w2 = q[6 * c + 3], q[6 * c + 4], q[6 * c + 5]
+        for k in range(ptr[c], ptr[c + 1]):
+            n = nodes[k]
+            y0, y1, y2 = Y[k, 0], Y[k, 1], Y[k, 2]
+            x0, x1, x2 = X[k, 0], X[k, 1], X[k, 2]
+            out[0, n] = t0 + w1 * y2 - w2 * y1 - (G[0, 0] * x0 + G[0, 1] * x1 + G[0, 2] * x2)
+            out[1, n] = t1 + w2 * y0 - w0 * y2 - (G[1, 0] * x0 + G[1, 1] * x1 + G[1, 2] * x2)
+            out[2, n] = t2 + w0 * y1 - w1 * y0 - (G[2, 0] * x0 + G[2, 1] * x1 + G[2, 2] * x2)
+
+
+@numba.njit(cache=True)
+def nodes_to_rigid(r, nodes, ptr, X, Y, q, mom):
+    """The transpose of rigid_to_nodes: q = (sum r, sum y x r) per particle, mom = sum r X^T (3, 3)."""
+    mom[...] = 0.0
+    for c in range(ptr.size - 1):
+        f0 = f1 = f2 = m0 = m1 = m2 = 0.0
+        for k in range(ptr[c], ptr[c + 1]):
+            n = nodes[k]
+            r0, r1, r2 = r[0, n], r[1, n], r[2, n]
+            y0, y1, y2 = Y[k, 0], Y[k, 1], Y[k, 2]
+            f0 += r0
+            f1 += r1
+            f2 += r2
+            m0 += y1 * r2 - y2 * r1
+            m1 += y2 * r0 - y0 * r2
+            m2 += y0 * r1 - y1 * r0
+            for j in range(3):
+                mom[0, j] += r0 * X[k, j]
+                mom[1, j] += r1 * X[k, j]
+                mom[2, j] += r2 * X[k, j]
+        q[6 * c], q[6 * c + 1], q[6 * c + 2] = f0, f1, f2
+        q[6 * c + 3], q[6 * c + 4], q[6 * c + 5] = m0, m1, m2
+
+
+@numba.njit(cache=True)
+def spread_force(q, nodes, ptr, Y, Iinv, out):
+    """W: out[:, node] = F / n_c + (I^-1 tau) x y, a particle's net force F and torque tau as nodal forces."""
+    for c in range(ptr.size - 1):
+        m = 1.0 / (ptr[c + 1] - ptr[c])
+        F0, F1, F2 = q[6 * c] * m, q[6 * c + 1] * m, q[6 * c + 2] * m
+        t0, t1, t2 = q[6 * c + 3], q[6 * c + 4], q[6 * c + 5]
+        a0 = Iinv[c, 0, 0] * t0 + Iinv[c, 0, 1] * t1 + Iinv[c, 0, 2] * t2
+        a1 = Iinv[c, 1, 0] * t0 + Iinv[c, 1, 1] * t1 + Iinv[c, 1, 2] * t2
+        a2 = Iinv[c, 2, 0] * t0 + Iinv[c, 2, 1] * t1 + Iinv[c, 2, 2] * t2
+        for k in range(ptr[c], ptr[c + 1]):
+            n = nodes[k]
+            y0, y1, y2 = Y[k, 0], Y[k, 1], Y[k, 2]
+            out[0, n] = F0 + a1 * y2 - a2 * y1
+            out[1, n] = F1 + a2 * y0 - a0 * y2
+            out[2, n] = F2 + a0 * y1 - a1 * y0
+
+
+@numba.njit(cache=True)
+def rigid_fit(z, nodes, ptr, Y, Iinv, q):
+    """W^T: q = (mean z, I^-1 sum y x z) per particle, the least-squares rigid motion of a nodal field."""
+    for c in range(ptr.size - 1):
+        m = 1.0 / (ptr[c + 1] - ptr[c])
+        f0 = f1 = f2 = m0 = m1 = m2 = 0.0
+        for k in range(ptr[c], ptr[c + 1]):
+            n = nodes[k]
+            z0, z1, z2 = z[0, n], z[1, n], z[2, n]
+            y0, y1, y2 = Y[k, 0], Y[k, 1], Y[k, 2]
+            f0 += z0
+            f1 += z1
+            f2 += z2
+            m0 += y1 * z2 - y2 * z1
+            m1 += y2 * z0 - y0 * z2
+            m2 += y0 * z1 - y1 * z0
+        q[6 * c], q[6 * c + 1], q[6 * c + 2] = f0 * m, f1 * m, f2 * m
+        for i in range(3):
+            q[6 * c + 3 + i] = Iinv[c, i, 0] * m0 + Iinv[c, i, 1] * m1 + Iinv[c, i, 2] * m2
+
+
+@numba.njit(cache=True)
+def gather(x, idx, out):
+    """out (3, n_idx) = x[:, idx]."""
+    for i in range(3):
+        for k in range(idx.size):
+            out[i, k] = x[i, idx[k]]
+
+
+@numba.njit(cache=True)
+def scatter(v, idx, out):
+    """out[:, idx] = v (3, n_idx)."""
+    for i in range(3):
+        for k in range(idx.size):
+            out[i, idx[k]] = v[i, k]
+
+
 def corner_count(node_field):
     """Per voxel, the sum of a nodal field over its 8 corners (node (i, j, k) = corner (0, 0, 0))."""
     out = np.zeros(node_field.shape)
@@ -192,6 +287,13 @@ class RigidSpace:
         self.sl = (slice(0, nu), slice(nu, nu + nq), slice(nu + nq, nu + nq + npk),
                    slice(nu + nq + npk, nu + nq + npk + nf))
         self.size = nu + nq + npk + nf
+        self.nodes = np.concatenate([c[0] for c in self.cl]).astype(np.int64)
+        self.ptr = np.cumsum([0] + [c[0].size for c in self.cl]).astype(np.int64)
+        self.X = np.ascontiguousarray(np.concatenate([c[1] for c in self.cl]))
+        self.Y = np.ascontiguousarray(np.concatenate([c[2] for c in self.cl]))
+        self.Iinv = np.ascontiguousarray(np.stack([c[3] for c in self.cl]))
+        self._mom = np.zeros((3, 3))
+        self._ru = np.zeros((3, nn))
         self._G = np.zeros(9)
         self._rp = np.zeros(pb.nv)
         self._zp = np.zeros(pb.nv)
@@ -207,12 +309,8 @@ class RigidSpace:
         pb, s = self.pb, self.sl
         x = np.zeros(pb.size)
         xu = x[pb.slices[0]].reshape(3, self.nn)
-        xu[:, self.free] = xi[s[0]].reshape(3, -1)
-        G = self._macro(xi[s[3]])
-        q = xi[s[1]]
-        for c, (flat, X, y, _) in enumerate(self.cl):
-            t, w = q[6 * c:6 * c + 3], q[6 * c + 3:6 * c + 6]
-            xu[:, flat] = (t + np.cross(w, y) - X @ G.T).T
+        scatter(xi[s[0]].reshape(3, -1), self.free, xu)
+        rigid_to_nodes(xi[s[1]], self._macro(xi[s[3]]), self.nodes, self.ptr, self.X, self.Y, xu)
         if pb.has_p:
             x[pb.slices[1]][self.keep_p] = xi[s[2]]
         x[pb.slices[2]] = xi[s[3]]
@@ -222,17 +320,11 @@ class RigidSpace:
         pb, s = self.pb, self.sl
         xi = np.empty(self.size)
         xu = x[pb.slices[0]].reshape(3, self.nn)
-        xi[s[0]] = xu[:, self.free].ravel()
-        mom = np.zeros((3, 3))
-        q = xi[s[1]]
-        for c, (flat, X, y, _) in enumerate(self.cl):
-            r = xu[:, flat].T
-            q[6 * c:6 * c + 3] = r.sum(axis=0)
-            q[6 * c + 3:6 * c + 6] = np.cross(y, r).sum(axis=0)
-            mom += r.T @ X
+        gather(xu, self.free, xi[s[0]].reshape(3, -1))
+        nodes_to_rigid(xu, self.nodes, self.ptr, self.X, self.Y, xi[s[1]], self._mom)
         if pb.has_p:
             xi[s[2]] = x[pb.slices[1]][self.keep_p]
-        xi[s[3]] = x[pb.slices[2]] - mom.ravel()[pb.free_idx]
+        xi[s[3]] = x[pb.slices[2]] - self._mom.ravel()[pb.free_idx]
         return xi
 
     def B0(self, r, precond=None, Cff_inv=None):
@@ -243,21 +335,14 @@ class RigidSpace:
         precond = pb.precond if precond is None else precond
         Cff_inv = pb.Cff_inv if Cff_inv is None else Cff_inv
         z = np.empty(self.size)
-        ru = np.zeros((3, self.nn))
-        ru[:, self.free] = r[s[0]].reshape(3, -1)
-        q = r[s[1]]
-        for c, (flat, X, y, Iinv) in enumerate(self.cl):
-            F, tau = q[6 * c:6 * c + 3], q[6 * c + 3:6 * c + 6]
-            ru[:, flat] = (F / flat.size + np.cross(Iinv @ tau, y)).T
+        ru = self._ru
+        scatter(r[s[0]].reshape(3, -1), self.free, ru)
+        spread_force(r[s[1]], self.nodes, self.ptr, self.Y, self.Iinv, ru)
         zu3 = self._zu
         precond.apply_u(ru.reshape(3, *pb.grid.shape), zu3)
         zu = zu3.reshape(3, -1)
-        z[s[0]] = zu[:, self.free].ravel()
-        zq = z[s[1]]
-        for c, (flat, X, y, Iinv) in enumerate(self.cl):
-            d = zu[:, flat].T
-            zq[6 * c:6 * c + 3] = d.mean(axis=0)
-            zq[6 * c + 3:6 * c + 6] = Iinv @ np.cross(y, d).sum(axis=0)
+        gather(zu, self.free, z[s[0]].reshape(3, -1))
+        rigid_fit(zu, self.nodes, self.ptr, self.Y, self.Iinv, z[s[1]])
         if pb.has_p:
             rp, zp = self._rp, self._zp
             rp[:] = 0.0
@@ -551,9 +636,10 @@ def write_report(data, command):
         L += ["## Cost of one application (CPU ms, one thread, cell at rest, contrast 8e7)", "",
               "| cell | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
         L += [f"| {q['kind'].upper()} {q['n']}^3 | " + " | ".join(f"{q[k]:.2f}" for k in keys) + " |" for q in c]
-        L += ["", "A plain iteration is one A and one M0, a rigid one one Z^T A Z and one B0 (or B): the "
-              "rigid maps are numpy gathers and `np.cross` over the particle nodes here, about 1 ms at 24^3, "
-              "which numba kernels like `rigid_remainder` would make a few percent of A.", ""]
+        L += ["", "A plain iteration is one A and one M0, a rigid one one Z^T A Z and one B0 (or B). Z, Z^T, "
+              "W and W^T are numba loops over the nodes (`rigid_to_nodes`, `nodes_to_rigid`, `spread_force`, "
+              "`rigid_fit`, `gather`, `scatter`); rows measured before they replaced numpy code carry larger "
+              "per-iteration ratios.", ""]
     L += _conclusion(rows)
     write_markdown(L, REPORT, data.get("_meta"))
 
