@@ -795,7 +795,7 @@ def _conclusion(rows):
           "growth that is left belongs to the pressure space, the next target of issue #21.",
           "",
           "**What it takes in the package.** (1) `fftmre/solver/rigid.py`: the map x = Z xi and its "
-          "transpose, the spreading W and the rigid fit W^T (numba kernels over the cluster nodes, like "
+          "transpose, the spreading W and the rigid fit W^T (the numba kernels of this study, beside "
           "`rigid_remainder` in fftmre/preconditioner.py), the dropped pressures; built from "
           "`RigidClusters` at each Newton state (y = current node offsets). (2) `CellProblem` "
           "(fftmre/solver/increment.py): a rigid mode whose `apply`, `apply_preconditioner` and `metric` "
