@@ -1,8 +1,16 @@
 """Near-rigid particles as exact rigid bodies: do MINRES counts become flat in contrast? (issue #21)
 
-    python -m bench.studies.rigid_coarse --quick          # SC 20 %, 12^3 and 16^3, ~4 min on one core
-    python -m bench.studies.rigid_coarse --part rest --kind sc --grids 24 --contrasts 8e7
+    python -m bench.studies.rigid_coarse --quick     # SC 20 %, 12^3 and 16^3, 1e2 and 8e7: ~3 min CPU
+    python -m bench.studies.rigid_coarse --kind bcc --grids 12,16 --part rest,deformed
+    python -m bench.studies.rigid_coarse --grids 24 --contrasts 7.94e7 --maxiter 3000
+    python -m bench.studies.rigid_coarse --grids 32 --contrasts 1e4,7.94e7 --methods rigid0,rigidB
     python -m bench.studies.rigid_coarse --report-only
+
+(the first deformed run of a cell also converges its state: up to ~3 min CPU at 32^3). Each run
+adds its rows to the results file (a run of some ``--methods`` keeps the others' results of a row).
+The report's tables came from the default run at 12^3 and 16^3 for SC and BCC, then
+``--methods plain,rigid0,rigidB`` (timings) and ``--methods rigidT`` / ``rigidP`` (deformed), and
+24^3 / 32^3 as above.
 
 A prototype on the linear Newton systems of the real solver (``CellProblem.apply``, its block
 preconditioner and its particle split), not a solver option. The cell is a lattice of spheres
