@@ -612,9 +612,11 @@ def write_report(data, command):
                     f"{_its(res.get(m + '_first'))} / {_its(res.get(m + '_tight'))}" if m + "_first" in res
                     else "-" for m in METHODS) + " |")
             L.append("")
-            L += ["Time per MINRES iteration relative to `plain` (tight solves), rigid setup (the rigid "
-                  "space, and Ec: 6 N_p operator applications plus its Cholesky factor), and what the rigid "
-                  "system changes in the step (relative to the full system at that contrast, tight):", "",
+            L += ["Time per MINRES iteration relative to `plain` (tight solves; CPU time of solves run minutes "
+                  "apart on the shared machine, so +-30 %: the cost table below is the cleaner measure), rigid "
+                  "setup (the rigid space, and Ec: 6 N_p operator applications plus its Cholesky factor), and "
+                  "what the rigid system changes in the step (relative to the full system at that contrast, "
+                  "tight):", "",
                   "| grid | contrast | split | rigid0 | rigidB | setup space / Ec (s) | Ec eigenvalues | "
                   "rel. change dP33 | rel. change dF11 |", "|---|---|---|---|---|---|---|---|---|"]
             for r in sel:
@@ -641,19 +643,19 @@ def write_report(data, command):
     if data.get("costs"):
         c = data["costs"]
         keys = [k for k in c[0] if k not in ("kind", "n")]
-        L += ["## Cost of one application (CPU ms, one thread, cell at rest, contrast 8e7)", "",
+        L += ["## Cost of one application (CPU ms, one thread, best of 5 rounds, cell at rest, contrast 8e7)", "",
               "| cell | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
         L += [f"| {q['kind'].upper()} {q['n']}^3 | " + " | ".join(f"{q[k]:.2f}" for k in keys) + " |" for q in c]
         L += ["", "A plain iteration is one A and one M0, a rigid one one Z^T A Z and one B0 (or B). Z, Z^T, "
               "W and W^T are numba loops over the nodes (`rigid_to_nodes`, `nodes_to_rigid`, `spread_force`, "
-              "`rigid_fit`, `gather`, `scatter`); rows measured before they replaced numpy code carry larger "
-              "per-iteration ratios.", ""]
-    L += _conclusion(rows)
+              "`rigid_fit`, `gather`, `scatter`), as in the solves of the tables' per-iteration ratios.", ""]
+    L += _conclusion(rows, data.get("costs", ()))
     write_markdown(L, REPORT, data.get("_meta"))
 
 
 def costs(kind, n, contrast=7.94e7, repeat=20):
-    """CPU ms per application of the pieces of one MINRES iteration, on the cell at rest."""
+    """CPU ms per application of the pieces of one MINRES iteration, on the cell at rest (best of 5
+    rounds of ``repeat``)."""
     pb, _ = _problem_at(kind, n, contrast, None)
     rs = RigidSpace(pb)
     rs.coarse()
@@ -663,11 +665,15 @@ def costs(kind, n, contrast=7.94e7, repeat=20):
     ru[...] = rng.standard_normal(ru.shape)
 
     def ms(f, *a):
+        # the best of 5 rounds: other processes on the shared cores only ever add time
         f(*a)
-        t0 = time.process_time()
-        for _ in range(repeat):
-            f(*a)
-        return (time.process_time() - t0) / repeat * 1e3
+        best = math.inf
+        for _ in range(5):
+            t0 = time.process_time()
+            for _ in range(repeat):
+                f(*a)
+            best = min(best, (time.process_time() - t0) / repeat * 1e3)
+        return best
     out = {"kind": kind, "n": n, "operator A": ms(pb.apply, x), "block preconditioner M0": ms(pb.metric, x),
            "FFT reference inverse K0^-1 alone": ms(pb.precond.apply_u, ru, zu),
            "Z": ms(rs.Z, xi), "Z^T": ms(rs.ZT, x), "Z^T A Z": ms(rs.A, xi), "B0": ms(rs.B0, xi),
@@ -708,7 +714,7 @@ def _rest_sentence(rows):
             + ", ".join(f"{tight[n]} at {n}^3" for n in sorted(tight)) + ".")
 
 
-def _conclusion(rows):
+def _conclusion(rows, costs=()):
     """The summary, computed from the rows: flatness in contrast, growth with the grid, the change in
     the answer, the cost; then what the package would need (prose)."""
     if not rows:
@@ -768,15 +774,14 @@ def _conclusion(rows):
              f"{min(ch):.1e}..{max(ch):.1e} at 8e7 (there the tight target's own accuracy, 1e-7): "
              "about 10 / contrast, so the rigid model is the 8e7 answer, not the 1e2 one."
              if ch and ch4 and ch2 else "- (answer change: not all contrasts measured)")
-    rel = [r["results"]["rigidB_tight"]["per_iteration"] / r["results"]["plain_tight"]["per_iteration"]
-           for r in rows if r["results"].get("rigidB_tight", {}).get("per_iteration")
-           and r["results"].get("plain_tight", {}).get("per_iteration") and r["n"] >= 16]
-    big = [r["rigid"]["setup_coarse_s"] for r in rows]
-    if rel:
-        L.append(f"- Cost: a rigid iteration took {min(rel):.2f}-{max(rel):.2f} x a plain one (16^3 and up, CPU "
-                 "time; numpy gathers over the particle nodes and allocations in this prototype, the FFT pair "
-                 f"being the same); the coarse space costs 6 N_p operator applications and a 6 N_p Cholesky "
-                 f"factor, at most {max(big):.2f} s here.")
+    big = sorted(r["rigid"]["setup_coarse_s"] for r in rows)
+    if costs:
+        parts = [f"{q['n']}^3 {(q['Z^T A Z'] + q['B0']) / (q['operator A'] + q['block preconditioner M0']):.2f} "
+                 f"({(q['Z^T A Z'] + q['balanced B (B0 + coarse)']) / (q['operator A'] + q['block preconditioner M0']):.2f} "
+                 "with the coarse space)" for q in costs]
+        L.append("- Cost of an iteration relative to a plain one (operator + preconditioner, the cost table): "
+                 + ", ".join(parts) + f". The coarse space costs 6 N_p operator applications and a 6 N_p "
+                 f"Cholesky factor: median {big[len(big) // 2]:.2f} s, at most {big[-1]:.2f} s CPU here.")
     L += ["",
           "**Does it work?** *Flat in contrast: yes.* With every particle an exact rigid body the Newton "
           "system no longer contains the particle modulus: the counts at 1e4 and 8e7 agree within a few "
