@@ -14,7 +14,7 @@ The report's tables came from the default run at 12^3 and 16^3 for SC and BCC, t
 
 A prototype on the linear Newton systems of the real solver (``CellProblem.apply``, its block
 preconditioner and its particle split), not a solver option. The cell is a lattice of spheres
-(``fftmre.hardcases`` lattices, 20 %), incompressible neo-Hookean matrix and particles (particle
+(``bench.cases`` lattices, 20 %), incompressible neo-Hookean matrix and particles (particle
 modulus = contrast x the matrix's), uniaxial compression with stress-free lateral faces, the
 solver's default pressure filter. Two systems per cell:
 
@@ -89,7 +89,7 @@ CONTRASTS = (1e2, 1e4, 7.94e7)
 # ------------------------------------------------------------------------------ problems and states
 
 def _build(kind, n, contrast):
-    from fftmre import hardcases
+    from bench import cases as hardcases
     rve = hardcases._lattice(kind, 0.2, n)
     mats = hardcases._materials(contrast, viscous=False)
     with warnings.catch_warnings():
