@@ -1216,7 +1216,7 @@ def _solve_parameters():
 _SOLVER_CHOICES = {"discretization": ("fe", "fourier"), "incompressibility": ("mixed", "penalty"),
                    "viscous_update": ("backward_euler", "exponential"), "verbose": (0, 1, 2),
                    "stress_measure": ("paper", "danas"), "pressure_filter": ("auto", True, False),
-                   "particle_split": (True, False)}
+                   "particle_split": (True, False), "rigid_particles": ("auto", True, False)}
 _SOLVER_POSITIVE = ("tol", "tol_J", "penalty", "max_wall_time")
 _SOLVER_INT = {"max_newton": 1, "max_krylov": 1, "max_cutbacks": 0, "threads": 1}
 

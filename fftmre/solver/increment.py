@@ -40,7 +40,7 @@ class CellProblem:
     """
 
     def __init__(self, disc, model, precond, mu0=1.0, mixed=True, magnetic=None, magnetic_precond=None,
-                 particle_split=False, pressure_filter=False):
+                 particle_split=False, pressure_filter=False, rigid_particles=False):
         self.disc = disc
         self.grid = g = disc.grid
         self.model = model
@@ -114,7 +114,51 @@ class CellProblem:
                 locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
             self.pfilter = SpuriousPressureFilter(g.shape, exclude=locked)
         self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
+        self.bodies = None  # the particles as exact rigid bodies (use_rigid_bodies)
+        self.rigid_reason = None
         self.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
+        self.use_rigid_bodies(rigid_particles)
+
+    def use_rigid_bodies(self, mode=True):
+        """Make every stiff cluster an exact rigid body in the Newton systems (True), never (False),
+        or where the scene allows it (``"auto"``: :meth:`RigidBodies.unsupported` with auto=True);
+        returns whether the bodies are in use (``self.bodies``; else ``self.rigid_reason`` says why).
+
+        The discretization provides the space (its ``rigid_bodies`` factory,
+        :mod:`fftmre.discretization.fe.rigid_bodies`). Raises ValueError for True where it cannot
+        apply: no such space, a magnetic field, the particle split, percolating or touching clusters."""
+        if not (mode is True or mode is False or mode == "auto"):
+            raise ValueError(f"rigid_particles must be 'auto', True or False, got {mode!r}")
+        self.bodies, self.rigid_reason = None, None
+        if mode is False:
+            return False
+        factory = getattr(self.disc, "rigid_bodies", None)
+        bodies = None
+        if factory is None:
+            why = f"the {self.disc.name!r} discretization has no rigid-body space (use discretization 'fe')"
+        elif self.has_phi:
+            why = "rigid particles under a magnetic field are not supported yet"
+        elif self.split is not None:
+            why = "the particle split (particle_split=True) and rigid particles exclude each other"
+        else:
+            bodies = factory(self)
+            why = bodies.unsupported(auto=mode == "auto")
+        if why is None:
+            self.bodies = bodies
+            return True
+        self.rigid_reason = why
+        if mode == "auto":
+            return False
+        raise ValueError(f"rigid_particles=True: {why}; pass rigid_particles=False (or 'auto')")
+
+    def newton_residual(self, u, p, Fbar, phi=None, Hbar=None):
+        """:meth:`evaluate` with the residual in the Newton unknowns: Z^T R on the rigid bodies' space
+        when they are in use (``info``'s average stresses then include the bodies' reactions)."""
+        R, info = self.evaluate(u, p, Fbar, phi, Hbar)
+        if self.bodies is not None:
+            self.bodies.set_state(u, Fbar)
+            R = self.bodies.reduce(R, info)
+        return R, info
 
     def use_particle_split(self, on=True):
         """Precondition the Krylov solves with the particle split (ParticleSplit) or not; returns
@@ -258,6 +302,8 @@ class CellProblem:
 
     def norms(self, R, MR):
         """Dimensionless norms of the residual: equilibrium (rms strain and field), |J-1|max, averages."""
+        if self.bodies is not None:
+            return self.bodies.norms(R, MR)
         s = self.slices
         n = self.nv * self.mu0
         eu = float(R[s[0]] @ MR[s[0]])
@@ -353,13 +399,18 @@ class CellProblem:
             yp[self.inc] = -self.dc[self.inc]
 
     def metric(self, r, out=None):
-        """The block-diagonal preconditioner M0 r, which defines the Newton norms (:meth:`norms`)."""
+        """The block-diagonal preconditioner M0 r, which defines the Newton norms (:meth:`norms`); with
+        rigid bodies its restriction to their space (``RigidBodies.metric``), on reduced vectors."""
+        if self.bodies is not None:
+            return self.bodies.metric(r, out)
         return self._block_preconditioner(r, out)
 
     def apply_preconditioner(self, r, out=None):
         """M r for the Krylov solver (into ``out`` if given, which must not be ``r``): the block-diagonal
         M0 of :meth:`metric`, or with stiff clusters its particle split (ParticleSplit), applied in the
-        variables (du + E dFbar, dp, dFbar) as T^-1 M~ T^-T."""
+        variables (du + E dFbar, dp, dFbar) as T^-1 M~ T^-T. With rigid bodies: :meth:`metric`."""
+        if self.bodies is not None:
+            return self.bodies.metric(r, out)
         if self.split is None:
             return self._block_preconditioner(r, out)
         s, sp = self.slices, self.split
@@ -616,10 +667,11 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     stalled = 0
     opts.capped, opts.stalled = [], []
     uzawa_prev, omega = None, 1.0  # last multiplier update and its relaxation (Aitken)
+    bodies = problem.bodies  # the particles as rigid bodies: the Newton unknowns are their space's
     for it in range(opts.max_newton + 1):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:
             raise NewtonFailure("wall_time", "the wall-clock budget (max_wall_time) ran out", it)
-        R, info = problem.evaluate(problem.u, problem.p, Fbar)
+        R, info = problem.newton_residual(problem.u, problem.p, Fbar)
         problem.Fbar_iterate = Fbar  # problem.Fbar keeps the last converged state until this one converges
         if not np.all(np.isfinite(R)):
             bad = ~np.isfinite(problem.P).all(axis=(1, 2, 3))
@@ -658,7 +710,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             uzawa_prev = d
             stats["uzawa"] = stats.get("uzawa", 0) + 1
             best, stalled = math.inf, 0
-            R, info = problem.evaluate(problem.u, problem.p, Fbar)
+            R, info = problem.newton_residual(problem.u, problem.p, Fbar)
             MR = problem.metric(R)
             eu, ej, ef, merit = problem.norms(R, MR)
             if log:
@@ -701,8 +753,13 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
                 # nodes) instead of taking its strain at their stiffness: the rest is a soft problem
                 u_jump = x_jump[problem.slices[0]]
                 problem.split.add_affine(jump, u_jump.reshape(3, -1))
-            b -= problem.apply(x_jump, dFbar_given=jump, dHbar_given=hjump)
-        if problem.gauge and problem.has_p:
+            elif bodies is not None:  # likewise, exactly: the bodies' centroids follow the jump
+                bodies.add_affine(jump, x_jump)
+            y_jump = problem.apply(x_jump, dFbar_given=jump, dHbar_given=hjump)
+            b -= y_jump if bodies is None else bodies.ZT(y_jump)
+        if problem.gauge and problem.has_p and bodies is not None:
+            bodies.project_gauge(b)
+        elif problem.gauge and problem.has_p:
             # the mean volume change cannot move when Fbar is fully prescribed: only the rest of
             # the constraint residual is in the range of the operator
             b[problem.slices[1]] -= b[problem.slices[1]].mean()
@@ -721,6 +778,8 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         krylov = gmres if problem.nonsymmetric else minres if problem.has_p or magnetic else cg
         kw = {"truncate": True} if krylov is cg else {"restart": opts.restart(problem.size)} if krylov is gmres else {}
         A_op, M_op, N_op = problem.apply, problem.apply_preconditioner, problem.metric
+        if bodies is not None:  # Z^T A Z on the rigid space, preconditioned by its metric B0
+            A_op = bodies.apply
         if magnetic and opts.coupling == "staggered":
             # block Gauss-Seidel Newton: alternate the mechanical (u, p, Fbar) and the magnetic
             # (phi, Hbar) unknowns, each step solving its own block with the other frozen
@@ -747,6 +806,8 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             raise NewtonFailure("krylov", f"Krylov solver broke down: {kinfo.breakdown}", it)
         if not np.all(np.isfinite(dx)):
             raise NewtonFailure("nonfinite", "non-finite Newton correction", it)
+        if bodies is not None:
+            dx = bodies.expand(dx, x_jump)
         # line search: keep det F > 0 everywhere, and decrease the merit once the load is applied
         s = problem.slices
         du = (dx[s[0]] if u_jump is None else dx[s[0]] + u_jump).reshape(3, *problem.grid.shape)
@@ -762,7 +823,9 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
         phi_try = H_try = None
         alpha, accepted = 1.0, False
         Jmin_seen = None
-        fits = problem.rigid.rotations(u0, Fbar, du, dFbar) if problem.rigid is not None and opts.rotation_update else None
+        # rigid bodies: always the finite rotation, which keeps them exactly rigid
+        rotate = opts.rotation_update or bodies is not None
+        fits = problem.rigid.rotations(u0, Fbar, du, dFbar) if problem.rigid is not None and rotate else None
         for _ in range(opts.line_search + 1):
             u_try = u0 + alpha * du
             if fits is not None:
@@ -771,7 +834,7 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
             F_try = Fbar + alpha * dFbar
             if magnetic:
                 phi_try, H_try = phi0 + alpha * dphi, H0 + alpha * dH
-            Rt, info_t = problem.evaluate(u_try, p_try, F_try, phi_try, H_try)
+            Rt, info_t = problem.newton_residual(u_try, p_try, F_try, phi_try, H_try)
             J = np.empty(problem.F.shape[0] * problem.nq)
             nh.jacobians(problem.F.reshape(-1, 3, 3), J)
             Jmin_seen = float(J.min())

@@ -81,7 +81,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
-          pressure_filter="auto", krylov_growth=4.0):
+          pressure_filter="auto", krylov_growth=4.0, rigid_particles=False):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -174,6 +174,22 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         time only with it), and the stress moves by less than the discretization error (-0.40 % at
         12^3, -0.04 % at 24^3 on the one-voxel-gap draw; a sheared SC 30 % lattice's normal stress
         +7.3 % at 8^3, +2.9 % at 12^3, where the 8^3 -> 12^3 change is +17-22 %).
+    rigid_particles : False (default), True or "auto"
+        ``"fe"``: make every stiff particle (a face-connected region at least 100 x the matrix's
+        modulus) an exact rigid body, 6 unknowns each, its own strain dropped
+        (:mod:`fftmre.discretization.fe.rigid_bodies`). The Krylov iterations per Newton step then no
+        longer grow with the contrast (SC 20 %, 8e7: 30-43 MINRES iterations per Newton system at rest,
+        62-104 at 10 % compression, where the plain preconditioner needs 305-3269 and > 4000;
+        bench/studies/RIGID_COARSE.md). The answer moves by the particles' own strain, about
+        8 / contrast relative in the stress (1.8e-7 at 7.9e7). The particles' stress is then their
+        reaction to the matrix: ``Result.P`` includes it (the virial of the reaction forces on their
+        nodes); ``fields=True`` reports each particle's mean reaction stress in its voxels (the stress
+        distribution inside a rigid particle is not resolved) and J = 1 there. ``"auto"`` uses it
+        with the mixed formulation, without a field, when every stiff region is at least
+        RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
+        spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
+        did. True raises a ValueError where it cannot apply (another discretization, a magnetic
+        field: not supported yet, percolating or touching particles, ``particle_split=True``).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -211,7 +227,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
                       stress_measure=stress_measure, coupling=coupling, pressure_block=pressure_block,
                       reference_medium=reference_medium, max_wall_time=max_wall_time,
                       particle_split=particle_split, pressure_filter=pressure_filter, particles=particles,
-                      krylov_growth=krylov_growth)
+                      krylov_growth=krylov_growth, rigid_particles=rigid_particles)
     finally:
         blas.restore_original_limits()
         numba.set_num_threads(previous)
@@ -221,7 +237,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
            reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto",
-           particles=(None, None), krylov_growth=4.0):
+           particles=(None, None), krylov_growth=4.0, rigid_particles=False):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
@@ -272,7 +288,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
         raise ValueError(f"pressure_filter must be 'auto', True or False, got {pressure_filter!r}")
     problem = CellProblem(disc, model, precond, mu0=1.0, mixed=incompressibility == "mixed",
                           particle_split=bool(particle_split), pressure_filter=pressure_filter,
-                          magnetic=magnetic, magnetic_precond=mprecond)
+                          magnetic=magnetic, magnetic_precond=mprecond, rigid_particles=rigid_particles)
     opts = NewtonOptions(tol=tol, tol_J=tol_J, max_newton=max_newton, max_krylov=max_krylov, coupling=coupling,
                          krylov_growth=krylov_growth)
     if max_wall_time is not None:
@@ -286,6 +302,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
                    + ([f"viscosity ({viscous_update})"] if model.has_state else [])
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
+        "rigid_particles": problem.bodies is not None,
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
     }
@@ -597,11 +614,14 @@ def _restore(problem, snap):
 
 def _fields(problem, sigma0, phase, units):
     problem.model.begin_increment(0.0)  # the accepted state itself: no further viscous flow
-    problem.evaluate(problem.u, problem.p, problem.Fbar)
+    R, _ = problem.evaluate(problem.u, problem.p, problem.Fbar)
     w = problem.w
     sh = problem.grid.shape
     Fv = np.tensordot(problem.F, w, axes=(1, 0))  # voxel averages (n_voxels, 3, 3)
-    Pv = np.tensordot(problem.P, w, axes=(1, 0)) * sigma0
+    Pv = np.tensordot(problem.P, w, axes=(1, 0))
+    if problem.bodies is not None:  # a rigid particle's stress is its reaction (its mean, per particle)
+        Pv += problem.bodies.reaction_stress(R)
+    Pv *= sigma0
     Jq = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq)
     J = Jq @ w
     # the paper writes P = mu F - p J F^-T; the isochoric energies used here give the same stress

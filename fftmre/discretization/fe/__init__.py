@@ -10,8 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .base import Discretization
-from .fe_fused import q1_fused_apply
+from ..base import Discretization
+from ..fe_fused import q1_fused_apply
 
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
 _CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)
@@ -133,6 +133,12 @@ class TrilinearFE(Discretization):
         return out
 
     fused = True  # has :meth:`fused_apply`
+
+    def rigid_bodies(self, problem):
+        """The stiff clusters of ``problem`` (a CellProblem on these nodes) as exact rigid bodies:
+        :class:`fftmre.discretization.fe.rigid_bodies.RigidBodies`."""
+        from .rigid_bodies import RigidBodies
+        return RigidBodies(problem)
 
     def fused_apply(self, u, Fbar, nhc, du, dFbar, laws, dp, out, dc):
         """out = G^T w dP and dc in one pass, dP the tangent action at F = Fbar + G u.

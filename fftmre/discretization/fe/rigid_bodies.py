@@ -1,0 +1,336 @@
+"""Near-rigid particles as exact rigid bodies in the Q1 Newton systems (``rigid_particles``).
+
+At a particle/matrix modulus ratio of 1e7-1e8 a particle's own strain is O(1/contrast): keeping it
+as unknowns only conditions the Newton systems badly (MINRES needs 300-3300 iterations per Newton
+step on SC 20 % at 8e7 at rest, > 4000 once the cell is compressed by 10 %,
+bench/studies/RIGID_COARSE.md). Here every stiff cluster
+(:class:`fftmre.solver.rotation.RigidClusters`: face-connected stiff voxels, their corner nodes) is
+made an exact rigid body. The Newton unknowns become
+
+    xi = (u on the matrix nodes, (t, w) per particle, the pressures of the voxels not inside one
+          particle, the free components of Fbar),
+
+and x = Z xi puts on a particle's nodes du = t + w x y - dFbar X, y the nodes' current offsets from
+the particle's centroid and X their reference offsets (m): a macroscopic strain moves a particle's
+centroid affinely and the particle itself rigidly. A rigid increment of the current configuration
+leaves J = 1 in every voxel whose 8 nodes belong to one particle, to round-off, so those pressures
+are dropped; the particle's modulus drops out of Z^T A Z (its stress at a rotation is zero). The
+Krylov solver works on Z^T A Z xi = Z^T b, preconditioned by the fictitious extension
+
+    B0 = W^T M0 W,
+
+W spreading a particle's net force and torque over its nodes and W^T taking the least-squares rigid
+fit of the FFT response (M0: the block preconditioner of :class:`fftmre.solver.increment.CellProblem`,
+whose reference medium is the matrix's); B0 is also the metric of the Newton norms. MINRES
+iterations per Newton step on the real systems then stay flat in the contrast (SC 20 %, 8e7: 30-43
+at rest for 12^3-24^3, 62-104 at 10 % compression for 12^3-16^3). An exact coarse solve on the 6 N_p
+rigid unknowns (:meth:`RigidBodies.balanced_preconditioner`, the balancing form of Tang, Nabben,
+Vuik and Erlangga 2009) gains one iteration or none on those systems; the solver does not use it.
+
+The Newton update moves a particle by the finite rotation exp(alpha [w]x) about its current
+centroid (:meth:`fftmre.solver.rotation.RigidClusters.correction`), so the deformation gradient in
+its voxels stays a rotation at any rotation angle.
+
+With rigid particles a particle's stress is a reaction: the nodal forces R_u left on its nodes at
+equilibrium with the matrix (their net force and torque vanish). The macroscopic stress includes
+it, <P> - (1/N) sum_particle nodes R_u X^T (the virial of the reactions, the Fbar rows of Z^T R),
+and that is what the control acts on and the solver reports.
+
+What it changes in the answer: the particles' own strain, O(1/contrast) relative (one Newton step of
+SC 20 %, 2 % compression, relative change of dP33 / dFbar11 against the full system:
+contrast 1e2 7.5e-2 / 1.8e-8, 1e4 8.0e-4 / 1.9e-8, 7.9e7 1.8e-7 / 1.9e-8 at 12^3; at 10 %
+compression 9.2e-2, 1.1e-3, 1.3e-7). :data:`RIGID_MIN_RATIO` is where ``rigid_particles="auto"``
+engages.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: ``rigid_particles="auto"`` makes particles rigid from this modulus ratio to the matrix on: the change
+#: of the average stress is about 8/ratio (7.5e-2 at 1e2, 8.0e-4 at 1e4, 1.8e-7 at 7.9e7 on one Newton
+#: step of SC 20 %; module docstring), so below 1e-5 from 1e6 on.
+RIGID_MIN_RATIO = 1e6
+
+
+def _skew_apply(w, y):
+    """w x y row by row: w (K, 3), y (K, 3)."""
+    return np.cross(w, y)
+
+
+class RigidBodies:
+    """The rigid-body space x = Z xi of a CellProblem's stiff clusters, its transpose, the
+    fictitious-extension preconditioner B0 and the particles' reaction stress.
+
+    ``problem``: a :class:`fftmre.solver.increment.CellProblem` on Q1 nodes whose ``rigid``
+    (RigidClusters) holds the clusters. :meth:`unsupported` says why the space cannot be built (None
+    when it can); :meth:`set_state` fixes the linearization (current node positions) before use.
+    """
+
+    def __init__(self, problem):
+        self.pb = pb = problem
+        g = pb.grid
+        self.nn = nn = g.n_voxels
+        rigid = pb.rigid
+        clusters = rigid.clusters if rigid is not None else []
+        self.n_bodies = len(clusters)
+        self.percolating = rigid.percolating if rigid is not None else 0
+        owner = np.zeros(nn, np.int64)
+        for flat, _ in clusters:
+            owner[flat] += 1
+        self.shared_nodes = int(np.count_nonzero(owner > 1))
+        label = np.full(nn, -1, np.int64)
+        for c, (flat, _) in enumerate(clusters):
+            label[flat] = c
+        self.nodes = np.concatenate([f for f, _ in clusters]) if clusters else np.zeros(0, np.int64)
+        self.X = np.concatenate([X for _, X in clusters]) if clusters else np.zeros((0, 3))
+        self.cid = np.concatenate([np.full(f.size, c) for c, (f, _) in enumerate(clusters)]) if clusters \
+            else np.zeros(0, np.int64)
+        self.count = np.bincount(self.cid, minlength=self.n_bodies).astype(float)
+        self.soft_nodes = np.flatnonzero(label < 0)
+        # voxels whose 8 corners all belong to one body: J = 1 there for every rigid motion
+        lab3 = label.reshape(g.shape)
+        inside = lab3 >= 0
+        for o in ((a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)):
+            inside &= np.roll(lab3, tuple(-v for v in o), axis=(0, 1, 2)) == lab3
+        self.inside = inside.ravel()
+        self.voxel_body = np.where(self.inside, lab3.ravel(), -1)
+        self.keep_p = np.flatnonzero(~self.inside) if pb.has_p else np.zeros(0, np.int64)
+        mod = pb.model.ref_modulus
+        soft = mod[mod > 0].min() if np.any(mod > 0) else 0.0
+        stiff = rigid.stiff.ravel() if rigid is not None else np.zeros(nn, bool)
+        self.min_ratio = float(mod[stiff].min() / soft) if stiff.any() and soft > 0 else 0.0
+        self.Y = np.zeros_like(self.X)
+        self.Iinv = np.zeros((self.n_bodies, 3, 3))
+        self._ru = g.empty_real(3)
+        self._zu = g.empty_real(3)
+        self._rp = np.zeros(pb.nv)
+        self._zp = np.zeros(pb.nv)
+        self._layout()
+
+    # -- applicability -----------------------------------------------------
+    def unsupported(self, auto=False):
+        """Why the particles cannot be made rigid bodies (a sentence), or None. ``auto``: also
+        require every body at least RIGID_MIN_RATIO x the matrix's modulus and a mixed formulation."""
+        if self.percolating:
+            return (f"{self.percolating} stiff region(s) percolate through the periodic cell (a laminate layer or "
+                    "a spanning cluster), which must deform with Fbar and cannot be a rigid body")
+        if not self.n_bodies:
+            return "the cell has no particles stiffer than 100 x the matrix"
+        if self.shared_nodes:
+            return (f"{self.shared_nodes} nodes are shared by two particles (particles touching along an edge or "
+                    "a corner, closer than a voxel): draw them at least a voxel apart or refine the grid")
+        if auto and self.min_ratio < RIGID_MIN_RATIO:
+            return f"the stiffest phases are only {self.min_ratio:.3g} x the matrix (rigid from {RIGID_MIN_RATIO:g})"
+        if auto and not self.pb.has_p:
+            return "not the mixed formulation"
+        return None
+
+    # -- layout ------------------------------------------------------------
+    def _layout(self):
+        pb = self.pb
+        nu, nq, npk, nf = 3 * self.soft_nodes.size, 6 * self.n_bodies, self.keep_p.size, pb.nf
+        ends = np.cumsum([nu, nq, npk, nf])
+        #: slices of xi: 0 matrix u, 1 (t, w) per body, 2 kept pressures, 3 free Fbar
+        self.sl = tuple(slice(int(e - n), int(e)) for e, n in zip(ends, (nu, nq, npk, nf)))
+        self.size = int(ends[-1])
+
+    def set_state(self, u, Fbar):
+        """Linearize at nodal displacement u (3, n1, n2, n3) and average gradient Fbar: the bodies'
+        current node offsets y and inverse inertia tensors (and the layout, which follows the control)."""
+        self._layout()
+        if not self.n_bodies:
+            return
+        uf = u.reshape(3, -1)
+        y = self.X @ np.asarray(Fbar, float).T + uf[:, self.nodes].T
+        cen = np.stack([np.bincount(self.cid, y[:, i], self.n_bodies) for i in range(3)], axis=1)
+        y -= cen[self.cid] / self.count[self.cid, None]
+        self.Y = y
+        S = np.zeros((self.n_bodies, 3, 3))
+        np.add.at(S, self.cid, y[:, :, None] * y[:, None, :])
+        inertia = np.eye(3)[None] * np.trace(S, axis1=1, axis2=2)[:, None, None] - S
+        self.Iinv = np.linalg.inv(inertia)
+
+    def _sum(self, v):
+        """Per-body sums of per-node rows v (K, 3) -> (n_bodies, 3)."""
+        return np.stack([np.bincount(self.cid, v[:, i], self.n_bodies) for i in range(3)], axis=1)
+
+    def _macro(self, f):
+        G = np.zeros(9)
+        G[self.pb.free_idx] = f
+        return G.reshape(3, 3)
+
+    # -- the space ---------------------------------------------------------
+    def Z(self, xi, out=None):
+        """x = Z xi, a full Newton vector of the CellProblem (dropped pressures zero)."""
+        pb, s = self.pb, self.sl
+        x = np.zeros(pb.size) if out is None else out
+        if out is not None:
+            x[...] = 0.0
+        xu = x[pb.slices[0]].reshape(3, self.nn)
+        xu[:, self.soft_nodes] = xi[s[0]].reshape(3, -1)
+        q = xi[s[1]].reshape(-1, 2, 3)
+        G = self._macro(xi[s[3]])
+        if self.n_bodies:
+            xu[:, self.nodes] = (q[self.cid, 0] + _skew_apply(q[self.cid, 1], self.Y) - self.X @ G.T).T
+        if pb.has_p:
+            x[pb.slices[1]][self.keep_p] = xi[s[2]]
+        x[pb.slices[2]] = xi[s[3]]
+        return x
+
+    def moments(self, ru):
+        """sum over the bodies' nodes of ru X^T (3, 3): the virial of nodal forces ru (3, n_nodes)."""
+        return ru[:, self.nodes] @ self.X
+
+    def ZT(self, x):
+        """xi = Z^T x for a full Newton vector x (a residual)."""
+        pb, s = self.pb, self.sl
+        xi = np.empty(self.size)
+        xu = x[pb.slices[0]].reshape(3, self.nn)
+        xi[s[0]] = xu[:, self.soft_nodes].ravel()
+        if self.n_bodies:
+            r = xu[:, self.nodes].T
+            q = xi[s[1]].reshape(-1, 2, 3)
+            q[:, 0] = self._sum(r)
+            q[:, 1] = self._sum(np.cross(self.Y, r))
+        if pb.has_p:
+            xi[s[2]] = x[pb.slices[1]][self.keep_p]
+        xi[s[3]] = x[pb.slices[2]] - self.moments(xu).ravel()[pb.free_idx]
+        return xi
+
+    def apply(self, xi):
+        """Z^T A Z xi: the Newton operator on the rigid space."""
+        return self.ZT(self.pb.apply(self.Z(xi)))
+
+    def expand(self, xi, x_jump):
+        """The full Newton correction x_jump + Z xi."""
+        return x_jump + self.Z(xi)
+
+    def add_affine(self, jump, x):
+        """x's nodal part on the bodies' nodes -= jump X: a prescribed macroscopic jump moves the
+        bodies rigidly (only their centroids follow it)."""
+        xu = x[self.pb.slices[0]].reshape(3, self.nn)
+        xu[:, self.nodes] -= (self.X @ np.asarray(jump, float).T).T
+        return x
+
+    # -- preconditioner and metric ----------------------------------------
+    def metric(self, r, out=None):
+        """B0 r = W^T M0 W r: the block preconditioner of the full system seen through the rigid
+        space (a body's net force and torque spread over its nodes, the rigid fit of the response
+        taken back); also the metric of the Newton norms on the rigid space."""
+        pb, s = self.pb, self.sl
+        z = np.empty(self.size) if out is None else out
+        ru = self._ru.reshape(3, -1)
+        ru[...] = 0.0
+        ru[:, self.soft_nodes] = r[s[0]].reshape(3, -1)
+        if self.n_bodies:
+            q = r[s[1]].reshape(-1, 2, 3)
+            tw = np.einsum("cij,cj->ci", self.Iinv, q[:, 1])
+            ru[:, self.nodes] = (q[self.cid, 0] / self.count[self.cid, None]
+                                 + _skew_apply(tw[self.cid], self.Y)).T
+        pb.precond.apply_u(self._ru, self._zu)
+        zu = self._zu.reshape(3, -1)
+        z[s[0]] = zu[:, self.soft_nodes].ravel()
+        if self.n_bodies:
+            d = zu[:, self.nodes].T
+            zq = z[s[1]].reshape(-1, 2, 3)
+            zq[:, 0] = self._sum(d) / self.count[:, None]
+            zq[:, 1] = np.einsum("cij,cj->ci", self.Iinv, self._sum(np.cross(self.Y, d)))
+        if pb.has_p:
+            rp, zp = self._rp, self._zp
+            rp[...] = 0.0
+            rp[self.keep_p] = r[s[2]]
+            pb.precond.apply_p(rp, zp, None)
+            if pb.pfilter is not None:
+                pb.pfilter.correct(pb.precond.pdiag, rp, zp)
+            zk = zp[self.keep_p]
+            if pb.gauge:  # the undetermined mean pressure stays out of the Krylov space
+                zk -= zk.mean()
+            z[s[2]] = zk
+        z[s[3]] = pb.Cff_inv @ r[s[3]]
+        return z
+
+    def project_gauge(self, b):
+        """With Fbar fully prescribed and every phase incompressible only the zero-mean part of the
+        kept constraint rows is in the operator's range."""
+        if self.pb.has_p and self.keep_p.size:
+            b[self.sl[2]] -= b[self.sl[2]].mean()
+        return b
+
+    # -- residual, norms, stress ------------------------------------------
+    def reduce(self, R, info):
+        """The Newton residual on the rigid space, Z^T R, and ``info``'s average stresses with the
+        bodies' reactions (call :meth:`set_state` at R's state first)."""
+        pb = self.pb
+        M = self.moments(R[pb.slices[0]].reshape(3, -1)) / pb.nv
+        for key in ("Pbar", "Pmech"):
+            if key in info:
+                info[key] = info[key] - M
+        if "dP_free" in info:
+            info["dP_free"] = (info["Pmech"] - pb.P_target).ravel()[pb.free_idx]
+        return self.ZT(R)
+
+    def norms(self, r, Mr):
+        """As :meth:`fftmre.solver.increment.CellProblem.norms`, on the rigid space: equilibrium of the
+        matrix nodes and of the bodies (net force, torque), |J - 1| outside the bodies, averages."""
+        pb, s = self.pb, self.sl
+        n = pb.nv * pb.mu0
+        ue = slice(s[0].start, s[1].stop)
+        eu = float(np.sqrt(max(float(r[ue] @ Mr[ue]), 0.0) / n))
+        ej = 0.0
+        if pb.has_constraint:
+            e = pb.Jbar - 1.0
+            e[self.inside] = 0.0
+            ej = float(np.abs(e[pb.inc]).max())
+            pb.J_raw = ej
+            if pb.pfilter is not None:
+                ej = float(np.abs(pb.pfilter.controlled(pb.precond.pdiag, e)).max())
+        else:
+            pb.J_raw = 0.0
+        ef = float(np.abs(r[s[3]]).max()) / n if pb.nf else 0.0
+        merit = max(float(r @ Mr), 0.0) / n
+        return eu, ej, ef, merit
+
+    def reaction_stress(self, R):
+        """(n_voxels, 3, 3): each body's reaction stress, -sum over its nodes of R_u X^T, spread evenly
+        over the voxels inside it (what the voxel stresses lack for their cell mean to be the
+        macroscopic stress; the stress distribution inside a rigid body is not resolved)."""
+        pb = self.pb
+        out = np.zeros((pb.nv, 3, 3))
+        if not self.n_bodies:
+            return out
+        ru = R[pb.slices[0]].reshape(3, -1)
+        for c in range(self.n_bodies):
+            at = self.cid == c
+            vox = self.voxel_body == c
+            if vox.any():
+                out[vox] = -(ru[:, self.nodes[at]] @ self.X[at]) / vox.sum()
+        return out
+
+    # -- exact coarse space -------------------------------------------------
+    def balanced_preconditioner(self, M=None):
+        """The balancing preconditioner (I - Q A) M (I - A Q) + Q on the rigid space, with
+        Q = R^T Ec^-1 R the exact solve on the 6 N_p rigid unknowns (Ec: the (t, w) block of
+        Z^T A Z, 6 N_p operator applications and a dense Cholesky factor). M defaults to B0."""
+        from scipy.linalg import cho_factor, cho_solve
+        M = self.metric if M is None else M
+        s = self.sl
+        nq = 6 * self.n_bodies
+        if not nq:
+            return M
+        cols = np.zeros((self.size, nq))
+        e = np.zeros(self.size)
+        for j in range(nq):
+            e[s[1].start + j] = 1.0
+            cols[:, j] = self.apply(e)
+            e[s[1].start + j] = 0.0
+        cols[s[1].stop:] = 0.0  # the displacement block only: Ec stays SPD in the saddle point
+        Ec = cols[s[1]]
+        cho = cho_factor(0.5 * (Ec + Ec.T))
+
+        def apply(r):
+            a = cho_solve(cho, r[s[1]])
+            z = M(r - cols @ a)
+            z[s[1]] -= cho_solve(cho, cols.T @ z)
+            z[s[1]] += a
+            return z
+        return apply
