@@ -95,12 +95,23 @@ class RigidBodies:
         self.inside = inside.ravel()
         self.voxel_body = np.where(self.inside, lab3.ravel(), -1)
         self.keep_p = np.flatnonzero(~self.inside) if pb.has_p else np.zeros(0, np.int64)
+        # the pressure filter on the kept pressures only: the solver's own filter weighs its plane
+        # checkerboards by 1/pdiag, i.e. by the particles' modulus, on the particle voxels, and
+        # restricted to the kept voxels it is neither a projection nor consistent with its norm
+        # (Newton converged linearly under shear: SC 20 %, 8^3, 1e6, 10 % shear, 14 Newton steps, 6
+        # with this filter)
+        self.pfilter = None
+        if pb.pfilter is not None:
+            from ...preconditioner import SpuriousPressureFilter
+            excluded = pb.pfilter.m.ravel() == 0.0
+            self.pfilter = SpuriousPressureFilter(g.shape, exclude=excluded | self.inside)
         mod = pb.model.ref_modulus
         soft = mod[mod > 0].min() if np.any(mod > 0) else 0.0
         stiff = rigid.stiff.ravel() if rigid is not None else np.zeros(nn, bool)
         self.min_ratio = float(mod[stiff].min() / soft) if stiff.any() and soft > 0 else 0.0
         self.Y = np.zeros_like(self.X)
         self.Iinv = np.zeros((self.n_bodies, 3, 3))
+        self.Gw = np.zeros((self.n_bodies, 3, 3))
         self._ru = g.empty_real(3)
         self._zu = g.empty_real(3)
         self._rp = np.zeros(pb.nv)
@@ -198,8 +209,13 @@ class RigidBodies:
         return xi
 
     def apply(self, xi):
-        """Z^T A Z xi: the Newton operator on the rigid space."""
-        return self.ZT(self.pb.apply(self.Z(xi)))
+        """(Z^T A Z + G) xi: the Newton operator on the rigid space, G the bodies' geometric stiffness
+        (:meth:`reduce`)."""
+        y = self.ZT(self.pb.apply(self.Z(xi)))
+        if self.n_bodies:
+            w = xi[self.sl[1]].reshape(-1, 2, 3)[:, 1]
+            y[self.sl[1]].reshape(-1, 2, 3)[:, 1] += np.einsum("cij,cj->ci", self.Gw, w)
+        return y
 
     def expand(self, xi, x_jump):
         """The full Newton correction x_jump + Z xi."""
@@ -240,8 +256,8 @@ class RigidBodies:
             rp[...] = 0.0
             rp[self.keep_p] = r[s[2]]
             pb.precond.apply_p(rp, zp, None)
-            if pb.pfilter is not None:
-                pb.pfilter.correct(pb.precond.pdiag, rp, zp)
+            if self.pfilter is not None:
+                self.pfilter.correct(pb.precond.pdiag, rp, zp)
             zk = zp[self.keep_p]
             if pb.gauge:  # the undetermined mean pressure stays out of the Krylov space
                 zk -= zk.mean()
@@ -261,7 +277,16 @@ class RigidBodies:
         """The Newton residual on the rigid space, Z^T R, and ``info``'s average stresses with the
         bodies' reactions (call :meth:`set_state` at R's state first)."""
         pb = self.pb
-        M = self.moments(R[pb.slices[0]].reshape(3, -1)) / pb.nv
+        ru = R[pb.slices[0]].reshape(3, -1)
+        M = self.moments(ru) / pb.nv
+        # the second derivative of the finite rotation exp([w]x) y against the nodal forces: with
+        # reactions on the bodies' nodes Z^T A Z alone is not the Hessian on the rotation manifold,
+        # and Newton converged linearly under shear (SC 20 %, 8^3, 1e6, 10 % shear: 14 Newton steps)
+        self.Gw = np.zeros((self.n_bodies, 3, 3))
+        if self.n_bodies:
+            r = ru[:, self.nodes].T
+            np.add.at(self.Gw, self.cid, 0.5 * (r[:, :, None] * self.Y[:, None, :] + self.Y[:, :, None] * r[:, None, :])
+                      - np.einsum("ni,ni->n", r, self.Y)[:, None, None] * np.eye(3)[None])
         for key in ("Pbar", "Pmech"):
             if key in info:
                 info[key] = info[key] - M
@@ -282,8 +307,8 @@ class RigidBodies:
             e[self.inside] = 0.0
             ej = float(np.abs(e[pb.inc]).max())
             pb.J_raw = ej
-            if pb.pfilter is not None:
-                ej = float(np.abs(pb.pfilter.controlled(pb.precond.pdiag, e)).max())
+            if self.pfilter is not None:
+                ej = float(np.abs(self.pfilter.controlled(pb.precond.pdiag, e)).max())
         else:
             pb.J_raw = 0.0
         ef = float(np.abs(r[s[3]]).max()) / n if pb.nf else 0.0
