@@ -25,7 +25,9 @@ steps of an increment ask for), by
 - ``split``: :class:`fftmre.preconditioner.ParticleSplit` (``particle_split=True``; active from
   contrast 1e4), its half-budget fallback to ``plain`` switched off;
 - ``rigid``: every stiff cluster (:class:`fftmre.solver.rotation.RigidClusters`) made an exact
-  rigid body. The unknowns are xi = (u on the matrix nodes, (t, w) per particle, the pressures of
+  rigid body (the solver's ``rigid_particles``, :mod:`fftmre.discretization.fe.rigid_bodies`,
+  whose Z^T A Z includes the bodies' geometric stiffness and whose pressure filter acts on the kept
+  pressures only; this study's first rows predate both). The unknowns are xi = (u on the matrix nodes, (t, w) per particle, the pressures of
   the voxels not inside one particle, the free components of Fbar); x = Z xi puts, on a particle's
   nodes, du = t + w x y - dFbar (X - X_c) (y: current node offsets from the centroid, X: reference
   offsets), so that a rigid increment of the *current* configuration gives dJ = 0 to round-off in
@@ -58,6 +60,7 @@ import warnings
 import numpy as np
 
 from bench.core import build_problem, load_json, store_results, write_markdown
+from fftmre.discretization.fe.rigid_bodies import RigidBodies
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(os.path.dirname(HERE), "results", "rigid_coarse.json")
@@ -139,119 +142,29 @@ def _targets(pb):
 
 # ------------------------------------------------------------------------------ the rigid space
 
-class RigidSpace:
-    """x = Z xi: the particles of a CellProblem made exact rigid bodies at its current state."""
+class RigidSpace(RigidBodies):
+    """x = Z xi: the particles of a CellProblem made exact rigid bodies at its current state, the
+    solver's own space (:class:`fftmre.discretization.fe.rigid_bodies.RigidBodies`, ``rigid_particles``)
+    with the coarse-space variants compared here."""
 
     def __init__(self, pb):
-        if pb.rigid is None:
-            raise ValueError("no stiff clusters in this cell")
-        g = pb.grid
-        nn = g.n_voxels
-        owner = np.zeros(nn, np.int64)
-        for flat, _ in pb.rigid.clusters:
-            owner[flat] += 1
-        if np.any(owner > 1):
-            raise ValueError("nodes shared by two particles (sub-voxel gaps): merge them first; "
-                             "not in this prototype")
-        u = pb.u.reshape(3, -1)
-        label = np.full(nn, -1, np.int64)
-        self.cl = []
-        for c, (flat, X) in enumerate(pb.rigid.clusters):
-            y = X @ np.asarray(pb.Fbar).T + u[:, flat].T
-            y -= y.mean(axis=0)
-            inertia = np.eye(3) * np.einsum("ni,ni->", y, y) - y.T @ y
-            self.cl.append((flat, X, y, np.linalg.inv(inertia)))
-            label[flat] = c
-        self.free = np.flatnonzero(label < 0)
-        lab3 = label.reshape(g.shape)
-        same = lab3 >= 0
-        for a in (0, 1):
-            for b in (0, 1):
-                for c in (0, 1):
-                    same &= np.roll(lab3, (-a, -b, -c), axis=(0, 1, 2)) == lab3
-        self.keep_p = np.flatnonzero(~same.ravel()) if pb.has_p else np.zeros(0, np.int64)
-        self.dropped_p = int(same.sum()) if pb.has_p else 0
-        self.pb, self.nn, self.np_ = pb, nn, len(self.cl)
-        nu, nq, npk, nf = 3 * self.free.size, 6 * self.np_, self.keep_p.size, pb.nf
-        self.sl = (slice(0, nu), slice(nu, nu + nq), slice(nu + nq, nu + nq + npk),
-                   slice(nu + nq + npk, nu + nq + npk + nf))
-        self.size = nu + nq + npk + nf
-        self._G = np.zeros(9)
-        self._rp = np.zeros(pb.nv)
-        self._zp = np.zeros(pb.nv)
-        self._zu = g.empty_real(3)
-
-    def _macro(self, f):
-        G = self._G
-        G[:] = 0.0
-        G[self.pb.free_idx] = f
-        return G.reshape(3, 3)
-
-    def Z(self, xi):
-        pb, s = self.pb, self.sl
-        x = np.zeros(pb.size)
-        xu = x[pb.slices[0]].reshape(3, self.nn)
-        xu[:, self.free] = xi[s[0]].reshape(3, -1)
-        G = self._macro(xi[s[3]])
-        q = xi[s[1]]
-        for c, (flat, X, y, _) in enumerate(self.cl):
-            t, w = q[6 * c:6 * c + 3], q[6 * c + 3:6 * c + 6]
-            xu[:, flat] = (t + np.cross(w, y) - X @ G.T).T
-        if pb.has_p:
-            x[pb.slices[1]][self.keep_p] = xi[s[2]]
-        x[pb.slices[2]] = xi[s[3]]
-        return x
-
-    def ZT(self, x):
-        pb, s = self.pb, self.sl
-        xi = np.empty(self.size)
-        xu = x[pb.slices[0]].reshape(3, self.nn)
-        xi[s[0]] = xu[:, self.free].ravel()
-        mom = np.zeros((3, 3))
-        q = xi[s[1]]
-        for c, (flat, X, y, _) in enumerate(self.cl):
-            r = xu[:, flat].T
-            q[6 * c:6 * c + 3] = r.sum(axis=0)
-            q[6 * c + 3:6 * c + 6] = np.cross(y, r).sum(axis=0)
-            mom += r.T @ X
-        if pb.has_p:
-            xi[s[2]] = x[pb.slices[1]][self.keep_p]
-        xi[s[3]] = x[pb.slices[2]] - mom.ravel()[pb.free_idx]
-        return xi
+        super().__init__(pb)
+        why = self.unsupported()
+        if why is not None:
+            raise ValueError(why)
+        R, info = pb.evaluate(pb.u, pb.p, pb.Fbar)
+        self.set_state(pb.u, pb.Fbar)
+        self.reduce(R, info)  # the bodies' geometric stiffness at this state
+        self.cl = [(flat, X, None, None) for flat, X in pb.rigid.clusters]
+        self.np_ = self.n_bodies
+        self.dropped_p = int(self.inside.sum()) if pb.has_p else 0
 
     def B0(self, r):
-        """W^T M0 W r: the block preconditioner, a particle's net force and torque spread over its
-        nodes (W) and the rigid least-squares fit of the FFT response taken back (W^T)."""
-        pb, s = self.pb, self.sl
-        z = np.empty(self.size)
-        ru = np.zeros((3, self.nn))
-        ru[:, self.free] = r[s[0]].reshape(3, -1)
-        q = r[s[1]]
-        for c, (flat, X, y, Iinv) in enumerate(self.cl):
-            F, tau = q[6 * c:6 * c + 3], q[6 * c + 3:6 * c + 6]
-            ru[:, flat] = (F / flat.size + np.cross(Iinv @ tau, y)).T
-        zu3 = self._zu
-        pb.precond.apply_u(ru.reshape(3, *pb.grid.shape), zu3)
-        zu = zu3.reshape(3, -1)
-        z[s[0]] = zu[:, self.free].ravel()
-        zq = z[s[1]]
-        for c, (flat, X, y, Iinv) in enumerate(self.cl):
-            d = zu[:, flat].T
-            zq[6 * c:6 * c + 3] = d.mean(axis=0)
-            zq[6 * c + 3:6 * c + 6] = Iinv @ np.cross(y, d).sum(axis=0)
-        if pb.has_p:
-            rp, zp = self._rp, self._zp
-            rp[:] = 0.0
-            rp[self.keep_p] = r[s[2]]
-            pb.precond.apply_p(rp, zp, None)
-            if pb.pfilter is not None:
-                pb.pfilter.correct(pb.precond.pdiag, rp, zp)
-            z[s[2]] = zp[self.keep_p]
-        z[s[3]] = pb.Cff_inv @ r[s[3]]
-        return z
+        """W^T M0 W r (RigidBodies.metric)."""
+        return self.metric(r)
 
     def A(self, xi):
-        return self.ZT(self.pb.apply(self.Z(xi)))
+        return self.apply(xi)
 
     def coarse(self):
         """The exact coarse space of the rigid unknowns: columns of the displacement block of Z^T A Z
