@@ -73,7 +73,11 @@ class RigidBodies:
         rigid = pb.rigid
         clusters = rigid.clusters if rigid is not None else []
         self.n_bodies = len(clusters)
-        self.percolating = rigid.percolating if rigid is not None else 0
+        if rigid is None:  # the problem keeps no clusters when all of them percolate: count those
+            from ...solver.rotation import RigidClusters
+            self.percolating = RigidClusters(pb.model.ref_modulus.reshape(g.shape), g.voxel_size).percolating
+        else:
+            self.percolating = rigid.percolating
         owner = np.zeros(nn, np.int64)
         for flat, _ in clusters:
             owner[flat] += 1

@@ -1,0 +1,236 @@
+"""Near-rigid particles as exact rigid bodies (``rigid_particles``): the full system's answer at the
+real contrast, exact rigidity at finite rotation, the particles' reaction in the average stress, the
+exact Newton operator on the rotation manifold, Krylov counts that do not grow with the contrast,
+and the scenes where it does not apply."""
+import warnings
+
+import numpy as np
+import pytest
+
+import fftmre
+from fftmre import ConvergenceError, Material, Step
+
+MATRIX = fftmre.paper_materials()[0].with_(mu_v=0.0)
+CONTRAST = 7.94e7  # the paper's particle / matrix shear modulus ratio
+UNIAXIAL_F = [["x", "x", "x"], [0, "x", "x"], [0, 0, None]]
+UNIAXIAL_P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]
+SHEAR_P = [[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]]
+#: MINRES iterations per Newton step, rigid particles, SC 20 % at 8e7 (measured 12^3: 23-35 at rest,
+#: 35-54 to 10 % compression; the full system needs 250-1300 there)
+KRYLOV_PER_NEWTON = 150
+
+
+def _sc(n):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fftmre.lattice("sc", 0.2, n)
+
+
+def _materials(contrast=CONTRAST, matrix=MATRIX):
+    return [matrix, Material(mu=contrast * matrix.mu)]
+
+
+def _uniaxial(F33, increments):
+    F = [row[:] for row in UNIAXIAL_F]
+    F[2][2] = F33
+    return Step(F=F, P=UNIAXIAL_P, increments=increments)
+
+
+def _shear(g, increments):
+    return Step(F=[["x", "x", g], [0, "x", "x"], [0, 0, "x"]], P=SHEAR_P, increments=increments)
+
+
+def _particle_F(res):
+    f = res.fields
+    return f["F"][f["phase"] == 1], f["J"][f["phase"] == 1]
+
+
+def _rotation_error(F):
+    return float(np.abs(np.einsum("nki,nkj->nij", F, F) - np.eye(3)).max())
+
+
+@pytest.mark.parametrize("F33, increments", [(0.98, 1), (0.90, 2)])
+def test_sc_real_contrast_matches_full_system(F33, increments):
+    """SC 20 % at 8e7, 12^3, at rest (2 % compression) and to 10 % compression: the full system's
+    stress and lateral stretch to 1e-5, in far fewer Krylov iterations per Newton step."""
+    rve, mats, step = _sc(12), _materials(), _uniaxial(F33, increments)
+    full = fftmre.solve(rve, mats, step, rigid_particles=False)
+    rigid = fftmre.solve(rve, mats, step, rigid_particles=True, fields=True)
+    assert rigid.info["rigid_particles"] and not full.info["rigid_particles"]
+    for k in range(1, increments + 1):
+        assert rigid.P[k][2, 2] == pytest.approx(full.P[k][2, 2], rel=1e-5)
+        assert rigid.F[k][0, 0] == pytest.approx(full.F[k][0, 0], rel=1e-5)
+    per_newton = rigid.krylov_iterations[1:] / np.maximum(rigid.newton_iterations[1:], 1)
+    assert per_newton.max() <= KRYLOV_PER_NEWTON
+    full_per_newton = full.krylov_iterations[1:] / np.maximum(full.newton_iterations[1:], 1)
+    assert full_per_newton.min() > 2 * KRYLOV_PER_NEWTON  # the bound tells the two paths apart
+    # the voxel stresses with the particles' reactions average to the macroscopic stress; the stiff
+    # particle carries more than the matrix (its own constitutive stress at a rotation is zero)
+    P = rigid.fields["P"]
+    assert np.allclose(P.mean(axis=(0, 1, 2)), rigid.P[-1], rtol=0, atol=1e-9 * abs(rigid.P[-1][2, 2]))
+    phase = rigid.fields["phase"]
+    assert abs(P[phase == 1][:, 2, 2].mean()) > abs(P[phase == 0][:, 2, 2].mean())
+    F, J = _particle_F(rigid)
+    assert _rotation_error(F) < 1e-10
+    assert np.abs(J - 1.0).max() < 1e-12
+
+
+def test_particles_stay_rigid_at_finite_rotation():
+    """Simple shear of 40 % rotates the particle by about 0.2 rad: its deformation gradient stays a
+    rotation to round-off (a linear update would stretch it by theta^2 / 2 ~ 2e-2)."""
+    res = fftmre.solve(_sc(8), _materials(), _shear(0.4, 4), rigid_particles=True, fields=True)
+    assert res.converged
+    F, J = _particle_F(res)
+    angle = np.arccos(np.clip((np.trace(F, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    assert angle.min() > 0.1
+    assert _rotation_error(F) < 1e-10
+    assert np.abs(J - 1.0).max() < 1e-12
+    per_newton = res.krylov_iterations[1:] / np.maximum(res.newton_iterations[1:], 1)
+    assert per_newton.max() <= KRYLOV_PER_NEWTON
+
+
+def test_shear_matches_full_system():
+    """10 % shear at contrast 1e6 (the full system still converges in a few seconds): the shear
+    stress and the lateral stretch of the full system, the pressure filter on in both."""
+    rve, mats, step = _sc(8), _materials(1e6), _shear(0.1, 1)
+    full = fftmre.solve(rve, mats, step, rigid_particles=False)
+    rigid = fftmre.solve(rve, mats, step, rigid_particles=True)
+    assert rigid.info["pressure_filter"] and full.info["pressure_filter"]
+    assert rigid.P[-1][0, 2] == pytest.approx(full.P[-1][0, 2], rel=1e-5)
+    assert rigid.F[-1][0, 0] == pytest.approx(full.F[-1][0, 0], rel=1e-6)
+
+
+@pytest.mark.parametrize("case", ["fully_prescribed", "penalty", "viscous"])
+def test_other_formulations_match_full_system(case):
+    """Fbar fully prescribed (the mean pressure gauge), the penalty formulation (CG) and a viscous
+    matrix: the full system's stress at 8e7."""
+    matrix = fftmre.paper_materials()[0] if case == "viscous" else MATRIX
+    kw = {"incompressibility": "penalty"} if case == "penalty" else {}
+    if case == "fully_prescribed":
+        step = Step(F=np.diag([0.95 ** -0.5, 0.95 ** -0.5, 0.95]).tolist(), increments=1)
+    else:
+        step = _uniaxial(0.95, 2)
+    rve, mats = _sc(8), _materials(matrix=matrix)
+    full = fftmre.solve(rve, mats, step, rigid_particles=False, **kw)
+    rigid = fftmre.solve(rve, mats, step, rigid_particles=True, **kw)
+    assert rigid.info["rigid_particles"]
+    for i, j in ((2, 2), (0, 0)):
+        assert rigid.P[-1][i, j] == pytest.approx(full.P[-1][i, j], rel=1e-5, abs=1e-6 * abs(full.P[-1][2, 2]))
+    assert rigid.F[-1][0, 0] == pytest.approx(full.F[-1][0, 0], rel=1e-6)
+
+
+def _problem(rve, mats):
+    """The CellProblem fftmre.solve builds, rigid particles on."""
+    from fftmre.discretization import make_discretization
+    from fftmre.grid import Grid
+    from fftmre.materials.model import MechanicsModel
+    from fftmre.preconditioner import MechanicalPreconditioner
+    from fftmre.solver.increment import CellProblem
+    phase = np.asarray(rve.phase)
+    sigma0 = min(m.rest_modulus for m in mats)
+    disc = make_discretization("fe", Grid(phase.shape, rve.size))
+    model = MechanicsModel(mats, phase, disc.nq, disc.weights, sigma0, penalty=50.0)
+    precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
+                                       lam0=-2.0 / 3.0, gamma0=50.0)
+    return CellProblem(disc, model, precond, pressure_filter="auto", rigid_particles=True)
+
+
+def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
+    """At a sheared equilibrium (reaction forces on the particle's nodes) the rigid-space operator
+    is the central difference of the rigid-space residual along the finite update Newton takes
+    (exp of the rotation): Z^T A Z plus the reactions' geometric stiffness; Z^T A Z alone is off by
+    4e-4 of the torque rows there, 3e4 x the difference quotient's own error."""
+    from fftmre.solver.increment import NewtonOptions, newton_solve
+    pb = _problem(_sc(8), _materials(1e3))
+    given = np.array([[0, 0, 1], [1, 0, 0], [1, 1, 0]], bool)
+    pb.set_control(~given, np.zeros((3, 3)))
+    F = np.eye(3)
+    F[0, 2] = 0.2
+    newton_solve(pb, F, NewtonOptions(tol=1e-11))
+    bodies, s = pb.bodies, pb.slices
+    u0, p0, F0 = pb.u.copy(), pb.p.copy(), pb.Fbar.copy()
+    xi = np.random.default_rng(3).standard_normal(bodies.size)
+    dx = bodies.Z(xi)
+    du = dx[s[0]].reshape(u0.shape)
+    dF = np.zeros(9)
+    dF[pb.free_idx] = dx[s[2]]
+    dF = dF.reshape(3, 3)
+    fits = pb.rigid.rotations(u0, F0, du, dF)
+
+    def residual(e):
+        u = u0 + e * du + pb.rigid.correction(fits, e, pb.zu)
+        return pb.newton_residual(u, p0 + e * dx[s[1]], F0 + e * dF)[0]
+
+    eps = 1e-5
+    fd = (residual(eps) - residual(-eps)) / (2 * eps)
+    pb.newton_residual(u0, p0, F0)
+    Ax = bodies.apply(xi)
+    scale = np.abs(Ax).max()
+    assert np.abs(fd - Ax).max() < 1e-6 * scale
+    plain = bodies.ZT(pb.apply(bodies.Z(xi)))  # without the geometric stiffness
+    q = bodies.sl[1]  # the force and torque rows
+    assert np.abs(fd - Ax)[q].max() < 1e-3 * np.abs(fd - plain)[q].max()
+    assert np.abs(fd - plain)[q].max() > 1e-4 * np.abs(Ax[q]).max()
+
+
+def test_laminate_and_spanning_cluster_keep_the_full_system():
+    """A stiff layer (and a stiff rod through the cell) percolates: it must deform with Fbar, so
+    'auto' keeps the full system, whose laminate answers at 8e7 stay exact (a stretch along the
+    layers: P = <mu> (lam - lam^-2); a shear along them: tau = g / <1/mu>), and True says why not."""
+    rve = fftmre.laminate(0.25, 8, normal=2)
+    mats = _materials()
+    c = rve.volume_fraction
+    lam, g = 1.05, 0.1
+    stretch = Step(F=[[lam, "x", "x"], [0, "x", "x"], [0, 0, "x"]], P=[["x", 0, 0], ["x", 0, 0], ["x", "x", 0]],
+                   increments=1)
+    res = fftmre.solve(rve, mats, stretch, rigid_particles="auto")
+    assert res.info["rigid_particles"] is False
+    mubar = (1 - c) * mats[0].mu + c * mats[1].mu
+    assert res.P[-1][0, 0] == pytest.approx(mubar * (lam - lam ** -2), rel=1e-9)
+    res = fftmre.solve(rve, mats, _shear(g, 1), rigid_particles="auto")
+    assert res.info["rigid_particles"] is False
+    assert res.P[-1][0, 2] == pytest.approx(g / ((1 - c) / mats[0].mu + c / mats[1].mu), rel=1e-8)
+    with pytest.raises(ValueError, match="percolate"):
+        fftmre.solve(rve, mats, stretch, rigid_particles=True)
+    rod = np.zeros((8, 8, 8), np.int8)
+    rod[3:5, 3:5, :] = 1
+    with pytest.raises(ValueError, match="percolate"):
+        fftmre.solve(rod, mats, _uniaxial(0.98, 1), rigid_particles=True)
+    assert fftmre.solve(rod, _materials(1e3), _uniaxial(0.98, 1), rigid_particles="auto").info["rigid_particles"] is False
+
+
+def test_auto_engages_only_where_it_applies():
+    rve, step = _sc(8), _uniaxial(0.98, 1)
+    on = fftmre.solve(rve, _materials(), step, rigid_particles="auto")
+    assert on.info["rigid_particles"] is True
+    soft = fftmre.solve(rve, _materials(1e3), step, rigid_particles="auto")  # below RIGID_MIN_RATIO
+    assert soft.info["rigid_particles"] is False
+    # with the particle split asked for, auto leaves the particles to it
+    split = fftmre.solve(rve, _materials(1e5), step, rigid_particles="auto", particle_split=True)
+    assert split.info["rigid_particles"] is False
+
+
+def test_magnetic_field_not_supported_yet():
+    particle = fftmre.paper_materials()[1].with_(mu=CONTRAST * MATRIX.mu)
+    free = dict(F=[["x"] * 3, [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", 0]])
+    step = Step(b=[0, 0, 0.01], increments=1, **free)
+    with pytest.raises(ValueError, match="magnetic field are not supported yet"):
+        fftmre.solve(_sc(6), [MATRIX, particle], step, rigid_particles=True)
+    with pytest.raises(ConvergenceError) as err:  # stopped at once: only the set-up is asked for
+        fftmre.solve(_sc(6), [MATRIX, particle], step, rigid_particles="auto", max_wall_time=1e-9)
+    assert err.value.result.info["rigid_particles"] is False
+
+
+def test_clear_errors():
+    rve, mats, step = _sc(8), _materials(), _uniaxial(0.98, 1)
+    with pytest.raises(ValueError, match="rigid_particles must be 'auto', True or False"):
+        fftmre.solve(rve, mats, step, rigid_particles="yes")
+    with pytest.raises(ValueError, match="'fourier' discretization has no rigid-body space"):
+        fftmre.solve(rve, mats, step, rigid_particles=True, discretization="fourier")
+    with pytest.raises(ValueError, match="particle split"):
+        fftmre.solve(rve, mats, step, rigid_particles=True, particle_split=True)
+    touching = np.zeros((8, 8, 8), np.int8)
+    touching[1:3, 1:3, 1:5] = 1
+    touching[3:5, 3:5, 1:5] = 1  # face-separate, sharing the nodes of an edge
+    with pytest.raises(ValueError, match="shared by two particles"):
+        fftmre.solve(touching, mats, step, rigid_particles=True)
