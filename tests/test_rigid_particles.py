@@ -100,12 +100,14 @@ def test_shear_matches_full_system():
     assert rigid.F[-1][0, 0] == pytest.approx(full.F[-1][0, 0], rel=1e-6)
 
 
-@pytest.mark.parametrize("case", ["fully_prescribed", "penalty", "viscous"])
+@pytest.mark.parametrize("case", ["fully_prescribed", "penalty", "viscous", "spectral", "tangent"])
 def test_other_formulations_match_full_system(case):
-    """Fbar fully prescribed (the mean pressure gauge), the penalty formulation (CG) and a viscous
-    matrix: the full system's stress at 8e7."""
+    """Fbar fully prescribed (the mean pressure gauge), the penalty formulation (CG), a viscous
+    matrix, the spectral pressure block and the tangent reference medium: the full system's stress
+    at 8e7."""
     matrix = fftmre.paper_materials()[0] if case == "viscous" else MATRIX
-    kw = {"incompressibility": "penalty"} if case == "penalty" else {}
+    kw = {"penalty": {"incompressibility": "penalty"}, "spectral": {"pressure_block": "spectral"},
+          "tangent": {"reference_medium": "tangent"}}.get(case, {})
     if case == "fully_prescribed":
         step = Step(F=np.diag([0.95 ** -0.5, 0.95 ** -0.5, 0.95]).tolist(), increments=1)
     else:
@@ -203,11 +205,15 @@ def test_auto_engages_only_where_it_applies():
     rve, step = _sc(8), _uniaxial(0.98, 1)
     on = fftmre.solve(rve, _materials(), step, rigid_particles="auto")
     assert on.info["rigid_particles"] is True
+    with pytest.raises(ConvergenceError) as err:  # stopped at once: only the set-up is asked for
+        fftmre.solve(rve, _materials(), step, discretization="fourier", rigid_particles="auto", max_wall_time=1e-9)
+    assert err.value.result.info["rigid_particles"] is False
     soft = fftmre.solve(rve, _materials(1e3), step, rigid_particles="auto")  # below RIGID_MIN_RATIO
     assert soft.info["rigid_particles"] is False
     # with the particle split asked for, auto leaves the particles to it
-    split = fftmre.solve(rve, _materials(1e5), step, rigid_particles="auto", particle_split=True)
-    assert split.info["rigid_particles"] is False
+    with pytest.raises(ConvergenceError) as err:
+        fftmre.solve(rve, _materials(), step, particle_split=True, rigid_particles="auto", max_wall_time=1e-9)
+    assert err.value.result.info["rigid_particles"] is False
 
 
 def test_magnetic_field_not_supported_yet():
