@@ -184,7 +184,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         8 / contrast relative in the stress (1.8e-7 at 7.9e7). The particles' stress is then their
         reaction to the matrix: ``Result.P`` includes it (the virial of the reaction forces on their
         nodes); ``fields=True`` reports each particle's mean reaction stress in its voxels (the stress
-        distribution inside a rigid particle is not resolved) and J = 1 there. ``"auto"`` uses it
+        distribution inside a rigid particle is not resolved), its pressure field there is that
+        stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it
         with the mixed formulation, without a field, when every stiff region is at least
         RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
         spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
@@ -632,6 +633,10 @@ def _fields(problem, sigma0, phase, units):
         mu[vox] = mat.mu / sigma0
     p_paper = problem.p + mu * ((Jq ** (-2.0 / 3.0) * I1 / 3.0) @ w)
     p_paper[~problem.model.incompressible_mask] = 0.0
+    if problem.bodies is not None:  # a rigid particle has no pressure of its own: its reaction's mean
+        inside = problem.bodies.inside
+        sig = np.einsum("nij,nkj->nik", Pv[inside] / sigma0, Fv[inside]) / J[inside, None, None]
+        p_paper[inside] = -np.trace(sig, axis1=1, axis2=2) / 3.0
     energy = _energy_density(problem) @ w * sigma0
     out = {
         "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (p_paper * sigma0).reshape(sh),
