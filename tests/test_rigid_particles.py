@@ -245,3 +245,18 @@ def test_clear_errors():
     touching[3:5, 3:5, 1:5] = 1  # face-separate, sharing the nodes of an edge
     with pytest.raises(ValueError, match="shared by two particles"):
         fftmre.solve(touching, mats, step, rigid_particles=True)
+
+
+def test_scene_solver_table_takes_the_option(tmp_path):
+    from fftmre.scene import SceneError, load_scene
+    base = ('name = "tiny"\n[rve]\nkind = "lattice"\nlattice = "sc"\nvolume_fraction = 0.2\nn = 8\n'
+            "[materials.matrix]\nmu_v = 0.0\n[materials.particle]\ncontrast = 10\n"
+            '[[steps]]\nF = [["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]]\n'
+            'P = [[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]]\nduration = 1.0\nincrements = 1\n[solver]\n')
+    f = tmp_path / "scene.toml"
+    for value, expected in (("true", True), ('"auto"', "auto"), ("false", False)):
+        f.write_text(base + f"rigid_particles = {value}\n")
+        assert load_scene(f).solver["rigid_particles"] == expected
+    f.write_text(base + "rigid_particles = 1\n")
+    with pytest.raises(SceneError, match="rigid_particles: must be one of"):
+        load_scene(f)
