@@ -208,16 +208,16 @@ def test_laminate_and_spanning_cluster_keep_the_full_system():
 
 def test_auto_engages_only_where_it_applies():
     rve, step = _sc(8), _uniaxial(0.98, 1)
-    on = fftmre.solve(rve, _materials(), step, rigid_particles="auto")
+    on = fftmre.solve(rve, _materials(), step)  # the default
     assert on.info["rigid_particles"] is True
     with pytest.raises(ConvergenceError) as err:  # stopped at once: only the set-up is asked for
-        fftmre.solve(rve, _materials(), step, discretization="fourier", rigid_particles="auto", max_wall_time=1e-9)
+        fftmre.solve(rve, _materials(), step, discretization="fourier", max_wall_time=1e-9)
     assert err.value.result.info["rigid_particles"] is False
     soft = fftmre.solve(rve, _materials(1e3), step, rigid_particles="auto")  # below RIGID_MIN_RATIO
     assert soft.info["rigid_particles"] is False
     # with the particle split asked for, auto leaves the particles to it
     with pytest.raises(ConvergenceError) as err:
-        fftmre.solve(rve, _materials(), step, particle_split=True, rigid_particles="auto", max_wall_time=1e-9)
+        fftmre.solve(rve, _materials(), step, particle_split=True, max_wall_time=1e-9)
     assert err.value.result.info["rigid_particles"] is False
 
 

@@ -81,7 +81,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
-          pressure_filter="auto", krylov_growth=4.0, rigid_particles=False):
+          pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -174,7 +174,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         time only with it), and the stress moves by less than the discretization error (-0.40 % at
         12^3, -0.04 % at 24^3 on the one-voxel-gap draw; a sheared SC 30 % lattice's normal stress
         +7.3 % at 8^3, +2.9 % at 12^3, where the 8^3 -> 12^3 change is +17-22 %).
-    rigid_particles : False (default), True or "auto"
+    rigid_particles : "auto" (default), True or False
         ``"fe"``: make every stiff particle (a face-connected region at least 100 x the matrix's
         modulus) an exact rigid body, 6 unknowns each, its own strain dropped
         (:mod:`fftmre.discretization.fe.rigid_bodies`). The Krylov iterations per Newton step then no
@@ -185,8 +185,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         reaction to the matrix: ``Result.P`` includes it (the virial of the reaction forces on their
         nodes); ``fields=True`` reports each particle's mean reaction stress in its voxels (the stress
         distribution inside a rigid particle is not resolved), its pressure field there is that
-        stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it
-        with the mixed formulation, without a field, when every stiff region is at least
+        stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it with ``"fe"``, the mixed
+        formulation, without a field and without ``particle_split=True``, when every stiff region is at least
         RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
         spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
         did. True raises a ValueError where it cannot apply (another discretization, a magnetic
@@ -238,7 +238,7 @@ def _solve(phase, size, materials, steps, *, discretization, tol, tol_J, max_new
            threads, fft_backend, planner, fields, verbose, on_increment, incompressibility, penalty,
            viscous_update, restart, stress_measure, coupling, pressure_block="diagonal",
            reference_medium="isotropic", max_wall_time=None, particle_split=False, pressure_filter="auto",
-           particles=(None, None), krylov_growth=4.0, rigid_particles=False):
+           particles=(None, None), krylov_growth=4.0, rigid_particles="auto"):
     t_setup = time.perf_counter()
     if max_wall_time is not None and not (float(max_wall_time) > 0):
         raise ValueError(f"max_wall_time must be a positive number of seconds or None, got {max_wall_time!r}")
