@@ -30,7 +30,7 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
         checked them (type, one per id).
     options : fftmre.options.SolverOptions, a dict of :func:`fftmre.solve` keywords, or None
         (the defaults). Of them, the formulation, ``penalty``, ``pressure_block``,
-        ``particle_split``, ``threads`` (FFT threads), ``fft_backend`` and ``planner`` shape the set-up.
+        ``particle_split``, ``rigid_particles``, ``threads`` (FFT threads), ``fft_backend`` and ``planner`` shape the set-up.
     magnetic : bool
         Add the magnetic model and its preconditioner (a load with a field).
 
@@ -64,7 +64,7 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
         mprecond = MagneticPreconditioner(disc, mag.reference_permeability())
     return CellProblem(disc, model, precond, mu0=1.0, mixed=form.incompressibility == "mixed",
                        particle_split=options.krylov.particle_split, pressure_filter=form.pressure_filter,
-                       magnetic=mag, magnetic_precond=mprecond)
+                       magnetic=mag, magnetic_precond=mprecond, rigid_particles=form.rigid_particles)
 
 
 def _reference_lambda(materials, present, sigma0):

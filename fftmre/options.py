@@ -191,6 +191,8 @@ class Formulation:
                                "the average stress that Step P prescribes under a field")
     pressure_filter: object = _opt("auto", _Choice("auto", True, False), True,
                                    "take Q1-P0's spurious pressure modes out of the constraint")
+    rigid_particles: object = _opt("auto", _Choice("auto", True, False), True,
+                                   "stiff particles as exact rigid bodies (their strain, ~1/contrast, dropped)")
 
 
 @dataclass(frozen=True)

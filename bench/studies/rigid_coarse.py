@@ -35,7 +35,9 @@ steps of an increment ask for), by
   contrast 1e4) through ``_solve_in_metric`` as ``newton_solve`` runs it (passes until the
   Newton-metric target is met), its half-budget fallback to ``plain`` switched off;
 - ``rigid``: every stiff cluster (:class:`fftmre.solver.rotation.RigidClusters`) made an exact
-  rigid body. The unknowns are xi = (u on the matrix nodes, (t, w) per particle, the pressures of
+  rigid body (the solver's ``rigid_particles``, :mod:`fftmre.discretization.fe.rigid_bodies`,
+  whose Z^T A Z includes the bodies' geometric stiffness and whose pressure filter acts on the kept
+  pressures only; this study measures its own earlier prototype, without either). The unknowns are xi = (u on the matrix nodes, (t, w) per particle, the pressures of
   the voxels not inside one particle, the free components of Fbar); x = Z xi puts, on a particle's
   nodes, du = t + w x y - dFbar (X - X_c) (y: current node offsets from the centroid, X: reference
   offsets), so that a rigid increment of the *current* configuration gives dJ = 0 to round-off in
@@ -394,7 +396,7 @@ class RigidSpace:
         return apply
 
     def A(self, xi):
-        return self.ZT(self.pb.apply(self.Z(xi)))
+        return self.apply(xi)
 
     def coarse(self):
         """The exact coarse space of the rigid unknowns: columns of the displacement block of Z^T A Z

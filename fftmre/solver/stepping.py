@@ -86,7 +86,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
-          pressure_filter="auto", krylov_growth=4.0):
+          pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -187,6 +187,23 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         time only with it), and the stress moves by less than the discretization error (-0.40 % at
         12^3, -0.04 % at 24^3 on the one-voxel-gap draw; a sheared SC 30 % lattice's normal stress
         +7.3 % at 8^3, +2.9 % at 12^3, where the 8^3 -> 12^3 change is +17-22 %).
+    rigid_particles : "auto" (default), True or False
+        ``"fe"``: make every stiff particle (a face-connected region at least 100 x the matrix's
+        modulus) an exact rigid body, 6 unknowns each, its own strain dropped
+        (:mod:`fftmre.discretization.fe.rigid_bodies`). The Krylov iterations per Newton step then no
+        longer grow with the contrast (SC 20 %, 8e7: 30-43 MINRES iterations per Newton system at rest,
+        62-104 at 10 % compression, where the plain preconditioner needs 305-3269 and > 4000;
+        bench/studies/RIGID_COARSE.md). The answer moves by the particles' own strain, about
+        8 / contrast relative in the stress (1.8e-7 at 7.9e7). The particles' stress is then their
+        reaction to the matrix: ``Result.P`` includes it (the virial of the reaction forces on their
+        nodes); ``fields=True`` reports each particle's mean reaction stress in its voxels (the stress
+        distribution inside a rigid particle is not resolved), its pressure field there is that
+        stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it with ``"fe"``, the mixed
+        formulation, without a field and without ``particle_split=True``, when every stiff region is at least
+        RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
+        spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
+        did. True raises a ValueError where it cannot apply (another discretization, a magnetic
+        field: not supported yet, percolating or touching particles, ``particle_split=True``).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -267,6 +284,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                    + ([f"viscosity ({viscous_update})"] if model.has_state else [])
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
+        "rigid_particles": problem.bodies is not None,
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
         "coarse_pressure": False,
@@ -604,11 +622,14 @@ def _restore(problem, snap):
 
 def _fields(problem, sigma0, phase, units):
     problem.model.begin_increment(0.0)  # the accepted state itself: no further viscous flow
-    problem.evaluate(problem.u, problem.p, problem.Fbar)
+    R, _ = problem.evaluate(problem.u, problem.p, problem.Fbar)
     w = problem.w
     sh = problem.grid.shape
     Fv = np.tensordot(problem.F, w, axes=(1, 0))  # voxel averages (n_voxels, 3, 3)
-    Pv = np.tensordot(problem.P, w, axes=(1, 0)) * sigma0
+    Pv = np.tensordot(problem.P, w, axes=(1, 0))
+    if problem.bodies is not None:  # a rigid particle's stress is its reaction (its mean, per particle)
+        Pv += problem.bodies.reaction_stress(R)
+    Pv *= sigma0
     Jq = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq)
     J = Jq @ w
     # the paper writes P = mu F - p J F^-T; the isochoric energies used here give the same stress
@@ -619,6 +640,10 @@ def _fields(problem, sigma0, phase, units):
         mu[vox] = mat.mu / sigma0
     p_paper = problem.p + mu * ((Jq ** (-2.0 / 3.0) * I1 / 3.0) @ w)
     p_paper[~problem.model.incompressible_mask] = 0.0
+    if problem.bodies is not None:  # a rigid particle has no pressure of its own: its reaction's mean
+        inside = problem.bodies.inside
+        sig = np.einsum("nij,nkj->nik", Pv[inside] / sigma0, Fv[inside]) / J[inside, None, None]
+        p_paper[inside] = -np.trace(sig, axis1=1, axis2=2) / 3.0
     energy = _energy_density(problem) @ w * sigma0
     out = {
         "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (p_paper * sigma0).reshape(sh),
