@@ -414,8 +414,10 @@ class CellProblem:
     def coarse_applicable(self):
         """Whether :meth:`coarse_pressure` can act: mechanics with pressure unknowns (mixed), free
         Fbar components (otherwise the uniform pressure is the gauge) and no field (whose potential
-        makes the displacement block indefinite)."""
-        return self.has_p and not self.has_phi and not self.gauge and bool(self._coarse_vox)
+        makes the displacement block indefinite); not with rigid bodies, whose reduced unknowns keep no
+        pressure inside the particles (the stiff phase has no mean pressure of its own to correct)."""
+        return (self.has_p and not self.has_phi and not self.gauge and bool(self._coarse_vox)
+                and self.bodies is None)
 
     def coarse_pressure(self, maxiter=50, log=None):
         """Add to the Krylov preconditioner's pressure block the exact inverse of the Schur complement
