@@ -121,8 +121,13 @@ def test_other_formulations_match_full_system(case):
     full = fftmre.solve(rve, mats, step, rigid_particles=False, **kw)
     rigid = fftmre.solve(rve, mats, step, rigid_particles=True, **kw)
     assert rigid.info["rigid_particles"]
+    # the full system at 8e7 meets its stress control only to its round-off floor (tol is raised to
+    # it: Result.info["equilibrium_floor"], in units of the matrix modulus), so a controlled zero
+    # (P11) agrees to that floor, not to a fraction of P33
+    floor = 4 * full.info["equilibrium_floor"][-1] * matrix.mu
     for i, j in ((2, 2), (0, 0)):
-        assert rigid.P[-1][i, j] == pytest.approx(full.P[-1][i, j], rel=1e-5, abs=1e-6 * abs(full.P[-1][2, 2]))
+        assert rigid.P[-1][i, j] == pytest.approx(full.P[-1][i, j], rel=1e-5,
+                                                  abs=max(1e-6 * abs(full.P[-1][2, 2]), floor))
     assert rigid.F[-1][0, 0] == pytest.approx(full.F[-1][0, 0], rel=1e-6)
 
 
