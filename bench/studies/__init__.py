@@ -1,0 +1,1 @@
+"""One-question studies, each beside the report it wrote."""
