@@ -47,17 +47,18 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(os.path.dirname(HERE), "results", "eigen_scaling.json")
 REPORT = os.path.join(HERE, "EIGEN_SCALING.md")
 UNIAXIAL_GIVEN = np.array([[False, False, False], [True, False, False], [True, True, True]])
-PARTS = ("symbols", "homog", "counts", "dense", "lanczos", "deformed")
+PARTS = ("symbols", "homog", "counts", "increment", "dense", "lanczos", "deformed")
 
 SIZES = {
     "quick": dict(symbols=[8, 12, 16, 24, 32, 48, 64], homog=[16, 24, 32], counts=[16, 24],
                   counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=False, dense=[8],
                   lanczos=[12, 16], lanczos_steps={12: 1500, 16: 1500}, lanczos_contrasts=[1e2, 8e7],
-                  deformed=[8, 12], deformed_dense=[8]),
+                  deformed=[8, 12], deformed_dense=[8], increment=[16, 24]),
     "full": dict(symbols=[8, 12, 16, 24, 32, 48, 64, 96, 128], homog=[16, 32, 48], counts=[16, 24, 32],
                  counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=True, dense=[8, 12],
                  lanczos=[12, 16, 24, 32], lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 600},
-                 lanczos_contrasts=[1e2, 8e7], deformed=[8, 12, 16, 24], deformed_dense=[8]),
+                 lanczos_contrasts=[1e2, 8e7], deformed=[8, 12, 16, 24], deformed_dense=[8],
+                 increment=[16, 24, 32, 48]),
 }
 COUNT_MAXITER = 6000
 COMPRESSIONS = (1.0, 0.9, 0.8)  # F33 of the homogeneous states of the symbol part
@@ -357,6 +358,29 @@ def run_counts(sizes, contrasts, with48, log=print, prev=None):
         yield rows
 
 
+def whole_increment(n, contrast, strain, variant="block+filter", max_wall=280.0):
+    """Every Krylov solve of one increment from rest to F33 = 1 - strain, with fftmre.solve's Newton
+    options (tol 1e-8): [(iterations, rtol, converged)] per Newton step, and the total."""
+    from fftmre.solver.increment import NewtonFailure, NewtonOptions, newton_solve
+    problem, _ = sc_problem(n, contrast, variant)
+    problem.set_control(~UNIAXIAL_GIVEN, np.zeros((3, 3)))
+    F = np.eye(3)
+    F[2, 2] = 1.0 - strain
+    opts = NewtonOptions(tol=1e-8, tol_J=1e-6, max_newton=30, max_krylov=2000)
+    opts.deadline = time.perf_counter() + max_wall
+    lines = []
+    t0 = time.perf_counter()
+    err = ""
+    try:
+        newton_solve(problem, F, opts, log=lines.append)
+    except NewtonFailure as e:
+        err = str(e)
+    solves = [(int(m.group(1)), float(m.group(2)), m.group(3) == "converged")
+              for m in (_KRYLOV.search(ln) for ln in lines) if m]
+    return {"n": n, "contrast": contrast, "strain": strain, "variant": variant, "solves": solves,
+            "krylov": sum(s[0] for s in solves), "error": err, "seconds": time.perf_counter() - t0}
+
+
 # ------------------------------------------------------------------ parts 3 and 4: spectra of SC 20 %
 
 def rest_operator(n, contrast, variant, strain=0.02):
@@ -367,13 +391,53 @@ def rest_operator(n, contrast, variant, strain=0.02):
     return problem, rve
 
 
-def lanczos(A, M, v0, m):
+def null_projector(problem):
+    """A function removing from a vector its components in the null space of the Krylov
+    preconditioner M (Euclidean projection onto range(M), which leaves M v unchanged): the three
+    uniform displacements (K0^-1 is zero at k = 0) and, with the pressure filter, the filtered
+    pressures D^-1 V (V the plane checkerboards, D the diagonal pressure block). Lanczos in M's
+    inner product cannot see these components, so round-off accumulates in them and, normalised
+    by a small beta, destroys the basis's orthogonality (12^3, contrast 1e2, 1200 steps: 1.4 with
+    the filter, 1e-15 without)."""
+    from fftmre.preconditioner import add_plane_checkerboards
+    s = problem.slices
+    nv = problem.nv
+    N = None
+    pf = problem.pfilter
+    if pf is not None:
+        D = problem.precond.pdiag
+        if problem.split is not None and problem._lock_scale is not None:
+            D = problem.precond.pdiag * problem._lock_scale
+        cols = []
+        for i in np.flatnonzero(pf.keep):
+            y = np.zeros(pf.keep.size)
+            y[i] = 1.0
+            out = np.zeros(pf.shape)
+            add_plane_checkerboards(y, pf.m, out)
+            cols.append(out.ravel() / D)
+        U, sv, _ = np.linalg.svd(np.array(cols).T, full_matrices=False)
+        N = np.ascontiguousarray(U[:, sv > 1e-10 * sv.max()])
+
+    def project(v):
+        vu = v[s[0]].reshape(3, nv)
+        vu -= vu.mean(axis=1, keepdims=True)
+        if N is not None:
+            vp = v[s[1]]
+            vp -= N @ (N.T @ vp)
+        return v
+    return project
+
+
+def lanczos(A, M, v0, m, project=None):
     """m steps of the preconditioned Lanczos process of MINRES (the M-inner product, full
     reorthogonalization twice): returns (alphas, betas, V, Z), V M-orthonormal (V^T M V = I, stored as
-    rows), Z = M V, A M V_m = V_m T_m + beta_m v_(m+1) e_m^T."""
+    rows), Z = M V, A M V_m = V_m T_m + beta_m v_(m+1) e_m^T. ``project``: removes M's null space from
+    a vector (:func:`null_projector`)."""
     n = v0.size
     V = np.empty((m + 1, n))
     Z = np.empty((m + 1, n))
+    project = project or (lambda v: v)
+    v0 = project(v0.copy())
     z = M(v0)
     beta = math.sqrt(float(v0 @ z))
     V[0], Z[0] = v0 / beta, z / beta
@@ -384,6 +448,7 @@ def lanczos(A, M, v0, m):
         w -= c @ V[:j + 1]
         c2 = Z[:j + 1] @ w
         w -= c2 @ V[:j + 1]
+        project(w)
         alphas.append(float(c[j] + c2[j]))
         z = M(w)
         beta = math.sqrt(max(float(w @ z), 0.0))
@@ -409,7 +474,13 @@ def ritz_pairs(alphas, betas, harmonic=False):
         return th, Y, res
     G = T @ T
     G[-1, -1] += bm * bm
-    mu, Y = eigh(T, G)  # T y = mu (T^2 + b^2 e e^T) y, theta = 1 / mu
+    try:
+        mu, Y = eigh(T, G)  # T y = mu (T^2 + b^2 e e^T) y, theta = 1 / mu
+    except np.linalg.LinAlgError:  # G numerically singular (an exact zero of T): the general solver
+        from scipy.linalg import eig
+        w, Yc = eig(T, G)
+        ok = np.isfinite(w)
+        mu, Y = w[ok].real, Yc[:, ok].real
     keep = np.abs(mu) > 1e-300
     th = 1.0 / mu[keep]
     Y = Y[:, keep]
@@ -454,6 +525,13 @@ def _converged(d):
     return max(d["residual"], d.get("true_residual", 0.0)) <= 0.1 * abs(d["theta"])
 
 
+def _resolved(r):
+    """Whether a Lanczos run reached the low end: a converged harmonic Ritz value below 1 (the bulk of
+    the soft spectrum). With the plain block at contrast 8e7 the stiff cluster (up to 8e7) holds the
+    process for more steps than stored here, and the smallest converged values are cluster members."""
+    return r.get("min_abs") is not None and r["min_abs"] < 1.0
+
+
 def run_lanczos(n, contrast, variant, m, seed=0, nsmall=40, log=print, state=None):
     """``state``: (problem, rve) at the linearization point (default: at rest, :func:`rest_operator`)."""
     t0 = time.perf_counter()
@@ -462,8 +540,10 @@ def run_lanczos(n, contrast, variant, m, seed=0, nsmall=40, log=print, state=Non
         return None
     rng = np.random.default_rng(seed)
     v0 = rng.standard_normal(problem.size)
-    al, be, V, Z = lanczos(problem.apply, problem.apply_preconditioner, v0, m)
+    al, be, V, Z = lanczos(problem.apply, problem.apply_preconditioner, v0, m, null_projector(problem))
     out = {"n": n, "contrast": contrast, "variant": variant, "steps": int(al.size), "unknowns": int(problem.size)}
+    # loss of M-orthogonality of the last basis vector (round-off on the stiff cluster's scale)
+    out["orthogonality"] = float(np.abs(Z[:-1] @ V[-1]).max()) if len(V) > 1 else 0.0
     th, Y, res = ritz_pairs(al, be)
     out["max_abs"] = float(np.abs(th).max())
     out["max_res"] = float(res[np.argmax(np.abs(th))])
@@ -689,21 +769,32 @@ def write_report(data):
                         if any(x != "-" for x in cells):
                             L.append(f"| {n}^3 | {v} | " + " | ".join(cells) + " |")
                 L.append("")
+        if "increment" in sec:
+            L += ["### 2b. Every Newton step of one increment, SC 20 % from rest", "",
+                  "Command: " + _cmd(mode, "increment") + ". The increment as `fftmre.solve` runs it (tol 1e-8, "
+                  "block preconditioner + filter, the default at these contrasts' first increment), each Krylov "
+                  "solve as iterations @ the relative tolerance its forcing term gave it.", "",
+                  "| grid | contrast | strain | MINRES per Newton step (iterations @ rtol) | total | s | note |",
+                  "|---|---|---|---|---|---|---|"]
+            for key, r in sorted(sec["increment"].items(), key=lambda kv: (kv[1]["contrast"], kv[1]["n"])):
+                steps = ", ".join(f"{k}@{t:.0e}" + ("" if ok else " (not converged)") for k, t, ok in r["solves"])
+                L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r['strain'] * 100:g} % | {steps} | {r['krylov']} | "
+                         f"{r['seconds']:.0f} | {r['error'][:80]} |")
+            L.append("")
         if "dense" in sec:
             L += ["### 3a. Full spectra (dense), SC 20 % at rest", "",
                   "Command: " + _cmd(mode, "dense") + ". The first Newton operator at F = I (uniaxial control); "
                   "M: the Krylov preconditioner of the variant. particle node dofs: 3 x the nodes of particle "
                   "voxels (the size the pointwise bound gives the high cluster).", "",
                   "| grid | contrast | variant | unknowns | min abs(theta) | below 1e-2 | below 1e-3 | below 1e-4 | "
-                  "above 1e3 | particle node dofs | max abs(theta) | negative | p share of the 5 smallest |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "above 1e3 | particle node dofs | max abs(theta) | negative |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
             for key, r in sec["dense"].items():
                 if r is None:
                     continue
-                ps = ", ".join(f"{m['p_share']:.2f}" for m in r["smallest"][:5])
                 L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r['variant']} | {r['unknowns']} | {r['min_abs']:.2e} | "
                          f"{r['below_1e-2']} | {r['below_1e-3']} | {r['below_1e-4']} | {r['above_1e3']} | "
-                         f"{r['particle_node_dofs']} | {r['max_abs']:.2e} | {r['negative']} | {ps} |")
+                         f"{r['particle_node_dofs']} | {r['max_abs']:.2e} | {r['negative']} |")
             L.append("")
         if "lanczos" in sec:
             L += ["### 3b. Smallest abs(theta) by Lanczos, SC 20 % at rest", "",
@@ -721,21 +812,64 @@ def write_report(data):
                 if r is None:
                     continue
                 s0 = r["smallest"][0]
-                mc = "-" if r["min_abs"] is None else f"{r['min_abs']:.2e}"
+                mc = ("-" if r["min_abs"] is None else f"{r['min_abs']:.2e}" if _resolved(r)
+                      else f"low end not resolved ({r['min_abs']:.1e})")
                 L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r['variant']} | {r['steps']} | {abs(s0['theta']):.2e} "
                          f"({s0['residual']:.0e}) | {r['converged_small']} | {mc} | {r['max_abs']:.2e} | "
                          f"{r['ritz_above_1e3']} | {r['seconds']:.0f} |")
+            groups = {}
+            for r in sec["lanczos"].values():
+                if r is not None and _resolved(r):
+                    groups.setdefault((r["contrast"], r["variant"]), []).append((r["n"], r["min_abs"]))
+            for r in (data.get("quick", {}).get("dense", {}) | sec.get("dense", {})).values():
+                if r is not None:
+                    g = groups.get((r["contrast"], r["variant"]))
+                    if g is not None and all(n != r["n"] for n, _ in g):
+                        g.append((r["n"], r["min_abs"]))
+            fits = [f"contrast {c:g}, {v}: " + ", ".join(f"{m:.3g} ({n}^3)" for n, m in sorted(g))
+                    + (f" -> min abs(theta) ~ n^{_slope(*zip(*sorted(g))):.2f}" if len(g) > 1 else "")
+                    for (c, v), g in sorted(groups.items())]
+            L += ["", "Scaling of the smallest abs(theta) with the grid (Lanczos, with the dense 8^3/12^3 values of 3a):", ""]
+            L += [f"- {f}" for f in fits]
             L += ["", "The 12 smallest converged harmonic Ritz values of each run:", "",
                   "| grid | contrast | variant | theta | residual | pressure share | on particles | interface | "
                   "Nyquist band | band modes |", "|---|---|---|---|---|---|---|---|---|---|"]
             for key, r in sec["lanczos"].items():
-                if r is None:
+                if r is None or not _resolved(r):
                     continue
                 conv = [d for d in r["smallest"] if _converged(d)][:12]
                 for d in conv:
                     L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r['variant']} | {d['theta']:.3e} | {d['residual']:.0e} | "
                              f"{d['p_share']:.3f} | {d['particle']:.2f} | {d['interface']:.2f} | {d['nyquist']:.2f} | "
                              f"{d['nyquist_modes']:.3f} |")
+            L.append("")
+        if "deformed" in sec:
+            L += ["### 4. SC 20 % compressed (F33 = 0.9 and 0.8)", "",
+                  "Command: " + _cmd(mode, "deformed") + ". The cell solved to F33 in 5 % increments (newton_solve, "
+                  "tol 1e-7, particle split where it applies); there: the MINRES iterations of the next increment's "
+                  "first Newton step (0.5 % more, the solver's forcing term), the smallest abs(theta) by Lanczos "
+                  "(as in 3b) and, on 8^3, the dense spectrum.", "",
+                  "| grid | contrast | F33 | solve: Newton / Krylov | variant | next-step MINRES (rtol) | Lanczos steps "
+                  "| smallest converged abs(theta) | converged of 40 | max abs(theta) | dense min abs(theta) | dense "
+                  "below 1e-2 | dense above 1e3 | p share of the smallest |", "|" + "---|" * 14]
+            for key, r in sorted(sec["deformed"].items(), key=lambda kv: (-kv[1].get("F33", 0.9), kv[1]["contrast"],
+                                                                          kv[1]["n"])):
+                if "error" in r:
+                    L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r.get('F33', 0.9)} | failed: {r['error'][:60]} |"
+                             + " |" * 10)
+                    continue
+                for v, q in r["variants"].items():
+                    lz, dn = q.get("lanczos") or {}, q.get("dense")
+                    conv = [d for d in lz.get("smallest", []) if _converged(d)]
+                    ok = bool(conv) and _resolved(lz)
+                    mc = f"{min(abs(d['theta']) for d in conv):.2e}" if ok else "not resolved"
+                    ps = f"{conv[0]['p_share']:.2f}" if ok else "-"
+                    dd = (f"{dn['min_abs']:.2e} | {dn['below_1e-2']} | {dn['above_1e3']}" if dn else "- | - | -")
+                    c = q["count"]
+                    L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r.get('F33', 0.9)} | {r['solve']['newton']} / "
+                             f"{r['solve']['krylov']} | {v} | {c['iterations']}{'' if c['converged'] else ' (not conv.)'} "
+                             f"({c.get('rtol', float('nan')):.0e}) | {lz.get('steps', '-')} | {mc} | {len(conv)} | "
+                             f"{lz.get('max_abs', float('nan')):.2e} | {dd} | {ps} |")
             L.append("")
     write_markdown(L, REPORT, data.get("_meta"))
 
@@ -773,7 +907,7 @@ def main(argv=None):
         fresh = load_json(RESULTS)
         fs = fresh.setdefault(mode, {})
         for part in touched:
-            if isinstance(sec.get(part), dict) and part in ("counts", "dense", "lanczos", "deformed"):
+            if isinstance(sec.get(part), dict) and part in ("counts", "increment", "dense", "lanczos", "deformed"):
                 fs.setdefault(part, {}).update(sec[part])
             else:
                 fs[part] = sec[part]
@@ -800,6 +934,19 @@ def main(argv=None):
                                    cfg["counts_48"] and not grids, log, prev=sec.get("counts")):
                 sec["counts"] = rows
                 touched.add("counts")
+                save()
+        if "increment" in parts:
+            d = sec.setdefault("increment", {})
+            cases = ([(n, 1e2, 0.002) for n in (grids or cfg["increment"])]
+                     + [(n, 8e7, 0.02) for n in (grids or cfg["increment"]) if n <= 32])
+            for n, c, e in cases:
+                key = f"{n}/{c:g}/{e:g}"
+                if key in d:
+                    continue
+                d[key] = r = whole_increment(n, c, e)
+                log(f"increment {key}: " + ", ".join(f"{k}@{t:.0e}" for k, t, _ in r["solves"])
+                    + f" = {r['krylov']} ({r['seconds']:.0f} s) {r['error']}")
+                touched.add("increment")
                 save()
         if "dense" in parts:
             d = sec.setdefault("dense", {})
