@@ -1,8 +1,8 @@
 """Which effect makes the Newton solves slow: the smallest eigenvalues of the preconditioned Newton
 operator versus grid and contrast (issue #21).
 
-    python -m bench.studies.eigen_scaling --quick          # every part at small sizes, ~15 min
-    python -m bench.studies.eigen_scaling                  # the full sizes (several runs of <= 5 min)
+    python -m bench.studies.eigen_scaling --quick          # every part at small sizes
+    python -m bench.studies.eigen_scaling                  # the full sizes
     python -m bench.studies.eigen_scaling --parts symbols,dense --quick
     python -m bench.studies.eigen_scaling --report-only
 
@@ -23,11 +23,18 @@ homog     MINRES iterations of the real solver on a homogeneous cell (b = A x, x
 counts    MINRES iterations of the first Newton step of SC 20 % at rest (0.2 % and 2 % uniaxial
           compression in one increment), as fftmre.solve runs it (tolerance, split passes), per
           contrast, grid and preconditioner variant.
+increment every Newton step of such an increment (contrast 1e2 at 0.2 %, 8e7 at 2 %), and where the
+          constraint residual lives after the first step.
 dense     SC 20 % at rest, the full spectrum (dense, column by column; 8^3 and 12^3): counts near
           zero and in the high cluster, to calibrate the Lanczos estimates.
 lanczos   SC 20 % at rest, the smallest |theta| at 12^3 .. 32^3 by the Lanczos process of
           preconditioned MINRES (M-inner product, full reorthogonalization, random start), Ritz and
           harmonic Ritz values with their residuals, and where the eigenvectors live.
+deformed  SC 20 % solved to F33 = 0.9 and 0.8: the next step's MINRES count, Lanczos (and dense on
+          8^3) spectra, plain block and split.
+
+Each run of a part stays under ~5 minutes on one thread (2-core machine); the quick mode holds the
+sizes of the report's quick tables.
 """
 from __future__ import annotations
 
@@ -47,18 +54,18 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(os.path.dirname(HERE), "results", "eigen_scaling.json")
 REPORT = os.path.join(HERE, "EIGEN_SCALING.md")
 UNIAXIAL_GIVEN = np.array([[False, False, False], [True, False, False], [True, True, True]])
-PARTS = ("symbols", "homog", "counts", "increment", "dense", "lanczos", "deformed")
+PARTS = ("symbols", "homog", "counts", "increment", "second", "dense", "lanczos", "deformed")
 
 SIZES = {
     "quick": dict(symbols=[8, 12, 16, 24, 32, 48, 64], homog=[16, 24, 32], counts=[16, 24],
                   counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=False, dense=[8],
                   lanczos=[12, 16], lanczos_steps={12: 1500, 16: 1500}, lanczos_contrasts=[1e2, 8e7],
-                  deformed=[8, 12], deformed_dense=[8], increment=[16, 24]),
+                  deformed=[8, 12], deformed_dense=[8], increment=[16, 24], second=[16, 24]),
     "full": dict(symbols=[8, 12, 16, 24, 32, 48, 64, 96, 128], homog=[16, 32, 48], counts=[16, 24, 32],
                  counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=True, dense=[8, 12],
                  lanczos=[12, 16, 24, 32], lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 600},
                  lanczos_contrasts=[1e2, 8e7], deformed=[8, 12, 16, 24], deformed_dense=[8],
-                 increment=[16, 24, 32, 48]),
+                 increment=[16, 24, 32, 48], second=[16, 24, 32]),
 }
 COUNT_MAXITER = 6000
 COMPRESSIONS = (1.0, 0.9, 0.8)  # F33 of the homogeneous states of the symbol part
@@ -149,7 +156,7 @@ def symbol_spectrum(S_state, S_ref, n, pdiag=None):
     M(k) = diag(K0(k)^-1, pdiag), K0 the reference (the F = I stencil's u-u block). pdiag (the
     diagonal pressure block) defaults to the solver's, 1 / max_k S0(k), S0 = b^H K0^-1 b.
 
-    Returns (stats dict, theta of the non-null modes, per-mode flags of the exact null pressure modes)."""
+    Returns (stats dict, theta of the modes that are not exact null modes)."""
     k = _wavenumbers(n)
     if pdiag is None:
         smax = 0.0
@@ -180,7 +187,7 @@ def symbol_spectrum(S_state, S_ref, n, pdiag=None):
         bn = np.abs(A[:, 3, :3]).max(axis=1)
         bmax = max(bmax, float(bn.max()))
         thetas.append((th, bn))
-    th_all, null_all = [], []
+    th_all = []
     for th, bn in thetas:
         null = bn <= 1e-10 * bmax
         nulls += int(null.sum())
@@ -381,6 +388,81 @@ def whole_increment(n, contrast, strain, variant="block+filter", max_wall=280.0)
             "krylov": sum(s[0] for s in solves), "error": err, "seconds": time.perf_counter() - t0}
 
 
+def nyquist_band(shape):
+    """Wave vectors within one wave number of a two-axis Nyquist line (where the Q1-P0 divergence
+    symbol vanishes), as a boolean array over the full FFT grid."""
+    near = [np.minimum(np.abs(np.arange(n) - n // 2), n - np.abs(np.arange(n) - n // 2)) <= 1 for n in shape]
+    a1, a2, a3 = np.meshgrid(*near, indexing="ij")
+    return (a1 & a2) | (a1 & a3) | (a2 & a3)
+
+
+def residual_after_first_step(n, contrast, strain, variant="block+filter"):
+    """Where the constraint residual J - 1 lives after the first Newton step of the increment: its
+    energy share in the two-axis Nyquist band (which holds the fraction 'band' of the wave vectors)
+    before and after the step, and its rms."""
+    from fftmre.solver.increment import NewtonFailure, NewtonOptions, newton_solve
+    problem, _ = sc_problem(n, contrast, variant)
+    problem.set_control(~UNIAXIAL_GIVEN, np.zeros((3, 3)))
+    F = np.eye(3)
+    F[2, 2] = 1.0 - strain
+    try:
+        newton_solve(problem, F, NewtonOptions(tol=1e-8, max_newton=1, max_krylov=COUNT_MAXITER))
+    except NewtonFailure:
+        pass
+    e = (problem.Jbar - 1.0).reshape(problem.grid.shape)
+    band = nyquist_band(e.shape)
+    ph = np.abs(np.fft.fftn(e)) ** 2
+    return {"band_share": float(ph[band].sum() / max(ph.sum(), 1e-300)), "band": float(band.mean()),
+            "rms": float(np.sqrt(np.mean(e ** 2)))}
+
+
+def second_step(n, contrast=1e2, strain=0.002, nsmall=12):
+    """What the second Newton step of the increment has to resolve: its right-hand side b = -R after
+    the first step (shares of b's M-norm in u and p; the Nyquist-band share of its pressure rows),
+    and the harmonic Ritz values of the Lanczos process started from b, run for as many steps as
+    MINRES took on it (the eigenvalues MINRES meets), with where their vectors live."""
+    from fftmre.solver.increment import NewtonFailure, NewtonOptions, newton_solve
+    from fftmre.solver.krylov import minres
+    t0 = time.perf_counter()
+    problem, rve = sc_problem(n, contrast, "block+filter")
+    problem.set_control(~UNIAXIAL_GIVEN, np.zeros((3, 3)))
+    F = np.eye(3)
+    F[2, 2] = 1.0 - strain
+    try:
+        newton_solve(problem, F, NewtonOptions(tol=1e-8, max_newton=1, max_krylov=COUNT_MAXITER))
+    except NewtonFailure:
+        pass
+    problem.Fbar = problem.Fbar_iterate.copy()
+    R, _ = problem.evaluate(problem.u, problem.p, problem.Fbar)
+    b = -R
+    s = problem.slices
+    Mb = problem.apply_preconditioner(b)
+    nb = float(b @ Mb)
+    e = b[s[1]].reshape(problem.grid.shape)
+    band = nyquist_band(e.shape)
+    ph = np.abs(np.fft.fftn(e)) ** 2
+    eu = math.sqrt(max(float(R[s[0]] @ problem.metric(R)[s[0]]), 0.0) / (problem.nv * problem.mu0))
+    rtol = max(0.1 * 1e-8, min(1e-2 * eu, eu ** 2)) / math.sqrt(max(nb, 1e-300) / (problem.nv * problem.mu0))
+    _, info = minres(problem.apply, b, problem.apply_preconditioner, rtol=min(rtol, 0.5), maxiter=COUNT_MAXITER)
+    out = {"n": n, "contrast": contrast, "u_share": float(b[s[0]] @ Mb[s[0]]) / nb,
+           "p_share": float(b[s[1]] @ Mb[s[1]]) / nb, "p_band_share": float(ph[band].sum() / max(ph.sum(), 1e-300)),
+           "band": float(band.mean()), "minres": info.iterations, "rtol": float(rtol)}
+    al, be, V, Z = lanczos(problem.apply, problem.apply_preconditioner, b, max(info.iterations, 10),
+                           null_projector(problem))
+    thh, Yh, resh = ritz_pairs(al, be, harmonic=True)
+    small = []
+    for i in np.argsort(np.abs(thh))[:nsmall]:
+        y = Yh[:, i]
+        x, z = y @ V[:y.size], y @ Z[:y.size]
+        d = describe_vector(problem, rve, x, z)
+        d.update(theta=float(thh[i]), residual=float(resh[i]),
+                 weight=float(abs(Z[0] @ x)))  # |<x, v_1>_M|: how much of b lies along it
+        small.append(d)
+    out["smallest"] = small
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
 # ------------------------------------------------------------------ parts 3 and 4: spectra of SC 20 %
 
 def rest_operator(n, contrast, variant, strain=0.02):
@@ -505,9 +587,7 @@ def describe_vector(problem, rve, x, z):
     rc = rigid_node_count(rve)
     n1, n2, n3 = zp.shape
     ph = np.abs(np.fft.fftn(zp)) ** 2
-    near = [np.minimum(np.abs(np.arange(n) - n // 2), n - np.abs(np.arange(n) - n // 2)) <= 1 for n in (n1, n2, n3)]
-    a1, a2, a3 = np.meshgrid(*near, indexing="ij")
-    band = (a1 & a2) | (a1 & a3) | (a2 & a3)
+    band = nyquist_band((n1, n2, n3))
     return {"p_share": p_share, "particle": float(q[rc < 0].sum() / qt),
             "interface": float(q[rc > 0].sum() / qt), "locked": float(q[rc == 8].sum() / qt),
             "nyquist": float(ph[band].sum() / max(ph.sum(), 1e-300)), "nyquist_modes": float(band.mean())}
@@ -693,6 +773,81 @@ def _cmd(mode, parts):
     return f"`python -m bench.studies.eigen_scaling --parts {parts}{' --quick' if mode == 'quick' else ''}`"
 
 
+#: written from the tables below (2026-12-23); a rerun regenerates the tables, not this text
+CONCLUSION = """## Conclusion
+
+Measured on SC 20 % (one particle per cell) and on the homogeneous matrix; random packings, whose
+near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part of this study.
+
+1. **The Q1-P0 pressure space sets the grid dependence, through a thin band of near-Nyquist pressure
+   modes - not through contrast.**
+   - Homogeneous matrix, exact (table 1): the smallest abs(theta) are pressure modes at
+     k = (pi, pi +- 2 pi/n, pi +- 2 pi/n) (one axis at Nyquist, the two others one wave number off it),
+     where the Q1-P0 divergence symbol vanishes to second order: min abs(theta) = 0.48, 0.14, 0.036,
+     0.012, 2.5e-3, 8.0e-4 at n = 8, 16, 24, 32, 48, 64, i.e. ~h^4 asymptotically (n^-3.9 from 32 to
+     64, n^-4.0 from 64 to 128: 5.0e-5), faster than the h^2 of solver-literature.md section 0. The
+     band is thin but fills with the grid: no eigenvalue below 1e-2 up to 32^3, then 44 / 92 / 424 /
+     1108 at 48 / 64 / 96 / 128 (1.3e-4 of the 4 n^3 modes at 128^3, n^3.6 from 64 to 128); below 1e-3,
+     12 / 44 / 152 at 64 / 96 / 128. Homogeneous compression to F33 = 0.8 moves this low end by
+     < 15 % but spreads the rest: the positive eigenvalues go from [1, 1.62] to [0.39, 4.1] (the
+     reference medium at F = I misfits the compressed matrix), which triples the MINRES bound. MINRES on the homogeneous cell (1b, b = A x, x random) needs
+     only 21 / 34 / 38 / 42 iterations at 16 / 24 / 32 / 48 for 1e-6: a few isolated small
+     eigenvalues cost a few iterations each; the two-interval bound (which assumes a filled
+     interval) overestimates 2-7x.
+   - SC 20 % at rest, contrast 1e2 (3b): the smallest abs(theta) are the same modes (pressure share
+     0.8-0.9 of the M-norm, >= 99 % of their pressure energy within one wave number of the two-axis
+     Nyquist lines, which hold 9-16 % of the wave vectors) at 0.7-0.8 x the homogeneous values:
+     0.39, 0.19, 0.097, 0.026 at 8, 12, 16, 24 (n^-2 from 8 to 16, n^-3.3 from 16 to 24, the
+     homogeneous symbol's slope there).
+   - The MINRES counts follow (2, 2b, 2c): the first Newton step of 0.2 % compression (its
+     right-hand side, the response to a uniform load jump, barely touches these modes) hardly grows
+     with the grid: 87 / 109 / 123 / 127 at 16 / 24 / 32 / 48. The second step, at a looser relative
+     tolerance (4e-5), grows like n^1.4: 132 / 220 / 343 / 624 - the issue's 219 / 466 / 751 are
+     exactly these two steps. Its right-hand side (the nonlinear residual) is smooth (0.1-0.6 % of
+     its pressure rows' energy in the Nyquist band) but carries a weight of 6e-4 to 4e-2 along the
+     near-Nyquist pressure modes, and the smallest eigenvalues MINRES meets on it are these modes
+     (pressure share 0.84-0.97, Nyquist share 0.99-1.00): -0.235, -0.083, -0.035 at 16, 24, 32,
+     falling like the band's low end.
+2. **The particles' stiffness does not move the low end; it adds a high cluster.** Dense 8^3 (3a):
+   min abs(theta) 0.389 at contrast 1e2 and 0.371 at 8e7 (plain block, at rest); at 8e7, 531
+   eigenvalues above 1e3 up to 8.0e7 - the particle voxels' nodes carry 537 displacement unknowns,
+   the pointwise bound of section 0. MINRES does not absorb a cluster spread over five decades as
+   cheaply as CG absorbs a tight one, and the solver's absolute forcing term asks a relative tolerance
+   of 8e-12 at 8e7 (6e-6 at 1e2): the first step at rest costs 445 / 577 / 619 at 16 / 24 / 32 (2),
+   5x contrast 1e2, growing ~n^0.5. The particle split removes the cluster (max abs(theta) 27-58)
+   but has a low end of its own, 10x below the plain block's: modes with pressure share 0.00 of the
+   M-norm, whose pressure lives entirely in the particle voxels, at 0.024-0.031, flat in the grid
+   (0.0305 / 0.0243 / 0.0272 at 8 / 12 / 16) and in the strain; hence 1.3-6x more iterations than
+   the plain block at rest (2).
+3. **Finite strain next to stiff particles is what costs thousands.** At F33 = 0.9 the low end
+   barely moves (8^3, 8e7: 0.37 -> 0.31); at F33 = 0.8 it falls 3-12x for both contrasts (0.030 at
+   8^3, 8e7, plain block; 0.055 / 0.057 at 8^3 / 12^3, 1e2) and the smallest mode becomes a
+   displacement mode (pressure share <= 0.02). The next step's MINRES count there at 8e7: 4999 (8^3)
+   and > 6000 (12^3) with the plain block (spectrum [0.030, 8e7], relative tolerance 2e-11), 1146 /
+   1274 with the split (spectrum [0.030, 1.1e3] / [0.024, 127]); at 1e2, 159 / 303.
+
+**What it implies for the method** (items of /work/shared/research/solver-literature.md):
+
+- Section 6 item 1 (a uniformly stable, modulus-weighted pressure space) is what grid independence
+  needs: the Q1-P0 band is real, falls like h^3-h^4, and is what every Newton step after the first
+  pays for. At 16^3-32^3 it sits at 0.01-0.1, though, and it is not what makes the real-contrast
+  solves cost thousands. Section 0's reading of "lambda_min ~ 5e-4 at 24^3" as the Q1-P0 band does not
+  hold on SC with the pressure filter on: bench/SPECTRUM.md's 4.8e-4 at 8^3 were the plane
+  checkerboards the filter now removes (dense 8^3 here: 0.30-0.39 at rest and at F33 = 0.9).
+- Section 6 item 2 (the particles as exact rigid bodies, section 5): the high cluster is the
+  particles' own displacement unknowns (531 of 537) and is all that contrast adds to the spectrum at
+  rest; an exact 6-per-particle coarse space or null-space elimination takes it out. The split does
+  take it out but leaves its 0.024-0.03 low end, pressure-in-particle modes, which an exact rigid
+  formulation (particle pressures dropped, section 5 sketch step 2) would not have - to be measured.
+- Finite strain: the displacement low end at F33 = 0.8 (0.03-0.06, at 1e2 and 8e7 alike) belongs to
+  the deformed tangent of the heterogeneous cell, not to the pressure space or the contrast; neither
+  item 1 nor item 2 removes it (in the homogeneous cell compression only spreads the spectrum to
+  [0.39, 4.1] - the misfit of the F = I reference). Its cost is multiplied by the top of the spectrum (8e7 with the plain block), so item 2 comes
+  first; then the quick wins Q1 (refresh the reference medium per increment) and Q2 (recycle the
+  Krylov vectors of these modes across Newton steps: they persist from step to step) target it.
+""".splitlines() + [""]
+
+
 def write_report(data):
     L = ["# Eigenvalues of the preconditioned Newton operator versus grid and contrast", "",
          "Generated by `python -m bench.studies.eigen_scaling` (bench/studies/eigen_scaling.py) from "
@@ -701,7 +856,7 @@ def write_report(data):
          "thousands of iterations per Newton step - the Q1-P0 pressure space, the particles' stiffness, "
          "or finite strain. theta = eigenvalues of M^1/2 A M^1/2 (A the Newton operator of the mixed Q1 / "
          "per-voxel pressure system, M the preconditioner); the matrix modulus is 1 in these units.", ""]
-    L += data.get("_conclusion", [])
+    L += CONCLUSION
     for mode in ("full", "quick"):
         sec = data.get(mode)
         if not sec:
@@ -731,8 +886,11 @@ def write_report(data):
                              f"| {r['below_1e-3']} | {r['below_1e-4']} | [{iv[0]:.3g}, {iv[1]:.3g}] | [{iv[2]:.3g}, {iv[3]:.3g}] "
                              f"| {r['minres_bound_1e-6']} |")
                 ns = [r["n"] for r in rows]
-                L += ["", f"min abs(theta) ~ n^{_slope(ns, [r['min_abs'] for r in rows]):.2f}; count below 1e-2 ~ "
-                      f"n^{_slope(ns, [max(r['below_1e-2'], 1) for r in rows]):.2f}.", ""]
+                cnt = [(r["n"], r["below_1e-2"]) for r in rows if r["below_1e-2"] > 0]
+                L += ["", f"min abs(theta) ~ n^{_slope(ns, [r['min_abs'] for r in rows]):.2f} over all n, "
+                      f"n^{_slope(ns[-2:], [r['min_abs'] for r in rows[-2:]]):.2f} over the last two"
+                      + (f"; count below 1e-2 ~ n^{_slope(*zip(*cnt[-2:])):.2f} over the last two" if len(cnt) > 1 else "")
+                      + ".", ""]
         if "homog" in sec:
             h = sec["homog"]
             L += ["### 1b. MINRES on the homogeneous cell (the solver's operator and preconditioner)", "",
@@ -774,12 +932,32 @@ def write_report(data):
                   "Command: " + _cmd(mode, "increment") + ". The increment as `fftmre.solve` runs it (tol 1e-8, "
                   "block preconditioner + filter, the default at these contrasts' first increment), each Krylov "
                   "solve as iterations @ the relative tolerance its forcing term gave it.", "",
-                  "| grid | contrast | strain | MINRES per Newton step (iterations @ rtol) | total | s | note |",
-                  "|---|---|---|---|---|---|---|"]
+                  "After the first step: the share of the constraint residual J - 1 (its energy) within one wave "
+                  "number of the two-axis Nyquist lines, against the share of such wave vectors.", "",
+                  "| grid | contrast | strain | MINRES per Newton step (iterations @ rtol) | total | s | J - 1 after "
+                  "step 1: rms, Nyquist-band share (band) | note |",
+                  "|---|---|---|---|---|---|---|---|"]
             for key, r in sorted(sec["increment"].items(), key=lambda kv: (kv[1]["contrast"], kv[1]["n"])):
                 steps = ", ".join(f"{k}@{t:.0e}" + ("" if ok else " (not converged)") for k, t, ok in r["solves"])
+                af = r.get("after_first")
+                afs = f"{af['rms']:.1e}, {af['band_share']:.2f} ({af['band']:.3f})" if af else "-"
                 L.append(f"| {r['n']}^3 | {r['contrast']:g} | {r['strain'] * 100:g} % | {steps} | {r['krylov']} | "
-                         f"{r['seconds']:.0f} | {r['error'][:80]} |")
+                         f"{r['seconds']:.0f} | {afs} | {r['error'][:80]} |")
+            L.append("")
+        if "second" in sec:
+            L += ["### 2c. What the second Newton step resolves (contrast 1e2, 0.2 %)", "",
+                  "Command: " + _cmd(mode, "second") + ". Its right-hand side b = -R after the first step: shares of "
+                  "b's M-norm in the displacement and pressure rows, the Nyquist-band share of its pressure rows; "
+                  "MINRES on it at the solver's forcing tolerance; the harmonic Ritz values of the Lanczos process "
+                  "started from b, for as many steps as MINRES took (the eigenvalues MINRES meets), with the weight "
+                  "of b along each (|<x, b>_M| / |b|_M) and where its vector lives.", "",
+                  "| grid | MINRES (rtol) | b: u share, p share | p rows: Nyquist-band share (band) | smallest harmonic "
+                  "Ritz values (residual, weight, pressure share, Nyquist share) |", "|---|---|---|---|---|"]
+            for key, r in sorted(sec["second"].items(), key=lambda kv: int(kv[0])):
+                sm = "; ".join(f"{m['theta']:.2e} ({m['residual']:.0e}, {m['weight']:.0e}, {m['p_share']:.2f}, "
+                               f"{m['nyquist']:.2f})" for m in r["smallest"][:6])
+                L.append(f"| {r['n']}^3 | {r['minres']} ({r['rtol']:.0e}) | {r['u_share']:.2f}, {r['p_share']:.2f} | "
+                         f"{r['p_band_share']:.3f} ({r['band']:.3f}) | {sm} |")
             L.append("")
         if "dense" in sec:
             L += ["### 3a. Full spectra (dense), SC 20 % at rest", "",
@@ -907,7 +1085,8 @@ def main(argv=None):
         fresh = load_json(RESULTS)
         fs = fresh.setdefault(mode, {})
         for part in touched:
-            if isinstance(sec.get(part), dict) and part in ("counts", "increment", "dense", "lanczos", "deformed"):
+            if isinstance(sec.get(part), dict) and part in ("counts", "increment", "second", "dense", "lanczos",
+                                                            "deformed"):
                 fs.setdefault(part, {}).update(sec[part])
             else:
                 fs[part] = sec[part]
@@ -941,12 +1120,27 @@ def main(argv=None):
                      + [(n, 8e7, 0.02) for n in (grids or cfg["increment"]) if n <= 32])
             for n, c, e in cases:
                 key = f"{n}/{c:g}/{e:g}"
+                if key in d and "after_first" in d[key]:
+                    continue
                 if key in d:
+                    d[key]["after_first"] = residual_after_first_step(n, c, e)
+                    touched.add("increment")
+                    save()
                     continue
                 d[key] = r = whole_increment(n, c, e)
+                r["after_first"] = residual_after_first_step(n, c, e)
                 log(f"increment {key}: " + ", ".join(f"{k}@{t:.0e}" for k, t, _ in r["solves"])
                     + f" = {r['krylov']} ({r['seconds']:.0f} s) {r['error']}")
                 touched.add("increment")
+                save()
+        if "second" in parts:
+            d = sec.setdefault("second", {})
+            for n in grids or cfg["second"]:
+                d[str(n)] = r = second_step(n)
+                log(f"second n={n}: MINRES {r['minres']} (rtol {r['rtol']:.1e}), b in p {r['p_share']:.2f}, "
+                    f"band {r['p_band_share']:.3f}; smallest " + ", ".join(f"{m['theta']:.2e}" for m in r["smallest"][:5])
+                    + f" ({r['seconds']:.0f} s)")
+                touched.add("second")
                 save()
         if "dense" in parts:
             d = sec.setdefault("dense", {})
