@@ -56,16 +56,26 @@ REPORT = os.path.join(HERE, "EIGEN_SCALING.md")
 UNIAXIAL_GIVEN = np.array([[False, False, False], [True, False, False], [True, True, True]])
 PARTS = ("symbols", "homog", "counts", "increment", "second", "dense", "lanczos", "deformed")
 
+_B, _S = "block+filter", "split+filter"
+# (grid, contrast, variant) of the dense and Lanczos runs and (grid, contrast, F33) of the compressed
+# states: the plain block at 8e7 is left to the dense spectra (its stiff cluster holds Lanczos for more
+# steps than fit in memory), the split only exists above 1e4
 SIZES = {
     "quick": dict(symbols=[8, 12, 16, 24, 32, 48, 64], homog=[16, 24, 32], counts=[16, 24],
-                  counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=False, dense=[8],
-                  lanczos=[12, 16], lanczos_steps={12: 1500, 16: 1500}, lanczos_contrasts=[1e2, 8e7],
-                  deformed=[8, 12], deformed_dense=[8], increment=[16, 24], second=[16, 24]),
+                  counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=False,
+                  dense=[(8, 1e2, _B), (8, 8e7, _B), (8, 8e7, _S)],
+                  lanczos=[(12, 1e2, _B), (16, 1e2, _B), (12, 8e7, _S), (16, 8e7, _S)],
+                  lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 600},
+                  deformed=[(n, c, f) for f in (0.9, 0.8) for n in (8, 12) for c in (1e2, 8e7)]
+                  + [(16, 1e2, 0.9), (16, 1e2, 0.8), (16, 8e7, 0.8), (24, 1e2, 0.8)],
+                  deformed_dense=[8], increment=[16, 24], second=[16, 24]),
     "full": dict(symbols=[8, 12, 16, 24, 32, 48, 64, 96, 128], homog=[16, 32, 48], counts=[16, 24, 32],
-                 counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=True, dense=[8, 12],
-                 lanczos=[12, 16, 24, 32], lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 600},
-                 lanczos_contrasts=[1e2, 8e7], deformed=[8, 12, 16, 24], deformed_dense=[8],
-                 increment=[16, 24, 32, 48], second=[16, 24, 32]),
+                 counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=True,
+                 dense=[(12, 8e7, _B)],
+                 lanczos=[(12, 1e2, _B), (16, 1e2, _B), (24, 1e2, _B), (12, 8e7, _S), (16, 8e7, _S),
+                          (24, 8e7, _S), (12, 8e7, _B)],
+                 lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 600},
+                 deformed=[], deformed_dense=[8], increment=[16, 24, 32, 48], second=[16, 24, 32]),
 }
 COUNT_MAXITER = 6000
 COMPRESSIONS = (1.0, 0.9, 0.8)  # F33 of the homogeneous states of the symbol part
@@ -606,10 +616,10 @@ def _converged(d):
 
 
 def _resolved(r):
-    """Whether a Lanczos run reached the low end: a converged harmonic Ritz value below 1 (the bulk of
-    the soft spectrum). With the plain block at contrast 8e7 the stiff cluster (up to 8e7) holds the
+    """Whether a Lanczos run reached the low end: a converged harmonic Ritz value below 0.5 (under the
+    bulk of the soft spectrum) and at least 5 of the 40 smallest converged. With the plain block at contrast 8e7 the stiff cluster (up to 8e7) holds the
     process for more steps than stored here, and the smallest converged values are cluster members."""
-    return r.get("min_abs") is not None and r["min_abs"] < 1.0
+    return r.get("min_abs") is not None and r["min_abs"] < 0.5 and r.get("converged_small", 0) >= 5
 
 
 def run_lanczos(n, contrast, variant, m, seed=0, nsmall=40, log=print, state=None):
@@ -808,10 +818,10 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
      near-Nyquist pressure modes, and the smallest eigenvalues MINRES meets on it are these modes
      (pressure share 0.84-0.97, Nyquist share 0.99-1.00): -0.235, -0.083, -0.035 at 16, 24, 32,
      falling like the band's low end.
-2. **The particles' stiffness does not move the low end; it adds a high cluster.** Dense 8^3 (3a):
-   min abs(theta) 0.389 at contrast 1e2 and 0.371 at 8e7 (plain block, at rest); at 8e7, 531
-   eigenvalues above 1e3 up to 8.0e7 - the particle voxels' nodes carry 537 displacement unknowns,
-   the pointwise bound of section 0. MINRES does not absorb a cluster spread over five decades as
+2. **The particles' stiffness does not move the low end; it adds a high cluster.** At rest, plain
+   block: min abs(theta) 0.389 at contrast 1e2 and 0.371 at 8e7 on 8^3 (dense), 0.186 and 0.178 on
+   12^3 (Lanczos, dense); at 8e7, 531 (8^3) and 1689 (12^3) eigenvalues above 1e3 up to 8.0e7 - the
+   particle voxels' nodes carry 537 and 1695 displacement unknowns, the pointwise bound of section 0. MINRES does not absorb a cluster spread over five decades as
    cheaply as CG absorbs a tight one, and the solver's absolute forcing term asks a relative tolerance
    of 8e-12 at 8e7 (6e-6 at 1e2): the first step at rest costs 445 / 577 / 619 at 16 / 24 / 32 (2),
    5x contrast 1e2, growing ~n^0.5. The particle split removes the cluster (max abs(theta) 27-58)
@@ -820,11 +830,14 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
    (0.0305 / 0.0243 / 0.0272 at 8 / 12 / 16) and in the strain; hence 1.3-6x more iterations than
    the plain block at rest (2).
 3. **Finite strain next to stiff particles is what costs thousands.** At F33 = 0.9 the low end
-   barely moves (8^3, 8e7: 0.37 -> 0.31); at F33 = 0.8 it falls 3-12x for both contrasts (0.030 at
-   8^3, 8e7, plain block; 0.055 / 0.057 at 8^3 / 12^3, 1e2) and the smallest mode becomes a
-   displacement mode (pressure share <= 0.02). The next step's MINRES count there at 8e7: 4999 (8^3)
-   and > 6000 (12^3) with the plain block (spectrum [0.030, 8e7], relative tolerance 2e-11), 1146 /
-   1274 with the split (spectrum [0.030, 1.1e3] / [0.024, 127]); at 1e2, 159 / 303.
+   barely moves (8^3, 8e7: 0.37 -> 0.31; 1e2: the rest values within 6 %). At F33 = 0.8 a
+   displacement mode (pressure share <= 0.02) comes down to 0.055 / 0.057 / 0.064 at 8 / 12 / 16
+   (contrast 1e2; ~0.063 at 24^3, not fully converged) - flat in the grid - and to 0.030 at 8^3,
+   8e7 (dense, plain block: 12x below rest). The next step's MINRES count there: at 1e2, 159 / 303 /
+   421 / 694 at 8 / 12 / 16 / 24 (~n^1.3; at 24^3 the pressure band, -0.040, has crossed below the
+   displacement mode); at 8e7 with the plain block 4999 (8^3) and > 6000 (12^3, 16^3) - spectrum
+   [0.030, 8e7] and a relative tolerance of 2e-11 - and with the split 1146 / 1274 / 3000 (spectrum
+   [0.030, 1.1e3], [0.024, 127], [0.027, 582]).
 
 **What it implies for the method** (items of /work/shared/research/solver-literature.md):
 
@@ -835,11 +848,12 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
   hold on SC with the pressure filter on: bench/SPECTRUM.md's 4.8e-4 at 8^3 were the plane
   checkerboards the filter now removes (dense 8^3 here: 0.30-0.39 at rest and at F33 = 0.9).
 - Section 6 item 2 (the particles as exact rigid bodies, section 5): the high cluster is the
-  particles' own displacement unknowns (531 of 537) and is all that contrast adds to the spectrum at
-  rest; an exact 6-per-particle coarse space or null-space elimination takes it out. The split does
+  particles' own displacement unknowns (531 of 537, 1689 of 1695) and is all that contrast adds to
+  the spectrum at rest; an exact 6-per-particle coarse space or null-space elimination takes it out. The split does
   take it out but leaves its 0.024-0.03 low end, pressure-in-particle modes, which an exact rigid
   formulation (particle pressures dropped, section 5 sketch step 2) would not have - to be measured.
-- Finite strain: the displacement low end at F33 = 0.8 (0.03-0.06, at 1e2 and 8e7 alike) belongs to
+- Finite strain: the displacement low end at F33 = 0.8 (0.03-0.06, at 1e2 and 8e7 alike, flat in
+  the grid) belongs to
   the deformed tangent of the heterogeneous cell, not to the pressure space or the contrast; neither
   item 1 nor item 2 removes it (in the homogeneous cell compression only spreads the spectrum to
   [0.39, 4.1] - the misfit of the F = I reference). Its cost is multiplied by the top of the spectrum (8e7 with the plain block), so item 2 comes
@@ -1001,8 +1015,8 @@ def write_report(data):
                     groups.setdefault((r["contrast"], r["variant"]), []).append((r["n"], r["min_abs"]))
             for r in (data.get("quick", {}).get("dense", {}) | sec.get("dense", {})).values():
                 if r is not None:
-                    g = groups.get((r["contrast"], r["variant"]))
-                    if g is not None and all(n != r["n"] for n, _ in g):
+                    g = groups.setdefault((r["contrast"], r["variant"]), [])
+                    if all(n != r["n"] for n, _ in g):
                         g.append((r["n"], r["min_abs"]))
             fits = [f"contrast {c:g}, {v}: " + ", ".join(f"{m:.3g} ({n}^3)" for n, m in sorted(g))
                     + (f" -> min abs(theta) ~ n^{_slope(*zip(*sorted(g))):.2f}" if len(g) > 1 else "")
@@ -1054,6 +1068,17 @@ def write_report(data):
 
 # ------------------------------------------------------------------ driver
 
+def _cases(default, grids, contrasts, third):
+    """The configured (grid, contrast, x) cases, or, where the command line names grids, contrasts or
+    the third key (variants, F33), the product of the named ones with the configured others."""
+    if not (grids or contrasts or third):
+        return list(default)
+    gs = grids or sorted({g for g, _, _ in default})
+    cs = contrasts or sorted({c for _, c, _ in default})
+    ts = third or sorted({t for _, _, t in default}, key=str)
+    return [(g, c, t) for g in gs for c in cs for t in ts]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes (the report's quick tables)")
@@ -1061,7 +1086,7 @@ def main(argv=None):
     ap.add_argument("--grids", default="", help="override the part's grids (comma list)")
     ap.add_argument("--contrasts", default="", help="override the contrasts of counts/dense/lanczos")
     ap.add_argument("--variants", default="", help="override the variants of dense/lanczos")
-    ap.add_argument("--F33", default="0.9,0.8", help="deformed part: the compressed states (comma list)")
+    ap.add_argument("--F33", default="", help="deformed part: override the compressed states (comma list of F33)")
     ap.add_argument("--steps", type=int, default=0, help="override the Lanczos steps")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
@@ -1144,29 +1169,24 @@ def main(argv=None):
                 save()
         if "dense" in parts:
             d = sec.setdefault("dense", {})
-            for n in grids or cfg["dense"]:
-                for c in contrasts or cfg["lanczos_contrasts"]:
-                    for v in variants or ("block+filter", "split+filter"):
-                        d[f"{n}/{c:g}/{v}"] = run_dense(n, c, v, log)
-                        touched.add("dense")
-                        save()
+            for n, c, v in _cases(cfg["dense"], grids, contrasts, variants):
+                d[f"{n}/{c:g}/{v}"] = run_dense(n, c, v, log)
+                touched.add("dense")
+                save()
         if "lanczos" in parts:
             d = sec.setdefault("lanczos", {})
-            for n in grids or cfg["lanczos"]:
-                for c in contrasts or cfg["lanczos_contrasts"]:
-                    for v in variants or ("block+filter", "split+filter"):
-                        d[f"{n}/{c:g}/{v}"] = run_lanczos(n, c, v, a.steps or cfg["lanczos_steps"].get(n, 600), log=log)
-                        touched.add("lanczos")
-                        save()
+            for n, c, v in _cases(cfg["lanczos"], grids, contrasts, variants):
+                d[f"{n}/{c:g}/{v}"] = run_lanczos(n, c, v, a.steps or cfg["lanczos_steps"].get(n, 600), log=log)
+                touched.add("lanczos")
+                save()
         if "deformed" in parts:
             d = sec.setdefault("deformed", {})
-            for F33 in [float(f) for f in a.F33.split(",")]:
-                for n in grids or cfg["deformed"]:
-                    for c in contrasts or cfg["lanczos_contrasts"]:
-                        d[f"{n}/{c:g}/{F33:g}"] = run_deformed(n, c, a.steps or cfg["lanczos_steps"].get(n, 1500), F33,
-                                                               dense=n in cfg["deformed_dense"], log=log)
-                    touched.add("deformed")
-                    save()
+            F33s = [float(f) for f in a.F33.split(",") if f]
+            for n, c, F33 in _cases(cfg["deformed"], grids, contrasts, F33s):
+                d[f"{n}/{c:g}/{F33:g}"] = run_deformed(n, c, a.steps or cfg["lanczos_steps"].get(n, 1500), F33,
+                                                       dense=n in cfg["deformed_dense"], log=log)
+                touched.add("deformed")
+                save()
     write_report(data)
     print(f"wrote {REPORT}")
 
