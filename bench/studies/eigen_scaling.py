@@ -72,9 +72,9 @@ SIZES = {
     "full": dict(symbols=[8, 12, 16, 24, 32, 48, 64, 96, 128], homog=[16, 32, 48], counts=[16, 24, 32],
                  counts_contrasts=[1.0, 1e1, 1e2, 1e4, 8e7], counts_48=True,
                  dense=[(12, 8e7, _B)],
-                 lanczos=[(12, 1e2, _B), (16, 1e2, _B), (24, 1e2, _B), (12, 8e7, _S), (16, 8e7, _S),
-                          (24, 8e7, _S), (12, 8e7, _B)],
-                 lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 600},
+                 lanczos=[(12, 1e2, _B), (16, 1e2, _B), (24, 1e2, _B), (32, 1e2, _B), (12, 8e7, _S),
+                          (16, 8e7, _S), (24, 8e7, _S), (32, 8e7, _S), (12, 8e7, _B)],
+                 lanczos_steps={12: 1500, 16: 1500, 24: 1000, 32: 1500},
                  deformed=[], deformed_dense=[8], increment=[16, 24, 32, 48], second=[16, 24, 32]),
 }
 COUNT_MAXITER = 6000
@@ -996,7 +996,9 @@ def write_report(data):
                   "residual <= 0.1 abs(theta). Shares: of the eigenvector's M-norm in the pressure; of its pressure "
                   "energy on particle voxels, on interface voxels (a corner on a particle), within one wave "
                   "number of the two-axis Nyquist lines (the band holds the fraction 'band modes' of all "
-                  "wave vectors).", "",
+                  "wave vectors). SC 20 % has no locked voxels (matrix voxels whose 8 corners all touch the "
+                  "particle, `fftmre.hardcases.locked_voxels`) on 8^3-32^3, so none of these modes is a locked-voxel "
+                  "mode; the random packings of bench/SPECTRUM.md have them.", "",
                   "| grid | contrast | variant | steps | smallest harmonic abs(theta) (residual) | converged of the 40 "
                   "smallest | smallest converged | max abs(theta) | Ritz values above 1e3 | s |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
