@@ -807,8 +807,8 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
    - SC 20 % at rest, contrast 1e2 (3b): the smallest abs(theta) are the same modes (pressure share
      0.8-0.9 of the M-norm, >= 99 % of their pressure energy within one wave number of the two-axis
      Nyquist lines, which hold 9-16 % of the wave vectors) at 0.7-0.8 x the homogeneous values:
-     0.39, 0.19, 0.097, 0.026 at 8, 12, 16, 24 (n^-2 from 8 to 16, n^-3.3 from 16 to 24, the
-     homogeneous symbol's slope there).
+     0.39, 0.19, 0.097, 0.026, 0.0091 at 8, 12, 16, 24, 32 (n^-2 from 8 to 16, n^-3.3 from 16 to
+     24, n^-3.6 from 24 to 32: the homogeneous symbol's slope there).
    - The MINRES counts follow (2, 2b, 2c): the first Newton step of 0.2 % compression (its
      right-hand side, the response to a uniform load jump, barely touches these modes) hardly grows
      with the grid: 87 / 109 / 123 / 127 at 16 / 24 / 32 / 48. The second step, at a looser relative
@@ -826,8 +826,8 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
    of 8e-12 at 8e7 (6e-6 at 1e2): the first step at rest costs 445 / 577 / 619 at 16 / 24 / 32 (2),
    5x contrast 1e2, growing ~n^0.5. The particle split removes the cluster (max abs(theta) 27-58)
    but has a low end of its own, 10x below the plain block's: modes with pressure share 0.00 of the
-   M-norm, whose pressure lives entirely in the particle voxels, at 0.024-0.031, flat in the grid
-   (0.0305 / 0.0243 / 0.0272 at 8 / 12 / 16) and in the strain; hence 1.3-6x more iterations than
+   M-norm, whose pressure lives entirely in the particle voxels, at 0.020-0.031, nearly flat in the
+   grid (0.0305 / 0.0243 / 0.0272 / 0.0229 / 0.0203 at 8 / 12 / 16 / 24 / 32) and in the strain; hence 1.3-6x more iterations than
    the plain block at rest (2).
 3. **Finite strain next to stiff particles is what costs thousands.** At F33 = 0.9 the low end
    barely moves (8^3, 8e7: 0.37 -> 0.31; 1e2: the rest values within 6 %). At F33 = 0.8 a
@@ -850,7 +850,7 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
 - Section 6 item 2 (the particles as exact rigid bodies, section 5): the high cluster is the
   particles' own displacement unknowns (531 of 537, 1689 of 1695) and is all that contrast adds to
   the spectrum at rest; an exact 6-per-particle coarse space or null-space elimination takes it out. The split does
-  take it out but leaves its 0.024-0.03 low end, pressure-in-particle modes, which an exact rigid
+  take it out but leaves its 0.02-0.03 low end, pressure-in-particle modes, which an exact rigid
   formulation (particle pressures dropped, section 5 sketch step 2) would not have - to be measured.
 - Finite strain: the displacement low end at F33 = 0.8 (0.03-0.06, at 1e2 and 8e7 alike, flat in
   the grid) belongs to
