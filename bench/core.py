@@ -72,16 +72,20 @@ def uniaxial_steps(strain, increments):
 
 
 def build_problem(rve, materials, discretization="fe", incompressibility="mixed", penalty=50.0,
-                  threads=None, planner=None, particle_split=False, pressure_filter="auto"):
+                  threads=None, planner=None, particle_split=False, pressure_filter="auto", rigid_particles=False):
     """(CellProblem, stress unit sigma0 in Pa) of ``fftmre.solve`` with these options at rest, built by
-    the package's own set-up (the pressure filter included where it applies, ``solve``'s default)."""
+    the package's own set-up (the pressure filter included where it applies, ``solve``'s default).
+    ``rigid_particles`` is False here, unlike ``solve``'s "auto": the studies built on this measure the
+    full system's operators (the particles' own degrees of freedom); pass "auto" or True for the
+    rigid-body space."""
     import numpy as np
     from fftmre.cell import build_cell_problem
 
     problem = build_cell_problem(np.asarray(rve.phase), rve.size, materials,
                                  dict(discretization=discretization, incompressibility=incompressibility,
                                       penalty=penalty, threads=threads, planner=planner,
-                                      particle_split=particle_split, pressure_filter=pressure_filter))
+                                      particle_split=particle_split, pressure_filter=pressure_filter,
+                                      rigid_particles=rigid_particles))
     return problem, problem.model.scale
 
 
