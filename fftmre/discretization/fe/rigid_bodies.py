@@ -1,4 +1,5 @@
-"""Near-rigid particles as exact rigid bodies in the Q1 Newton systems (``rigid_particles``, docs/physics.md section 9.3).
+"""Near-rigid particles as exact rigid bodies in the Q1 Newton systems (``rigid_particles``;
+docs/physics.md section 9.3).
 
 At a particle/matrix modulus ratio of 1e7-1e8 a particle's own strain is O(1/contrast): keeping it
 as unknowns only conditions the Newton systems badly (MINRES needs 300-3300 iterations per Newton
