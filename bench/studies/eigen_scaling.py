@@ -587,7 +587,7 @@ def describe_vector(problem, rve, x, z):
     block-diagonal M), and of its primal pressure z_p the energy shares on particle voxels, on matrix
     voxels with a corner on a particle (interface, locked = all 8), and within one wave number of the
     two-axis Nyquist lines (where the Q1-P0 divergence symbol vanishes)."""
-    from fftmre.hardcases import rigid_node_count
+    from bench.cases import rigid_node_count
     s = problem.slices
     tot = float(x @ z)
     p_share = float(x[s[1]] @ z[s[1]]) / tot if tot > 0 else math.nan
@@ -997,7 +997,7 @@ def write_report(data):
                   "energy on particle voxels, on interface voxels (a corner on a particle), within one wave "
                   "number of the two-axis Nyquist lines (the band holds the fraction 'band modes' of all "
                   "wave vectors). SC 20 % has no locked voxels (matrix voxels whose 8 corners all touch the "
-                  "particle, `fftmre.hardcases.locked_voxels`) on 8^3-32^3, so none of these modes is a locked-voxel "
+                  "particle, `bench.cases.locked_voxels`) on 8^3-32^3, so none of these modes is a locked-voxel "
                   "mode; the random packings of bench/SPECTRUM.md have them.", "",
                   "| grid | contrast | variant | steps | smallest harmonic abs(theta) (residual) | converged of the 40 "
                   "smallest | smallest converged | max abs(theta) | Ritz values above 1e3 | s |",
