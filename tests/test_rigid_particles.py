@@ -239,7 +239,7 @@ def test_magnetic_field_not_supported_yet():
 
 def test_clear_errors():
     rve, mats, step = _sc(8), _materials(), _uniaxial(0.98, 1)
-    with pytest.raises(ValueError, match="rigid_particles must be 'auto', True or False"):
+    with pytest.raises(ValueError, match="rigid_particles must be one of 'auto', True, False, got 'yes'"):
         fftmre.solve(rve, mats, step, rigid_particles="yes")
     with pytest.raises(ValueError, match="'fourier' discretization has no rigid-body space"):
         fftmre.solve(rve, mats, step, rigid_particles=True, discretization="fourier")
