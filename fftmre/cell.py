@@ -70,5 +70,5 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
 def _reference_lambda(materials, present, sigma0):
     """Lame lambda (scaled) of the softest present phase, as the reference medium's."""
     soft = min((materials[i] for i in present), key=lambda m: m.rest_modulus)
-    bulk = soft.K if soft.law == "svk" else soft.kappa
+    bulk = soft.elastic_law.rest_bulk(soft)
     return max(bulk - 2.0 * soft.mu / 3.0, 0.0) / sigma0

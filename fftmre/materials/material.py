@@ -4,9 +4,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-MU0 = 4.0e-7 * math.pi  # vacuum permeability (H/m)
+from .laws import LAWS, law_of
 
-LAWS = ("neohooke", "svk")
+MU0 = 4.0e-7 * math.pi  # vacuum permeability (H/m)
 
 
 @dataclass(frozen=True, init=False)
@@ -33,9 +33,10 @@ class Material:
         Bulk modulus (Pa). None (default) makes the phase incompressible (J = 1 held by a
         per-voxel pressure); a finite value gives a compressible neo-Hookean phase with
         energy mu/2 (J^-2/3 I1 - 3) + kappa/2 (ln J)^2.
-    law : "neohooke" | "svk"
+    law : "neohooke" | "svk" | a name in :data:`fftmre.materials.laws.LAWS`
         "svk" is Saint-Venant-Kirchhoff (lambda/2 (tr E)^2 + mu E:E with lambda = K - 2 mu / 3),
-        a test material for comparisons with other codes; it needs ``K`` (bulk modulus).
+        a test material for comparisons with other codes; it needs ``K`` (bulk modulus). A name
+        not in the registry is an error here.
     K : float or None
         Bulk modulus for the "svk" law (Pa).
     name : str
@@ -79,7 +80,7 @@ class Material:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(f"{viscosity_name if key == 'tau_v' else key} must be a finite number, got {v!r}")
-        if self.law not in LAWS:
+        if not isinstance(self.law, str) or self.law not in LAWS:
             bad(f"unknown law {self.law!r}: use one of {LAWS}")
         if self.mu <= 0:
             bad(f"shear modulus mu must be > 0 Pa, got {self.mu}")
@@ -93,15 +94,17 @@ class Material:
             bad(f"saturation mu0_ms must be > 0 T for a magnetizable phase (chi = {self.chi}), got {self.mu0_ms}")
         if self.kappa is not None and not (math.isfinite(self.kappa) and self.kappa > 0):
             bad(f"bulk modulus kappa must be > 0 Pa or None (incompressible), got {self.kappa}")
-        if self.law == "svk":
-            if self.K is None or not (math.isfinite(self.K) and self.K > 0):
-                bad("the 'svk' law needs a bulk modulus K > 0 (Pa)")
-            if self.mu_v > 0 or self.chi > 0:
-                bad("the 'svk' law is a purely elastic test material (mu_v = chi = 0)")
+        for msg in LAWS[self.law].problems(self):
+            bad(msg)
+
+    @property
+    def elastic_law(self):
+        """The :class:`fftmre.materials.laws.Law` acting for this phase (its energy, stress, tangent)."""
+        return law_of(self)
 
     @property
     def incompressible(self) -> bool:
-        return self.law == "neohooke" and self.kappa is None
+        return self.elastic_law.incompressible
 
     @property
     def viscous(self) -> bool:
@@ -119,7 +122,7 @@ class Material:
     @property
     def rest_modulus(self) -> float:
         """Instantaneous shear modulus mu + mu_v (Pa), the stiffness a fast load sees."""
-        return self.mu + self.mu_v
+        return self.elastic_law.rest_shear(self) + self.mu_v
 
     def with_(self, **changes) -> "Material":
         """A copy with some parameters changed (the viscosity as ``eta_v`` or ``tau_v``)."""

@@ -44,6 +44,8 @@ class MechanicsModel:
             vox = np.flatnonzero(phase == pid).astype(np.int64)
             pts = (vox[:, None] * self.nq + q[None, :]).ravel().astype(np.int64)
             self.phases.append((int(pid), self.materials[pid], vox, pts))
+        # the law acting in each phase, asked for everything law-specific below
+        self.laws = {pid: mat.elastic_law for pid, mat, vox, pts in self.phases}
         inc = [vox for pid, mat, vox, pts in self.phases if mat.incompressible]
         self.inc_vox = np.sort(np.concatenate(inc)) if inc else np.zeros(0, np.int64)
         self.incompressible_mask = np.zeros(self.n_voxels, bool)
@@ -64,7 +66,7 @@ class MechanicsModel:
         # operator can find the rows of voxel e from one offset per voxel
         self._el_off = np.full(self.n_voxels, -1, np.int64)
         self._v_off = np.full(self.n_voxels, -1, np.int64)
-        stored = [(pid, vox) for pid, mat, vox, pts in self.phases if mat.law == "svk" or mat.kappa is not None]
+        stored = [(pid, vox) for pid, mat, vox, pts in self.phases if not self.laws[pid].matrix_free]
         self._A_el = np.empty((sum(v.size for _, v in stored) * self.nq, 3, 3, 3, 3))
         self._stored = {}
         r = 0
@@ -90,10 +92,11 @@ class MechanicsModel:
         self._A_v = np.empty((0, 81))
         self._v_sym = False
         self._A_scratch = None
-        # matrix-free incompressible neo-Hookean modulus per voxel (0: the law is stored)
+        # matrix-free incompressible neo-Hookean modulus per voxel (0: the law is stored); the fused
+        # operators compile that one kernel in, so a matrix-free law must be this one
         self._nh_mu = np.zeros(self.n_voxels)
         for pid, mat, vox, pts in self.phases:
-            if not (mat.law == "svk" or mat.kappa is not None):
+            if self.laws[pid].matrix_free:
                 self._nh_mu[vox] = mat.mu / self.scale
         self.failed_points = 0
         self.multiplier_geometry = False
@@ -136,7 +139,7 @@ class MechanicsModel:
     def requires_positive_J(self) -> bool:
         """Whether some phase's energy is undefined at det F <= 0 (neo-Hookean: ln J, J^-2/3; the
         viscous branch). Saint-Venant-Kirchhoff is a polynomial in F and defined for any F."""
-        return any(mat.law != "svk" for _, mat, _, _ in self.phases)
+        return any(self.laws[pid].requires_positive_J or mat.viscous for pid, mat, _, _ in self.phases)
 
     @property
     def all_incompressible(self) -> bool:
@@ -153,16 +156,9 @@ class MechanicsModel:
     def stress(self, F, p, P, Jbar):
         """P at all points for F (n_points, 3, 3) and voxel pressure p; Jbar for incompressible voxels."""
         for pid, mat, vox, pts in self.phases:
-            mu = mat.mu / self.scale
-            if mat.law == "svk":
-                A = self._tangent_store(pid, pts.size)
-                K = mat.K / self.scale
-                nh.saint_venant_kirchhoff(F, pts, K - 2.0 * mu / 3.0, mu, P, A)
-            elif mat.kappa is not None:
-                A = self._tangent_store(pid, pts.size)
-                nh.compressible_neohooke(F, pts, mu, mat.kappa / self.scale, P, A)
-            else:
-                nh.neohooke_stress(F, pts, mu, P)
+            law = self.laws[pid]
+            A = None if law.matrix_free else self._tangent_store(pid, pts.size)
+            law.stress(F, pts, mat, self.scale, P, A)
         self.failed_points = 0
         # the paper's update derives from no incremental potential: its exact tangent is slightly
         # nonsymmetric (1e-7 .. 1e-2 of its size, growing with strain and dt). Its symmetric part keeps
@@ -198,10 +194,11 @@ class MechanicsModel:
         Must follow a call of :meth:`stress` at the same F and p (stored tangents).
         """
         for pid, mat, vox, pts in self.phases:
-            if mat.law == "svk" or mat.kappa is not None:
-                nh.stored_tangent_apply(self._stored[pid], pts, dF, dP, False)
+            law = self.laws[pid]
+            if law.matrix_free:
+                law.tangent_apply(F, pts, mat, self.scale, dF, dP)
             else:
-                nh.neohooke_tangent_apply(F, pts, mat.mu / self.scale, dF, dP)
+                nh.stored_tangent_apply(self._stored[pid], pts, dF, dP, False)
         for b in self.branches:
             nh.flat_tangent_apply(b["A"], b["pts"], dF, dP, True, self._v_sym)
         if self.inc_vox.size:

@@ -550,20 +550,14 @@ def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
 
 
 def _energy_density(problem):
-    """Free energy density (scaled) per quadrature point (nv, nq) of the current state: neo-Hookean
-    phases and their viscous branches, plus the magnetic energy under a field (NaN for SVK)."""
+    """Free energy density (scaled) per quadrature point (nv, nq) of the current state: each phase's
+    elastic law and its viscous branch, plus the magnetic energy under a field."""
     model = problem.model
     Fp = problem.F.reshape(-1, 3, 3)
     J = np.linalg.det(Fp)
-    I1 = np.einsum("mij,mij->m", Fp, Fp)
     W = np.full(J.shape, np.nan)
     for pid, mat, vox, pts in model.phases:
-        if mat.law == "svk":
-            continue
-        mu = mat.mu / model.scale
-        W[pts] = 0.5 * mu * (J[pts] ** (-2.0 / 3.0) * I1[pts] - 3.0)
-        if mat.kappa is not None:
-            W[pts] += 0.5 * mat.kappa / model.scale * np.log(J[pts]) ** 2
+        W[pts] = model.laws[pid].energy(Fp[pts], mat, model.scale)
     for br in model.branches:
         pts = br["pts"]
         Fh = Fp[pts] * (J[pts] ** (-1.0 / 3.0))[:, None, None]
