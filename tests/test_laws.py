@@ -138,7 +138,7 @@ def test_registered_law_solves_a_homogeneous_cell(simo, disc):
     step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, lam]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
                 increments=2)
     res = fftmre.solve(np.zeros((4, 4, 4), np.int8), [Material(mu=mu, law=simo.name, K=K)], step,
-                       discretization=disc, tol=1e-11)
+                       discretization=disc, tol=1e-11, fields=True)
     F = res.F[-1]
     assert np.allclose(np.diag(F), [l1, l1, lam], rtol=1e-9)
     assert np.allclose(F - np.diag(np.diag(F)), 0, atol=1e-9)
@@ -146,3 +146,7 @@ def test_registered_law_solves_a_homogeneous_cell(simo, disc):
     off = res.P[-1].copy()
     off[2, 2] = 0
     assert np.abs(off).max() < 1e-6 * mu
+    # the energy field is the law's own (the neo-Hookean one would differ by O(mu strain^2))
+    lnJ = np.log(l1 * l1 * lam)
+    W = 0.5 * mu * (2 * l1 ** 2 + lam ** 2 - 3) - mu * lnJ + 0.5 * la * lnJ ** 2
+    assert np.allclose(res.fields["energy"], W, rtol=1e-8)
