@@ -65,6 +65,14 @@ def test_unknown_law_is_an_error():
         Material(mu=1e3, law=["svk"])
 
 
+def test_registering_a_name_in_use_is_an_error(simo):
+    with pytest.raises(ValueError, match="registered already"):
+        laws.register(SimoNeoHooke())
+    with pytest.raises(ValueError, match="'neohooke' is registered already"):
+        laws.register(type("Other", (SimoNeoHooke,), {"name": "neohooke"})())
+    assert law_of(Material(mu=1e3)).incompressible
+
+
 def test_registered_law_checks_its_parameters(simo):
     with pytest.raises(ValueError, match="needs a bulk modulus K"):
         Material(mu=1e3, law=simo.name)

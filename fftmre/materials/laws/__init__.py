@@ -27,10 +27,13 @@ LAWS = LawRegistry({
 })
 
 
-def register(law: Law) -> None:
-    """Make ``law`` selectable as ``Material(law=law.name)``."""
+def register(law: Law, replace: bool = False) -> None:
+    """Make ``law`` selectable as ``Material(law=law.name)``; ``replace=True`` to take over a name in use."""
     if not isinstance(law, Law) or not law.name:
         raise TypeError(f"register a Law instance with a name, got {law!r}")
+    if law.name in LAWS and not replace:
+        raise ValueError(f"a law named {law.name!r} is registered already: give the new law another name, "
+                         "or pass replace=True")
     LAWS[law.name] = law
 
 
