@@ -56,9 +56,10 @@ FASTEST_RATE = 1.0  # 1/s: the fastest of the three compression rates 0.01, 0.1,
 SATURATION_B = 1.0  # T: at b3 = 1 T the particles of SC 20 % reach mu0 |M| = mu0 ms = 2.5 T locally
 #                     (magnetic-only solve at F = I, 8^3 and 16^3: max mu0 |M| = 2.500 T, mean 2.1-2.2 T)
 
-#: reasons a ConvergenceError may carry (fftmre/solver/errors.py and the raises in increment.py)
-REASONS = ("nonfinite", "return_map", "max_iterations", "stagnation", "krylov", "negative_jacobian",
-           "divergence")
+#: reasons a ConvergenceError may carry: the values of fftmre.Reason (kept here for the reports)
+from fftmre.solver.errors import Reason as _Reason  # noqa: E402  (beside the list it defines)
+
+REASONS = tuple(r.value for r in _Reason)
 
 
 def _check_size(size):

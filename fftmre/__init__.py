@@ -16,11 +16,11 @@ from .microstructure import RVE, laminate, lattice, particle_chain, random_spher
 from .output import read_result
 from .result import Result
 from .scene import Scene, SceneError, SceneStep, load_scene
-from .solver import ConvergenceError, solve
+from .solver import ConvergenceError, Reason, solve
 
 __version__ = "0.1.0"
 
 __all__ = ["Step", "LoadError", "Material", "paper_materials", "MU0", "Result", "solve", "ConvergenceError",
-           "RVE", "lattice", "laminate", "single_sphere", "random_spheres", "particle_chain",
+           "Reason", "RVE", "lattice", "laminate", "single_sphere", "random_spheres", "particle_chain",
            "solve_magnetic", "ensemble", "EnsembleResult", "Scene", "SceneStep", "SceneError", "load_scene",
            "scenes", "read_result", "relaxation_time", "calibrate_matrix"]

@@ -142,7 +142,8 @@ class Realisation:
     seed : int                 seed passed to the generator
     index : int                position in the seeds list of the run that computed it
     status : str               "converged", "failed" (ConvergenceError) or "crashed"
-    reason : str               ConvergenceError.reason, the exception class, or "worker_died"
+    reason : str               failed: ConvergenceError.reason (a :class:`fftmre.Reason`); crashed: the
+                               exception class, or "worker_died"
     message : str              error message or traceback ("" when converged)
     volume_fraction : float    voxelised fraction of non-matrix voxels achieved (NaN if no RVE)
     requested_volume_fraction : float   from the generator's RVE.info (NaN if unknown)
@@ -518,7 +519,7 @@ def _write_group(f, rec):
     g.attrs["seed"] = np.int64(rec.seed)
     g.attrs["index"] = np.int64(rec.index)
     g.attrs["status"] = rec.status
-    g.attrs["reason"] = rec.reason
+    g.attrs["reason"] = str(rec.reason)
     g.attrs["message"] = rec.message
     g.attrs["volume_fraction"] = float(rec.volume_fraction)
     g.attrs["requested_volume_fraction"] = float(rec.requested_volume_fraction)
@@ -536,11 +537,18 @@ def _write_group(f, rec):
     f.flush()
 
 
+def _as_reason(text):
+    """A stored reason as the :class:`fftmre.Reason` it names; an exception class name as it is."""
+    from .solver.errors import Reason  # late: keeps this module importable without numba
+
+    return Reason(text) if text in {r.value for r in Reason} else text
+
+
 def _read_group(g):
     run = {k[4:]: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items() if k.startswith("run_")}
     return Realisation(
         seed=int(g.attrs["seed"]), index=int(g.attrs["index"]), status=str(g.attrs["status"]),
-        reason=str(g.attrs["reason"]), message=str(g.attrs["message"]),
+        reason=_as_reason(str(g.attrs["reason"])), message=str(g.attrs["message"]),
         volume_fraction=float(g.attrs["volume_fraction"]),
         requested_volume_fraction=float(g.attrs["requested_volume_fraction"]),
         centres=g["centres"][()], radii=g["radii"][()], size=g["size"][()],

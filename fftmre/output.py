@@ -4,6 +4,7 @@ Layout of ``run.h5`` (all SI units)::
 
     /                      attrs: format = "fftmre-result", format_version, fftmre_version, status
                            ("running" | "completed" | "failed" | "interrupted" | "error"), error,
+                           reason (the fftmre.Reason of a "failed" run, else ""),
                            scene (the scene's TOML text), scene_name, scene_digest, physics (JSON),
                            schedule (JSON: one entry per scene step), solver_options (JSON),
                            n_total (increments of the load), created, finished, command
@@ -137,6 +138,7 @@ class ResultWriter:
             a["fftmre_version"] = _version()
             a["status"] = "running"
             a["error"] = ""
+            a["reason"] = ""
             a["scene"] = text
             a["scene_name"] = scene.name or ""
             a["scene_path"] = str(scene.path or "")
@@ -305,10 +307,11 @@ class ResultWriter:
             f.attrs["status"] = status
             f.attrs["error"] = error
 
-    def finish(self, status, result=None, error=""):
+    def finish(self, status, result=None, error="", reason=""):
         with _open(self.path, "a") as f:
             f.attrs["status"] = status
             f.attrs["error"] = error or ""
+            f.attrs["reason"] = str(reason or "")
             f.attrs["finished"] = _now()
             if result is not None:
                 s = f["solver"]
@@ -410,6 +413,7 @@ def read_checkpoint(path):
 def read_result(path):
     """A :class:`fftmre.Result` with the histories of a file (and the last snapshot's fields)."""
     from .result import Result
+    from .solver.errors import Reason
 
     hist = read_history(path)
     attrs = read_attrs(path)
@@ -419,6 +423,8 @@ def read_result(path):
     res.converged = attrs.get("status") == "completed"
     res.error = attrs.get("error", "")
     res.info = dict(attrs.get("solver", {}).get("info", {}) or {})
+    if res.info.get("stop_reason") in {r.value for r in Reason}:
+        res.info["stop_reason"] = Reason(res.info["stop_reason"])
     try:
         snap = read_snapshot(path)
         res.fields = {k: v for k, v in snap.items() if k not in ("increment", "time")}
@@ -605,7 +611,7 @@ def run_scene(scene, out=None, *, resume=False, overwrite=False, echo=print, pro
         if writer is not None:
             if exc.result is not None:
                 writer.append(exc.result, offset)
-            writer.finish("failed", exc.result, error=str(exc))
+            writer.finish("failed", exc.result, error=str(exc), reason=exc.reason)
         raise
     except KeyboardInterrupt:
         if writer is not None:

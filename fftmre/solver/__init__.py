@@ -1,5 +1,5 @@
 """Newton-Krylov solution of the cell problem and its time loop."""
-from .errors import ConvergenceError
+from .errors import ConvergenceError, Reason
 from .stepping import solve
 
-__all__ = ["solve", "ConvergenceError"]
+__all__ = ["solve", "ConvergenceError", "Reason"]

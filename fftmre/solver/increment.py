@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from ..materials import neohooke as nh
-from .errors import NewtonFailure
+from .errors import NewtonFailure, Reason
 from ..discretization.fe import corner_sum, node_max
 from ..preconditioner import ParticleSplit, SpuriousPressureFilter
 from .krylov import KrylovInfo, cg, gmres, minres
@@ -848,15 +848,15 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
     bodies = problem.bodies  # the particles as rigid bodies: the Newton unknowns are their space's
     for it in range(opts.max_newton + 1):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:
-            raise NewtonFailure("wall_time", "the wall-clock budget (max_wall_time) ran out", it)
+            raise NewtonFailure(Reason.WALL_TIME, "the wall-clock budget (max_wall_time) ran out", it)
         R, info = problem.newton_residual(problem.u, problem.p, Fbar)
         problem.Fbar_iterate = Fbar  # problem.Fbar keeps the last converged state until this one converges
         if not np.all(np.isfinite(R)):
             bad = ~np.isfinite(problem.P).all(axis=(1, 2, 3))
             vox = _worst_voxel(problem, bad) if bad.any() else None
-            raise NewtonFailure("nonfinite", f"non-finite stress (voxel {vox})", it, vox)
+            raise NewtonFailure(Reason.NONFINITE, f"non-finite stress (voxel {vox})", it, vox)
         if problem.model.failed_points:
-            raise NewtonFailure("return_map", f"the viscous return map did not converge at "
+            raise NewtonFailure(Reason.RETURN_MAP, f"the viscous return map did not converge at "
                                 f"{problem.model.failed_points} points", it)
         MR = problem.metric(R)
         eu, ej, ef, merit = problem.norms(R, MR)
@@ -912,7 +912,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                 stats["Bbar"], stats["Hbar"] = info["Bbar"], info["Hbar"]
             return stats
         if it == opts.max_newton:
-            raise NewtonFailure("max_iterations",
+            raise NewtonFailure(Reason.MAX_ITERATIONS,
                                 f"no convergence in {opts.max_newton} Newton iterations "
                                 f"(equilibrium {eu:.2e}, |J-1| {ej:.2e}, stress {ef:.2e})", it)
         # stagnation: the merit has not decreased for several iterations (once the load is applied)
@@ -925,7 +925,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             if stalled >= opts.stagnation:
                 nc = stats.get("negative_curvature", 0)
                 msg, hint = stagnation_message(eu, ej, ef, tol, opts, floor, best_J)
-                raise NewtonFailure("stagnation", msg
+                raise NewtonFailure(Reason.STAGNATION, msg
                                     + (f"; the tangent had negative curvature in {nc} Newton steps (a loss of "
                                        "stability: buckling, or an increment too large)" if nc else ""), it,
                                     hint=hint)
@@ -1013,9 +1013,9 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
         stats["linear_rtol"].append(eta)
         _raise_krylov_cap(opts, kinfo, log)
         if kinfo.breakdown:
-            raise NewtonFailure("krylov", f"Krylov solver broke down: {kinfo.breakdown}", it)
+            raise NewtonFailure(Reason.KRYLOV, f"Krylov solver broke down: {kinfo.breakdown}", it)
         if not np.all(np.isfinite(dx)):
-            raise NewtonFailure("nonfinite", "non-finite Newton correction", it)
+            raise NewtonFailure(Reason.NONFINITE, "non-finite Newton correction", it)
         if bodies is not None:
             dx = bodies.expand(dx, x_jump)
         # line search: keep det F > 0 everywhere, and decrease the merit once the load is applied
@@ -1065,7 +1065,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                 Jall = np.empty(problem.F.shape[0] * problem.nq)
                 nh.jacobians(problem.F.reshape(-1, 3, 3), Jall)
                 vox = _worst_voxel(problem, -Jall.reshape(problem.nv, problem.nq).min(axis=1))
-                raise NewtonFailure("negative_jacobian",
+                raise NewtonFailure(Reason.NEGATIVE_JACOBIAN,
                                     f"every line-search step inverts an element (det F <= 0 near voxel {vox})",
                                     it, vox)
             # no sufficient decrease: take the shortest step and let stagnation detection decide

@@ -22,7 +22,7 @@ from ..materials.material import MU0, Material
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
 from ..options import validate_options
 from ..result import Result
-from .errors import ConvergenceError, NewtonFailure
+from .errors import ConvergenceError, NewtonFailure, Reason
 from .increment import NewtonOptions, equilibrium_floor, krylov_hint, newton_solve
 
 logger = logging.getLogger("fftmre")
@@ -379,7 +379,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 except NewtonFailure as fail:
                     result.info["krylov_cap"] = opts.krylov_cap
                     _restore(problem, snapshot)
-                    if fail.reason == "wall_time":  # no cut-back: a smaller increment is not cheaper
+                    if fail.reason == Reason.WALL_TIME:  # no cut-back: a smaller increment is not cheaper
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}",
                                        "raise max_wall_time or restart from result.checkpoint().") from None
@@ -466,6 +466,7 @@ def _stopped(result, t_setup, k_inc, fail, error, hint):
     """Close ``result`` at its last converged increment; the ConvergenceError to raise."""
     result.converged = False
     result.error = error
+    result.info["stop_reason"] = fail.reason
     result.info["total_time"] = time.perf_counter() - t_setup
     result.finalize()
     return ConvergenceError(f"{error}. The result holds every converged increment; {hint}", reason=fail.reason,
