@@ -21,36 +21,53 @@ STRETCH_RANGE = (0.05, 20.0)
 
 
 class LoadError(ValueError):
-    """A load specification that cannot define a well-posed problem."""
+    """A load specification that cannot define a well-posed problem.
+
+    Attributes
+    ----------
+    step : int | None     0-based index of the step in the load (the message says ``step {step + 1}``);
+                          None for the load as a whole (e.g. no steps)
+    key : str | None      the :class:`Step` field at fault: "F", "P", "duration", "increments", "H",
+                          "B" or "b"; None when it is not one field
+    keys : tuple of str   every field the problem involves, ``key`` first (("F", "P") for a
+                          component prescribed in both or in neither)
+    """
+
+    def __init__(self, message, *, step=None, key=None, keys=None):
+        super().__init__(message)
+        self.step = step
+        self.key = key
+        self.keys = tuple(keys) if keys is not None else ((key,) if key else ())
 
 
 def _parse_matrix(name, value, step_no):
     where = f"step {step_no}: {name}"
+    at = dict(step=step_no - 1, key=name)
     if value is None:
         return np.full((3, 3), np.nan), np.zeros((3, 3), bool)
     try:
         rows = list(value)
     except TypeError:
-        raise LoadError(f"{where} must be a 3x3 nested list, got {value!r}") from None
+        raise LoadError(f"{where} must be a 3x3 nested list, got {value!r}", **at) from None
     if len(rows) != 3:
-        raise LoadError(f"{where} must have 3 rows, got {len(rows)}")
+        raise LoadError(f"{where} must have 3 rows, got {len(rows)}", **at)
     vals = np.full((3, 3), np.nan)
     given = np.zeros((3, 3), bool)
     for i, row in enumerate(rows):
         try:
             row = list(row)
         except TypeError:
-            raise LoadError(f"{where} row {i + 1} must be a list of 3 entries, got {row!r}") from None
+            raise LoadError(f"{where} row {i + 1} must be a list of 3 entries, got {row!r}", **at) from None
         if len(row) != 3:
-            raise LoadError(f"{where} row {i + 1} must have 3 entries, got {len(row)}")
+            raise LoadError(f"{where} row {i + 1} must have 3 entries, got {len(row)}", **at)
         for j, v in enumerate(row):
             comp = f"{name}{i + 1}{j + 1}"
             if isinstance(v, str) and v in FREE_MARKS or v is None:
                 continue
             if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
-                raise LoadError(f"step {step_no}: {comp} must be a number or 'x' (free), got {v!r}")
+                raise LoadError(f"step {step_no}: {comp} must be a number or 'x' (free), got {v!r}", **at)
             if not math.isfinite(float(v)):
-                raise LoadError(f"step {step_no}: {comp} = {v} is not finite")
+                raise LoadError(f"step {step_no}: {comp} = {v} is not finite", **at)
             vals[i, j] = float(v)
             given[i, j] = True
     return vals, given
@@ -59,11 +76,12 @@ def _parse_matrix(name, value, step_no):
 def _parse_vector(name, value, step_no):
     if value is None:
         return None
+    at = dict(step=step_no - 1, key=name)
     arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
     if arr is None or arr.shape != (3,):
-        raise LoadError(f"step {step_no}: {name} must be a 3-vector, got {value!r}")
+        raise LoadError(f"step {step_no}: {name} must be a 3-vector, got {value!r}", **at)
     if not np.all(np.isfinite(arr)):
-        raise LoadError(f"step {step_no}: {name} = {value} is not finite")
+        raise LoadError(f"step {step_no}: {name} = {value} is not finite", **at)
     return arr
 
 
@@ -73,25 +91,26 @@ def _check_reachable(Fv, Fg, step_no):
     the stretch of a cell edge, and any component is a lower bound of the largest principal stretch."""
     lo, hi = STRETCH_RANGE
     where = f"step {step_no}"
+    at = dict(step=step_no - 1, key="F")
     for i in range(3):
         c = f"F{i + 1}{i + 1}"
         if Fg[i, i] and Fv[i, i] <= 0:
             raise LoadError(
                 f"{where}: {c} = {Fv[i, i]:g} <= 0 turns the cell inside out (det F passes 0 as {c} does); "
-                f"a stretch is > 0: compression is 0 < {c} < 1, tension {c} > 1")
+                f"a stretch is > 0: compression is 0 < {c} < 1, tension {c} > 1", **at)
     if Fg.all():
         det = float(np.linalg.det(Fv))
         if det <= 0:
             raise LoadError(f"{where}: the prescribed F has det F = {det:.4g} <= 0 (the cell turned inside out); "
-                            f"change F so that det F > 0, e.g. diagonal components > 0")
+                            f"change F so that det F > 0, e.g. diagonal components > 0", **at)
         stretches = np.linalg.svd(Fv, compute_uv=False)
         if not (lo <= det <= hi):
             raise LoadError(f"{where}: the prescribed F has det F = {det:.4g}, a volume change outside "
-                            f"[{lo:g}, {hi:g}] that no elastomer cell can follow; give a milder F")
+                            f"[{lo:g}, {hi:g}] that no elastomer cell can follow; give a milder F", **at)
         if stretches.min() < lo or stretches.max() > hi:
             raise LoadError(f"{where}: the prescribed F has principal stretches {stretches.min():.4g} .. "
                             f"{stretches.max():.4g}, outside [{lo:g}, {hi:g}] (the reach of an elastomer and "
-                            f"of a voxel grid); give a milder F")
+                            f"of a voxel grid); give a milder F", **at)
         return
     for i in range(3):
         for j in range(3):
@@ -101,10 +120,11 @@ def _check_reachable(Fv, Fg, step_no):
             if i == j and not (lo <= v <= hi):
                 raise LoadError(f"{where}: {c} = {v:g} is a stretch outside [{lo:g}, {hi:g}], beyond the reach of "
                                 f"an elastomer and of a voxel grid (at {c} = {lo:g} an incompressible cell "
-                                f"widens {lo ** -0.5:.1f}-fold across it); give {c} within that range")
+                                f"widens {lo ** -0.5:.1f}-fold across it); give {c} within that range", **at)
             if i != j and abs(v) > hi:
                 raise LoadError(f"{where}: {c} = {v:g} is a shear whose principal stretch (at least |{c}|) exceeds "
-                                f"{hi:g}, beyond the reach of an elastomer and of a voxel grid; give |{c}| <= {hi:g}")
+                                f"{hi:g}, beyond the reach of an elastomer and of a voxel grid; give |{c}| <= {hi:g}",
+                                **at)
 
 
 @dataclass
@@ -141,7 +161,9 @@ class Step:
     F_given: np.ndarray = field(default=None, init=False, repr=False)
 
     def validate(self, step_no=1):
-        """Check the step and fill the parsed arrays; raise LoadError naming the problem."""
+        """Check the step and fill the parsed arrays; raise LoadError naming the problem (and its
+        ``step`` = ``step_no - 1`` and ``key``)."""
+        k = step_no - 1
         Fv, Fg = _parse_matrix("F", self.F, step_no)
         Pv, Pg = _parse_matrix("P", self.P, step_no)
         for i in range(3):
@@ -149,25 +171,29 @@ class Step:
                 c = f"{i + 1}{j + 1}"
                 if Fg[i, j] and Pg[i, j]:
                     raise LoadError(f"step {step_no}: component {c} is prescribed twice (F{c} and P{c}); "
-                                    f"set one of them to 'x'")
+                                    f"set one of them to 'x'", step=k, key="F", keys=("F", "P"))
                 if not Fg[i, j] and not Pg[i, j]:
                     raise LoadError(f"step {step_no}: component {c} is prescribed neither in F nor in P; "
-                                    f"give F{c} or P{c}")
+                                    f"give F{c} or P{c}", step=k, key="F", keys=("F", "P"))
         axes = {(0, 1): 3, (0, 2): 2, (1, 2): 1}
         for (i, j), ax in axes.items():
             if not Fg[i, j] and not Fg[j, i]:
                 raise LoadError(
                     f"step {step_no}: F{i + 1}{j + 1} and F{j + 1}{i + 1} are both free, so the rigid rotation "
-                    f"about axis {ax} is undetermined; prescribe one of them (e.g. F{j + 1}{i + 1} = 0)")
+                    f"about axis {ax} is undetermined; prescribe one of them (e.g. F{j + 1}{i + 1} = 0)",
+                    step=k, key="F")
         dur = self.duration
         if not isinstance(dur, (int, float)) or not math.isfinite(dur) or dur <= 0:
-            raise LoadError(f"step {step_no}: duration must be a positive number of seconds, got {dur!r}")
+            raise LoadError(f"step {step_no}: duration must be a positive number of seconds, got {dur!r}",
+                            step=k, key="duration")
         inc = self.increments
         if isinstance(inc, bool) or not isinstance(inc, (int, np.integer)) or inc < 1:
-            raise LoadError(f"step {step_no}: increments must be an integer >= 1, got {inc!r}")
+            raise LoadError(f"step {step_no}: increments must be an integer >= 1, got {inc!r}",
+                            step=k, key="increments")
         mags = [k for k in ("H", "B", "b") if getattr(self, k) is not None]
         if len(mags) > 1:
-            raise LoadError(f"step {step_no}: give at most one magnetic control, got {', '.join(mags)}")
+            raise LoadError(f"step {step_no}: give at most one magnetic control, got {', '.join(mags)}",
+                            step=k, key=mags[0], keys=mags)
         for k in mags:
             _parse_vector(k, getattr(self, k), step_no)
         _check_reachable(Fv, Fg, step_no)
@@ -193,7 +219,7 @@ def validate_steps(steps):
         raise LoadError("the load has no steps")
     for n, s in enumerate(steps, 1):
         if not isinstance(s, Step):
-            raise LoadError(f"step {n} is a {type(s).__name__}, expected fftmre.Step")
+            raise LoadError(f"step {n} is a {type(s).__name__}, expected fftmre.Step", step=n - 1)
         s.validate(n)
     return steps
 

@@ -312,18 +312,6 @@ def _as_scene_step(s):
     raise TypeError(f"a scene step must be a fftmre.Step, got {type(s).__name__}")
 
 
-_STEP_TOKEN = re.compile(r"\b(?:(F|P)(?:[1-3][1-3])?|(duration|increments|H|B|b))\b")
-
-
-def _step_key(message):
-    """The Step field a LoadError message is about (the first one it names)."""
-    body = re.sub(r"^step \d+:\s*", "", str(message))
-    m = _STEP_TOKEN.search(body)
-    if not m:
-        return None
-    return m.group(1) or m.group(2)
-
-
 def _validate_step(step, n):
     """Step.validate (a quasi-static step is checked with a nominal duration). Raises LoadError."""
     if isinstance(step, SceneStep) and step.quasi_static:
@@ -511,11 +499,11 @@ class Scene:
                 _check_fully_prescribed(validate_steps(steps), self.solver_materials(), rve.phase)
             except LoadError as exc:  # its step numbers count the sampled steps: map them back
                 msg = str(exc)
-                m = re.match(r"step (\d+):", msg)
-                index = self._step_origin[int(m.group(1)) - 1] if m else None
-                if index is not None:
-                    msg = f"step {index + 1}:" + msg[m.end():]
-                self._add_step_error(chk, LoadError(msg), index)
+                index = self._step_origin[exc.step] if exc.step is not None else None
+                sampled = f"step {exc.step + 1}:" if exc.step is not None else None
+                if index is not None and msg.startswith(sampled):
+                    msg = f"step {index + 1}:" + msg[len(sampled):]
+                self._add_step_error(chk, LoadError(msg, step=index, key=exc.key, keys=exc.keys), index)
                 chk.check()
         known = list(getattr(self, "build_warnings", []))
         self.build_warnings = known + [w for w in self.default_warnings(ids) if w not in known]
@@ -562,14 +550,14 @@ class Scene:
                 chk.add(where + ("growth",), "graded increments need a finite duration")
 
     def _add_step_error(self, chk, exc, index=None):
+        """Report a LoadError at the scene key it names (its ``step`` and ``key``, or ``index``)."""
         msg = str(exc)
         if index is None:
-            m = re.match(r"step (\d+):", msg)
-            index = int(m.group(1)) - 1 if m else None
-        key = _step_key(msg)
+            index = exc.step
+        key = exc.key
         path = ("steps",) if index is None else ("steps", index) + ((key,) if key else ())
-        if index is not None and key in ("F", "P") and re.search(r"\bF[1-3][1-3]\b", msg) \
-                and re.search(r"\bP[1-3][1-3]\b", msg):
+        if index is not None and key in ("F", "P") and set(exc.keys) == {"F", "P"}:
+            # a component prescribed in both matrices or in neither: point at the other one too
             other = chk.line_of(("steps", index, "P" if key == "F" else "F"))
             if other is not None and other != chk.line_of(path):
                 msg += f" ({'P' if key == 'F' else 'F'} is on line {other})"

@@ -75,7 +75,8 @@ def _check_fully_prescribed(steps, materials, phase):
                     raise LoadError(
                         f"step {n}: every component of F is prescribed but det F = {d:.6g} != 1 at increment {i}, "
                         "which an incompressible RVE cannot follow; leave a component free (set it to 'x' and "
-                        "prescribe P there), or give increments whose targets keep det F = 1")
+                        "prescribe P there), or give increments whose targets keep det F = 1",
+                        step=n - 1, key="F")
             F_prev, known = s.F_value, True
         else:
             known = False
