@@ -6,6 +6,7 @@ materials (Material, paper_materials), loads (Step), the solver (solve), the mag
 (read_result) and analysis (relaxation_time). All quantities are SI: Pa, s, T, A/m, m.
 """
 from . import scenes
+from ._version import __version__  # noqa: F401  (fftmre.__version__)
 from .analysis import relaxation_time
 from .calibrate import calibrate_matrix
 from .ensemble import EnsembleResult, ensemble
@@ -18,7 +19,6 @@ from .result import Result
 from .scene import Scene, SceneError, SceneStep, load_scene
 from .solver import ConvergenceError, Reason, solve
 
-__version__ = "0.1.0"
 
 __all__ = ["Step", "LoadError", "Material", "paper_materials", "MU0", "Result", "solve", "ConvergenceError",
            "Reason", "RVE", "lattice", "laminate", "single_sphere", "random_spheres", "particle_chain",

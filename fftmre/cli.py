@@ -146,7 +146,8 @@ def _compile_note():
 
 
 def cmd_run(args):
-    from .output import run_scene, xdmf_path
+    from .output import xdmf_path
+    from .run import run_scene
     from .scene import load_scene
     from .solver import ConvergenceError
 
@@ -194,7 +195,7 @@ def cmd_run(args):
 
 def _remote_run(scene_path, scene_text, overrides, out, resume, force):
     """Runs on a Dask worker: returns (exit code, message)."""
-    from .output import run_scene
+    from .run import run_scene
     from .scene import SceneError, load_scene
     from .solver import ConvergenceError
 

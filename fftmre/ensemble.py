@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._version import __version__
 from .options import CONTROL_OPTIONS, validate_options
 
 __all__ = ["ensemble", "EnsembleResult", "Realisation", "default_seeds", "statistics",
@@ -199,7 +200,7 @@ def _realise(payload, index, seed, threads):
     seed cannot take the others down. ``payload`` is the pickled (generator, materials, steps,
     solve_options), serialised once by the driver.
     """
-    from . import ConvergenceError, solve  # late: keeps this module importable without numba
+    from .solver import ConvergenceError, solve  # late: keeps this module importable without numba
 
     t0 = time.perf_counter()
     rec = Realisation(seed=int(seed), index=int(index))
@@ -478,8 +479,6 @@ def _open_store(path, fingerprint):
     Groups without the ``complete`` mark (the driver died while writing them) are deleted.
     """
     import h5py
-
-    from . import __version__
 
     f = h5py.File(path, "a")
     try:

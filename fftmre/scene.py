@@ -56,10 +56,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SceneError
 from .loading import FREE_MARKS, LoadError, Step, validate_steps
 from .materials.material import LAWS, Material, paper_materials
 from .microstructure.contact import contact_message, first_contact
 from .options import CONTROL_OPTIONS, OPTIONS, SCENE_MANAGED, OptionError, check_option
+from .run import run_scene
 
 __all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "PHASE_NAMES",
            "QUASI_STATIC_FACTOR"]
@@ -98,24 +100,6 @@ LATTICES = ("sc", "bcc", "fcc")
 
 
 # ---------------------------------------------------------------------------------------- errors
-
-
-class SceneError(ValueError):
-    """A scene that cannot be run. ``problems`` lists (key, line, message); ``line`` may be None."""
-
-    def __init__(self, problems, file=None):
-        self.problems = list(problems)
-        self.file = file
-        self.key = self.problems[0][0] if self.problems else None
-        self.line = self.problems[0][1] if self.problems else None
-        super().__init__("\n".join(self._format(p) for p in self.problems))
-
-    def _format(self, problem):
-        key, line, msg = problem
-        where = str(self.file) if self.file else "scene"
-        if line is not None:
-            where += f":{line}"
-        return f"{where}: {key}: {msg}" if key else f"{where}: {msg}"
 
 
 def _key_name(path):
@@ -812,7 +796,6 @@ class Scene:
         options : override [solver] options.
         Returns the Result; raises ConvergenceError (results kept in ``out``) when the solve stops.
         """
-        from .output import run_scene
         return run_scene(self, out, resume=resume, overwrite=overwrite, echo=echo, progress=progress,
                          **options)
 

@@ -95,7 +95,7 @@ def test_the_documented_lists_are_the_enum():
     readme = (ROOT / "README.md").read_text()
     start = readme.index("is one of\n  `fftmre.Reason`")
     assert _listed(readme[start:readme.index(". A load", start)]) == VALUES
-    physics = (ROOT / "docs" / "physics.md").read_text()
+    physics = (ROOT / "docs" / "physics").with_suffix(".md").read_text()
     start = physics.index("- **Failure** (`NewtonFailure` reasons")
     assert _listed(physics[start:physics.index("All but the last", start)]) == VALUES
 
