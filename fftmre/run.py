@@ -15,7 +15,8 @@ import numpy as np
 from .errors import SceneError
 from .output import OutputError, ResultWriter, _open_read, read_result, xdmf_path
 from .result import Result
-from .solver import ConvergenceError, solve
+from . import solver
+from .solver import ConvergenceError
 
 __all__ = ["run_scene"]
 
@@ -123,7 +124,8 @@ def run_scene(scene, out=None, *, resume=False, overwrite=False, echo=print, pro
     if progress is not None and hasattr(progress, "start"):
         progress.start(offset + 1, n_total)  # a line from the start: the first increment may wait for compilation
     try:
-        res = solve(rve, materials, steps, fields=final_fields, on_increment=on_increment, **kwargs)
+        # looked up at the call: code that wraps or replaces fftmre.solver.solve is obeyed
+        res = solver.solve(rve, materials, steps, fields=final_fields, on_increment=on_increment, **kwargs)
     except ConvergenceError as exc:
         if writer is not None:
             if exc.result is not None:
