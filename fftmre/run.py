@@ -1,8 +1,9 @@
 """Run a scene: solve it and write the result file increment by increment.
 
-The step above :mod:`fftmre.scene` (what to run), :mod:`fftmre.solver` (how) and :mod:`fftmre.output`
-(the file): it imports all three and none of them imports it, so they import no one in a circle.
-:meth:`fftmre.Scene.run` and the ``fftmre run`` command call :func:`run_scene`.
+It joins :mod:`fftmre.solver` (how to solve) and :mod:`fftmre.output` (the file) for a scene: it
+imports both and :class:`fftmre.errors.SceneError`, never :mod:`fftmre.scene`, which imports it for
+:meth:`fftmre.Scene.run` (the ``fftmre run`` command calls :func:`run_scene` too). So the imports go
+one way: scene -> run -> solver, output.
 """
 from __future__ import annotations
 
