@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fftmre.discretization.fe import corner_sum, node_max
+from fftmre.discretization.fe.rigid_bodies import RIGID_MIN_RATIO
 from fftmre.loading import Step, validate_steps
 from fftmre.materials.material import paper_materials
 from fftmre.microstructure import RVE, lattice, particle_chain, random_spheres
@@ -206,11 +207,12 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
         opts = _options(size, max_newton=40)
     else:
         opts = _options(size)
-    if m != "random":
-        # lattices at the real contrast: the particle split keeps MINRES from growing with it (SC 20 %,
-        # quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md), and with the
-        # default pressure filter it needs half that again (6035); random draws with sub-voxel gaps
-        # gain nothing from the split
+    if m != "random" and not (opts.get("incompressibility", "mixed") == "mixed" and contrast >= RIGID_MIN_RATIO):
+        # the solver's default (rigid_particles="auto") makes particles this stiff in the mixed form
+        # exact rigid bodies, which the particle split excludes; where that space does not engage (the
+        # penalty form, a capped contrast) the split keeps MINRES from growing with the contrast
+        # (SC 20 %, quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md). Random
+        # draws with sub-voxel gaps gain nothing from the split
         opts["particle_split"] = True
     return rve, _materials(contrast, viscous=False), steps, opts
 
