@@ -121,6 +121,9 @@ class RigidBodies:
         self._zu = g.empty_real(3)
         self._rp = np.zeros(pb.nv)
         self._zp = np.zeros(pb.nv)
+        # full-space work vectors of apply (Z xi and A Z xi), reused by every Krylov iteration; the
+        # size follows the control (the free Fbar components), so they are made on first use
+        self._x = self._Ax = np.zeros(0)
         self._layout()
 
     # -- applicability -----------------------------------------------------
@@ -216,7 +219,9 @@ class RigidBodies:
     def apply(self, xi):
         """(Z^T A Z + G) xi: the Newton operator on the rigid space, G the bodies' geometric stiffness
         (:meth:`reduce`)."""
-        y = self.ZT(self.pb.apply(self.Z(xi)))
+        if self._x.size != self.pb.size:
+            self._x, self._Ax = np.zeros(self.pb.size), np.zeros(self.pb.size)
+        y = self.ZT(self.pb.apply(self.Z(xi, out=self._x), out=self._Ax))
         if self.n_bodies:
             w = xi[self.sl[1]].reshape(-1, 2, 3)[:, 1]
             y[self.sl[1]].reshape(-1, 2, 3)[:, 1] += np.einsum("cij,cj->ci", self.Gw, w)
