@@ -1,4 +1,4 @@
-"""A viscous laminate at contrast 8e7 sheared along its layers: the answer and the augmentation modulus.
+"""Laminates at contrast 8e7: the answer does not depend on the augmentation modulus (penalty).
 
 The stiff layers (8e7 x the matrix) stay rigid to ~1e-9, so the matrix layers are in simple shear
 gamma_m = gbar / (1 - c) with F11 = F22 = F33 = 1, and the shear traction P13, continuous across the
@@ -50,11 +50,46 @@ def test_viscous_laminate_shear_8e7_matches_homogeneous_matrix():
     np.testing.assert_allclose(res.P[:, 0, 2], ref.P[:, 0, 2], rtol=0, atol=1e-7 * scale)
 
 
-@pytest.mark.xfail(strict=True, reason="at penalty 1000 Newton cuts increments 1, 2 and 5 back: their viscous "
-                   "update then takes two backward-Euler sub-steps instead of one, and P13 moves by up to 6.7 Pa "
-                   "of 355 (a time-discretization change, not a penalty term in the stress: the history equals "
-                   "the homogeneous matrix cell's on the same sub-steps to 1e-8)")
-def test_viscous_laminate_shear_8e7_independent_of_penalty():
-    a, b = _laminate_shear(50.0), _laminate_shear(1000.0)
+@pytest.mark.parametrize("penalty", [10.0, 1000.0])
+def test_viscous_laminate_shear_8e7_independent_of_penalty(penalty):
+    """At penalty 1000 the stiff layers' augmentation term gamma (Jbar - 1) is rounded to ~1e-5 of the
+    matrix modulus: Newton accepts that floor instead of cutting back (which would sub-step the
+    viscous update and move P13 by up to 6.7 Pa of 355)."""
+    a, b = _laminate_shear(50.0), _laminate_shear(penalty)
+    assert not b.cutbacks.any(), b.cutbacks
     scale = np.abs(a.P[:, 0, 2]).max()
     np.testing.assert_allclose(b.P[:, 0, 2], a.P[:, 0, 2], rtol=0, atol=1e-6 * scale)
+
+
+def _field_laminate(penalty, discretization, viscous, b1=0.5):
+    """Layers normal to e3 at 8e7 (paper materials), all of Fbar held at I, b ramped along the layers."""
+    matrix, particle = fftmre.paper_materials()
+    if not viscous:
+        matrix = matrix.with_(mu_v=0.0)
+    phase = np.zeros((2, 2, 8), np.int8)
+    phase[:, :, 5:] = 1
+    step = Step(F=np.eye(3).tolist(), b=[b1, 0, 0], increments=4, duration=4.0)
+    return fftmre.solve(phase, [matrix, particle], [step], penalty=penalty, tol=1e-10,
+                        discretization=discretization), particle, float(phase.mean())
+
+
+@pytest.mark.parametrize("discretization", ["fe", "fourier"])
+@pytest.mark.parametrize("viscous", [False, True])
+@pytest.mark.parametrize("penalty", [10.0, 50.0, 1000.0])
+def test_field_laminate_8e7_closed_form_at_every_penalty(penalty, discretization, viscous):
+    """H1 = h is the same in both layers, which stay undeformed; <B1> = b1 = mu0 (h + c m(h)) with
+    m(h) = Ms tanh(chi h / Ms) the particles' magnetization, and the stress difference across the
+    field is P11 - P33 = mu0 h^2 + c mu0 m(h) h (the field's Maxwell stress, the particles' share)."""
+    from scipy.optimize import brentq
+    res, particle, c = _field_laminate(penalty, discretization, viscous)
+    ms = particle.mu0_ms / fftmre.MU0
+
+    def m(h):
+        return ms * np.tanh(particle.chi * h / ms)
+
+    h = brentq(lambda h: fftmre.MU0 * (h + c * m(h)) - 0.5, 0.0, 0.5 / fftmre.MU0)
+    expected = fftmre.MU0 * h * h + c * fftmre.MU0 * m(h) * h
+    P = res.P[-1]
+    assert P[0, 0] - P[2, 2] == pytest.approx(expected, rel=1e-6)
+    assert P[0, 0] - P[1, 1] == pytest.approx(expected, rel=1e-6)
+    assert not res.cutbacks.any()

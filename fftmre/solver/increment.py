@@ -779,6 +779,22 @@ def equilibrium_floor(problem):
     return ROUNDOFF_FACTOR * eps * T / problem.mu0
 
 
+def augmentation_floor(problem):
+    """The round-off floor the augmentation term of an incompressible phase adds (units of ``tol``).
+
+    gamma (Jbar - 1) cof F, gamma = penalty x the phase's modulus, is one term per voxel whose
+    Jbar - 1 is known to eps only: it is rounded to eps gamma |F|^2, and alike in every voxel of a
+    uniform phase (a laminate layer), so that the stress-control rows see it undiminished. Below
+    :func:`equilibrium_floor` wherever gamma_max <= 50 mu_max (the default penalty 50); above it a
+    state may stall between the two (a laminate at 8e7 with penalty 1000), and ``newton_solve``
+    accepts it at this floor instead of stopping on stagnation."""
+    gamma = problem.model.gamma
+    if not gamma.size:
+        return 0.0
+    fmax = max(1.0, float(np.abs(problem.F).max()))
+    return np.finfo(float).eps * float(gamma.max()) * fmax * fmax / problem.mu0
+
+
 def stagnation_message(eu, ej, ef, tol, opts, floor, best_J):
     """Why a stalled Newton solve failed: (message, hint). The message names each quantity that did
     not meet its tolerance, with its value and its tolerance; the hint (or None) says what to change
@@ -899,7 +915,14 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             eu, ej, ef, merit = problem.norms(R, MR)
             if log:
                 log(f"  multiplier update {stats['uzawa']}: equilibrium {eu:.3e}  stress {ef:.3e}")
-        if not has_jump and eu <= tol and ej <= opts.tol_J and ef <= tol:
+        converged = not has_jump and eu <= tol and ej <= opts.tol_J and ef <= tol
+        if not converged and not has_jump and ej <= opts.tol_J:
+            # no longer improving within the rounding of the augmentation term: as converged as
+            # float64 allows (augmentation_floor), so accepted with that floor, not cut back
+            aug = augmentation_floor(problem)
+            if aug > tol and eu <= aug and ef <= aug and merit >= 0.9 * best:
+                converged, floor = True, aug
+        if converged:
             problem.Fbar = Fbar
             stats["newton"] = it
             stats["time"] = time.perf_counter() - t0
