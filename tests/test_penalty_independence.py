@@ -93,3 +93,32 @@ def test_field_laminate_8e7_closed_form_at_every_penalty(penalty, discretization
     assert P[0, 0] - P[2, 2] == pytest.approx(expected, rel=1e-6)
     assert P[0, 0] - P[1, 1] == pytest.approx(expected, rel=1e-6)
     assert not res.cutbacks.any()
+
+
+def _oblique(penalty=50.0, discretization="fe", viscous=False, n=10, measure="danas"):
+    """Stress-free magnetostriction, field at 45 degrees to the layers (15 mT), layers 40 % of the cell."""
+    matrix, particle = fftmre.paper_materials()
+    if not viscous:
+        matrix = matrix.with_(mu_v=0.0)
+    phase = np.zeros((2, 2, n), np.int8)
+    phase[:, :, (3 * n) // 5:] = 1
+    b = 0.015 / np.sqrt(2.0)
+    step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", 0]],
+                b=[b, 0, b], increments=4, duration=4.0)
+    return fftmre.solve(phase, [matrix, particle], [step], penalty=penalty, tol=1e-10,
+                        discretization=discretization, stress_measure=measure)
+
+
+@pytest.mark.parametrize("viscous", [False, True])
+def test_oblique_magnetostriction_of_a_laminate_converges_to_one_answer(viscous):
+    """The oblique field shears the laminate (Danas's measure: F13 ~ 0.05 at 15 mT); the sheared
+    layers stay planes normal to e3, so the answer is the same on every grid that resolves the
+    layers, with both schemes and at every augmentation modulus."""
+    ref = _oblique(viscous=viscous)
+    assert not ref.cutbacks.any()
+    assert abs(ref.F[-1, 0, 2]) > 0.02
+    others = [_oblique(penalty=10.0, viscous=viscous), _oblique(penalty=1000.0, viscous=viscous),
+              _oblique(discretization="fourier", viscous=viscous), _oblique(n=5, viscous=viscous)]
+    for res in others:
+        assert not res.cutbacks.any()
+        np.testing.assert_allclose(res.F[-1], ref.F[-1], rtol=0, atol=1e-6 * abs(ref.F[-1, 0, 2]) + 1e-9)
