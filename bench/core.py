@@ -1078,7 +1078,7 @@ def _report_compile(sec):
 
 
 def _report_contrast(sec):
-    from fftmre.preconditioner import SPLIT_MIN_RATIO
+    from fftmre.discretization.fe.particle_split import SPLIT_MIN_RATIO
     L = [f"Command: `{sec['command']}`" if sec.get("cap") is not None else "Commands: below the table.", "",
          f"SC lattice 20 %, {sec['n']}^3 voxels, matrix mu = {sec['matrix_mu']:g} Pa, both phases incompressible, "
          f"uniaxial compression {100 * sec['strain']:.0f} % in {sec['increments']} increment(s), tol 1e-8, "

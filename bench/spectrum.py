@@ -11,7 +11,7 @@ M^1/2 A M^1/2 - the quantity that MINRES's iteration count depends on - computed
 diagonal scaling that keeps M's 13 decades from hiding its small eigenvalues in round-off.
 
 M is the block-diagonal preconditioner that defines the Newton norms and, for cases with stiff
-clusters, also the particle split that MINRES uses (fftmre.preconditioner.ParticleSplit).
+clusters, also the particle split that MINRES uses (fftmre.discretization.fe.particle_split.ParticleSplit).
 
 Reported: a histogram of |theta| by decade (with how many are negative); the eigenvectors of the
 smallest |theta| (pressure share, how many voxels hold 90 % of their pressure, and how many of

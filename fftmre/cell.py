@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .discretization import make_discretization
+from .discretization import SCHEMES, make_discretization
 from .grid import Grid
 from .materials.magnetic_model import MagneticModel
 from .materials.model import MechanicsModel
@@ -47,7 +47,7 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
     sigma0 = min(materials[i].rest_modulus for i in present)  # stress unit: the softest phase
     grid = Grid(phase.shape, size, threads=run.threads, backend=run.fft_backend, planner=run.planner)
     if grid.backend == "pyfftw":
-        grid.prepare(*((1, 3) if form.discretization == "fe" else (1, 3, 9)))  # fe never transforms 9 components
+        grid.prepare(*SCHEMES[form.discretization].fft_components)  # the components its preconditioners transform
     disc = make_discretization(form.discretization, grid)
     beta = options.newton.penalty
     model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,

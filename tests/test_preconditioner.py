@@ -7,7 +7,8 @@ from fftmre import Material
 from fftmre.discretization import make_discretization
 from fftmre.grid import Grid
 from fftmre.materials.model import MechanicsModel
-from fftmre.preconditioner import MechanicalPreconditioner, ParticleSplit
+from fftmre.discretization.fe.particle_split import ParticleSplit
+from fftmre.preconditioner import MechanicalPreconditioner
 from fftmre.solver.increment import CellProblem
 from fftmre.solver.krylov import minres
 
@@ -166,7 +167,7 @@ def test_particle_split_removes_exactly_the_rigid_motions():
 def test_particle_split_starts_at_its_modulus_ratio():
     """Below SPLIT_MIN_RATIO (where the plain reference needs fewer iterations: SC 20 %, 24^3, 1e3:
     22813 vs 33015) the particles keep the plain block; from it on (1e4: 66169 vs 38062) they split."""
-    from fftmre.preconditioner import SPLIT_MIN_RATIO
+    from fftmre.discretization.fe.particle_split import SPLIT_MIN_RATIO
 
     assert _split_problem(0.9 * SPLIT_MIN_RATIO).split is None
     assert _split_problem(SPLIT_MIN_RATIO).split.n_clusters == 1

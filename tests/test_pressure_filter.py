@@ -1,5 +1,5 @@
 """Q1-P0's spurious pressure modes (plane checkerboards) and the filter that takes them out of the
-pressure block (fftmre.preconditioner.SpuriousPressureFilter)."""
+pressure block (fftmre.discretization.fe.pressure_filter.SpuriousPressureFilter)."""
 import warnings
 
 import numpy as np
@@ -10,7 +10,8 @@ from fftmre import Material
 from fftmre.discretization import make_discretization
 from fftmre.grid import Grid
 from fftmre.materials.model import MechanicsModel
-from fftmre.preconditioner import MechanicalPreconditioner, SpuriousPressureFilter
+from fftmre.discretization.fe.pressure_filter import SpuriousPressureFilter
+from fftmre.preconditioner import MechanicalPreconditioner
 from fftmre.solver.increment import CellProblem
 
 

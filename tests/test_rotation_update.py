@@ -1,9 +1,9 @@
-"""The finite-rotation correction of the Newton update on stiff particles (fftmre/solver/rotation.py)."""
+"""The finite-rotation correction of the Newton update on stiff particles (fftmre/discretization/fe/clusters.py)."""
 import numpy as np
 import pytest
 
 from fftmre.microstructure import random_spheres
-from fftmre.solver.rotation import RigidClusters
+from fftmre.discretization.fe.clusters import RigidClusters
 
 
 def _rodrigues(w):

@@ -491,7 +491,7 @@ def null_projector(problem):
     inner product cannot see these components, so round-off accumulates in them and, normalised
     by a small beta, destroys the basis's orthogonality (12^3, contrast 1e2, 1200 steps: 1.4 with
     the filter, 1e-15 without)."""
-    from fftmre.preconditioner import add_plane_checkerboards
+    from fftmre.discretization.fe.pressure_filter import add_plane_checkerboards
     s = problem.slices
     nv = problem.nv
     N = None

@@ -31,10 +31,10 @@ steps of an increment ask for), by
 - ``plain``: the block preconditioner ``fftmre.solve`` uses by default (FFT inverse of the
   matrix-like reference medium, per-voxel pressure block, pressure filter), one minres call as
   ``newton_solve`` makes it (minres accepts a true residual within 10x of its target);
-- ``split``: :class:`fftmre.preconditioner.ParticleSplit` (``particle_split=True``; active from
+- ``split``: :class:`fftmre.discretization.fe.particle_split.ParticleSplit` (``particle_split=True``; active from
   contrast 1e4) through ``_solve_in_metric`` as ``newton_solve`` runs it (passes until the
   Newton-metric target is met), its half-budget fallback to ``plain`` switched off;
-- ``rigid``: every stiff cluster (:class:`fftmre.solver.rotation.RigidClusters`) made an exact
+- ``rigid``: every stiff cluster (:class:`fftmre.discretization.fe.clusters.RigidClusters`) made an exact
   rigid body (the solver's ``rigid_particles``, :mod:`fftmre.discretization.fe.rigid_bodies`,
   whose Z^T A Z includes the bodies' geometric stiffness and whose pressure filter acts on the kept
   pressures only; this study measures its own earlier prototype, without either). The unknowns are xi = (u on the matrix nodes, (t, w) per particle, the pressures of
@@ -597,7 +597,7 @@ def write_report(data, command):
          f"(last command: `{command}`). The methods, systems and targets: the module's docstring "
          "(bench/studies/rigid_coarse.py). MINRES iterations to the solver's first-step target / to the "
          "tight target (1e-7); `*` = not converged within the bound. `split` is inactive below contrast "
-         "1e4 (`fftmre.preconditioner.SPLIT_MIN_RATIO`).", ""]
+         "1e4 (`fftmre.discretization.fe.particle_split.SPLIT_MIN_RATIO`).", ""]
     for kind in sorted({r["kind"] for r in rows}, key=lambda k: (k != "sc", k)):
         for which in ("rest", "deformed"):
             sel = [r for r in rows if r["kind"] == kind and r["which"] == which]
@@ -811,7 +811,7 @@ def _conclusion(rows, costs=()):
           "",
           "**What it takes in the package.** (1) `fftmre/solver/rigid.py`: the map x = Z xi and its "
           "transpose, the spreading W and the rigid fit W^T (the numba kernels of this study, beside "
-          "`rigid_remainder` in fftmre/preconditioner.py), the dropped pressures; built from "
+          "`rigid_remainder` in fftmre/discretization/fe/particle_split.py), the dropped pressures; built from "
           "`RigidClusters` at each Newton state (y = current node offsets). (2) `CellProblem` "
           "(fftmre/solver/increment.py): a rigid mode whose `apply`, `apply_preconditioner` and `metric` "
           "act on xi (Z^T A Z, W^T M0 W), and `newton_solve` maps the step back, x = x_jump + Z xi with "

@@ -33,6 +33,34 @@ class Discretization:
     nq = 1
     weights = np.ones(1)
 
+    # -- capabilities: what a scheme offers beyond the gradient; the solver asks for these, never
+    # for a scheme's name. The defaults say "not offered".
+    fused = False  # has fused_apply: the mechanical tangent applied in one pass over the voxels
+    fused_at_displacement = False  # fused_apply takes the linearization point (u, Fbar) rather than F
+    closed_form_reference = False  # the isotropic reference medium's inverse has a closed form
+    fft_components = (1, 3, 9)  # field components the preconditioners transform (FFT plans to prepare)
+    rigid_bodies = None  # or a method: problem -> the stiff clusters as exact rigid bodies (docs/physics.md section 9.3)
+
+    def rigid_clusters(self, voxel_modulus):
+        """The stiff clusters of a rest modulus ratio map (n1, n2, n3) on this scheme's nodes, which
+        the line search rotates finitely and the particle split and the rigid bodies are built on;
+        None: the scheme has no nodes to cluster (or there is no stiff cluster)."""
+        return None
+
+    def particle_split(self, clusters, voxel_modulus):
+        """The particle split of the displacement preconditioner (docs/physics.md section 9.2) on
+        ``clusters`` (from :meth:`rigid_clusters`)."""
+        raise NotImplementedError(f"the {self.name!r} discretization has no particle split")
+
+    def has_spurious_pressures(self):
+        """Whether one pressure per voxel has modes the discrete divergence cannot see, which
+        :meth:`pressure_filter` removes (docs/physics.md section 4.6)."""
+        return False
+
+    def pressure_filter(self, clusters=None):
+        """The filter of the spurious pressure modes (only where :meth:`has_spurious_pressures`)."""
+        raise NotImplementedError(f"the {self.name!r} discretization has no spurious pressure filter")
+
     def __init__(self, grid):
         self.grid = grid
 

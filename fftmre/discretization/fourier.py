@@ -165,6 +165,7 @@ class FourierCollocation(Discretization):
         return out
 
     fused = True  # has :meth:`fused_apply`
+    closed_form_reference = True  # the isotropic reference's inverse from the per-axis wave numbers
 
     def fused_apply(self, F, nhc, du, dFbar, laws, dp, out, dc):
         """out = divergence of dP and dc, dP the tangent action at the state F (N, 1, 3, 3), in 24 FFTs.

@@ -24,10 +24,7 @@ import numpy as np
 
 from ..materials import neohooke as nh
 from .errors import NewtonFailure, Reason
-from ..discretization.fe import corner_sum, node_max
-from ..preconditioner import ParticleSplit, SpuriousPressureFilter
 from .krylov import KrylovInfo, cg, gmres, minres
-from .rotation import RigidClusters
 
 
 class CellProblem:
@@ -84,35 +81,28 @@ class CellProblem:
         self.P_offset = np.zeros((3, 3))  # <P> - <P_mech> of the last evaluation (lagged in the Jacobian)
         # fused operator (Q1 mechanics): one pass over the voxels, no per-point dF, dP fields; the
         # unfused path stays as the reference (self.fused = False)
-        self._fusable = bool(getattr(disc, "fused", False)) and not self.has_phi
+        self._fusable = bool(disc.fused) and not self.has_phi
         self.fused = self._fusable
         self._nhc = np.zeros(nv * nq) if self._fusable else None  # mu J^-2/3 per point at the state
-        # linearization point of the fused Q1 operator, which recomputes F from it
-        self._u_lin = g.empty_real(3) if self._fusable and disc.name == "fe" else None
+        # linearization point of a fused operator that recomputes F from it (Q1)
+        self._u_lin = g.empty_real(3) if self._fusable and disc.fused_at_displacement else None
         self._Fbar_lin = np.eye(3)
-        # stiff particles follow the rotation of a Newton direction, not its tangent (rotation.py):
-        # Q1 nodes are the voxel corners the clusters are built on
-        self.rigid = None
-        if disc.name == "fe":
-            rigid = RigidClusters(model.ref_modulus.reshape(g.shape), g.voxel_size)
-            self.rigid = rigid if len(rigid) else None
+        # stiff particles follow the rotation of a Newton direction, not its tangent: the scheme's
+        # clusters on its nodes (fe/clusters.py), None without nodes or stiff clusters
+        self.rigid = disc.rigid_clusters(model.ref_modulus.reshape(g.shape))
         self.split = None
         self._pdiag_krylov = self._lock_scale = self._pdiag_src = self._rt = None
         if particle_split:
             self.use_particle_split()
-        # Q1-P0's plane-checkerboard pressures: out of the pressure block (SpuriousPressureFilter)
+        # Q1-P0's plane-checkerboard pressures: out of the pressure block (the scheme's pressure_filter)
         self.pfilter = None
-        applicable = (mixed and self.has_constraint and self._inc_all and disc.name == "fe"
-                      and precond.pressure_block == "diagonal" and SpuriousPressureFilter.applies(g.shape))
+        applicable = (mixed and self.has_constraint and self._inc_all and disc.has_spurious_pressures()
+                      and precond.pressure_block == "diagonal")
         if pressure_filter is True and not applicable:
             raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
                              "pressure_block 'diagonal', every phase incompressible and two even grid axes")
         if pressure_filter and applicable:
-            locked = None
-            if self.rigid is not None:
-                stiff = self.rigid.stiff.reshape(g.shape)
-                locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
-            self.pfilter = SpuriousPressureFilter(g.shape, exclude=locked)
+            self.pfilter = disc.pressure_filter(self.rigid)
         self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
         # coarse pressure correction (coarse_pressure): voxels of each incompressible phase, and the
         # inverse of the Schur complement on their uniform pressures (None: off)
@@ -175,7 +165,7 @@ class CellProblem:
         if not on or self.rigid is None:
             return False
         g = self.grid
-        split = ParticleSplit(self.rigid, self.model.ref_modulus.reshape(g.shape))
+        split = self.disc.particle_split(self.rigid, self.model.ref_modulus.reshape(g.shape))
         if not split.n_clusters:
             return False
         self.split = split

@@ -166,7 +166,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
         own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
-        (:class:`fftmre.preconditioner.ParticleSplit`). The preconditioned spectrum then no longer
+        (:class:`fftmre.discretization.fe.particle_split.ParticleSplit`). The preconditioned spectrum then no longer
         spreads with the contrast, and lattices under large strain need 4-5x fewer Krylov iterations
         at 8e7 (SC 20 %, 20 % compression: 8^3 6039 vs 26043, 24^3 36660 vs 185392); on a cell at
         rest the plain preconditioner is faster, and random packings with sub-voxel gaps gain nothing
@@ -175,7 +175,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     pressure_filter : "auto" (default), True or False
         Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
         undeformed Q1 divergence does not see) out of the pressure block of the preconditioner
-        (:class:`fftmre.preconditioner.SpuriousPressureFilter`). In a deformed cell they turn into
+        (:class:`fftmre.discretization.fe.pressure_filter.SpuriousPressureFilter`). In a deformed cell they turn into
         near-null modes that stall MINRES and leave |J - 1| stuck (random RVEs under compression,
         particles closer than a voxel); with the filter the constraint is enforced on the rest and
         ``Result.max_J_error`` measures that part (``Result.info["max_J_raw"]``: the full max

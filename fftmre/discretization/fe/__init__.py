@@ -4,6 +4,11 @@ Nodes sit at voxel corners: node (i, j, k) is the corner shared by voxels
 (i-a1, j-a2, k-a3), a in {0,1}^3, so nodal and voxel fields have the same shape
 on a periodic grid. The gradient and its transpose are local stencils evaluated
 in real space; only the preconditioner needs FFTs.
+
+The Q1 machinery the solver asks this scheme for lives beside it: the stiff clusters on the nodes
+(``clusters.py``), their exact rigid-body space (``rigid_bodies.py``), the particle split of the
+preconditioner (``particle_split.py``) and the filter of the Q1-P0 spurious pressures
+(``pressure_filter.py``); docs/physics.md sections 8.1 and 9.
 """
 from __future__ import annotations
 
@@ -12,29 +17,13 @@ import numpy as np
 
 from ..base import Discretization
 from ..fe_fused import q1_fused_apply
+from .clusters import RigidClusters
+from .nodes import _CORNERS, corner_sum, node_max
+from .particle_split import ParticleSplit
+from .pressure_filter import SpuriousPressureFilter
+from .rigid_bodies import RigidBodies
 
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
-_CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)
-
-
-def node_max(voxel_values):
-    """Per node, the largest value of the 8 voxels that share it (periodic; same shape)."""
-    v = np.asarray(voxel_values)
-    out = v.copy()
-    for o in _CORNERS:  # node (i,j,k) is corner o of voxel (i,j,k) - o
-        np.maximum(out, np.roll(v, tuple(o), axis=(0, 1, 2)), out=out)
-    return out
-
-
-def corner_sum(node_values):
-    """Per voxel, the sum of its 8 corner nodes' values (periodic; same shape, int for bool input)."""
-    v = np.asarray(node_values)
-    out = np.zeros(v.shape, dtype=np.int64 if v.dtype == bool else v.dtype)
-    for o in _CORNERS:  # voxel (i,j,k) has node (i,j,k) + o
-        out += np.roll(v, tuple(-x for x in o), axis=(0, 1, 2))
-    return out
-
-
 def shape_gradients(h, points=None):
     """dN[q, a, d]: derivative along d (1/m) of the shape function of corner a at Gauss point q."""
     if points is None:
@@ -133,12 +122,38 @@ class TrilinearFE(Discretization):
         return out
 
     fused = True  # has :meth:`fused_apply`
+    fused_at_displacement = True  # fused_apply recomputes F from the linearization point (u, Fbar)
+    fft_components = (1, 3)  # the preconditioners transform scalars and vectors only
+
+    def rigid_clusters(self, voxel_modulus):
+        """The stiff clusters of a rest modulus ratio map (n1, n2, n3) on the voxel-corner nodes
+        (:class:`~fftmre.discretization.fe.clusters.RigidClusters`); None if there is none."""
+        rigid = RigidClusters(voxel_modulus, self.grid.voxel_size)
+        return rigid if len(rigid) else None
 
     def rigid_bodies(self, problem):
         """The stiff clusters of ``problem`` (a CellProblem on these nodes) as exact rigid bodies:
         :class:`fftmre.discretization.fe.rigid_bodies.RigidBodies`."""
-        from .rigid_bodies import RigidBodies
         return RigidBodies(problem)
+
+    def particle_split(self, clusters, voxel_modulus):
+        """The particle split of the displacement preconditioner on ``clusters`` (from
+        :meth:`rigid_clusters`): :class:`~fftmre.discretization.fe.particle_split.ParticleSplit`."""
+        return ParticleSplit(clusters, voxel_modulus)
+
+    def has_spurious_pressures(self):
+        """Whether one pressure per voxel on this grid has plane-checkerboard modes no nodal force sees."""
+        return SpuriousPressureFilter.applies(self.grid.shape)
+
+    def pressure_filter(self, clusters=None):
+        """The filter of the spurious pressure modes
+        (:class:`~fftmre.discretization.fe.pressure_filter.SpuriousPressureFilter`), leaving out the
+        matrix voxels whose 8 nodes all lie on the stiff ``clusters`` (their J is the particles')."""
+        locked = None
+        if clusters is not None:
+            stiff = clusters.stiff.reshape(self.grid.shape)
+            locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
+        return SpuriousPressureFilter(self.grid.shape, exclude=locked)
 
     def fused_apply(self, u, Fbar, nhc, du, dFbar, laws, dp, out, dc):
         """out = G^T w dP and dc in one pass, dP the tangent action at F = Fbar + G u.

@@ -21,15 +21,13 @@ rotation of their own and are left alone.
 """
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
+
+from .nodes import _CORNERS
 
 #: stiff phases: a rest modulus at least this multiple of the softest phase's. Below it the
 #: second-order stretch of a linear rotation costs about what the matrix strain does.
 STIFF_RATIO = 100.0
-
-_CORNERS = np.array(list(itertools.product((0, 1), repeat=3)), dtype=np.int64)
 
 
 def _skew(w):

@@ -75,7 +75,7 @@ class RigidBodies:
         clusters = rigid.clusters if rigid is not None else []
         self.n_bodies = len(clusters)
         if rigid is None:  # the problem keeps no clusters when all of them percolate: count those
-            from ...solver.rotation import RigidClusters
+            from .clusters import RigidClusters
             self.percolating = RigidClusters(pb.model.ref_modulus.reshape(g.shape), g.voxel_size).percolating
         else:
             self.percolating = rigid.percolating
@@ -107,7 +107,7 @@ class RigidBodies:
         # with this filter)
         self.pfilter = None
         if pb.pfilter is not None:
-            from ...preconditioner import SpuriousPressureFilter
+            from .pressure_filter import SpuriousPressureFilter
             excluded = pb.pfilter.m.ravel() == 0.0
             self.pfilter = SpuriousPressureFilter(g.shape, exclude=excluded | self.inside)
         mod = pb.model.ref_modulus
