@@ -40,7 +40,7 @@ import numpy as np
 from ._version import __version__
 
 __all__ = ["ResultWriter", "read_history", "read_attrs", "read_snapshot", "list_snapshots", "read_result",
-           "read_checkpoint", "write_xdmf", "run_scene", "xdmf_path", "FORMAT", "OutputError"]
+           "read_checkpoint", "write_xdmf", "xdmf_path", "FORMAT", "OutputError"]
 
 FORMAT = "fftmre-result"
 FORMAT_VERSION = 1
@@ -489,19 +489,6 @@ def write_xdmf(path):
     return target
 
 
-# ---------------------------------------------------------------------------------- running
-
-
 class OutputError(ValueError):
     """An output file that cannot be created or written (a missing or read-only directory, a virtual
     file system such as /proc), found before any solving."""
-
-
-def __getattr__(name):
-    # fftmre.output.run_scene, kept for code written before it moved to fftmre.run (which imports
-    # this module, so the alias is looked up only when asked for)
-    if name == "run_scene":
-        from .run import run_scene
-
-        return run_scene
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -54,11 +54,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .rve import _MAX_PHASE_ID, RVE
-from .voxelize import sphere_volume_fractions
+from .voxelize import _MAX_PHASE_ID, sphere_volume_fractions
+
+if TYPE_CHECKING:  # for the annotations only: rve.py imports this module
+    from .rve import RVE
 
 __all__ = ["PartialVolume", "partial_volume", "mix_modulus", "MIXING_RULES"]
 
@@ -210,7 +213,8 @@ def partial_volume(rve: RVE, bins: int = 4, rule: str = "geometric", subvoxel: i
         raise ValueError(f"unknown mixing rule {rule!r}; choose one of {MIXING_RULES}")
     if fraction not in _FRACTIONS:
         raise ValueError(f"fraction must be one of {_FRACTIONS}, got {fraction!r}")
-    if not isinstance(rve, RVE):
+    # an RVE (rve.py, which offers this as RVE.with_partial_volume), by its attributes
+    if not all(hasattr(rve, a) for a in ("phase", "size", "centres", "radii", "info", "shape")):
         raise TypeError(f"rve must be an fftmre RVE, got {type(rve).__name__}")
     if len(rve.radii) == 0:
         raise ValueError("partial-volume voxelisation needs an RVE made of spheres (centres and radii); "
@@ -235,7 +239,7 @@ def partial_volume(rve: RVE, bins: int = 4, rule: str = "geometric", subvoxel: i
         rep[2:] = mid
     info = dict(rve.info)
     info.update(partial_volume=dict(bins=bins, rule=rule, subvoxel=int(subvoxel), fraction=fraction))
-    out_rve = RVE(phase=phase, size=rve.size, centres=rve.centres.copy(), radii=rve.radii.copy(), info=info)
+    out_rve = type(rve)(phase=phase, size=rve.size, centres=rve.centres.copy(), radii=rve.radii.copy(), info=info)
     exact = float(np.sum(4.0 / 3.0 * math.pi * rve.radii ** 3))
     return PartialVolume(rve=out_rve, fractions=frac, bins=bins, rule=rule, bin_edges=edges,
                          phase_fraction=rep, counts=counts,

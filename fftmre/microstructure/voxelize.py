@@ -16,12 +16,62 @@ Overlapping spheres give their union.
 
 from __future__ import annotations
 
+import math
+from numbers import Integral, Real
+
 import numpy as np
 from numba import njit
 
-from .rve import _cell_size, _grid_shape
-
 __all__ = ["voxelize_spheres", "sphere_volume_fractions"]
+
+# Largest phase id representable in the int8 phase map.
+_MAX_PHASE_ID = int(np.iinfo(np.int8).max)
+
+
+def _grid_shape(n) -> tuple[int, int, int]:
+    """Normalise a grid specification (int or 3 ints) to a 3-tuple."""
+    if isinstance(n, (Integral, np.integer)) and not isinstance(n, bool):
+        shape = (int(n),) * 3
+    else:
+        try:
+            items = tuple(n)
+        except TypeError:
+            raise ValueError(
+                f"grid size n must be an int or a sequence of 3 ints, got {n!r}"
+            ) from None
+        if len(items) != 3 or not all(
+            isinstance(v, (Integral, np.integer)) and not isinstance(v, bool)
+            for v in items
+        ):
+            raise ValueError(
+                f"grid size n must be an int or a sequence of 3 ints, got {n!r}"
+            )
+        shape = tuple(int(v) for v in items)
+    if min(shape) < 1:
+        raise ValueError(f"grid size n must be >= 1 along every axis, got {shape}")
+    return shape  # type: ignore[return-value]
+
+
+def _cell_size(size) -> tuple[float, float, float]:
+    """Normalise a physical cell size (scalar or 3 values, m) to a 3-tuple."""
+    if size is None:
+        return (1.0, 1.0, 1.0)
+    if isinstance(size, (Real, np.floating, np.integer)) and not isinstance(size, bool):
+        vals = (float(size),) * 3
+    else:
+        try:
+            vals = tuple(float(v) for v in size)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"size must be a positive number or 3 positive numbers (m), got {size!r}"
+            ) from None
+        if len(vals) != 3:
+            raise ValueError(
+                f"size must be a positive number or 3 positive numbers (m), got {size!r}"
+            )
+    if not all(math.isfinite(v) and v > 0.0 for v in vals):
+        raise ValueError(f"size must be positive and finite along every axis, got {vals}")
+    return vals  # type: ignore[return-value]
 
 
 def _check_spheres(centres, radii) -> tuple[np.ndarray, np.ndarray]:
