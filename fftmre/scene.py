@@ -1264,12 +1264,10 @@ def _materials_from_data(data, chk):
                 changes[k] = float(v)
         try:
             out.append(mat.with_(**changes))
-        except ValueError as exc:
+        except ValueError as exc:  # a MaterialError names the parameter at fault
             msg = str(exc)
-            # the key is named after the material's label ("Material(mu=... Pa): ..." names mu itself)
-            body = msg.split(": ", 1)[-1]
-            hits = [(m.start(), k) for k in MATERIAL_KEYS if (m := re.search(rf"\b{k}\b", body))]
-            key = min(hits)[1] if hits else None
+            key = getattr(exc, "key", None)
+            key = key if key in MATERIAL_KEYS else None
             if key == "mu" and "contrast" in d:
                 key = "contrast"
             chk.add(p + ((key,) if key else ()), msg)

@@ -9,6 +9,24 @@ from .laws import LAWS, law_of
 MU0 = 4.0e-7 * math.pi  # vacuum permeability (H/m)
 
 
+class MaterialError(ValueError):
+    """A Material parameter that cannot be used, found at construction.
+
+    Attributes
+    ----------
+    key : str or None
+        The parameter at fault, as the caller named it (``"mu"``, ``"eta_v"`` or ``"tau_v"``, ...;
+        ``"law"`` for what the law itself refuses): a scene points its error at this key.
+    label : str
+        How the message names the material (its name, else its moduli).
+    """
+
+    def __init__(self, message, key=None, label=""):
+        super().__init__(message)
+        self.key = key
+        self.label = label
+
+
 @dataclass(frozen=True, init=False)
 class Material:
     """One phase of the composite.
@@ -58,8 +76,9 @@ class Material:
     def __init__(self, mu, mu_v=0.0, tau_v=None, chi=0.0, mu0_ms=0.0, kappa=None, law="neohooke", K=None,
                  name="", *, eta_v=None):
         if eta_v is not None and tau_v is not None:
-            raise ValueError(f"{_label(name, mu, mu_v)}: give the viscosity once, as eta_v (Pa s); tau_v is "
-                             f"its former name (got eta_v = {eta_v!r} and tau_v = {tau_v!r})")
+            label = _label(name, mu, mu_v)
+            raise MaterialError(f"{label}: give the viscosity once, as eta_v (Pa s); tau_v is its former name "
+                                f"(got eta_v = {eta_v!r} and tau_v = {tau_v!r})", "eta_v", label)
         visc = eta_v if eta_v is not None else (tau_v if tau_v is not None else 1.0)
         for key, v in (("mu", mu), ("mu_v", mu_v), ("tau_v", visc), ("chi", chi), ("mu0_ms", mu0_ms),
                        ("kappa", kappa), ("law", law), ("K", K), ("name", name)):
@@ -73,29 +92,34 @@ class Material:
         return self.tau_v
 
     def _validate(self, viscosity_name):
-        def bad(msg):
-            raise ValueError(f"{_label(self.name, self.mu, self.mu_v)}: {msg}")
+        def bad(key, msg):
+            label = _label(self.name, self.mu, self.mu_v)
+            raise MaterialError(f"{label}: {msg}", key, label)
 
         for key in ("mu", "mu_v", "tau_v", "chi", "mu0_ms"):
             v = getattr(self, key)
+            name = viscosity_name if key == "tau_v" else key
             if not isinstance(v, (int, float)) or not math.isfinite(v):
-                bad(f"{viscosity_name if key == 'tau_v' else key} must be a finite number, got {v!r}")
+                bad(name, f"{name} must be a finite number, got {v!r}")
         if not isinstance(self.law, str) or self.law not in LAWS:
-            bad(f"unknown law {self.law!r}: use one of {LAWS}")
+            bad("law", f"unknown law {self.law!r}: use one of {LAWS}")
         if self.mu <= 0:
-            bad(f"shear modulus mu must be > 0 Pa, got {self.mu}")
+            bad("mu", f"shear modulus mu must be > 0 Pa, got {self.mu}")
         if self.mu_v < 0:
-            bad(f"viscous modulus mu_v must be >= 0 Pa, got {self.mu_v}")
+            bad("mu_v", f"viscous modulus mu_v must be >= 0 Pa, got {self.mu_v}")
         if self.mu_v > 0 and self.tau_v <= 0:
-            bad(f"viscosity {viscosity_name} must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
+            bad(viscosity_name, f"viscosity {viscosity_name} must be > 0 Pa s when mu_v > 0, got {self.tau_v}")
         if self.chi < 0:
-            bad(f"susceptibility chi must be >= 0, got {self.chi}")
+            bad("chi", f"susceptibility chi must be >= 0, got {self.chi}")
         if self.chi > 0 and self.mu0_ms <= 0:
-            bad(f"saturation mu0_ms must be > 0 T for a magnetizable phase (chi = {self.chi}), got {self.mu0_ms}")
+            bad("mu0_ms", f"saturation mu0_ms must be > 0 T for a magnetizable phase (chi = {self.chi}), "
+                          f"got {self.mu0_ms}")
         if self.kappa is not None and not (math.isfinite(self.kappa) and self.kappa > 0):
-            bad(f"bulk modulus kappa must be > 0 Pa or None (incompressible), got {self.kappa}")
-        for msg in LAWS[self.law].problems(self):
-            bad(msg)
+            bad("kappa", f"bulk modulus kappa must be > 0 Pa or None (incompressible), got {self.kappa}")
+        for problem in LAWS[self.law].problems(self):
+            # a law names the parameter as (key, message), or gives a message about itself
+            key, msg = problem if isinstance(problem, tuple) else ("law", problem)
+            bad(key, msg)
 
     @property
     def elastic_law(self):
@@ -128,8 +152,9 @@ class Material:
         """A copy with some parameters changed (the viscosity as ``eta_v`` or ``tau_v``)."""
         if "eta_v" in changes:
             if "tau_v" in changes:
-                raise ValueError(f"{_label(self.name, self.mu, self.mu_v)}: give the viscosity once, as eta_v "
-                                 f"(Pa s); tau_v is its former name")
+                label = _label(self.name, self.mu, self.mu_v)
+                raise MaterialError(f"{label}: give the viscosity once, as eta_v (Pa s); tau_v is its former name",
+                                    "eta_v", label)
             # passed under its name, so that an error names the viscosity as the caller did
             return replace(self, tau_v=None, **changes)
         return replace(self, **changes)
