@@ -158,3 +158,49 @@ def test_registered_law_solves_a_homogeneous_cell(simo, disc):
     lnJ = np.log(l1 * l1 * lam)
     W = 0.5 * mu * (2 * l1 ** 2 + lam ** 2 - 3) - mu * lnJ + 0.5 * la * lnJ ** 2
     assert np.allclose(res.fields["energy"], W, rtol=1e-8)
+
+
+class MultiplierNeoHooke(laws.neohooke_incompressible.IncompressibleNeoHooke):
+    """The incompressible neo-Hookean law reporting the constraint's multiplier itself as its pressure."""
+    name = "test_multiplier_neohooke"
+
+    def pressure_shift(self, F, material, scale):
+        return np.zeros(len(F))
+
+
+def test_the_reported_pressure_is_the_laws():
+    """Homogeneous incompressible cell, F = diag(a, a, lam), a = lam^-1/2, lateral faces free: the
+    multiplier is p = mu (a^2 - I1/3) (P11 = 0), the study's pressure p + mu I1/3 = mu a^2; each law
+    reports its own (Law.pressure_shift), the solution being the same."""
+    law = MultiplierNeoHooke()
+    laws.register(law)
+    try:
+        mu, lam = 1.3e3, 0.8
+        a2 = 1.0 / lam
+        I1 = 2.0 * a2 + lam ** 2
+        step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, lam]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                    increments=2)
+        out = {}
+        for name in ("neohooke", law.name):
+            res = fftmre.solve(np.zeros((4, 4, 4), np.int8), [Material(mu=mu, law=name)], step, tol=1e-11,
+                               fields=True)
+            assert np.allclose(np.diag(res.F[-1]), [a2 ** 0.5, a2 ** 0.5, lam], rtol=1e-9)
+            out[name] = res.fields["pressure"]
+        assert np.allclose(out["neohooke"], mu * a2, rtol=1e-8)
+        assert np.allclose(out[law.name], mu * (a2 - I1 / 3.0), rtol=1e-8)
+    finally:
+        del LAWS[law.name]
+
+
+def test_a_bad_parameter_is_named_by_a_material_error():
+    """MaterialError.key names the parameter as the caller did; what a law refuses is on 'law'."""
+    from fftmre.materials import MaterialError
+    cases = [(dict(mu=-1.0), "mu"), (dict(mu=1.0, mu_v=-1.0), "mu_v"), (dict(mu=1.0, mu_v=1.0, eta_v=0.0), "eta_v"),
+             (dict(mu=1.0, mu_v=1.0, tau_v=0.0), "tau_v"), (dict(mu=1.0, chi=1.0), "mu0_ms"),
+             (dict(mu=1.0, kappa=-1.0), "kappa"), (dict(mu=1.0, law="nope"), "law"), (dict(mu=1.0, law="svk"), "law"),
+             (dict(mu=float("nan")), "mu"), (dict(mu=1.0, eta_v=1.0, tau_v=1.0), "eta_v")]
+    for kw, key in cases:
+        with pytest.raises(MaterialError) as err:
+            Material(**kw)
+        assert err.value.key == key, (kw, err.value.key, str(err.value))
+        assert isinstance(err.value, ValueError) and str(err.value).startswith(err.value.label + ": ")

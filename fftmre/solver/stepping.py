@@ -628,13 +628,14 @@ def _fields(problem, sigma0, phase, units):
     Pv *= sigma0
     Jq = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq)
     J = Jq @ w
-    # the paper writes P = mu F - p J F^-T; the isochoric energies used here give the same stress
-    # with p_paper = p + mu J^-2/3 I1 / 3 (per quadrature point, averaged over the voxel)
-    I1 = (problem.F ** 2).sum(axis=(2, 3))
-    mu = np.zeros(problem.nv)
-    for pid, mat, vox, pts in problem.model.phases:
-        mu[vox] = mat.mu / sigma0
-    p_paper = problem.p + mu * ((Jq ** (-2.0 / 3.0) * I1 / 3.0) @ w)
+    # the reported pressure is the multiplier plus what each law's own stress form adds to it
+    # (Law.pressure_shift, docs/physics.md section 4.5), per quadrature point averaged over the voxel
+    model = problem.model
+    Fp = problem.F.reshape(-1, 3, 3)
+    shift = np.zeros(problem.nv * problem.nq)
+    for pid, mat, vox, pts in model.phases:
+        shift[pts] = model.laws[pid].pressure_shift(Fp[pts], mat, model.scale)
+    p_paper = problem.p + shift.reshape(problem.nv, problem.nq) @ w
     p_paper[~problem.model.incompressible_mask] = 0.0
     if problem.bodies is not None:  # a rigid particle has no pressure of its own: its reaction's mean
         inside = problem.bodies.inside

@@ -7,6 +7,8 @@ dx_i/dX_j, P the first Piola-Kirchhoff stress, tangent A[n, i, j, k, l] = dP_ij 
 """
 from __future__ import annotations
 
+import numpy as np
+
 
 class Law:
     """An elastic law of a phase.
@@ -35,7 +37,8 @@ class Law:
         return self
 
     def problems(self, material):
-        """Messages naming what in ``material`` this law cannot use (checked at Material construction)."""
+        """What in ``material`` this law cannot use (checked at Material construction): messages, or
+        (key, message) pairs naming the parameter at fault (a message alone is put on ``law``)."""
         return []
 
     def rest_shear(self, material) -> float:
@@ -49,6 +52,13 @@ class Law:
     def energy(self, F, material, scale):
         """Strain energy density W(F) (units of ``scale``) at every point of F (n, 3, 3) -> (n,)."""
         raise NotImplementedError
+
+    def pressure_shift(self, F, material, scale):
+        """What ``fields["pressure"]`` adds to the constraint's multiplier p at every point of F
+        (n, 3, 3) -> (n,), units of ``scale``: the pressure of the law's own stress form (docs/physics.md
+        section 4.5). Zero unless the law writes its stress with a pressure other than p; only
+        incompressible laws have a multiplier."""
+        return np.zeros(len(F))
 
     def stress(self, F, pts, material, scale, P, A):
         """Write P[pts] and, unless :attr:`matrix_free`, the tangent rows A[n] of point pts[n]."""

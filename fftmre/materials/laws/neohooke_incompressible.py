@@ -94,6 +94,13 @@ class IncompressibleNeoHooke(Law):
         I1 = np.einsum("mij,mij->m", F, F)
         return 0.5 * (material.mu / scale) * (J ** (-2.0 / 3.0) * I1 - 3.0)
 
+    def pressure_shift(self, F, material, scale):
+        # the study writes P = mu F - p_paper J F^-T; the isochoric energy gives the same stress with
+        # p_paper = p + mu J^-2/3 I1 / 3 (docs/physics.md section 4.5)
+        J = np.linalg.det(F)
+        I1 = (F ** 2).sum(axis=(1, 2))
+        return (material.mu / scale) * (J ** (-2.0 / 3.0) * I1 / 3.0)
+
     def stress(self, F, pts, material, scale, P, A):
         neohooke_stress(F, pts, material.mu / scale, P)
 
