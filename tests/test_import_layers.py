@@ -138,3 +138,13 @@ def test_no_top_module_imports_itself_round_a_circle():
 def test_run_scene_is_importable_from_where_it_was():
     assert fftmre.run.run_scene is fftmre.scene.run_scene
     assert fftmre.scene.SceneError is fftmre.SceneError is fftmre.errors.SceneError
+
+
+def test_the_scheme_choices_are_the_registry():
+    """One list of schemes: the discretization option allows exactly the SCHEMES registry's names
+    (options.py keeps its own tuple so that it imports no numerical module)."""
+    from fftmre.discretization import SCHEMES
+    from fftmre.options import OPTIONS
+    assert set(OPTIONS["discretization"].check.values) == set(SCHEMES)
+    for name, cls in SCHEMES.items():
+        assert cls.name == name

@@ -58,6 +58,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..materials.material import Material
 from .voxelize import _MAX_PHASE_ID, sphere_volume_fractions
 
 if TYPE_CHECKING:  # for the annotations only: rve.py imports this module
@@ -152,8 +153,6 @@ class PartialVolume:
         incompressible with a compressible phase is not defined here). See the module docstring
         for what is mixed how.
         """
-        from fftmre.materials.material import Material
-
         for what, m in (("matrix", matrix), ("particle", particle)):
             if not isinstance(m, Material):
                 raise TypeError(f"{what} must be an fftmre.Material, got {type(m).__name__}")

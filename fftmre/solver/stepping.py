@@ -17,6 +17,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..cell import build_cell_problem
+from ..materials import magnetic as mk
 from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
@@ -566,7 +567,6 @@ def _energy_density(problem):
         Fe = Fh @ np.linalg.inv(br["Fv_old"])
         W[pts] += 0.5 * br["mat"].mu_v / model.scale * (np.einsum("mij,mij->m", Fe, Fe) - 3.0)
     if problem.has_phi:
-        from ..materials import magnetic as mk
         for pts, chi, ms in problem.magnetic.groups:
             W[pts] += mk.energy(Fp[pts], problem.H.reshape(-1, 3)[pts], chi, ms, 1.0)
     return W.reshape(problem.nv, problem.nq)

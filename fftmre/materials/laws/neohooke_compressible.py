@@ -11,6 +11,7 @@ import numpy as np
 from ..kinematics import CHUNK as _CHUNK
 from ..kinematics import cof3, det3
 from .base import Law
+from .neohooke_incompressible import IncompressibleNeoHooke
 
 
 @numba.njit(cache=True, parallel=True)
@@ -68,7 +69,6 @@ class NeoHookeFamily(Law):
     name = "neohooke"
 
     def __init__(self):
-        from .neohooke_incompressible import IncompressibleNeoHooke
         self.incompressible_law = IncompressibleNeoHooke()
         self.compressible_law = CompressibleNeoHooke()
 
