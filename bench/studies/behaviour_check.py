@@ -4,7 +4,8 @@
     python -m bench.studies.behaviour_check > after.json       # on the new code
     python -m bench.studies.behaviour_check --compare before.json after.json
 
-Four solves, each small enough for one thread (about a minute of CPU in all):
+Four solves, each small enough for one thread (5 s of CPU in all with numba's cache warm, about
+95 s when it compiles; each record holds its own CPU and wall time):
 
 - ``laminate``: two incompressible neo-Hookean layers at contrast 8e7 compressed normal to the
   layers (4 x 4 x 8, F33 = 0.9, one increment; tests/test_roundoff_floor.py has its closed form);
@@ -108,7 +109,8 @@ def compare(a, b):
                 continue
             try:
                 d = float(np.max(np.abs(np.asarray(ra[key], float) - np.asarray(rb[key], float))))
-                lines.append(f"{name}.{key}: differs, max abs difference {d:.3e}")
+                what = " (a local field, not a history)" if key.startswith("pressure") else ""
+                lines.append(f"{name}.{key}: differs{what}, max abs difference {d:.3e}")
             except (ValueError, TypeError):
                 lines.append(f"{name}.{key}: differs (shape)")
     return lines
