@@ -17,6 +17,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..cell import build_cell_problem
+from ..materials import magnetic as mk
 from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
@@ -166,7 +167,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
         own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
-        (:class:`fftmre.preconditioner.ParticleSplit`). The preconditioned spectrum then no longer
+        (:class:`fftmre.discretization.fe.particle_split.ParticleSplit`). The preconditioned spectrum then no longer
         spreads with the contrast, and lattices under large strain need 4-5x fewer Krylov iterations
         at 8e7 (SC 20 %, 20 % compression: 8^3 6039 vs 26043, 24^3 36660 vs 185392); on a cell at
         rest the plain preconditioner is faster, and random packings with sub-voxel gaps gain nothing
@@ -175,7 +176,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     pressure_filter : "auto" (default), True or False
         Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
         undeformed Q1 divergence does not see) out of the pressure block of the preconditioner
-        (:class:`fftmre.preconditioner.SpuriousPressureFilter`). In a deformed cell they turn into
+        (:class:`fftmre.discretization.fe.pressure_filter.SpuriousPressureFilter`). In a deformed cell they turn into
         near-null modes that stall MINRES and leave |J - 1| stuck (random RVEs under compression,
         particles closer than a voxel); with the filter the constraint is enforced on the rest and
         ``Result.max_J_error`` measures that part (``Result.info["max_J_raw"]``: the full max
@@ -566,7 +567,6 @@ def _energy_density(problem):
         Fe = Fh @ np.linalg.inv(br["Fv_old"])
         W[pts] += 0.5 * br["mat"].mu_v / model.scale * (np.einsum("mij,mij->m", Fe, Fe) - 3.0)
     if problem.has_phi:
-        from ..materials import magnetic as mk
         for pts, chi, ms in problem.magnetic.groups:
             W[pts] += mk.energy(Fp[pts], problem.H.reshape(-1, 3)[pts], chi, ms, 1.0)
     return W.reshape(problem.nv, problem.nq)
@@ -628,13 +628,14 @@ def _fields(problem, sigma0, phase, units):
     Pv *= sigma0
     Jq = np.linalg.det(problem.F.reshape(-1, 3, 3)).reshape(problem.nv, problem.nq)
     J = Jq @ w
-    # the paper writes P = mu F - p J F^-T; the isochoric energies used here give the same stress
-    # with p_paper = p + mu J^-2/3 I1 / 3 (per quadrature point, averaged over the voxel)
-    I1 = (problem.F ** 2).sum(axis=(2, 3))
-    mu = np.zeros(problem.nv)
-    for pid, mat, vox, pts in problem.model.phases:
-        mu[vox] = mat.mu / sigma0
-    p_paper = problem.p + mu * ((Jq ** (-2.0 / 3.0) * I1 / 3.0) @ w)
+    # the reported pressure is the multiplier plus what each law's own stress form adds to it
+    # (Law.pressure_shift, docs/physics.md section 4.5), per quadrature point averaged over the voxel
+    model = problem.model
+    Fp = problem.F.reshape(-1, 3, 3)
+    shift = np.zeros(problem.nv * problem.nq)
+    for pid, mat, vox, pts in model.phases:
+        shift[pts] = model.laws[pid].pressure_shift(Fp[pts], mat, model.scale)
+    p_paper = problem.p + shift.reshape(problem.nv, problem.nq) @ w
     p_paper[~problem.model.incompressible_mask] = 0.0
     if problem.bodies is not None:  # a rigid particle has no pressure of its own: its reaction's mean
         inside = problem.bodies.inside
