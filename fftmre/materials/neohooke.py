@@ -23,7 +23,7 @@ from .laws.neohooke_incompressible import neohooke_stress, neohooke_tangent_appl
 from .laws.svk import saint_venant_kirchhoff  # noqa: F401
 
 
-# -- kernels of the fused operators (fftmre.discretization.fe_fused, fourier): points in tiles --
+# -- kernels of the fused operators (fftmre.discretization.fe.fused, fourier): points in tiles --
 
 @numba.njit(cache=True, parallel=True)
 def isochoric_factor(F, mu_vox, nq, out):
@@ -39,7 +39,7 @@ def isochoric_factor(F, mu_vox, nq, out):
 # compile-time constant every access is a constant distance from every other, so the loops below
 # compile to SIMD without runtime alias checks (error_model="numpy": 1/J needs no zero test, which
 # would also stop it). About 2x faster per point than the same code on separate 2-D arrays.
-TILE = 32  # fe_fused and fourier compile it in as a constant: clear the numba cache after changing it
+TILE = 32  # fe.fused and fourier compile it in as a constant: clear the numba cache after changing it
 TILE_ROWS = 31
 
 

@@ -11,7 +11,7 @@ import numba
 import numpy as np
 
 from ..base import Discretization
-from ..fe_fused import q1_fused_apply
+from .fused import q1_fused_apply
 
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
 _CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)

@@ -31,7 +31,7 @@ import math
 import numba
 import numpy as np
 
-from ..materials import neohooke as nh
+from ...materials import neohooke as nh
 
 S0 = 0.5 - 0.5 / math.sqrt(3.0)
 S1 = 1.0 - S0
