@@ -152,6 +152,11 @@ class MagneticModel:
     stress_scale : sigma0 (Pa)
     """
 
+    # the tangent is the matrix-free action of magnetic_tangent_action from (F, H) and the scalars S
+    # of every point: a fused operator that compiles that arithmetic in may apply it instead
+    # (fftmre.discretization.fe.fused_coupled)
+    matrix_free = True
+
     def __init__(self, phases, n_points, stress_scale):
         self.scale = float(stress_scale)
         self.H0 = math.sqrt(self.scale / MU0)  # A/m

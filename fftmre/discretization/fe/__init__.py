@@ -12,6 +12,7 @@ import numpy as np
 
 from ..base import Discretization
 from .fused import q1_fused_apply
+from .fused_coupled import N_SUMS, q1_fused_coupled_apply
 
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
 _CORNERS = np.array([(a1, a2, a3) for a1 in (0, 1) for a2 in (0, 1) for a3 in (0, 1)], dtype=np.int64)
@@ -112,6 +113,7 @@ class TrilinearFE(Discretization):
         self.dN = shape_gradients(grid.voxel_size)
         self._ih = np.array([1.0 / h for h in grid.voxel_size])
         self._dPsum = None
+        self._sums = None
 
     def symbols(self):
         ks, _ = self.grid.index_frequencies()
@@ -154,3 +156,27 @@ class TrilinearFE(Discretization):
                        np.ascontiguousarray(dFbar, dtype=np.float64), self._ih, float(self.weights[0]), nhc, inc, p,
                        gamma, Jbar, dp, A_el, el_off, A_v, v_off, v_sym, out, dc, self._dPsum)
         return self._dPsum.sum(axis=0).reshape(3, 3) / self.grid.n_voxels
+
+    fused_coupled = True  # has :meth:`fused_coupled_apply`
+
+    def fused_coupled_apply(self, u, Fbar, phi, Hbar, nhc, S, du, dFbar, dphi, dHbar, laws, dp, out, out_phi, dc):
+        """The coupled Newton operator in one pass: out = G^T w dP, out_phi = G^T w dB, and dc.
+
+        At F = Fbar + G u, H = Hbar - G phi (phi (1, n1, n2, n3), Hbar (3,), scaled field units) for
+        dF = dFbar + G du, dH = dHbar - G dphi: dP the mechanical tangent action (as
+        :meth:`fused_apply`, ``nhc`` and ``laws`` the same) plus the magnetic Hessian and cross
+        terms from the scalars ``S`` (n_points, 3) of
+        :func:`fftmre.materials.magnetic_model.magnetic_state`; dB the linearized induction. Same
+        result as the per-point path (gradient -> tangents -> divergence). Returns the cell averages
+        (dP_mech (3, 3) before the field's terms, dP (3, 3) with them, dB (3,)).
+        """
+        mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym = laws
+        if self._sums is None:
+            self._sums = np.empty((self.grid.shape[0], N_SUMS))
+        q1_fused_coupled_apply(u, np.ascontiguousarray(Fbar, dtype=np.float64), phi,
+                               np.ascontiguousarray(Hbar, dtype=np.float64), S, du,
+                               np.ascontiguousarray(dFbar, dtype=np.float64), dphi,
+                               np.ascontiguousarray(dHbar, dtype=np.float64), self._ih, float(self.weights[0]), nhc,
+                               inc, p, gamma, Jbar, dp, A_el, el_off, A_v, v_off, v_sym, out, out_phi, dc, self._sums)
+        tot = self._sums.sum(axis=0) / self.grid.n_voxels
+        return tot[:9].reshape(3, 3), tot[9:18].reshape(3, 3), tot[18:21]

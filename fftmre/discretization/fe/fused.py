@@ -201,6 +201,70 @@ def _gather(ws, x, i, ip, j, jp, k0, L):
 
 
 @numba.njit(cache=True)
+def tile_mechanics(ws, i, ip, j, jp, k0, L, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_off,
+                   Av, v_off, v_sym, dc):
+    """Rows 0-8 F, 9-17 dF and 18-26 dP = dP/dF : dF + pressure terms of every Gauss point of one tile; writes dc."""
+    n2, n3 = u.shape[2], u.shape[3]
+    e0 = (i * n2 + j) * n3 + k0
+    _gather(ws, du, i, ip, j, jp, k0, L)
+    _tile_gradient_dF(ws, ih, dFbar, L)
+    _gather(ws, u, i, ip, j, jp, k0, L)
+    _tile_gradient_F(ws, ih, Fbar, L)
+    for k in range(L):
+        for q in range(8):
+            ws[q * _BLOCK + 27 * T + k] = nhc[8 * (e0 + k) + q]
+    # pressure terms: dc = sum_q w cof : dF per voxel, then a = gamma dc - dp, pt = p - gamma (Jbar - 1)
+    for q in range(8):
+        nh.tile_cof_dot(ws, q * _BLOCK, L)
+    for k in range(L):
+        e = e0 + k
+        s = 0.0
+        for q in range(8):
+            s += ws[q * _BLOCK + 30 * T + k]
+        s *= w
+        dc[e] = s
+        if inc[e]:
+            a = gamma[e] * s - dp[e]
+            pt = p[e] - gamma[e] * (Jbar[e] - 1.0)
+        else:
+            a = 0.0
+            pt = 0.0
+        for q in range(8):
+            ws[q * _BLOCK + 28 * T + k] = a
+            ws[q * _BLOCK + 29 * T + k] = pt
+    for q in range(8):
+        nh.tile_neohooke_pressure_tangent(ws, q * _BLOCK, L)
+    # laws without a matrix-free kernel (their nhc is 0) and viscous branches: stored tangents
+    for k in range(L):
+        e = e0 + k
+        if el_off[e] >= 0:
+            for q in range(8):
+                nh.tile_stored_add(Ael, el_off[e] + q, ws, q * _BLOCK, k)
+        if v_off[e] >= 0:
+            for q in range(8):
+                nh.tile_flat_add(Av, v_off[e] + q, ws, q * _BLOCK, k, v_sym)
+
+
+@numba.njit(cache=True)
+def scatter(out, ws, base, i, ip, j, jp, k0, L):
+    """out[c] at the 8 nodes of the tile's voxels += nodal forces ws[base + (8 c + a) T + k] (periodic)."""
+    n3 = out.shape[3]
+    kl = (k0 + L) % n3
+    for c in range(out.shape[0]):
+        for a in range(4):
+            I = ip if a >= 2 else i
+            J = jp if a % 2 else j
+            row = out[c, I, J]
+            f0 = base + (8 * c + 2 * a) * T
+            f1 = f0 + T
+            for k in range(L):
+                row[k0 + k] += ws[f0 + k]
+            for k in range(L - 1):
+                row[k0 + k + 1] += ws[f1 + k]
+            row[kl] += ws[f1 + L - 1]
+
+
+@numba.njit(cache=True)
 def _slab(i, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, out, dc,
           dPsum, ws):
     """One slab of voxels (first index i), row by row and tile by tile: scatter into node planes i, i + 1."""
@@ -212,59 +276,11 @@ def _slab(i, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_of
         jp = (j + 1) % n2
         for k0 in range(0, n3, T):
             L = min(T, n3 - k0)
-            e0 = (i * n2 + j) * n3 + k0
-            _gather(ws, du, i, ip, j, jp, k0, L)
-            _tile_gradient_dF(ws, ih, dFbar, L)
-            _gather(ws, u, i, ip, j, jp, k0, L)
-            _tile_gradient_F(ws, ih, Fbar, L)
-            for k in range(L):
-                for q in range(8):
-                    ws[q * _BLOCK + 27 * T + k] = nhc[8 * (e0 + k) + q]
-            # pressure terms: dc = sum_q w cof : dF per voxel, then a = gamma dc - dp, pt = p - gamma (Jbar - 1)
-            for q in range(8):
-                nh.tile_cof_dot(ws, q * _BLOCK, L)
-            for k in range(L):
-                e = e0 + k
-                s = 0.0
-                for q in range(8):
-                    s += ws[q * _BLOCK + 30 * T + k]
-                s *= w
-                dc[e] = s
-                if inc[e]:
-                    a = gamma[e] * s - dp[e]
-                    pt = p[e] - gamma[e] * (Jbar[e] - 1.0)
-                else:
-                    a = 0.0
-                    pt = 0.0
-                for q in range(8):
-                    ws[q * _BLOCK + 28 * T + k] = a
-                    ws[q * _BLOCK + 29 * T + k] = pt
-            for q in range(8):
-                nh.tile_neohooke_pressure_tangent(ws, q * _BLOCK, L)
-            # laws without a matrix-free kernel (their nhc is 0) and viscous branches: stored tangents
-            for k in range(L):
-                e = e0 + k
-                if el_off[e] >= 0:
-                    for q in range(8):
-                        nh.tile_stored_add(Ael, el_off[e] + q, ws, q * _BLOCK, k)
-                if v_off[e] >= 0:
-                    for q in range(8):
-                        nh.tile_flat_add(Av, v_off[e] + q, ws, q * _BLOCK, k, v_sym)
+            tile_mechanics(ws, i, ip, j, jp, k0, L, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael,
+                           el_off, Av, v_off, v_sym, dc)
             _tile_accumulate(ws, L)
             _tile_divergence(ws, ih, w, L)
-            kl = (k0 + L) % n3
-            for c in range(3):
-                for a in range(4):
-                    I = ip if a >= 2 else i
-                    J = jp if a % 2 else j
-                    row = out[c, I, J]
-                    f0 = _RO + (8 * c + 2 * a) * T
-                    f1 = f0 + T
-                    for k in range(L):
-                        row[k0 + k] += ws[f0 + k]
-                    for k in range(L - 1):
-                        row[k0 + k + 1] += ws[f1 + k]
-                    row[kl] += ws[f1 + L - 1]
+            scatter(out, ws, _RO, i, ip, j, jp, k0, L)
     for r in range(9):
         s = 0.0
         for k in range(T):
