@@ -103,11 +103,12 @@ def test_packed_viscous_tangent_is_the_symmetric_part():
 
 
 @pytest.mark.parametrize("disc", ["fe", "fourier"])
-def test_magnetic_problems_use_the_reference_operator(disc):
-    """A field couples dF to the induction: the magnetic path keeps the unfused operator."""
+def test_magnetic_problems_fuse_where_the_scheme_has_a_coupled_operator(disc):
+    """A field couples dF to the induction: fe fuses the coupled operator (tests/test_fused_coupled.py),
+    fourier keeps the per-point path."""
     pb = _problem(disc, [Material(mu=1.0), Material(mu=30.0, chi=2.0, mu0_ms=1.0)], True, (4, 4, 4),
                   magnetic=True)
-    assert not pb.fused
+    assert pb.fused == (disc == "fe")
     x = np.random.default_rng(1).standard_normal(pb.size)
     y0 = pb.apply(x)
     out = np.empty(pb.size)

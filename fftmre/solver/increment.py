@@ -84,12 +84,21 @@ class CellProblem:
         self.P_offset = np.zeros((3, 3))  # <P> - <P_mech> of the last evaluation (lagged in the Jacobian)
         # fused operator (Q1 mechanics): one pass over the voxels, no per-point dF, dP fields; the
         # unfused path stays as the reference (self.fused = False)
-        self._fusable = bool(getattr(disc, "fused", False)) and not self.has_phi
+        # under a field, when the discretization fuses the coupled operator too and the magnetic
+        # tangent is the matrix-free action it compiles in
+        if self.has_phi:
+            self._fusable = (bool(getattr(disc, "fused_coupled", False))
+                             and bool(getattr(magnetic, "matrix_free", False)))
+        else:
+            self._fusable = bool(getattr(disc, "fused", False))
         self.fused = self._fusable
         self._nhc = np.zeros(nv * nq) if self._fusable else None  # mu J^-2/3 per point at the state
         # linearization point of the fused Q1 operator, which recomputes F from it
         self._u_lin = g.empty_real(3) if self._fusable and disc.name == "fe" else None
         self._Fbar_lin = np.eye(3)
+        # and of the fused coupled operator, which recomputes H = Hbar - G phi from these
+        self._phi_lin = g.empty_real(1) if self._fusable and self.has_phi else None
+        self._Hbar_lin = np.zeros(3)
         # stiff particles follow the rotation of a Newton direction, not its tangent (rotation.py):
         # Q1 nodes are the voxel corners the clusters are built on
         self.rigid = None
@@ -270,6 +279,9 @@ class CellProblem:
             self.disc.gradient(phi, self.H)
             np.subtract(Hbar, self.H, out=self.H)
             self.magnetic.evaluate(Fp, self.H.reshape(-1, 3), P)
+            if self._phi_lin is not None:
+                self._phi_lin[...] = phi
+                self._Hbar_lin = np.array(Hbar, dtype=float)
             B = self.magnetic.B
             self.disc.divergence(B.reshape(self.nv, self.nq, 1, 3), R[s[3]].reshape(1, *self.grid.shape))
             Bbar = np.tensordot(self.w, B.reshape(self.nv, self.nq, 3).mean(axis=0), axes=(0, 0))
@@ -338,6 +350,8 @@ class CellProblem:
         dFbar = dFbar.reshape(3, 3)
         if dFbar_given is not None:
             dFbar = dFbar + dFbar_given
+        if self.fused and self.has_phi:
+            return self._apply_fused_coupled(x, du, dp, dFbar, dHbar_given, out)
         if self.fused:
             return self._apply_fused(x, du, dp, dFbar, out)
         self.disc.gradient(du, self.dF)
@@ -393,6 +407,34 @@ class CellProblem:
             self._pressure_rows(y[s[1]])
         if self.nf:
             y[s[2]] = self.nv * dPbar.ravel()[self.free_idx]
+        return y
+
+    def _apply_fused_coupled(self, x, du, dp, dFbar, dHbar_given=None, out=None):
+        """:meth:`apply` under a field on a discretization with a fused coupled operator (same result)."""
+        s = self.slices
+        y = np.empty(self.size) if out is None else out
+        dHbar = np.zeros(3)
+        dHbar[self.h_idx] = x[s[4]]
+        if dHbar_given is not None:
+            dHbar = dHbar + dHbar_given
+        laws = self.model.voxel_laws(self.Jbar, self.p)
+        shape = self.grid.shape
+        dPmech_bar, dPbar, dBbar = self.disc.fused_coupled_apply(
+            self._u_lin, self._Fbar_lin, self._phi_lin, self._Hbar_lin, self._nhc, self.magnetic.S, du, dFbar,
+            x[s[3]].reshape(1, *shape), dHbar, laws, dp, y[s[0]].reshape(3, *shape), y[s[3]].reshape(1, *shape),
+            self.dc)
+        if self.has_p:
+            self._pressure_rows(y[s[1]])
+        if self.nh:
+            dBt = _directional(self._B_target, self._lin[0], dFbar) if callable(self.B_target) else 0.0
+            y[s[4]] = self.nv * (dBt - dBbar)[self.h_idx]
+        if self.nf:
+            if self.stress_measure == "paper":
+                dPc = dPmech_bar
+            else:
+                Fb, Bb = self._lin
+                dPc = dPbar - _directional(lambda F, B: _vacuum_maxwell(F, B), Fb, dFbar, Bb, dBbar)
+            y[s[2]] = self.nv * dPc.ravel()[self.free_idx]
         return y
 
     def _pressure_rows(self, yp):
