@@ -198,7 +198,8 @@ def measure(n, reps, minres_iters):
          + f", python {1e3 * rec['unfused_python'][0]:.2f}")
     _say(f"   precond mech {1e3 * rec['mech_precond'][0]:.2f} ms, coupled {1e3 * rec['coupled_precond'][0]:.2f} ms")
     mm = rec["minres_mech"][0]
-    _say(f"   MINRES/iteration: mech {1e3 * mm:.2f} ms, coupled unfused {1e3 * rec['minres_coupled_unfused'][0]:.2f} ms "
+    _say(f"   MINRES/iteration: mech {1e3 * mm:.2f} ms, "
+         f"coupled unfused {1e3 * rec['minres_coupled_unfused'][0]:.2f} ms "
          f"({rec['minres_coupled_unfused'][0] / mm:.2f}x)"
          + (f", fused {1e3 * rec['minres_coupled_fused'][0]:.2f} ms ({rec['minres_coupled_fused'][0] / mm:.2f}x)"
             if has_fused else ""))

@@ -167,8 +167,10 @@ def tile_magnetic_tangent(ws, q0, wm, m0, L):
         k1 = i10 * h0 + i11 * h1 + i12 * h2
         k2 = i20 * h0 + i21 * h1 + i22 * h2
         # tr(F^-1 dF), h . dF k, k . dH
-        trFD = i00 * d00 + i10 * d01 + i20 * d02 + i01 * d10 + i11 * d11 + i21 * d12 + i02 * d20 + i12 * d21 + i22 * d22
-        tD = h0 * d00 * k0 + h0 * d01 * k1 + h0 * d02 * k2 + h1 * d10 * k0 + h1 * d11 * k1 + h1 * d12 * k2 + h2 * d20 * k0 + h2 * d21 * k1 + h2 * d22 * k2
+        trFD = (i00 * d00 + i10 * d01 + i20 * d02 + i01 * d10 + i11 * d11 + i21 * d12 + i02 * d20 + i12 * d21
+                + i22 * d22)
+        tD = (h0 * d00 * k0 + h0 * d01 * k1 + h0 * d02 * k2 + h1 * d10 * k0 + h1 * d11 * k1 + h1 * d12 * k2
+              + h2 * d20 * k0 + h2 * d21 * k1 + h2 * d22 * k2)
         ke = k0 * e0 + k1 * e1 + k2 * e2
         # X = dF F^-1; av = X^T h; Dk = dF k; v = dF^T h; g = F^-T v; fe = F^-T dH
         X00 = d00 * i00 + d01 * i10 + d02 * i20
