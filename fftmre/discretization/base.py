@@ -37,6 +37,7 @@ class Discretization:
     # for a scheme's name. The defaults say "not offered".
     fused = False  # has fused_apply: the mechanical tangent applied in one pass over the voxels
     fused_at_displacement = False  # fused_apply takes the linearization point (u, Fbar) rather than F
+    fused_coupled = False  # has fused_coupled_apply: the coupled (field) tangent in one pass, at (u, Fbar, phi, Hbar)
     closed_form_reference = False  # the isotropic reference medium's inverse has a closed form
     fft_components = (1, 3, 9)  # field components the preconditioners transform (FFT plans to prepare)
     rigid_bodies = None  # or a method: problem -> the stiff clusters as exact rigid bodies (docs/physics.md section 9.3)

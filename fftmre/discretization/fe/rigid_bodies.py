@@ -5,7 +5,7 @@ At a particle/matrix modulus ratio of 1e7-1e8 a particle's own strain is O(1/con
 as unknowns only conditions the Newton systems badly (MINRES needs 300-3300 iterations per Newton
 step on SC 20 % at 8e7 at rest, > 4000 once the cell is compressed by 10 %,
 bench/studies/RIGID_COARSE.md). Here every stiff cluster
-(:class:`fftmre.solver.rotation.RigidClusters`: face-connected stiff voxels, their corner nodes) is
+(:class:`fftmre.discretization.fe.clusters.RigidClusters`: face-connected stiff voxels, their corner nodes) is
 made an exact rigid body. The Newton unknowns become
 
     xi = (u on the matrix nodes, (t, w) per particle, the pressures of the voxels not inside one
@@ -29,7 +29,7 @@ rigid unknowns (:meth:`RigidBodies.balanced_preconditioner`, the balancing form 
 Vuik and Erlangga 2009) gains one iteration or none on those systems; the solver does not use it.
 
 The Newton update moves a particle by the finite rotation exp(alpha [w]x) about its current
-centroid (:meth:`fftmre.solver.rotation.RigidClusters.correction`), so the deformation gradient in
+centroid (:meth:`fftmre.discretization.fe.clusters.RigidClusters.correction`), so the deformation gradient in
 its voxels stays a rotation at any rotation angle.
 
 With rigid particles a particle's stress is a reaction: the nodal forces R_u left on its nodes at
