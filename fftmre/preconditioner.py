@@ -174,10 +174,18 @@ class MechanicalPreconditioner:
     local_modulus : (n_voxels,) local stiffness for the pressure block (0 where no pressure)
     """
 
-    def __init__(self, disc, mu0, local_modulus, lam0=0.0, gamma0=0.0, pressure_block="diagonal"):
+    #: the spectral pressure block floors the reference Schur complement S0(k) at this fraction of its
+    #: maximum (the modes the voxel-mean divergence cannot see need only a finite weight)
+    SCHUR_FLOOR = 1e-2
+
+    def __init__(self, disc, mu0, local_modulus, lam0=0.0, gamma0=0.0, pressure_block="diagonal",
+                 schur_floor=None):
         if pressure_block not in ("diagonal", "spectral"):
             raise ValueError(f"pressure_block must be 'diagonal' or 'spectral', got {pressure_block!r}")
         self.pressure_block = pressure_block
+        self.schur_floor = float(self.SCHUR_FLOOR if schur_floor is None else schur_floor)
+        if not 0.0 < self.schur_floor <= 1.0:
+            raise ValueError(f"schur_floor must be in (0, 1], got {schur_floor!r}")
         grid = disc.grid
         self.grid = grid
         self.disc = disc
@@ -222,7 +230,7 @@ class MechanicalPreconditioner:
         # are floored: they are (near-)null modes of the system and only need a finite weight
         Smax = S0.max() if S0.size > 1 else 1.0
         S0[0, 0, 0] = Smax  # the mean pressure is set by the macroscopic stress rows
-        self.Sinv = 1.0 / np.maximum(S0, 1e-2 * Smax)
+        self.Sinv = 1.0 / np.maximum(S0, self.schur_floor * Smax)
         # "diagonal": the augmented-Lagrangian Schur complement approximation S^-1 ~ (gamma + 4/3 mu)
         # per voxel (Fortin-Glowinski; Benzi-Olshanskii). With gamma = 50 mu the reference S0(k) is
         # flat at 1/Smax except near the Q1-P0 spurious pressure modes (B(k) ~ 0), which "spectral"

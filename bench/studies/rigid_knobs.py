@@ -1,0 +1,239 @@
+"""Which answer-neutral solver knob cuts the grid growth of Krylov per Newton step with rigid particles?
+
+    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default,tangent,spectral
+    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default --load rest
+    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default --contrast 10
+    python -m bench.studies.rigid_knobs --report-only
+
+The case of bench/studies/rigid_particles_solve.py: SC 20 %, incompressible neo-Hookean matrix (the
+paper's, without its viscous branch), particles 7.94e7 x its modulus (exact rigid bodies, the
+``rigid_particles="auto"`` default), F33: 1 -> 0.8 in 4 increments (``--load compress``) or 1 -> 0.98 in
+one (``--load rest``, the at-rest target), lateral faces stress free, one thread. ``--contrast 10``: the
+same cell at 1e1 (the full system: "auto" keeps it there), the contrast ratio of the target.
+
+Variants (every one of them leaves the discrete problem as it is; the P33 column checks it):
+
+- ``default``: the solver's defaults;
+- ``tangent``: reference_medium="tangent" (the reference refreshed from the deformed matrix tangent
+  at every increment);
+- ``spectral``, ``spectral3``, ``spectral4``: pressure_block="spectral", the reference Schur complement
+  floored at 1e-2 (its default), 1e-3, 1e-4 of its maximum
+  (``MechanicalPreconditioner.SCHUR_FLOOR``); the pressure filter does not apply to it;
+- ``fp15``: forcing_power 1.5 (linear tolerance ~ residual^1.5 instead of ^2);
+- ``ktol1``: krylov_tol_max 1e-1 (the cap of the relative linear tolerance, default 1e-2);
+- ``pen10``, ``pen200``, ``pen3``, ``pen1``: the augmentation modulus penalty 10, 200, 3, 1 (default 50);
+- ``pen10_tangent``, ``pen10_ktol1``: penalty 10 with the tangent reference, with krylov_tol_max 1e-1.
+
+``<variant>@tight`` runs the variant with tol 1e-11 and tol_J 1e-10: at the default tolerances the
+answer is only fixed to ~1e-6 relative in P33 (tol_J = 1e-6), so whether a variant leaves the discrete
+problem as it is shows in ``X@tight`` against ``default@tight``.
+
+Per run: Newton and Krylov iterations (total and per increment), Krylov per Newton step (mean and
+worst increment), CPU and wall time, P33 and its relative difference to ``default`` on the same grid
+and load, and the Ritz range (min |theta|, max |theta|) of the longest MINRES solve: each solve that
+is at least as long as every earlier one is run a second time without a stopping test for as many
+iterations (the same Lanczos recursion), and its tridiagonal's eigenvalues are taken; that second
+solve's CPU time is subtracted from the CPU column (``cpu``), but not from the wall time.
+Results accumulate in bench/results/rigid_knobs.json (one entry per variant, grid, load, contrast);
+bench/studies/RIGID_KNOBS.md is written from it.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import json
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+JSON = os.path.join(HERE, "..", "results", "rigid_knobs.json")
+REPORT = os.path.join(HERE, "RIGID_KNOBS.md")
+
+VARIANTS = {
+    "default": ({}, {}, None),
+    "tangent": ({"reference_medium": "tangent"}, {}, None),
+    "spectral": ({"pressure_block": "spectral"}, {}, 1e-2),
+    "spectral3": ({"pressure_block": "spectral"}, {}, 1e-3),
+    "spectral4": ({"pressure_block": "spectral"}, {}, 1e-4),
+    "fp15": ({}, {"forcing_power": 1.5}, None),
+    "ktol1": ({}, {"krylov_tol_max": 1e-1}, None),
+    "pen10": ({"penalty": 10.0}, {}, None),
+    "pen200": ({"penalty": 200.0}, {}, None),
+    "pen3": ({"penalty": 3.0}, {}, None),
+    "pen1": ({"penalty": 1.0}, {}, None),
+    "pen10_tangent": ({"penalty": 10.0, "reference_medium": "tangent"}, {}, None),
+    "pen10_ktol1": ({"penalty": 10.0}, {"krylov_tol_max": 1e-1}, None),
+}
+
+
+#: the tolerances of the "<variant>@tight" runs (default tol 1e-8, tol_J 1e-6)
+TIGHT = {"tol": 1e-11, "tol_J": 1e-10}
+
+
+@contextlib.contextmanager
+def _patched(newton_kw, floor, ritz_log):
+    """The study's instruments: NewtonOptions with extra forcing keywords, the Schur floor of the
+    spectral pressure block, and MINRES wrapped to take the Ritz values of its longest solves."""
+    from fftmre import preconditioner
+    from fftmre.solver import increment, stepping
+    saved = stepping.NewtonOptions, increment.minres, preconditioner.MechanicalPreconditioner.SCHUR_FLOOR
+    base_opts, base_minres = stepping.NewtonOptions, increment.minres
+
+    class Options(base_opts):
+        def __init__(self, **kw):
+            super().__init__(**{**kw, **newton_kw})
+
+    def minres(A, b, M, rtol=1e-6, maxiter=500, **kw):
+        x, info = base_minres(A, b, M, rtol=rtol, maxiter=maxiter, **kw)
+        ritz = info.ritz
+        if info.iterations >= ritz_log["longest"]:
+            ritz_log["longest"] = info.iterations
+            if info.converged:
+                c0 = time.process_time()
+                # the same Lanczos recursion, run as long without a stopping test: the Ritz values
+                _, again = base_minres(A, b, M, rtol=0.0, maxiter=info.iterations, check=0)
+                ritz_log["cpu"] += time.process_time() - c0
+                ritz = again.ritz
+            if ritz is not None:
+                ritz_log["worst"] = {"increment": ritz_log["increment"], "iterations": info.iterations,
+                                     "rtol": rtol, "theta_min": ritz[0], "theta_max": ritz[1], "negative": ritz[2]}
+        ritz_log["solves"].append([ritz_log["increment"], info.iterations])
+        return x, info
+
+    stepping.NewtonOptions, increment.minres = Options, minres
+    if floor is not None:
+        preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = floor
+    try:
+        yield
+    finally:
+        stepping.NewtonOptions, increment.minres, preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = saved
+
+
+def run(n, variant, load="compress", contrast=7.94e7):
+    """One solve; returns its row (see the module docstring)."""
+    import fftmre
+    from fftmre import Material, Step
+    base, _, tight = variant.partition("@")
+    kw, newton_kw, floor = VARIANTS[base]
+    if tight:  # "@tight": both solves far below the default tolerances, to compare the answers themselves
+        kw = {**kw, **TIGHT}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rve = fftmre.lattice("sc", 0.2, n)
+    matrix = fftmre.paper_materials()[0].with_(mu_v=0.0)
+    mats = [matrix, Material(mu=contrast * matrix.mu)]
+    F33, increments = (0.8, 4) if load == "compress" else (0.98, 1)
+    step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, F33]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                increments=increments)
+    ritz = {"longest": 0, "cpu": 0.0, "worst": None, "increment": 1, "solves": []}
+
+    def on_increment(result, k):
+        ritz["increment"] = k + 1
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    with warnings.catch_warnings(), _patched(newton_kw, floor, ritz):
+        warnings.simplefilter("ignore")
+        res = fftmre.solve(rve, mats, step, threads=1, on_increment=on_increment, **kw)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0 - ritz["cpu"]
+    newton, krylov = res.newton_iterations[1:].astype(int), res.krylov_iterations[1:].astype(int)
+    per = krylov / np.maximum(newton, 1)
+    return {"n": n, "variant": variant, "load": load, "contrast": contrast,
+            "rigid": bool(res.info["rigid_particles"]), "pressure_filter": bool(res.info["pressure_filter"]),
+            "newton": int(newton.sum()), "krylov": int(krylov.sum()),
+            "newton_inc": newton.tolist(), "krylov_inc": krylov.tolist(),
+            "kpn": float(krylov.sum() / max(newton.sum(), 1)), "kpn_worst": float(per.max()),
+            "cutbacks": int(np.asarray(res.cutbacks).sum()),
+            "wall": wall, "cpu": cpu, "ritz_cpu": ritz["cpu"], "P33": float(res.P[-1][2, 2]),
+            "F11": float(res.F[-1][0, 0]), "worst_solve": ritz["worst"], "solves": ritz["solves"]}
+
+
+def _key(r):
+    return f"{r['variant']}|{r['n']}|{r['load']}|{r['contrast']:g}"
+
+
+def save(row):
+    """Add (or replace) a row in the JSON file, under a lock: several runs may write it at once."""
+    os.makedirs(os.path.dirname(JSON), exist_ok=True)
+    with open(JSON + ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        rows = load_rows()
+        rows[_key(row)] = row
+        with open(JSON, "w") as f:
+            json.dump({"rows": list(rows.values())}, f, indent=1)
+
+
+def load_rows():
+    if not os.path.exists(JSON):
+        return {}
+    with open(JSON) as f:
+        return {_key(r): r for r in json.load(f)["rows"]}
+
+
+def _fmt_ritz(w):
+    if not w:
+        return "-"
+    return f"{w['theta_min']:.2e} .. {w['theta_max']:.2f} ({w['iterations']} it., inc. {w['increment']})"
+
+
+def table(rows, load, contrast):
+    """Markdown rows of one load and contrast, grouped by grid, default first."""
+    sel = [r for r in rows.values() if r["load"] == load and r["contrast"] == contrast]
+    order = list(VARIANTS)
+    sel.sort(key=lambda r: (r["n"], "@" in r["variant"], order.index(r["variant"].partition("@")[0])))
+    ref = {(r["n"], "@" in r["variant"]): r for r in sel if r["variant"].partition("@")[0] == "default"}
+    out = ["| grid | variant | Newton | Krylov | Krylov / Newton (worst inc.) | Krylov per increment | CPU s (wall) "
+           "| P33 (Pa) | rel. to default | Ritz of the longest solve |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sel:
+        d = ref.get((r["n"], "@" in r["variant"]))
+        rel = "" if d is None or r is d else f"{(r['P33'] - d['P33']) / abs(d['P33']):+.1e}"
+        dk = "" if d is None or r is d else f" ({100 * (r['krylov'] / d['krylov'] - 1):+.0f} %)"
+        out.append(f"| {r['n']}^3 | {r['variant']} | {r['newton']} | {r['krylov']}{dk} | {r['kpn']:.0f} "
+                   f"({r['kpn_worst']:.0f}) | {' / '.join(map(str, r['krylov_inc']))} | {r['cpu']:.1f} ({r['wall']:.1f}) "
+                   f"| {r['P33']:.6f} | {rel} | {_fmt_ritz(r['worst_solve'])} |")
+    return "\n".join(out)
+
+
+def report(head=""):
+    rows = load_rows()
+    parts = [head.rstrip() + "\n"] if head else []
+    for load, contrast, title in (("compress", 7.94e7, "SC 20 %, 8e7 (rigid bodies), F33 = 0.8 in 4 increments"),
+                                  ("rest", 7.94e7, "SC 20 %, 8e7 (rigid bodies), F33 = 0.98 in 1 increment (at rest)"),
+                                  ("compress", 10.0, "SC 20 %, 1e1 (full system), F33 = 0.8 in 4 increments"),
+                                  ("rest", 10.0, "SC 20 %, 1e1 (full system), F33 = 0.98 in 1 increment")):
+        if any(r["load"] == load and r["contrast"] == contrast for r in rows.values()):
+            parts.append(f"## {title}\n\n{table(rows, load, contrast)}\n")
+    return "\n".join(parts)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--grids", default="16,24,32")
+    ap.add_argument("--variants", default="default")
+    ap.add_argument("--load", default="compress", choices=("compress", "rest"))
+    ap.add_argument("--contrast", type=float, default=7.94e7)
+    ap.add_argument("--report-only", action="store_true", help="only print the tables of the JSON file")
+    a = ap.parse_args(argv)
+    if a.report_only:
+        print(report())
+        return 0
+    for variant in a.variants.split(","):  # compiles (or loads) each path's kernels outside the timed solves
+        run(8, variant, "compress" if "tangent" in variant else "rest", a.contrast)
+    for n in (int(v) for v in a.grids.split(",")):
+        for variant in a.variants.split(","):
+            r = run(n, variant, a.load, a.contrast)
+            save(r)
+            print(f"{n}^3 {variant:9s} {a.load} {a.contrast:g} (rigid {r['rigid']}): {r['newton']} Newton, "
+                  f"{r['krylov']} Krylov ({r['kpn']:.0f}/Newton, worst increment {r['kpn_worst']:.0f}; "
+                  f"{r['krylov_inc']}), {r['cpu']:.1f} s CPU ({r['wall']:.1f} s wall), P33 {r['P33']:.9e}, "
+                  f"Ritz {_fmt_ritz(r['worst_solve'])}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
