@@ -218,8 +218,9 @@ class Krylov:
                                 "the bound may grow up to krylov_growth * max_krylov")
     pressure_block: str = _opt("diagonal", _Choice("diagonal", "spectral"), False,
                                "pressure block of the preconditioner")
-    reference_medium: str = _opt("isotropic", _Choice("isotropic", "tangent"), False,
-                                 "reference medium of the displacement block")
+    reference_medium: str = _opt("auto", _Choice("auto", "isotropic", "tangent"), False,
+                                 "reference medium of the displacement block; 'auto': 'tangent' with rigid "
+                                 "particles, else 'isotropic'")
     particle_split: bool = _opt(False, _Flag(), False,
                                 "precondition stiff particles' rigid motion apart from their deformation")
 

@@ -86,7 +86,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           max_krylov=2000, max_cutbacks=6, threads=None, fft_backend="auto", planner=None,
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
-          pressure_block="diagonal", reference_medium="isotropic", max_wall_time=None, particle_split=False,
+          pressure_block="diagonal", reference_medium="auto", max_wall_time=None, particle_split=False,
           pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
@@ -157,11 +157,14 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         voxel. They agree except on the Q1-P0 spurious pressure modes, which "spectral" weights up to
         100x; at finite strain those modes couple weakly and the diagonal block needs about half the
         Krylov iterations (SC 20 %, 20 % compression; bench/DEFORMED_KRYLOV.md), and no more at F = I.
-    reference_medium : "isotropic" (default) | "tangent"
+    reference_medium : "auto" (default) | "isotropic" | "tangent"
         Reference medium of the displacement block: the matrix's rest tangent, or the tangent of the
         softest phase averaged at the start of every increment (exact for a homogeneously deformed
-        cell; on particle lattices it did not help, see bench/DEFORMED_KRYLOV.md). Mechanics only:
-        ignored under a field.
+        cell). "auto": "tangent" where the particles are rigid bodies (``rigid_particles``; SC 20 %,
+        8e7, F33 = 0.8 in 4 increments: 25 / 32 / 28 % fewer Krylov iterations than "isotropic" at
+        16^3 / 24^3 / 32^3, the same at rest; bench/studies/RIGID_KNOBS.md), "isotropic" elsewhere (on the full system the
+        bulk-averaged tangent misfits the gaps further, bench/DEFORMED_KRYLOV.md);
+        ``Result.info["reference_medium"]`` says which. Mechanics only: ignored under a field.
     particle_split : bool (default False)
         ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
@@ -271,6 +274,8 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
 
     problem = build_cell_problem(phase, size, materials, options, magnetic=has_field)
     grid, model, precond, magnetic = problem.grid, problem.model, problem.precond, problem.magnetic
+    if reference_medium == "auto":  # the deformed matrix's tangent pays where the particles are rigid bodies
+        reference_medium = "tangent" if problem.bodies is not None else "isotropic"
     sigma0 = model.scale
     opts = NewtonOptions(tol=nopt.tol, tol_J=nopt.tol_J, max_newton=nopt.max_newton, max_krylov=kopt.max_krylov,
                          coupling=nopt.coupling, krylov_growth=kopt.krylov_growth)
@@ -286,6 +291,8 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
         "rigid_particles": problem.bodies is not None,
+        "penalty": problem.model.penalty,
+        "reference_medium": reference_medium,
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
         "coarse_pressure": False,

@@ -1,0 +1,69 @@
+"""Krylov iteration bounds of the default solver on near-rigid particles under large compression.
+
+SC 20 %, the paper's matrix without its viscous branch, particles 7.94e7 x its modulus (exact rigid
+bodies, ``rigid_particles="auto"``), F33: 1 -> 0.8 in 4 increments, lateral faces stress free, one
+thread. The default reference medium there (``reference_medium="auto"``: the deformed matrix's
+tangent, refreshed at every increment, where the particles are rigid bodies) needs a quarter fewer
+MINRES iterations than the isotropic rest tangent (bench/studies/RIGID_KNOBS.md); the bounds below
+are the counts measured at this commit plus ~10 %, so a change that makes the method slower fails
+here, and the reference medium must not move the answer beyond the Newton tolerances.
+"""
+import warnings
+
+import pytest
+
+import fftmre
+from fftmre import Material, Step
+
+MATRIX = fftmre.paper_materials()[0].with_(mu_v=0.0)
+CONTRAST = 7.94e7
+N = 12
+#: (Newton, Krylov) bounds at 12^3 with the defaults: F33 = 0.8 in 4 increments (measured 17 / 943;
+#: the isotropic reference 17 / 1233) and F33 = 0.98 in one (3 / 103; isotropic 3 / 104)
+COMPRESSION_BOUND = (19, 1040)
+REST_BOUND = (3, 115)
+
+
+def _solve(F33, increments, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rve = fftmre.lattice("sc", 0.2, N)
+        step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, F33]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                    increments=increments)
+        return fftmre.solve(rve, [MATRIX, Material(mu=CONTRAST * MATRIX.mu)], step, threads=1, **kw)
+
+
+@pytest.fixture(scope="module")
+def compressed():
+    return _solve(0.8, 4)
+
+
+def test_default_reference_with_rigid_particles(compressed):
+    assert compressed.info["rigid_particles"] and compressed.info["reference_medium"] == "tangent"
+
+
+def test_default_reference_without_rigid_particles():
+    res = _solve(0.98, 1, rigid_particles=False, max_newton=1, tol=1.0, tol_J=1.0)
+    assert not res.info["rigid_particles"] and res.info["reference_medium"] == "isotropic"
+
+
+def test_compression_krylov_bound(compressed):
+    newton, krylov = int(compressed.newton_iterations.sum()), int(compressed.krylov_iterations.sum())
+    assert newton <= COMPRESSION_BOUND[0] and krylov <= COMPRESSION_BOUND[1], (newton, krylov)
+
+
+def test_rest_krylov_bound():
+    res = _solve(0.98, 1)
+    newton, krylov = int(res.newton_iterations.sum()), int(res.krylov_iterations.sum())
+    assert newton <= REST_BOUND[0] and krylov <= REST_BOUND[1], (newton, krylov)
+
+
+def test_isotropic_reference_is_slower_and_solves_the_same_problem(compressed):
+    old = _solve(0.8, 4, reference_medium="isotropic")
+    assert old.info["reference_medium"] == "isotropic"
+    # the tangent reference needs at most 0.85 of the isotropic one's iterations (measured 0.76)
+    assert compressed.krylov_iterations.sum() <= 0.85 * old.krylov_iterations.sum()
+    # the same discrete problem: the load's stress and the lateral stretch agree to the Newton
+    # tolerances (measured 3e-9 relative in P33; the shear reactions P31, P32 are round-off, ~1e-2 Pa)
+    assert compressed.P[-1][2, 2] == pytest.approx(old.P[-1][2, 2], rel=1e-6)
+    assert compressed.F[-1][0, 0] == pytest.approx(old.F[-1][0, 0], rel=1e-8)
