@@ -170,12 +170,15 @@ times, which are what a quiet machine's wall time would be. `default` is the sol
 (penalty 50, isotropic reference, diagonal pressure block); every other row changes one knob from it.
 Commands:
 
-    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default,pen10
+    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default,pen10,tangent
     python -m bench.studies.rigid_knobs --grids 16 --variants spectral,spectral3,fp15,ktol1,pen200,pen3,pen1,pen10_tangent
-    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants tangent
     python -m bench.studies.rigid_knobs --grids 24 --variants pen10_tangent
     python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default,pen10,pen5,tangent --load rest
     python -m bench.studies.rigid_knobs --grids 16 --variants default@tight,pen10_tangent@tight,pen10@tight,tangent@tight
+    python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default --contrast 10
+
+(spectral4, fp15 and ktol1 beyond 16^3 and pen10_tangent at 32^3 were left out for time: 32^3 runs took
+15-30 min of wall time on the loaded machine.)
 
 ## Conclusion
 
@@ -196,7 +199,7 @@ Commands:
    grid-independent count needs a pressure space without the band (a stable pressure discretization
    or a coarse space for the band), not a knob.
 2. **The knobs** (Krylov relative to default on the same grid, compressed):
-   - `reference_medium="tangent"`: -25 % / -32 % / TANGENT32 at 16^3 / 24^3 / 32^3, the same answer
+   - `reference_medium="tangent"`: -25 % / -32 % / -28 % at 16^3 / 24^3 / 32^3, the same answer
      (16^3 with tol 1e-11, tol_J 1e-10: P33 -3584.835324 against -3584.835325, 3e-10; at the default
      tolerances the answer itself is only fixed to ~1e-6: default and default@tight differ by 9e-7);
      at rest it is the isotropic reference (F = I at the start of the increment).
@@ -218,8 +221,13 @@ Commands:
    the particles are rigid bodies and the isotropic one elsewhere (on the full system the tangent
    misfits the gaps further, bench/DEFORMED_KRYLOV.md). tests/test_krylov_bounds.py bounds its
    12^3 counts (943 Krylov against 1233 isotropic).
-4. **Target not met.** 32^3 with the new default: TANGENT32ROW; the target asks <= 200 per Newton with
-   a largest/smallest-grid ratio <= 1.3. The paper case (32^3, 20 increments) was not rerun (the
+4. **Target not met.** With the new default 97 / 156 / 258 Krylov per Newton step at 16^3 / 24^3 /
+   32^3 (32^3: 19 Newton, 4903 Krylov, worst increment 364 per Newton step, 75.9 s CPU, P33 1.8e-8
+   from the default's); the target asks <= 200 at 16^3, 32^3 and 64^3 with a largest/smallest ratio
+   <= 1.3 (here 2.7 from 16^3 to 32^3). Penalty 10 with it: 66 / 110 at 16^3 / 24^3 (32^3 not run;
+   penalty 10 alone 227 there), still growing like the pressure band. At contrast 1e1 (the full system, the rows below)
+   the count grows too: 65 / 104 per Newton step at 16^3 / 24^3, so the growth is not the
+   particles' stiffness. The paper case (32^3, 20 increments) was not rerun (the
    machine's load would have made it take over an hour).
 """
 
