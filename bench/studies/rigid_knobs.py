@@ -200,14 +200,14 @@ Commands:
    or a coarse space for the band), not a knob.
 2. **The knobs** (Krylov relative to default on the same grid, compressed):
    - `reference_medium="tangent"`: -25 % / -32 % / -28 % at 16^3 / 24^3 / 32^3, the same answer
-     (16^3 with tol 1e-11, tol_J 1e-10: P33 -3584.835324 against -3584.835325, 3e-10; at the default
+     (16^3 with tol 1e-11, tol_J 1e-10: P33 -3584.835324 against -3584.835325, 7e-11; at the default
      tolerances the answer itself is only fixed to ~1e-6: default and default@tight differ by 9e-7);
      at rest it is the isotropic reference (F = I at the start of the increment).
    - `penalty` 10: -50 % / -46 % / -40 %, at rest -23 % / -15 % / -14 %; with the tangent reference
      -58 % / -55 % (16^3 / 24^3). Penalty 3 and 5 are no better, 1 worse (-26 %), 200 triples the count.
      **It is not answer-neutral with the pressure filter on**: the filter leaves the plane-checkerboard
      part of Jbar - 1 to the augmentation term alone, so gamma sets it. In this compression P33 agrees
-     to 3e-10 (16^3, tight tolerances), but SC 20 %, 8^3, contrast 1e6, 10 % shear in one increment
+     to 3e-11 (16^3, tight tolerances), but SC 20 %, 8^3, contrast 1e6, 10 % shear in one increment
      gives P13 171.45790 Pa at penalty 50 and 171.44353 at 10 (-8.4e-5; the full system alike: 171.45722
      and 171.44286), and with `pressure_filter=False` 172.0333065 and 172.0333067 (1e-9). Hence not a
      default here, and `Newton.penalty`'s changes_answer=False in fftmre/options.py holds only without
@@ -225,10 +225,15 @@ Commands:
    32^3 (32^3: 19 Newton, 4903 Krylov, worst increment 364 per Newton step, 75.9 s CPU, P33 1.8e-8
    from the default's); the target asks <= 200 at 16^3, 32^3 and 64^3 with a largest/smallest ratio
    <= 1.3 (here 2.7 from 16^3 to 32^3). Penalty 10 with it: 66 / 110 at 16^3 / 24^3 (32^3 not run;
-   penalty 10 alone 227 there), still growing like the pressure band. At contrast 1e1 (the full system, the rows below)
-   the count grows too: 65 / 104 per Newton step at 16^3 / 24^3, so the growth is not the
+   penalty 10 alone 227 there), still growing like the pressure band. At contrast 1e1 (the full
+   system, the rows below) the count grows too: 65 / 104 per Newton step at 16^3 / 24^3, so the growth is not the
    particles' stiffness. The paper case (32^3, 20 increments) was not rerun (the
    machine's load would have made it take over an hour).
+5. **The quick hard cases with the new default** (8^3 / 12^3, 20 % compression in 4 increments, 8e7;
+   `python -m bench.hard_cases --quick --cases contrast8e7_sc_20,contrast8e7_bcc_20,contrast8e7_fcc_20
+   --cap 300 --threads 1`, written to a scratch JSON, not to bench/results/hard_cases.json): SC 20 %
+   18 Newton / 643 Krylov (bench/STABILITY.md: 18 / 809), BCC 20 % 14 / 572 (15 / 746), FCC 20 %
+   14 / 587 (15 / 728); final P33 within 1.6e-7, 1.6e-7, 2.3e-7 of those rows.
 """
 
 
