@@ -162,9 +162,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         softest phase averaged at the start of every increment (exact for a homogeneously deformed
         cell). "auto": "tangent" where the particles are rigid bodies (``rigid_particles``; SC 20 %,
         8e7, F33 = 0.8 in 4 increments: 25 / 32 / 28 % fewer Krylov iterations than "isotropic" at
-        16^3 / 24^3 / 32^3, the same at rest; bench/studies/RIGID_KNOBS.md), "isotropic" elsewhere (on the full system the
-        bulk-averaged tangent misfits the gaps further, bench/DEFORMED_KRYLOV.md);
-        ``Result.info["reference_medium"]`` says which. Mechanics only: ignored under a field.
+        16^3 / 24^3 / 32^3, the same at rest; bench/studies/RIGID_KNOBS.md), "isotropic" elsewhere
+        (on the full system the bulk-averaged tangent misfits the gaps further,
+        bench/DEFORMED_KRYLOV.md); ``Result.info["reference_medium"]`` says which. Mechanics only: ignored under a field.
     particle_split : bool (default False)
         ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
