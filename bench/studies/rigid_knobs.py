@@ -227,8 +227,13 @@ Commands:
    <= 1.3 (here 2.7 from 16^3 to 32^3). Penalty 10 with it: 66 / 110 at 16^3 / 24^3 (32^3 not run;
    penalty 10 alone 227 there), still growing like the pressure band. At contrast 1e1 (the full
    system, the rows below) the count grows too: 65 / 104 per Newton step at 16^3 / 24^3, so the growth is not the
-   particles' stiffness. The paper case (32^3, 20 increments) was not rerun (the
-   machine's load would have made it take over an hour).
+   particles' stiffness. The paper case (32^3, the paper's viscous matrix, 20 increments to F33 = 0.8;
+   `NUMBA_NUM_THREADS=1 python -m bench.hard_cases --size paper --cases contrast8e7_sc_20 --cap 1900
+   --threads 1`, to a scratch JSON): 67 Newton, 13507 Krylov (bench/studies/RIGID_PARTICLES.md with
+   the isotropic reference: 68 / 20651, -35 %), 3 Newton steps in every increment, Krylov per
+   increment 279 at the first, 704 at the 12th; 537 s wall at load ~9 (40 ms per Krylov iteration
+   against the 17 ms of the earlier 356 s run: the machine, not the method); final P33 -2488.097075
+   Pa, -6.4e-7 from that run's. Against the target (<= 12000 Krylov, <= 120 s): not met.
 5. **The quick hard cases with the new default** (8^3 / 12^3, 20 % compression in 4 increments, 8e7;
    `python -m bench.hard_cases --quick --cases contrast8e7_sc_20,contrast8e7_bcc_20,contrast8e7_fcc_20
    --cap 300 --threads 1`, written to a scratch JSON, not to bench/results/hard_cases.json): SC 20 %
