@@ -226,8 +226,9 @@ Commands:
    from the default's); the target asks <= 200 at 16^3, 32^3 and 64^3 with a largest/smallest ratio
    <= 1.3 (here 2.7 from 16^3 to 32^3). Penalty 10 with it: 66 / 110 at 16^3 / 24^3 (32^3 not run;
    penalty 10 alone 227 there), still growing like the pressure band. At contrast 1e1 (the full
-   system, the rows below) the count grows too: 65 / 104 per Newton step at 16^3 / 24^3, so the growth is not the
-   particles' stiffness. The paper case (32^3, the paper's viscous matrix, 20 increments to F33 = 0.8;
+   system, the rows below) the count grows alike: 65 / 104 / 170 per Newton step at 16^3 / 24^3 /
+   32^3 (x2.6 from 16^3 to 32^3; largest |theta| 26-30 at every grid), so the growth is not the
+   particles' stiffness; with the new default 8e7 costs 1.5x the 1e1 count at 16^3 and at 32^3. The paper case (32^3, the paper's viscous matrix, 20 increments to F33 = 0.8;
    `NUMBA_NUM_THREADS=1 python -m bench.hard_cases --size paper --cases contrast8e7_sc_20 --cap 1900
    --threads 1`, to a scratch JSON): 67 Newton, 13507 Krylov (bench/studies/RIGID_PARTICLES.md with
    the isotropic reference: 68 / 20651, -35 %), 3 Newton steps in every increment, Krylov per
