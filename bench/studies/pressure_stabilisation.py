@@ -54,10 +54,11 @@ from bench.studies import eigen_scaling as es
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(os.path.dirname(HERE), "results", "pressure_stabilisation.json")
 REPORT = os.path.join(HERE, "PRESSURE_STABILISATION.md")
-PARTS = ("symbols", "counts", "accuracy")
+PARTS = ("symbols", "check", "counts", "accuracy")
 DELTAS = (0.0, 1e-3, 1e-2, 1e-1, 1.0)
 SYMBOL_N = (16, 32, 64, 128)
 SYMBOL_F33 = (1.0, 0.8)
+CONCLUSION: list = []  # the report's conclusion (filled from the measured tables)
 MU = 1.0  # the matrix modulus in the solver's units (fftmre scales stresses by it)
 
 
@@ -289,26 +290,88 @@ def macro_spectra(S, S0, n, deltas, pdiag):
     return {key: acc.stats(n) for key, acc in out.items()}
 
 
-def run_symbols(sizes, log=print):
+def run_symbols(sizes, log=print, save=None, prev=None, macro_max=128):
+    """Both terms' spectra per (F33, n), cheapest first; ``save(out)`` after each (the 128^3 macro
+    pencils take minutes); rows already in ``prev`` are kept."""
     S0, _ = es.stencil(es.homogeneous_problem(8, 1.0))
-    out = {"global": {}, "macro": {}, "pdiag": {}}
+    out = prev or {}
+    for k in ("global", "macro"):
+        out.setdefault(k, {})
+    pdiag = _pdiag_of(S0, 8)  # b^H K0^-1 b does not change with h (b ~ 1/h, K0 ~ 1/h^2)
+    out["pdiag"] = pdiag
     stencils = {1.0: S0}
     for F33 in SYMBOL_F33:
         if F33 not in stencils:
             stencils[F33], _ = es.stencil(es.homogeneous_problem(8, F33))
-    for F33, S8 in stencils.items():
-        for n in sizes:
-            S, Sr = es.rescale(S8, n / 8), es.rescale(S0, n / 8)
-            pdiag = _pdiag_of(S0, 8)  # b^H K0^-1 b does not change with h (b ~ 1/h, K0 ~ 1/h^2)
-            out["pdiag"][str(n)] = pdiag
-            t0 = time.process_time()
-            for key, st in global_spectra(S, Sr, n, DELTAS, pdiag).items():
-                out["global"].setdefault(f"{F33}/{key[0]:g}/{key[1]}", []).append(st)
-            t1 = time.process_time()
-            if True:
-                for key, st in macro_spectra(S, Sr, n, DELTAS, pdiag).items():
-                    out["macro"].setdefault(f"{F33}/{key[0]:g}/{key[1]}", []).append(st)
-            log(f"symbols F33={F33} n={n}: global {t1 - t0:.0f} s, macro {time.process_time() - t1:.0f} s CPU")
+
+    def have(kind, F33, n):
+        return any(st["n"] == n for key, rows in out[kind].items() if key.startswith(f"{F33}/") for st in rows)
+
+    jobs = sorted([(n, kind, F33) for n in sizes for kind in ("global", "macro") for F33 in stencils
+                   if not (kind == "macro" and n > macro_max)], key=lambda j: (j[0] * (8 if j[1] == "macro" else 1), j[2]))
+    for n, kind, F33 in jobs:
+        if have(kind, F33, n):
+            continue
+        S, Sr = es.rescale(stencils[F33], n / 8), es.rescale(S0, n / 8)
+        t0 = time.process_time()
+        res = (global_spectra if kind == "global" else macro_spectra)(S, Sr, n, DELTAS, pdiag)
+        for key, st in res.items():
+            rows = out[kind].setdefault(f"{F33}/{key[0]:g}/{key[1]}", [])
+            rows[:] = sorted([r for r in rows if r["n"] != n] + [st], key=lambda r: r["n"])
+        log(f"symbols {kind} F33={F33} n={n}: {time.process_time() - t0:.0f} s CPU; "
+            + ", ".join(f"{k[0]:g}/{k[1]} {v['min_abs']:.2e}" for k, v in res.items()))
+        if save:
+            save(out)
+    return out
+
+
+def check_dense(n=4, delta=1e-2, log=print):
+    """The symbol spectra against the dense spectrum of M A on the real homogeneous operator
+    (eigen_scaling.homogeneous_problem, no filter) with the term added to its pressure rows, for each
+    term and pressure block: max difference of the sorted nonzero theta."""
+    pb = es.homogeneous_problem(n, 1.0, pressure_filter=False)
+    S0, _ = es.stencil(es.homogeneous_problem(8, 1.0))
+    Sr = es.rescale(S0, n / 8)
+    pdiag = _pdiag_of(S0, 8)
+    s = pb.slices
+    shape = (n, n, n)
+    k = es._wavenumbers(n)
+    g = jump_symbol(k[:, None, None], k[None, :, None], k[None, None, :])
+    out = {"n": n, "delta": delta}
+    E = np.eye(pb.size)
+    for macro in (False, True):
+        w = face_weights(np.ones(shape, bool), macro=macro)
+
+        def A(v):
+            y = pb.apply(v)
+            y[s[1]] -= delta / MU * jump_apply(w, v[s[1]].reshape(shape)).ravel()
+            return y
+
+        def M(r, blk):
+            z = pb.apply_preconditioner(r)
+            rp = r[s[1]].reshape(shape)
+            if blk == "fft":
+                z[s[1]] = np.fft.ifftn(np.fft.fftn(rp) / (1.0 / pdiag + delta / MU * g)).real.ravel()
+            elif blk == "local":
+                Gd = np.array([jump_apply(w, e.reshape(shape)).ravel() for e in np.eye(pb.nv)]).T
+                z[s[1]] = np.linalg.solve(np.eye(pb.nv) / pdiag + delta / MU * Gd, rp.ravel())
+            if blk != "diag":
+                z[s[1]] -= z[s[1]].mean()  # the gauge, as the solver's block
+            return z
+        Ad = np.array([A(E[:, j]) for j in range(pb.size)]).T
+        res = (macro_spectra if macro else global_spectra)(es.rescale(S0, n / 8), Sr, n, (delta,), pdiag)
+        for blk in ("diag", "local" if macro else "fft"):
+            Md = np.array([M(E[:, j], blk) for j in range(pb.size)]).T
+            th = np.linalg.eigvals(Md @ Ad).real
+            th = np.sort(th[np.abs(th) > 1e-8])
+            st = res[(delta, blk)]
+            neg, pos = th[th < 0], th[th > 0]
+            iv = [neg.min(), neg.max(), pos.min(), pos.max()]
+            key = f"{'macro' if macro else 'global'}/{blk}"
+            out[key] = {"modes_dense": int(th.size), "modes_symbol": st["modes"],
+                        "max_interval_diff": float(np.max(np.abs(np.array(iv) - np.array(st["intervals"])))),
+                        "min_abs_diff": float(abs(np.abs(th).min() - st["min_abs"]))}
+            log(f"check {key}: {out[key]}")
     return out
 
 
@@ -578,7 +641,7 @@ def write_report(data):
          "Generated by `python -m bench.studies.pressure_stabilisation` (bench/studies/pressure_stabilisation.py) "
          "from bench/results/pressure_stabilisation.json (one thread). The term and the preconditioner blocks are "
          "defined in the module docstring; delta is in units of h^2 / mu (mu the matrix modulus).", ""]
-    concl = data.get("conclusion")
+    concl = data.get("conclusion") or CONCLUSION
     if concl:
         L += ["## Conclusion", ""] + concl + [""]
     sym = data.get("symbols")
@@ -587,29 +650,46 @@ def write_report(data):
               "Command: `python -m bench.studies.pressure_stabilisation --parts symbols`. theta: eigenvalues of "
               "M^1/2 A M^1/2 over all wave vectors (k = 0 out); 'null' = exact null modes of the divergence symbol "
               "(plane checkerboards, delta = 0 only). bound: two-interval MINRES bound for 1e-6.", ""]
+        chk = data.get("check")
+        if chk:
+            L += [f"Check (`--parts check`): the dense spectrum of M A of the real homogeneous operator with the term "
+                  f"added to its pressure rows, {chk['n']}^3, delta = {chk['delta']:g}, against the symbols: "
+                  + "; ".join(f"{k}: {v['modes_dense']} / {v['modes_symbol']} modes, intervals within "
+                              f"{v['max_interval_diff']:.1e}" for k, v in chk.items() if isinstance(v, dict))
+                  + ". (By hand on 8^3, delta = 1e-2 and 1, diag block: the same intervals to 1e-13.)", ""]
         for kind, title in (("global", "global jump term (every matrix-matrix face)"),
                             ("macro", "Kechkar-Silvester macro-voxel term (faces inside 2x2x2 blocks)")):
             rows = sym.get(kind, {})
             if not rows:
                 continue
             L += [f"### 1{'a' if kind == 'global' else 'b'}. {title}", "",
-                  "| F33 | delta | p block | n | min abs(theta) | below 1e-2 | below 1e-3 | null | negative interval | "
-                  "positive interval | bound |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-            for key in sorted(rows, key=lambda s: (-float(s.split('/')[0]), float(s.split('/')[1]), s.split('/')[2])):
-                F33, d, blk = key.split("/")
-                for st in rows[key]:
-                    iv = st["intervals"]
-                    L.append(f"| {F33} | {d} | {blk} | {st['n']} | {st['min_abs']:.3e} | {st['below_1e-2']} | "
-                             f"{st['below_1e-3']} | {st.get('exact_null', 0)} | [{iv[0]:.3g}, {iv[1]:.3g}] | "
-                             f"[{iv[2]:.3g}, {iv[3]:.3g}] | {st['minres_bound_1e-6']} |")
+                  "Per cell: min abs(theta) / modes below 1e-2 / MINRES bound; then the negative (pressure) interval "
+                  "and the positive one at the largest n.", ""]
+            for F33 in sorted({k.split("/")[0] for k in rows}, key=lambda v: -float(v)):
+                keys = sorted([k for k in rows if k.split("/")[0] == F33],
+                              key=lambda k: (float(k.split("/")[1]), k.split("/")[2]))
+                ns = sorted({st["n"] for k in keys for st in rows[k]})
+                L += [f"F33 = {F33}:", "", "| delta | p block | " + " | ".join(f"n = {n}" for n in ns)
+                      + " | intervals (largest n) |", "|---|---|" + "---|" * (len(ns) + 1)]
+                for k in keys:
+                    by = {st["n"]: st for st in rows[k]}
+                    cells = [f"{by[n]['min_abs']:.2e} / {by[n]['below_1e-2']} / {by[n]['minres_bound_1e-6']}"
+                             if n in by else "-" for n in ns]
+                    iv = by[max(by)]["intervals"]
+                    L.append(f"| {k.split('/')[1]} | {k.split('/')[2]} | " + " | ".join(cells)
+                             + f" | [{iv[0]:.3g}, {iv[1]:.3g}] u [{iv[2]:.3g}, {iv[3]:.3g}] |")
+                L.append("")
             L.append("")
     cnt = data.get("counts")
     if cnt:
         L += ["## 2. MINRES on the real systems (SC 20 %, contrast 7.94e7, rigid bodies)", "",
               "Command: `python -m bench.studies.pressure_stabilisation --parts counts --grids 12,16,24,32`. The first "
               "Newton system of a 2 % compression from rest and from the converged F33 = 0.9 state (the same "
-              "right-hand side b for every variant: the operator changes, not the load), MINRES (passes in the "
-              "Newton metric B0, as newton_solve's _solve_in_metric) to the solver's first-step target / to 1e-7. "
+              "right-hand side b for every variant: the operator changes, not the load), MINRES (minres_to_targets: "
+              "the Paige-Saunders recursion, true residual checked every 5 iterations in the Newton metric B0) to "
+              "the solver's first-step target / to 1e-7 (absolute, rigid_coarse._targets); counts are multiples of 5. "
+              "For global/0/diag (the solver's own set-up) fftmre.solver.krylov.minres to the first target gives "
+              "solver_first in the JSON. "
               "'diag': the solver's metric B0 (diagonal pressure block + pressure filter), 'diag_nofilter' the same "
               "without the filter, 'fft' / 'local' the stabilised pressure block, no filter.", ""]
         keys = sorted({k for r in cnt.values() for k in r["runs"]},
@@ -645,7 +725,7 @@ def write_report(data):
               "Command: `python -m bench.studies.pressure_stabilisation --parts accuracy --grids 8,12,16,24,32`. "
               "E = P33 / E33 of one Newton step of 0.2 % uniaxial compression from rest (lateral faces stress free; "
               "3 mu_eff), MINRES to 1e-10 relative; E_inf: Richardson extrapolation of the unstabilised values "
-              "(least squares E_inf + c n^-q over n >= 12, q fitted; q = 1 beside it). Relative errors against E_inf.", ""]
+              "(least squares E_inf + c n^-q over n >= 12, q fitted; q = 1 beside it; the voxelised sphere's volume fraction changes with n, so E(n) is not monotone and E_inf is rough). shift: E(delta) / E(0) - 1 on the same grid, the accuracy cost of the term itself.", ""]
         for c, macro in sorted({(r["contrast"], bool(r.get("macro"))) for r in acc.values()}):
             rows = sorted([r for r in acc.values() if r["contrast"] == c and bool(r.get("macro")) == macro],
                           key=lambda r: r["n"])
@@ -657,13 +737,18 @@ def write_report(data):
                   + (" (rigid bodies)" if rows[0]["rigid"] else " (full system)"), ""]
             if ex:
                 L += [f"E_inf = {ex['E_inf']:.5f} (q = {ex['q']:.2f}); with q = 1: {ex['E_inf_q1']:.5f}", ""]
-            L += ["| n | " + " | ".join(f"E (delta={d})" for d in ds) + " | " +
-                  " | ".join(f"err (delta={d})" for d in ds) + " |", "|---|" + "---|" * (2 * len(ds))]
+            base = {r["n"]: r["E"].get("0") for r in acc.values() if r["contrast"] == c and not r.get("macro")}
+            L += ["| n | E (delta=0) | err vs E_inf | " + " | ".join(f"E (delta={d})" for d in ds if d != "0") + " | "
+                  + " | ".join(f"shift (delta={d})" for d in ds if d != "0") + " |",
+                  "|---|---|---|" + "---|" * (2 * len([d for d in ds if d != "0"]))]
             for r in rows:
-                E = [r["E"].get(d) for d in ds]
-                errs = [(e / ex["E_inf"] - 1.0) if (ex and e is not None) else None for e in E]
-                L.append(f"| {r['n']} | " + " | ".join("-" if e is None else f"{e:.5f}" for e in E) + " | "
-                         + " | ".join("-" if e is None else f"{e:+.2e}" for e in errs) + " |")
+                e0 = base.get(r["n"])
+                E = [r["E"].get(d) for d in ds if d != "0"]
+                sh = [(e / e0 - 1.0) if (e0 and e is not None) else None for e in E]
+                err0 = f"{e0 / ex['E_inf'] - 1.0:+.2e}" if (ex and e0) else "-"
+                L.append(f"| {r['n']} | {'-' if e0 is None else f'{e0:.5f}'} | {err0} | "
+                         + " | ".join("-" if e is None else f"{e:.5f}" for e in E) + " | "
+                         + " | ".join("-" if e is None else f"{e:+.2e}" for e in sh) + " |")
             L.append("")
     write_markdown(L, REPORT, data.get("_meta"))
 
@@ -678,6 +763,7 @@ def main(argv=None):
     ap.add_argument("--contrasts", default="1e2,7.94e7", help="accuracy: contrasts")
     ap.add_argument("--which", default="rest,deformed", help="counts: rest, deformed")
     ap.add_argument("--maxiter", type=int, default=3000)
+    ap.add_argument("--macro-max", type=int, default=128, help="symbols: largest grid of the macro pencils")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
     parts = [p for p in a.parts.split(",") if p]
@@ -703,7 +789,10 @@ def main(argv=None):
 
     if not a.report_only:
         if "symbols" in parts:
-            save("symbols", run_symbols(grids or SYMBOL_N, log), merge=False)
+            run_symbols(grids or SYMBOL_N, log, save=lambda out: save("symbols", out, merge=False),
+                        prev=data.get("symbols"), macro_max=a.macro_max)
+        if "check" in parts:
+            save("check", check_dense(grids[0] if grids else 4, log=log), merge=False)
         if "counts" in parts:
             for which in a.which.split(","):
                 for n in grids or (12, 16, 24):
