@@ -54,11 +54,77 @@ from bench.studies import eigen_scaling as es
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(os.path.dirname(HERE), "results", "pressure_stabilisation.json")
 REPORT = os.path.join(HERE, "PRESSURE_STABILISATION.md")
-PARTS = ("symbols", "check", "counts", "accuracy")
+PARTS = ("symbols", "check", "counts", "lanczos", "accuracy")
 DELTAS = (0.0, 1e-3, 1e-2, 1e-1, 1.0)
 SYMBOL_N = (16, 32, 64, 128)
 SYMBOL_F33 = (1.0, 0.8)
-CONCLUSION: list = []  # the report's conclusion (filled from the measured tables)
+CONCLUSION = [
+    "Measured on SC 20 % at contrast 7.94e7 with the particles as exact rigid bodies (fftmre's default there), "
+    "12^3-32^3, and on the homogeneous matrix by symbols up to 128^3. delta is in units of h^2 / mu; with the "
+    "augmented Lagrangian gamma = 50 mu the pressure Schur block is ~1/(gamma + 4/3 mu) = 0.0195 / mu, so "
+    "delta = 1e-2 puts the jump term at ~0.4-0.6 x that scale at the Nyquist wave numbers.",
+    "",
+    "1. **The term removes the Q1-P0 pressure band completely, already at delta = 1e-3, if the pressure "
+    "block of the preconditioner carries it.** Homogeneous symbols (1a, 1b): min abs(theta) at F = I goes from "
+    "0.14 / 0.012 / 8e-4 / 5e-5 (16 / 32 / 64 / 128) to a grid-independent 0.29 (delta 1e-3) and 0.62 "
+    "(1e-2, global, FFT block; the macro-voxel term with its 8 x 8 local block: 0.17 and 0.61), no eigenvalue "
+    "below 1e-2 at any n, MINRES bound 19-26 at every n (514 / 2048 without the term at 64 / 128). The "
+    "exact null modes (plane checkerboards) are gone too. With the solver's diagonal pressure block instead, "
+    "the low end is equally flat but the negative interval grows to -(1 + 616 delta) (global) / "
+    "-(1 + 308 delta) (macro): delta >= 1e-2 then costs more than it gains (bound 57-539; real counts 2a: "
+    "225 at 32^3 for global 1e-2 diag, 625 for 0.1 diag). At F33 = 0.8 the stabilised low end is 0.29-0.39 at "
+    "every n and the bound (57-75) is set by the positive interval [0.39, 4.1], the F = I reference's misfit "
+    "of the compressed matrix, not by the pressures.",
+    "2. **At rest the count becomes flat: ratio 32/16 = 1.27** (tight target 1e-7: 75 / 85 / 95 at 16 / 24 / "
+    "32, against 90 / 150 / 225 without the term, ratio 2.50) for the global term at delta = 1e-2 with the FFT "
+    "pressure block; the macro term reaches 1.27 at delta = 0.1 (75 / 85 / 95) and 1.36 at 1e-2 (70 / 85 / 95). "
+    "delta = 1e-3 is too weak on the real cell (1.47; in the symbols it sufficed - the heterogeneous pressure "
+    "field near the particles needs more). At the solver's own first-step target the count was already "
+    "nearly flat (35 / 45 / 50 without, 35 / 40 / 45 with). Lanczos from b (2c): without the term the "
+    "smallest values MINRES meets are pressure modes (-0.094 / -0.082 at 16 / 24, pressure share 0.92-0.93); "
+    "with it the pressure modes sit at -0.51 to -0.53 at 16 and 24 (global 1e-2) and -0.56 (macro 1e-2).",
+    "3. **At F33 = 0.9 the term halves the count but it still grows: ratio 32/16 = 1.69** (global 1e-2, FFT "
+    "block: 180 / 255 / 305 at 16 / 24 / 32; macro 1e-2 local: 175 / 245 / 300, 1.71; without: 210 / 410 / "
+    "735, 3.50). The remaining growth is not in the pressures: the smallest eigenvalues MINRES meets are then "
+    "displacement modes (pressure share 0.00-0.02) at 0.232 / 0.148 / 0.113 (16 / 24 / 32, ~n^-1), while the "
+    "pressure modes stay at -0.52. The homogeneous compressed cell has no such mode (symbol low end 0.38 at "
+    "every n, F33 = 0.8), so it belongs to the deformed heterogeneous cell - the matrix between compressed "
+    "particles (the gaps along the load axis) and the F = I reference's misfit of the deformed tangent: the "
+    "finite-strain / gap effect, which the reference-medium refresh (literature Q1) or recycling (Q2) target, "
+    "not the pressure space.",
+    "4. **Accuracy cost: small, O(h), and in the direction of grid convergence.** Linear step (section 3): the "
+    "effective modulus falls by 0.26 % (contrast 1e2) / 0.34 % (7.94e7) at 32^3 with the global term at "
+    "delta = 1e-2 (macro: 0.18 % / 0.24 %; delta = 1e-3: 0.08-0.11 %; delta = 0.1: 0.6-0.75 %, macro "
+    "0.27-0.36 %), and the shift decays ~1/n (global 1e-2, 7.94e7: 8.8e-3 at 12^3, 4.6e-3 at 24^3, 3.4e-3 "
+    "at 32^3). The unstabilised Q1-P0 moduli themselves fall with the grid (8.82 / 8.02 / 7.26 / 7.06 at "
+    "12 / 16 / 24 / 32, 7.94e7), the term moves them the same way, and the grid error at 32^3 (+3.8 % to "
+    "E_inf = 6.80 with the fitted order 2.4, +22 % to 5.78 with order 1: the voxelised sphere makes the "
+    "extrapolation uncertain) is 10-60 x the stabilisation's shift. The macro term costs about 2/3 of the "
+    "global one at the same delta.",
+    "",
+    "**What adopting it would take** (no package change here):",
+    "",
+    "- Residual: the constraint rows become -(J_v - 1) - (delta / mu_m) (G p)_v, G the face-jump Laplacian on "
+    "the faces between two matrix (kept) voxels - with rigid bodies exactly the kept pressures' faces, the "
+    "dropped ones need nothing. The term is linear in p, so the tangent is A plus a constant block (what "
+    "this study's wrapper adds); it derives from the saddle function with -(delta / 2 mu) sum_f [p]_f^2. "
+    "J - 1 is then no longer zero at the solution (it equals -(delta/mu) G p), so the convergence test on "
+    "|J - 1| (tol_J) must test this row instead, and the augmented-Lagrangian stress gamma (J - 1) cof F acts "
+    "at the solution (consistently, it is in the tangent).",
+    "- Preconditioner: MechanicalPreconditioner's pressure block must include the term - the diagonal block "
+    "is counter-productive from delta = 1e-2. Global: 1 / (1/pdiag + (delta/mu) g(k)), one FFT pair of the "
+    "scalar pressure field per application (the u block takes three); exact for a uniform pdiag, i.e. with "
+    "rigid bodies (only matrix pressures kept); below RIGID_MIN_RATIO the particle voxels' pdiag differs and "
+    "the FFT block is only approximate. Macro: the 8 x 8 block inverse of (1/pdiag) I + (delta/mu) G_macro "
+    "per macro-voxel (local, exact for any per-voxel pdiag, needs even n); this study applies it by a "
+    "16-step CG, a package would precompute the blocks.",
+    "- Pressure filter: with delta > 0 the plane checkerboards are no null modes (both terms penalise them), "
+    "so the filter must be off: it would keep the Krylov space off modes that carry part of the stabilised "
+    "solution. Counts with and without it are the same (diag vs diag_nofilter in 2a/2b), so nothing is lost.",
+    "- Choice of delta: 1e-2 (global, FFT block) is the smallest value that made the rest count flat; it "
+    "costs ~0.3 % of the modulus at 32^3. The term does not remove the deformed-cell growth (3.), so it is "
+    "needed for grid independence but not sufficient.",
+]
 MU = 1.0  # the matrix modulus in the solver's units (fftmre scales stresses by it)
 
 
@@ -531,7 +597,7 @@ def minres_to_targets(A, b, M, N, targets, maxiter, every=5):
     return met, x
 
 
-def count_case(n, contrast, which, deltas, maxiter=3000, log=print):
+def count_case(n, contrast, which, deltas, maxiter=3000, log=print, blocks=None):
     """MINRES counts of one Newton system on the rigid space per (delta, weights, preconditioner)."""
     from bench.studies import rigid_coarse as rc
     from fftmre.solver.increment import _solve_in_metric
@@ -552,6 +618,8 @@ def count_case(n, contrast, which, deltas, maxiter=3000, log=print):
             A, Ms = stabilised_rigid(pb, d, macro)
             for name, M in Ms.items():
                 key = f"{'macro' if macro else 'global'}/{d:g}/{name}"
+                if blocks and d > 0 and name not in blocks:
+                    continue
                 t0 = time.process_time()
                 met, _ = minres_to_targets(A, b, M, N, [first, tight], maxiter)
                 cpu = time.process_time() - t0
@@ -564,6 +632,41 @@ def count_case(n, contrast, which, deltas, maxiter=3000, log=print):
                 log(f"counts {n}^3 {which} {key}: {r['first']['iterations']} / {r['tight']['iterations']}"
                     f"{'' if r['tight']['converged'] else ' (tight not conv.)'} ({r['tight']['cpu']:.0f} s)")
     return row
+
+
+def lanczos_case(n, contrast, which, variants, steps=300, log=print):
+    """The smallest harmonic Ritz values of the (stabilised) rigid-space operator by eigen_scaling's
+    Lanczos process (M-inner product, full reorthogonalization, started from the Newton right-hand
+    side b, so the values MINRES meets on it), and the pressure share of their vectors' M-norm."""
+    from bench.studies import rigid_coarse as rc
+    state = rc.deformed_state("sc", n, contrast, log) if which == "deformed" else None
+    pb, R = _rigid_problem(n, contrast, state)
+    jump = np.zeros((3, 3))
+    jump[2, 2] = rc.JUMP
+    b, _ = rigid_rhs(pb, R, jump)
+    sl = pb.bodies.sl
+    out = {"n": n, "which": which, "steps": steps, "runs": {}}
+    for d, macro, blk in variants:
+        A, Ms = stabilised_rigid(pb, d, macro)
+        M = Ms[blk]
+        t0 = time.process_time()
+        al, be, V, Z = es.lanczos(A, M, b, steps)
+        th, Y, res = es.ritz_pairs(al, be, harmonic=True)
+        small = []
+        for i in np.argsort(np.abs(th)):
+            if res[i] > 0.1 * abs(th[i]):
+                continue  # not converged
+            y = Y[:, i]
+            x, z = y @ V[:y.size], y @ Z[:y.size]
+            tot = float(x @ z)
+            small.append({"theta": float(th[i]), "residual": float(res[i]),
+                          "p_share": float(x[sl[2]] @ z[sl[2]]) / tot if tot > 0 else math.nan})
+            if len(small) >= 6:
+                break
+        key = f"{'macro' if macro else 'global'}/{d:g}/{blk}"
+        out["runs"][key] = {"smallest": small, "max_abs": float(np.abs(th).max()), "cpu": time.process_time() - t0}
+        log(f"lanczos {n}^3 {which} {key}: " + ", ".join(f"{m['theta']:.3e} (p {m['p_share']:.2f})" for m in small))
+    return out
 
 
 # ------------------------------------------------------------------ part 3: accuracy (linear step)
@@ -719,6 +822,21 @@ def write_report(data):
                 L.append(f"| {k} | " + " | ".join(cells) + f" | {ratio} |")
             L.append("")
         L += ["'*': not converged within the cap.", ""]
+    lz = data.get("lanczos")
+    if lz:
+        L += ["### 2c. The smallest eigenvalues MINRES meets (Lanczos from b)", "",
+              "Command: `python -m bench.studies.pressure_stabilisation --parts lanczos --grids 16,24`. 300 steps of "
+              "eigen_scaling.lanczos started from the right-hand side of 2a/2b; the smallest converged harmonic "
+              "Ritz values (residual <= 0.1 abs(theta)) with the pressure share of their vectors' M-norm; max abs(theta): "
+              "the largest harmonic Ritz value, converged or not (no projection of M's null space here: the 1e4 "
+              "values at rest are round-off, not eigenvalues). The 32^3 row: `lanczos_case(32, 7.94e7, 'deformed', "
+              "[(1e-2, False, 'fft')])`.", "",
+              "| grid | state | term / delta / M | smallest theta (pressure share) | max abs(theta) |", "|---|---|---|---|---|"]
+        for key, r in sorted(lz.items(), key=lambda kv: (kv[1]["which"], kv[1]["n"])):
+            for k, q in r["runs"].items():
+                L.append(f"| {r['n']}^3 | {r['which']} | {k} | " + ", ".join(
+                    f"{m['theta']:.3f} ({m['p_share']:.2f})" for m in q["smallest"][:5]) + f" | {q['max_abs']:.3g} |")
+        L.append("")
     acc = data.get("accuracy")
     if acc:
         L += ["## 3. Accuracy: effective modulus of the linear step", "",
@@ -763,6 +881,8 @@ def main(argv=None):
     ap.add_argument("--contrasts", default="1e2,7.94e7", help="accuracy: contrasts")
     ap.add_argument("--which", default="rest,deformed", help="counts: rest, deformed")
     ap.add_argument("--maxiter", type=int, default=3000)
+    ap.add_argument("--blocks", default="", help="counts: only these preconditioners for delta > 0 (diag, fft, local, "
+                    "diag_nofilter)")
     ap.add_argument("--macro-max", type=int, default=128, help="symbols: largest grid of the macro pencils")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
@@ -796,8 +916,15 @@ def main(argv=None):
         if "counts" in parts:
             for which in a.which.split(","):
                 for n in grids or (12, 16, 24):
-                    r = count_case(n, 7.94e7, which, deltas or [0.0, 1e-3, 1e-2], a.maxiter, log)
+                    r = count_case(n, 7.94e7, which, deltas or [0.0, 1e-3, 1e-2], a.maxiter, log,
+                                   blocks=[b for b in a.blocks.split(",") if b])
                     save("counts", {f"{n}/{which}": r})
+        if "lanczos" in parts:
+            for which in a.which.split(","):
+                for n in grids or (16, 24):
+                    r = lanczos_case(n, 7.94e7, which, [(0.0, False, "diag"), (1e-2, False, "fft"),
+                                                        (1e-2, True, "local")], log=log)
+                    save("lanczos", {f"{n}/{which}": r})
         if "accuracy" in parts:
             for c in [float(x) for x in a.contrasts.split(",")]:
                 for n in grids or (8, 12, 16, 24):
