@@ -68,12 +68,13 @@ CONCLUSION = [
     "block of the preconditioner carries it.** Homogeneous symbols (1a, 1b): min abs(theta) at F = I goes from "
     "0.14 / 0.012 / 8e-4 / 5e-5 (16 / 32 / 64 / 128) to a grid-independent 0.29 (delta 1e-3) and 0.62 "
     "(1e-2, global, FFT block; the macro-voxel term with its 8 x 8 local block: 0.17 and 0.61), no eigenvalue "
-    "below 1e-2 at any n, MINRES bound 19-26 at every n (514 / 2048 without the term at 64 / 128). The "
+    "below 1e-2 at any n, MINRES bound 18-35 at every n (514 / 2048 without the term at 64 / 128). The "
     "exact null modes (plane checkerboards) are gone too. With the solver's diagonal pressure block instead, "
-    "the low end is equally flat but the negative interval grows to -(1 + 616 delta) (global) / "
-    "-(1 + 308 delta) (macro): delta >= 1e-2 then costs more than it gains (bound 57-539; real counts 2a: "
+    "the low end is equally flat but the negative interval reaches about -616 delta (global) / "
+    "-308 delta (macro): delta >= 1e-2 then costs more than it gains (bound 55-539; real counts 2a: "
     "225 at 32^3 for global 1e-2 diag, 625 for 0.1 diag). At F33 = 0.8 the stabilised low end is 0.29-0.39 at "
-    "every n and the bound (57-75) is set by the positive interval [0.39, 4.1], the F = I reference's misfit "
+    "every n and the bound (47-98 with the matching blocks) is set by the positive interval [0.39, 4.1], the "
+    "F = I reference's misfit "
     "of the compressed matrix, not by the pressures.",
     "2. **At rest the count becomes flat: ratio 32/16 = 1.27** (tight target 1e-7: 75 / 85 / 95 at 16 / 24 / "
     "32, against 90 / 150 / 225 without the term, ratio 2.50) for the global term at delta = 1e-2 with the FFT "
@@ -99,7 +100,8 @@ CONCLUSION = [
     "at 32^3). The unstabilised Q1-P0 moduli themselves fall with the grid (8.82 / 8.02 / 7.26 / 7.06 at "
     "12 / 16 / 24 / 32, 7.94e7), the term moves them the same way, and the grid error at 32^3 (+3.8 % to "
     "E_inf = 6.80 with the fitted order 2.4, +22 % to 5.78 with order 1: the voxelised sphere makes the "
-    "extrapolation uncertain) is 10-60 x the stabilisation's shift. The macro term costs about 2/3 of the "
+    "extrapolation uncertain; contrast 1e2: +3.2 % / +18 %) is 10-70 x the stabilisation's shift. The macro "
+    "term costs about 2/3 of the "
     "global one at the same delta.",
     "",
     "**What adopting it would take** (no package change here):",
@@ -786,7 +788,9 @@ def write_report(data):
     cnt = data.get("counts")
     if cnt:
         L += ["## 2. MINRES on the real systems (SC 20 %, contrast 7.94e7, rigid bodies)", "",
-              "Command: `python -m bench.studies.pressure_stabilisation --parts counts --grids 12,16,24,32`. The first "
+              "Command: `python -m bench.studies.pressure_stabilisation --parts counts --grids 12,16,24,32 --deltas "
+              "0,1e-3,1e-2,1e-1` (the 32^3 row at F33 = 0.9: `--grids 32 --which deformed --deltas 0,1e-3,1e-2 "
+              "--blocks fft,local`). The first "
               "Newton system of a 2 % compression from rest and from the converged F33 = 0.9 state (the same "
               "right-hand side b for every variant: the operator changes, not the load), MINRES (minres_to_targets: "
               "the Paige-Saunders recursion, true residual checked every 5 iterations in the Newton metric B0) to "
