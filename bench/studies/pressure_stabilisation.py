@@ -44,7 +44,6 @@ import math
 import os
 import sys
 import time
-import warnings
 
 import numpy as np
 
@@ -164,18 +163,6 @@ def jump_symbol(k1, k2, k3):
 
 # ------------------------------------------------------------------ part 1: symbols
 
-def _stats(theta, n, extra=None):
-    a = np.abs(theta)
-    neg, pos = theta[theta < 0], theta[theta > 0]
-    iv = [float(neg.min()) if neg.size else 0.0, float(neg.max()) if neg.size else 0.0,
-          float(pos.min()) if pos.size else 0.0, float(pos.max()) if pos.size else 0.0]
-    st = {"n": n, "modes": int(theta.size), "min_abs": float(a.min()), "max_abs": float(a.max()),
-          "below_1e-2": int(np.sum(a < 1e-2)), "below_1e-3": int(np.sum(a < 1e-3)),
-          "below_1e-4": int(np.sum(a < 1e-4)), "intervals": iv, "minres_bound_1e-6": es.minres_bound(iv, 1e-6)}
-    st.update(extra or {})
-    return st
-
-
 class Acc:
     """Streaming statistics of a spectrum (the 128^3 spectra are not kept)."""
 
@@ -281,12 +268,10 @@ def macro_pressure_matrix(k1, k2, k3):
         Sa = np.zeros(shp + (2, 2), complex)
         Sa[..., 0, 0], Sa[..., 0, 1], Sa[..., 1, 0], Sa[..., 1, 1] = c, -1j * s, 1j * s, -c
         Ga = I2 - Sa
-        mats = [I2, I2, I2]
         # kron over the three alias bits (axis 0 the slowest), Ga on bit a
         left = np.eye(2 ** a)
         right = np.eye(2 ** (2 - a))
         G += np.einsum("ij,...kl,mn->...ikmjln", left, Ga, right).reshape(shp + (8, 8))
-        del mats
     return G
 
 
@@ -602,7 +587,6 @@ def minres_to_targets(A, b, M, N, targets, maxiter, every=5):
 def count_case(n, contrast, which, deltas, maxiter=3000, log=print, blocks=None):
     """MINRES counts of one Newton system on the rigid space per (delta, weights, preconditioner)."""
     from bench.studies import rigid_coarse as rc
-    from fftmre.solver.increment import _solve_in_metric
     from fftmre.solver.krylov import minres
     state = rc.deformed_state("sc", n, contrast, log) if which == "deformed" else None
     pb, R = _rigid_problem(n, contrast, state)
