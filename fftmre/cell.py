@@ -49,7 +49,7 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
     if grid.backend == "pyfftw":
         grid.prepare(*SCHEMES[form.discretization].fft_components)  # the components its preconditioners transform
     disc = make_discretization(form.discretization, grid)
-    beta = options.newton.penalty
+    beta = options.formulation.penalty
     model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,
                            viscous_update=form.viscous_update)
     if model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation

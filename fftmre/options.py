@@ -193,6 +193,9 @@ class Formulation:
                                    "take Q1-P0's spurious pressure modes out of the constraint")
     rigid_particles: object = _opt("auto", _Choice("auto", True, False), True,
                                    "stiff particles as exact rigid bodies (their strain, ~1/contrast, dropped)")
+    penalty: float = _opt(50.0, _Number(0, open_low=True), True,
+                          "augmentation modulus / shear modulus: conditions the saddle point; with the pressure "
+                          "filter it also sets the plane-checkerboard part of J - 1 (~1e-4 of the stress)")
 
 
 @dataclass(frozen=True)
@@ -203,8 +206,6 @@ class Newton:
     tol_J: float = _opt(1e-6, _Number(0, open_low=True), False, "tolerance of max |J - 1| in incompressible voxels")
     max_newton: int = _opt(30, _Number(1, integer=True), False, "Newton iterations per increment attempt")
     max_cutbacks: int = _opt(6, _Number(0, integer=True), False, "halvings of an increment before the solve stops")
-    penalty: float = _opt(50.0, _Number(0, open_low=True), False,
-                          "augmentation modulus / shear modulus: conditions the saddle point, J = 1 either way")
     coupling: str = _opt("monolithic", _Choice("monolithic", "staggered"), False,
                          "under a field: one coupled Newton solve, or alternating mechanical / magnetic steps")
 

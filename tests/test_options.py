@@ -181,14 +181,14 @@ def test_scene_digest_and_ensemble_fingerprint_follow_the_flag(name):
 
 
 def test_a_control_option_leaves_the_solution_to_within_the_tolerance():
-    """What the table calls a control (preconditioner, augmentation, Krylov bounds) reaches the same
+    """What the table calls a control (preconditioner, reference medium, Krylov bounds) reaches the same
     solution of the same problem; a formulation option (the scheme) changes it by far more."""
     rve = fftmre.lattice("sc", 0.2, 6)
     kw = dict(tol=1e-9, threads=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ref = fftmre.solve(rve, MATERIALS, STEPS, **kw).P[-1][2, 2]
-        for name, value in (("penalty", 10.0), ("pressure_block", "spectral"), ("reference_medium", "tangent"),
+        for name, value in (("pressure_block", "spectral"), ("reference_medium", "tangent"),
                             ("krylov_growth", 1.0), ("max_krylov", 300), ("max_newton", 60)):
             assert not OPTIONS[name].changes_answer
             P = fftmre.solve(rve, MATERIALS, STEPS, **kw, **{name: value}).P[-1][2, 2]

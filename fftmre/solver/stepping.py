@@ -122,8 +122,12 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         max_krylov 400 and a fixed bound, converges with it and krylov_growth 4. 1: a fixed bound.
     penalty : float
         Augmented-Lagrangian modulus of the incompressibility constraint over the phase's shear
-        modulus. It does not change the converged answer (J = 1 is imposed exactly by the
-        pressure); it conditions the saddle-point system.
+        modulus. It conditions the saddle-point system. Where the pressure is imposed in every
+        voxel it does not change the converged answer; with the pressure filter (``"auto"`` on
+        even grids of an all-incompressible cell) the plane checkerboards of J - 1, which no
+        filtered pressure controls, are held by the augmentation term alone, so the answer moves
+        with it at ~1e-4 (SC 20 %, 8^3, 10 % shear: P13 -8.4e-5 relative from 50 to 10,
+        bench/studies/RIGID_KNOBS.md); hence it counts as a physical setting in scene digests.
     max_cutbacks : int
         How many times an increment may be halved before the solve stops.
     max_wall_time : float or None
