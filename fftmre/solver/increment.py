@@ -1035,11 +1035,12 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
         Jmin_seen = None
         # rigid bodies: always the finite rotation, which keeps them exactly rigid
         rotate = opts.rotation_update or bodies is not None
-        fits = problem.rigid.rotations(u0, Fbar, du, dFbar) if problem.rigid is not None and rotate else None
+        rigid = bodies.rigid if bodies is not None else problem.rigid  # the bodies may join clusters
+        fits = rigid.rotations(u0, Fbar, du, dFbar) if rigid is not None and rotate else None
         for _ in range(opts.line_search + 1):
             u_try = u0 + alpha * du
             if fits is not None:
-                u_try += problem.rigid.correction(fits, alpha, problem.zu)
+                u_try += rigid.correction(fits, alpha, problem.zu)
             p_try = p0 + alpha * dx[s[1]] if problem.has_p else p0
             F_try = Fbar + alpha * dFbar
             if magnetic:

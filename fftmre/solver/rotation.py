@@ -104,15 +104,74 @@ def _unwrapped_regions(stiff, counter):
         yield coords[grp] + offs[labs[grp]]
 
 
+def _join_shared(regions, n, counter, merge):
+    """The regions' node sets (unwrapped integer corners), those sharing a node joined into one when
+    ``merge``: two particles closer than a voxel share a voxel corner (an edge or corner contact of
+    their voxels), and a node cannot move with two rigid bodies. Records in ``counter`` the shared
+    nodes, the sharing pairs and how many regions were absorbed; a join that meets a region's own
+    periodic image again (a loop of contacts around the cell) makes the result percolating.
+
+    Union-find over the regions, each with the image shift of its corners into its root's frame."""
+    K = len(regions)
+    if K < 2:
+        return regions
+    flat = np.concatenate([np.ravel_multi_index((c % n).T, tuple(n)) for c in regions])
+    rid = np.concatenate([np.full(len(c), k) for k, c in enumerate(regions)])
+    xyz = np.concatenate(regions)
+    order = np.argsort(flat, kind="stable")
+    f, rid, xyz = flat[order], rid[order], xyz[order]
+    dup = np.flatnonzero(f[1:] == f[:-1])  # entry dup and dup + 1 are one node in two regions
+    counter.shared_nodes = int(np.unique(f[dup]).size)
+    counter.merged_pairs = len({(int(min(a, b)), int(max(a, b))) for a, b in zip(rid[dup], rid[dup + 1])})
+    if not merge or not dup.size:
+        return regions
+    parent = np.arange(K)
+    shift = np.zeros((K, 3), np.int64)  # a region's corners + shift = its parent's frame
+    perc = np.zeros(K, bool)
+
+    def find(a):
+        s = np.zeros(3, np.int64)
+        while parent[a] != a:
+            s += shift[a]
+            a = parent[a]
+        return a, s
+
+    for i in dup:
+        ra, sa = find(int(rid[i]))
+        rb, sb = find(int(rid[i + 1]))
+        ya, yb = xyz[i] + sa, xyz[i + 1] + sb
+        if ra == rb:
+            perc[ra] |= bool(np.any(ya != yb))
+            continue
+        parent[rb] = ra
+        shift[rb] = ya - yb
+        perc[ra] |= perc[rb]
+    groups = {}
+    for k in range(K):
+        r, s = find(k)
+        groups.setdefault(int(r), []).append(regions[k] + s)
+    out = []
+    for r, members in groups.items():
+        if perc[r]:
+            counter.percolating += 1
+            continue
+        out.append(np.unique(np.concatenate(members), axis=0))
+    counter.merged = K - len(groups)
+    return out
+
+
 class RigidClusters:
     """Face-connected regions of stiff voxels, their nodes and unwrapped reference positions.
 
     phase_modulus: (n1, n2, n3) rest modulus per voxel (any consistent unit); h: voxel edges (m,
     any unit, only ratios matter). Nodes are the voxel corners (node (i, j, k) = corner (0, 0, 0)
-    of voxel (i, j, k), the Q1 convention of :mod:`fftmre.discretization.fe`).
+    of voxel (i, j, k), the Q1 convention of :mod:`fftmre.discretization.fe`). ``merge_shared``:
+    regions that share a node (voxels touching along an edge or at a corner: particles closer than a
+    voxel) become one cluster (the rigid bodies' clusters, :mod:`fftmre.discretization.fe.rigid_bodies`);
+    ``shared_nodes``, ``merged_pairs`` and ``merged`` count them either way.
     """
 
-    def __init__(self, phase_modulus, h, stiff_ratio=STIFF_RATIO):
+    def __init__(self, phase_modulus, h, stiff_ratio=STIFF_RATIO, merge_shared=False):
         mod = np.asarray(phase_modulus, float)
         self.shape = shape = mod.shape
         self.h = np.asarray(h, float)
@@ -121,14 +180,20 @@ class RigidClusters:
         self.stiff = stiff  # (n1, n2, n3) the voxels of the clusters' phases
         self.clusters = []  # (flat node indices, reference offsets from the centroid (n, 3))
         self.percolating = 0
+        self.shared_nodes = 0  # nodes on two or more face-connected regions (before any merge)
+        self.merged = 0  # face-connected regions absorbed into another by merge_shared
+        self.merged_pairs = 0  # pairs of regions sharing a node
         if not stiff.any() or stiff.all():
             return
+        regions = []
         for V in _unwrapped_regions(stiff, self):
             corners = (V[:, None, :] + _CORNERS[None, :, :]).reshape(-1, 3)
             lo = corners.min(axis=0)
             ext = corners.max(axis=0) - lo + 1
             code = np.unique(np.ravel_multi_index((corners - lo).T, ext))  # sorted like the coordinates
-            corners = np.stack(np.unravel_index(code, ext), axis=1) + lo
+            regions.append(np.stack(np.unravel_index(code, ext), axis=1) + lo)
+        regions = _join_shared(regions, np.array(shape), self, merge_shared)
+        for corners in regions:
             wrapped = corners % np.array(shape)
             flat = np.ravel_multi_index(wrapped.T, shape)
             if np.unique(flat).size != flat.size:  # a node met through two images: treat as percolating

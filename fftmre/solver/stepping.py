@@ -286,6 +286,12 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
         "rigid_particles": problem.bodies is not None,
+        # particles closer than a voxel: regions joined into one body at shared nodes, and the matrix
+        # voxels between two bodies whose incompressibility constraint is dropped (rigid_bodies.py)
+        "rigid_bodies": None if problem.bodies is None else {
+            "bodies": problem.bodies.n_bodies, "joined": problem.bodies.joined,
+            "joined_nodes": problem.bodies.joined_nodes,
+            "dropped_pressures": int(problem.bodies.between.sum()) if problem.has_p else 0},
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
         "coarse_pressure": False,

@@ -53,6 +53,25 @@ import numpy as np
 RIGID_MIN_RATIO = 1e6
 
 
+
+def _locking_voxels(on, inside):
+    """Matrix voxels whose J = 1 would lock the bodies (bool (n1, n2, n3)): those with all 8 corners
+    on bodies (``on``: node on a body) but not inside one (a gap under a voxel between two bodies:
+    J is a function of their relative motion), and those with 7 whose one free node is the free
+    corner of another such voxel (a node in a narrowing gap or a dimple: two or more J = 1
+    constraints on 3 displacements with the bodies). A 7-node voxel alone, at the inner corner of a
+    voxelised sphere's staircase, keeps its constraint."""
+    from . import corner_sum
+    n_on = corner_sum(on)
+    seven = n_on == 7
+    per_node = np.zeros(on.shape, np.int64)  # per free node: the 7-node voxels it is the free corner of
+    for o in ((a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)):  # node (i,j,k) = corner o of voxel - o
+        per_node += np.roll(seven, o, axis=(0, 1, 2))
+    per_node[on] = 0
+    crowded = corner_sum(per_node >= 2) > 0
+    return ((n_on == 8) & ~inside) | (seven & crowded)
+
+
 def _skew_apply(w, y):
     """w x y row by row: w (K, 3), y (K, 3)."""
     return np.cross(w, y)
@@ -72,6 +91,15 @@ class RigidBodies:
         g = pb.grid
         self.nn = nn = g.n_voxels
         rigid = pb.rigid
+        if rigid is not None and rigid.shared_nodes:
+            # particles closer than a voxel share voxel corners, and a node moves with one body only:
+            # the regions sharing a node become one body (welded, as the voxel model at 1e7-1e8 welds
+            # them through the node); the Newton update rotates these joined clusters
+            from ...solver.rotation import RigidClusters
+            rigid = RigidClusters(pb.model.ref_modulus.reshape(g.shape), g.voxel_size, merge_shared=True)
+        #: the clusters the bodies are made of (the problem's own, or those joined at shared nodes)
+        self.rigid = rigid
+        self.joined = rigid.merged if rigid is not None else 0
         clusters = rigid.clusters if rigid is not None else []
         self.n_bodies = len(clusters)
         if rigid is None:  # the problem keeps no clusters when all of them percolate: count those
@@ -82,7 +110,8 @@ class RigidBodies:
         owner = np.zeros(nn, np.int64)
         for flat, _ in clusters:
             owner[flat] += 1
-        self.shared_nodes = int(np.count_nonzero(owner > 1))
+        self.shared_nodes = int(np.count_nonzero(owner > 1))  # left after joining (none)
+        self.joined_nodes = rigid.shared_nodes if rigid is not None else 0  # nodes the joins met at
         label = np.full(nn, -1, np.int64)
         for c, (flat, _) in enumerate(clusters):
             label[flat] = c
@@ -99,7 +128,15 @@ class RigidBodies:
             inside &= np.roll(lab3, tuple(-v for v in o), axis=(0, 1, 2)) == lab3
         self.inside = inside.ravel()
         self.voxel_body = np.where(self.inside, lab3.ravel(), -1)
-        self.keep_p = np.flatnonzero(~self.inside) if pb.has_p else np.zeros(0, np.int64)
+        # matrix voxels with 7 or 8 of their corners on the bodies (a gap under a voxel, a one-voxel
+        # dimple): their J is set by the bodies' motion and at most one free node, and J = 1 there
+        # locks it (MINRES stalled on the paper's RVE at 32^3, 8e7: 14641 Krylov in 8 Newton steps
+        # with the 8-node ones and the 7-node ones on two bodies dropped, 1009 in 4 with all of these)
+        # while the continuum gap lets the matrix flow out: their incompressibility constraint
+        # (pressure unknown) is dropped
+        self.between = _locking_voxels(lab3 >= 0, inside).ravel()
+        self.free_J = self.inside | self.between  # voxels whose J the bodies set
+        self.keep_p = np.flatnonzero(~self.free_J) if pb.has_p else np.zeros(0, np.int64)
         # the pressure filter on the kept pressures only: the solver's own filter weighs its plane
         # checkerboards by 1/pdiag, i.e. by the particles' modulus, on the particle voxels, and
         # restricted to the kept voxels it is neither a projection nor consistent with its norm
@@ -109,7 +146,7 @@ class RigidBodies:
         if pb.pfilter is not None:
             from ...preconditioner import SpuriousPressureFilter
             excluded = pb.pfilter.m.ravel() == 0.0
-            self.pfilter = SpuriousPressureFilter(g.shape, exclude=excluded | self.inside)
+            self.pfilter = SpuriousPressureFilter(g.shape, exclude=excluded | self.free_J)
         mod = pb.model.ref_modulus
         soft = mod[mod > 0].min() if np.any(mod > 0) else 0.0
         stiff = rigid.stiff.ravel() if rigid is not None else np.zeros(nn, bool)
@@ -135,9 +172,8 @@ class RigidBodies:
                     "a spanning cluster), which must deform with Fbar and cannot be a rigid body")
         if not self.n_bodies:
             return "the cell has no particles stiffer than 100 x the matrix"
-        if self.shared_nodes:
-            return (f"{self.shared_nodes} nodes are shared by two particles (particles touching along an edge or "
-                    "a corner, closer than a voxel): draw them at least a voxel apart or refine the grid")
+        if self.shared_nodes:  # joined at construction: only a failed join leaves one
+            return f"{self.shared_nodes} nodes are shared by two particles after joining them"
         if auto and self.min_ratio < RIGID_MIN_RATIO:
             return f"the stiffest phases are only {self.min_ratio:.3g} x the matrix (rigid from {RIGID_MIN_RATIO:g})"
         if auto and not self.pb.has_p:
@@ -314,7 +350,7 @@ class RigidBodies:
         ej = 0.0
         if pb.has_constraint:
             e = pb.Jbar - 1.0
-            e[self.inside] = 0.0
+            e[self.free_J] = 0.0
             ej = float(np.abs(e[pb.inc]).max())
             pb.J_raw = ej
             if self.pfilter is not None:
