@@ -75,9 +75,9 @@ def counts(rve):
         between = locked & ((same < 0) | corner_sum(multi.reshape(shape)).astype(bool))
         out[key] = {"clusters": len(rc), "percolating": rc.percolating, "locked": int(locked.sum()),
                     "locked_between": int(between.sum())}
-        if merge:  # the pressures RigidBodies drops: 7 or 8 nodes on the bodies, not inside one
-            from fftmre.discretization.fe.rigid_bodies import FREE_J_NODES
-            out[key]["dropped_pressures"] = int(((corner_sum(lab >= 0) >= FREE_J_NODES) & (same < 0)).sum())
+        if merge:  # the pressures RigidBodies drops (RigidBodies.between)
+            from fftmre.discretization.fe.rigid_bodies import _locking_voxels
+            out[key]["dropped_pressures"] = int(_locking_voxels(lab >= 0, same >= 0).sum())
         if not merge:
             out["shared_nodes"], out["sharing_pairs"] = rc.shared_nodes, rc.merged_pairs
         else:
