@@ -247,9 +247,9 @@ def test_clear_errors():
         fftmre.solve(rve, mats, step, rigid_particles=True, particle_split=True)
     touching = np.zeros((8, 8, 8), np.int8)
     touching[1:3, 1:3, 1:5] = 1
-    touching[3:5, 3:5, 1:5] = 1  # face-separate, sharing the nodes of an edge
-    with pytest.raises(ValueError, match="shared by two particles"):
-        fftmre.solve(touching, mats, step, rigid_particles=True)
+    touching[3:5, 3:5, 1:5] = 1  # face-separate, sharing the nodes of an edge: joined into one body
+    res = fftmre.solve(touching, mats, step, rigid_particles=True)
+    assert res.info["rigid_bodies"]["bodies"] == 1 and res.info["rigid_bodies"]["joined_nodes"] == 5
 
 
 def test_scene_solver_table_takes_the_option(tmp_path):

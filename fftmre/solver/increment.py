@@ -131,7 +131,7 @@ class CellProblem:
 
         The discretization provides the space (its ``rigid_bodies`` factory,
         :mod:`fftmre.discretization.fe.rigid_bodies`). Raises ValueError for True where it cannot
-        apply: no such space, a magnetic field, the particle split, percolating or touching clusters."""
+        apply: no such space, a magnetic field, the particle split, percolating clusters."""
         if not (mode is True or mode is False or mode == "auto"):
             raise ValueError(f"rigid_particles must be 'auto', True or False, got {mode!r}")
         self.bodies, self.rigid_reason = None, None

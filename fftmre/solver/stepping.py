@@ -201,10 +201,13 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         distribution inside a rigid particle is not resolved), its pressure field there is that
         stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it with ``"fe"``, the mixed
         formulation, without a field and without ``particle_split=True``, when every stiff region is at least
-        RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
-        spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
-        did. True raises a ValueError where it cannot apply (another discretization, a magnetic
-        field: not supported yet, percolating or touching particles, ``particle_split=True``).
+        RIGID_MIN_RATIO = 1e6 x the matrix and none percolates through the cell (a laminate layer, a
+        spanning cluster); ``Result.info["rigid_particles"]`` says whether it did. Particles closer
+        than a voxel that share a node become one body, and the matrix voxels between bodies whose
+        J = 1 would lock them lose that constraint (docs/physics.md section 9.3; counts in
+        ``Result.info["rigid_bodies"]``, None without rigid particles). True raises a ValueError
+        where it cannot apply (another discretization, a magnetic field: not supported yet,
+        percolating particles, ``particle_split=True``).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 

@@ -42,6 +42,30 @@ SC 20 %, 2 % compression, relative change of dP33 / dFbar11 against the full sys
 contrast 1e2 7.5e-2 / 1.8e-8, 1e4 8.0e-4 / 1.9e-8, 7.9e7 1.8e-7 / 1.9e-8 at 12^3; at 10 %
 compression 9.2e-2, 1.1e-3, 1.3e-7). :data:`RIGID_MIN_RATIO` is where ``rigid_particles="auto"``
 engages.
+
+Particles closer than a voxel (the paper's random RVE, 20 spheres, c = 0.2, gaps >= 0.1 r: 0.43
+voxel at 32^3; bench/studies/SUBVOXEL_GAPS.md). Their voxels touch: at 32^3 the three draws keep 17-20
+face-connected regions of 20 particles, 15-37 nodes shared by two regions, 76-107 matrix voxels with
+all 8 nodes on particles. Two changes make the rigid space apply there:
+
+- regions that share a node are joined into one body (``RigidClusters(merge_shared=True)``; 10-15
+  bodies at 32^3, 14-19 at 64^3): a node moves with one body, and at 1e7-1e8 the voxel model welds
+  the two through the node anyway;
+- a matrix voxel not inside one body whose 8 nodes are all on bodies, or 7 of them with the free
+  node being the free corner of another such voxel (a node in a narrowing gap or a dimple), loses
+  its constraint J = 1 and pressure unknown (:func:`_locking_voxels`, ``between``; 89-146 voxels
+  at 32^3 and 51-124 at 64^3): its J is set by the bodies' relative motion and at most one free
+  node, and J = 1 there would constrain the bodies against each other, where the continuum gap
+  lets the matrix flow out. With the 8-node ones alone MINRES still stalls on the paper's RVE
+  (32^3, 8e7, 2 % compression: 2000 iterations without convergence at the second Newton step).
+
+``Result.info["rigid_bodies"]`` counts the bodies, the joined regions, their shared nodes and the
+dropped pressures. What it changes in the answer (5 spheres, c = 0.2, closest gap 0.98 voxel at
+12^3, contrast 1e4, 2 % compression, P33): at 12^3 the full system gives -218.1 Pa, the rigid
+bodies -173.0 (joined without dropping any pressure: -221.3): 5 locked voxels stiffen the full
+system by half; on the same spheres at 16^3 (gaps 1.3 voxels) the full system gives -141.98, the
+rigid bodies -142.03 (3.5e-4, 6 dropped pressures). The dropped constraints thus remove locking
+of the voxel model, which moves the answer towards the finer grid's, not away from it.
 """
 from __future__ import annotations
 
