@@ -84,7 +84,11 @@ def _locking_voxels(on, inside):
     J is a function of their relative motion), and those with 7 whose one free node is the free
     corner of another such voxel (a node in a narrowing gap or a dimple: two or more J = 1
     constraints on 3 displacements with the bodies). A 7-node voxel alone, at the inner corner of a
-    voxelised sphere's staircase, keeps its constraint."""
+    voxelised sphere's staircase, keeps its constraint. Measured on the paper's RVE at 32^3, 8e7,
+    2 % compression: the 8-node ones alone leave MINRES stalled (2000 iterations without
+    convergence), with the 7-node ones on two bodies 8 Newton steps and 14641 MINRES iterations,
+    with this set (146 voxels) 4 and 1481; every 7-node voxel (685) gives 4 and 1009 but moves
+    resolved cells' stress (2.3e-3 against 3.5e-4 on a draw with 1.3-voxel gaps)."""
     from . import corner_sum
     n_on = corner_sum(on)
     seven = n_on == 7
@@ -152,12 +156,10 @@ class RigidBodies:
             inside &= np.roll(lab3, tuple(-v for v in o), axis=(0, 1, 2)) == lab3
         self.inside = inside.ravel()
         self.voxel_body = np.where(self.inside, lab3.ravel(), -1)
-        # matrix voxels with 7 or 8 of their corners on the bodies (a gap under a voxel, a one-voxel
-        # dimple): their J is set by the bodies' motion and at most one free node, and J = 1 there
-        # locks it (MINRES stalled on the paper's RVE at 32^3, 8e7: 14641 Krylov in 8 Newton steps
-        # with the 8-node ones and the 7-node ones on two bodies dropped, 1009 in 4 with all of these)
-        # while the continuum gap lets the matrix flow out: their incompressibility constraint
-        # (pressure unknown) is dropped
+        # matrix voxels whose J the bodies' motion sets (a gap under a voxel): J = 1 there would lock
+        # the bodies against each other, where the continuum gap lets the matrix flow out, and MINRES
+        # stalls on it (the paper's RVE at 32^3, bench/studies/SUBVOXEL_GAPS.md): their
+        # incompressibility constraint (pressure unknown) is dropped
         self.between = _locking_voxels(lab3 >= 0, inside).ravel()
         self.free_J = self.inside | self.between  # voxels whose J the bodies set
         self.keep_p = np.flatnonzero(~self.free_J) if pb.has_p else np.zeros(0, np.int64)
