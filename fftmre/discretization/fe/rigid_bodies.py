@@ -64,7 +64,7 @@ dropped pressures. What it changes in the answer (5 spheres, c = 0.2, closest ga
 12^3, contrast 1e4, 2 % compression, P33): at 12^3 the full system gives -218.1 Pa, the rigid
 bodies -173.0 (joined without dropping any pressure: -221.3): 5 locked voxels stiffen the full
 system by half; on the same spheres at 16^3 (gaps 1.3 voxels) the full system gives -141.98, the
-rigid bodies -142.03 (3.5e-4, 6 dropped pressures). The dropped constraints thus remove locking
+rigid bodies -142.03 (3.5e-4, 6 dropped pressures; at contrast 1e6 the full system -142.20, 1.1e-3). The dropped constraints thus remove locking
 of the voxel model, which moves the answer towards the finer grid's, not away from it.
 """
 from __future__ import annotations
