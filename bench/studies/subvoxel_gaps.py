@@ -149,6 +149,8 @@ def solve(rve, contrast, mode, F33=0.98, increments=1, cap=900.0):
     row.update(rigid=res.info["rigid_particles"], rigid_bodies=res.info.get("rigid_bodies"),
                newton=int(np.sum(newton)), krylov=int(np.sum(krylov)),
                krylov_per_newton=float(np.sum(krylov) / max(np.sum(newton), 1)),
+               increments_done=len(res.P) - 1, cutbacks=int(np.sum(res.cutbacks)),
+               F33_reached=float(res.F[-1][2, 2]),
                P33=float(res.P[-1][2, 2]) if len(res.P) > 1 else None,
                F11=float(res.F[-1][0, 0]) if len(res.F) > 1 else None)
     return row
@@ -182,7 +184,8 @@ def cmd_bench(a):
     print(f"{a.grid}^3 seed {a.seed} {a.contrast:.3g} F33 {a.F33} in {a.increments}: {r['mode']} (rigid "
           f"{r['rigid']}, {r['rigid_bodies']}) converged {r['converged']}: {r['newton']} Newton, {r['krylov']} "
           f"Krylov ({r['krylov_per_newton']:.0f}/Newton), {r['wall']:.0f} s wall, {r['cpu']:.0f} s CPU, "
-          f"P33 {r['P33']}", flush=True)
+          f"{r['increments_done']} increments done ({r['cutbacks']} cutbacks, F33 {r['F33_reached']:.4f}), P33 {r['P33']}",
+          flush=True)
     _save([r], "bench")
 
 
