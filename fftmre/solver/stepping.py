@@ -209,10 +209,13 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         distribution inside a rigid particle is not resolved), its pressure field there is that
         stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it with ``"fe"``, the mixed
         formulation, without a field and without ``particle_split=True``, when every stiff region is at least
-        RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
-        spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
-        did. True raises a ValueError where it cannot apply (another discretization, a magnetic
-        field: not supported yet, percolating or touching particles, ``particle_split=True``).
+        RIGID_MIN_RATIO = 1e6 x the matrix and none percolates through the cell (a laminate layer, a
+        spanning cluster); ``Result.info["rigid_particles"]`` says whether it did. Particles closer
+        than a voxel that share a node become one body, and the matrix voxels between bodies whose
+        J = 1 would lock them lose that constraint (docs/physics.md section 9.3; counts in
+        ``Result.info["rigid_bodies"]``, None without rigid particles). True raises a ValueError
+        where it cannot apply (another discretization, a magnetic field: not supported yet,
+        percolating particles, ``particle_split=True``).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -298,6 +301,12 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         "rigid_particles": problem.bodies is not None,
         "penalty": problem.model.penalty,
         "reference_medium": reference_medium,
+        # particles closer than a voxel: regions joined into one body at shared nodes, and the matrix
+        # voxels between two bodies whose incompressibility constraint is dropped (rigid_bodies.py)
+        "rigid_bodies": None if problem.bodies is None else {
+            "bodies": problem.bodies.n_bodies, "joined": problem.bodies.joined,
+            "joined_nodes": problem.bodies.joined_nodes,
+            "dropped_pressures": int(problem.bodies.between.sum()) if problem.has_p else 0},
         "contact_increment": contact[0] if contact is not None else None,
         "krylov_cap": opts.krylov_cap,
         "coarse_pressure": False,

@@ -42,15 +42,64 @@ SC 20 %, 2 % compression, relative change of dP33 / dFbar11 against the full sys
 contrast 1e2 7.5e-2 / 1.8e-8, 1e4 8.0e-4 / 1.9e-8, 7.9e7 1.8e-7 / 1.9e-8 at 12^3; at 10 %
 compression 9.2e-2, 1.1e-3, 1.3e-7). :data:`RIGID_MIN_RATIO` is where ``rigid_particles="auto"``
 engages.
+
+Particles closer than a voxel (the paper's random RVE, 20 spheres, c = 0.2, gaps >= 0.1 r: 0.43
+voxel at 32^3; bench/studies/SUBVOXEL_GAPS.md). Their voxels touch: at 32^3 the three draws keep 17-20
+face-connected regions of 20 particles, 15-37 nodes shared by two regions, 76-107 matrix voxels with
+all 8 nodes on particles. Two changes make the rigid space apply there:
+
+- regions that share a node are joined into one body (``RigidClusters(merge_shared=True)``; 10-15
+  bodies at 32^3, 14-19 at 64^3): a node moves with one body, and at 1e7-1e8 the voxel model welds
+  the two through the node anyway;
+- a matrix voxel not inside one body whose 8 nodes are all on bodies, or 7 of them with the free
+  node being the free corner of another such voxel (a node in a narrowing gap or a dimple), loses
+  its constraint J = 1 and pressure unknown (:func:`_locking_voxels`, ``between``; 89-146 voxels
+  at 32^3 and 51-124 at 64^3): its J is set by the bodies' relative motion and at most one free
+  node, and J = 1 there would constrain the bodies against each other, where the continuum gap
+  lets the matrix flow out. With the 8-node ones alone MINRES still stalls on the paper's RVE
+  (32^3, 8e7, 2 % compression: 2000 iterations without convergence at the second Newton step).
+
+``Result.info["rigid_bodies"]`` counts the bodies, the joined regions, their shared nodes and the
+dropped pressures. What it changes in the answer (5 spheres, c = 0.2, closest gap 0.98 voxel at
+12^3, contrast 1e4, 2 % compression, P33): at 12^3 the full system gives -218.1 Pa, the rigid
+bodies -173.0 (joined without dropping any pressure: -221.3): 5 locked voxels stiffen the full
+system by half; on the same spheres at 16^3 (gaps 1.3 voxels) the full system gives -141.98, the
+rigid bodies -142.03 (3.5e-4, 6 dropped pressures; at contrast 1e6 the full system -142.20, 1.1e-3). The dropped constraints thus remove locking
+of the voxel model, which moves the answer towards the finer grid's, not away from it.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from .clusters import RigidClusters
+from .nodes import corner_sum
+
 #: ``rigid_particles="auto"`` makes particles rigid from this modulus ratio to the matrix on: the change
 #: of the average stress is about 8/ratio (7.5e-2 at 1e2, 8.0e-4 at 1e4, 1.8e-7 at 7.9e7 on one Newton
 #: step of SC 20 %; module docstring), so below 1e-5 from 1e6 on.
 RIGID_MIN_RATIO = 1e6
+
+
+
+def _locking_voxels(on, inside):
+    """Matrix voxels whose J = 1 would lock the bodies (bool (n1, n2, n3)): those with all 8 corners
+    on bodies (``on``: node on a body) but not inside one (a gap under a voxel between two bodies:
+    J is a function of their relative motion), and those with 7 whose one free node is the free
+    corner of another such voxel (a node in a narrowing gap or a dimple: two or more J = 1
+    constraints on 3 displacements with the bodies). A 7-node voxel alone, at the inner corner of a
+    voxelised sphere's staircase, keeps its constraint. Measured on the paper's RVE at 32^3, 8e7,
+    2 % compression: the 8-node ones alone leave MINRES stalled (2000 iterations without
+    convergence), with the 7-node ones on two bodies 8 Newton steps and 14641 MINRES iterations,
+    with this set (146 voxels) 4 and 1481; every 7-node voxel (685) gives 4 and 1009 but moves
+    resolved cells' stress (2.3e-3 against 3.5e-4 on a draw with 1.3-voxel gaps)."""
+    n_on = corner_sum(on)
+    seven = n_on == 7
+    per_node = np.zeros(on.shape, np.int64)  # per free node: the 7-node voxels it is the free corner of
+    for o in ((a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)):  # node (i,j,k) = corner o of voxel - o
+        per_node += np.roll(seven, o, axis=(0, 1, 2))
+    per_node[on] = 0
+    crowded = corner_sum(per_node >= 2) > 0
+    return ((n_on == 8) & ~inside) | (seven & crowded)
 
 
 def _skew_apply(w, y):
@@ -72,17 +121,25 @@ class RigidBodies:
         g = pb.grid
         self.nn = nn = g.n_voxels
         rigid = pb.rigid
+        if rigid is not None and rigid.shared_nodes:
+            # particles closer than a voxel share voxel corners, and a node moves with one body only:
+            # the regions sharing a node become one body (welded, as the voxel model at 1e7-1e8 welds
+            # them through the node); the Newton update rotates these joined clusters
+            rigid = RigidClusters(pb.model.ref_modulus.reshape(g.shape), g.voxel_size, merge_shared=True)
+        #: the clusters the bodies are made of (the problem's own, or those joined at shared nodes)
+        self.rigid = rigid
+        self.joined = rigid.merged if rigid is not None else 0
         clusters = rigid.clusters if rigid is not None else []
         self.n_bodies = len(clusters)
         if rigid is None:  # the problem keeps no clusters when all of them percolate: count those
-            from .clusters import RigidClusters
             self.percolating = RigidClusters(pb.model.ref_modulus.reshape(g.shape), g.voxel_size).percolating
         else:
             self.percolating = rigid.percolating
         owner = np.zeros(nn, np.int64)
         for flat, _ in clusters:
             owner[flat] += 1
-        self.shared_nodes = int(np.count_nonzero(owner > 1))
+        self.shared_nodes = int(np.count_nonzero(owner > 1))  # left after joining (none)
+        self.joined_nodes = rigid.shared_nodes if rigid is not None else 0  # nodes the joins met at
         label = np.full(nn, -1, np.int64)
         for c, (flat, _) in enumerate(clusters):
             label[flat] = c
@@ -99,7 +156,13 @@ class RigidBodies:
             inside &= np.roll(lab3, tuple(-v for v in o), axis=(0, 1, 2)) == lab3
         self.inside = inside.ravel()
         self.voxel_body = np.where(self.inside, lab3.ravel(), -1)
-        self.keep_p = np.flatnonzero(~self.inside) if pb.has_p else np.zeros(0, np.int64)
+        # matrix voxels whose J the bodies' motion sets (a gap under a voxel): J = 1 there would lock
+        # the bodies against each other, where the continuum gap lets the matrix flow out, and MINRES
+        # stalls on it (the paper's RVE at 32^3, bench/studies/SUBVOXEL_GAPS.md): their
+        # incompressibility constraint (pressure unknown) is dropped
+        self.between = _locking_voxels(lab3 >= 0, inside).ravel()
+        self.free_J = self.inside | self.between  # voxels whose J the bodies set
+        self.keep_p = np.flatnonzero(~self.free_J) if pb.has_p else np.zeros(0, np.int64)
         # the pressure filter on the kept pressures only: the solver's own filter weighs its plane
         # checkerboards by 1/pdiag, i.e. by the particles' modulus, on the particle voxels, and
         # restricted to the kept voxels it is neither a projection nor consistent with its norm
@@ -109,7 +172,7 @@ class RigidBodies:
         if pb.pfilter is not None:
             from .pressure_filter import SpuriousPressureFilter
             excluded = pb.pfilter.m.ravel() == 0.0
-            self.pfilter = SpuriousPressureFilter(g.shape, exclude=excluded | self.inside)
+            self.pfilter = SpuriousPressureFilter(g.shape, exclude=excluded | self.free_J)
         mod = pb.model.ref_modulus
         soft = mod[mod > 0].min() if np.any(mod > 0) else 0.0
         stiff = rigid.stiff.ravel() if rigid is not None else np.zeros(nn, bool)
@@ -135,9 +198,8 @@ class RigidBodies:
                     "a spanning cluster), which must deform with Fbar and cannot be a rigid body")
         if not self.n_bodies:
             return "the cell has no particles stiffer than 100 x the matrix"
-        if self.shared_nodes:
-            return (f"{self.shared_nodes} nodes are shared by two particles (particles touching along an edge or "
-                    "a corner, closer than a voxel): draw them at least a voxel apart or refine the grid")
+        if self.shared_nodes:  # joined at construction: only a failed join leaves one
+            return f"{self.shared_nodes} nodes are shared by two particles after joining them"
         if auto and self.min_ratio < RIGID_MIN_RATIO:
             return f"the stiffest phases are only {self.min_ratio:.3g} x the matrix (rigid from {RIGID_MIN_RATIO:g})"
         if auto and not self.pb.has_p:
@@ -314,7 +376,7 @@ class RigidBodies:
         ej = 0.0
         if pb.has_constraint:
             e = pb.Jbar - 1.0
-            e[self.inside] = 0.0
+            e[self.free_J] = 0.0
             ej = float(np.abs(e[pb.inc]).max())
             pb.J_raw = ej
             if self.pfilter is not None:
