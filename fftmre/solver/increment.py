@@ -131,7 +131,8 @@ class CellProblem:
 
         The discretization provides the space (its ``rigid_bodies`` factory,
         :mod:`fftmre.discretization.fe.rigid_bodies`). Raises ValueError for True where it cannot
-        apply: no such space, a magnetic field, the particle split, percolating or touching clusters."""
+        apply: no such space, the particle split, percolating or touching clusters. Under a field the
+        space is the identity on the magnetic unknowns (phi, free Hbar)."""
         if not (mode is True or mode is False or mode == "auto"):
             raise ValueError(f"rigid_particles must be 'auto', True or False, got {mode!r}")
         self.bodies, self.rigid_reason = None, None
@@ -141,8 +142,6 @@ class CellProblem:
         bodies = None
         if factory is None:
             why = f"the {self.disc.name!r} discretization has no rigid-body space (use discretization 'fe')"
-        elif self.has_phi:
-            why = "rigid particles under a magnetic field are not supported yet"
         elif self.split is not None:
             why = "the particle split (particle_split=True) and rigid particles exclude each other"
         else:
@@ -597,9 +596,14 @@ def _solve_in_metric(krylov, A, b, M, N, eta, maxiter, kw, passes=4, fallback=0.
 
 
 def _block_mask(problem, magnetic_block):
-    s = problem.slices
-    keep = np.zeros(problem.size, bool)
-    for k in ((3, 4) if magnetic_block else (0, 1, 2)):
+    """The unknowns of one block of the staggered coupling, in the Newton unknowns (the rigid
+    bodies' space when they are in use: (u, bodies, p, Fbar) mechanical, (phi, Hbar) magnetic)."""
+    if problem.bodies is not None:
+        s, size, mag = problem.bodies.sl, problem.bodies.size, (4, 5)
+    else:
+        s, size, mag = problem.slices, problem.size, (3, 4)
+    keep = np.zeros(size, bool)
+    for k in (mag if magnetic_block else [k for k in range(len(s)) if k not in mag]):
         keep[s[k]] = True
     return keep
 
@@ -971,7 +975,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             # (phi, Hbar) unknowns, each step solving its own block with the other frozen
             keep = _block_mask(problem, magnetic_block=bool(it % 2))
             b = np.where(keep, b, 0.0)
-            A_op = _masked(problem.apply, keep)
+            A_op = _masked(A_op, keep)
             M_op = _masked(problem.apply_preconditioner, keep)
             N_op = _masked(problem.metric, keep)
         coarse_ok = krylov is minres and opts.coarse_pressure and problem.coarse_applicable

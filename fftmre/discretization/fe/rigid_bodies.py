@@ -121,6 +121,7 @@ class RigidBodies:
         self._zu = g.empty_real(3)
         self._rp = np.zeros(pb.nv)
         self._zp = np.zeros(pb.nv)
+        self._zphi = g.empty_real(1) if pb.has_phi else None
         # full-space work vectors of apply (Z xi and A Z xi), reused by every Krylov iteration; the
         # size follows the control (the free Fbar components), so they are made on first use
         self._x = self._Ax = np.zeros(0)
@@ -148,9 +149,12 @@ class RigidBodies:
     def _layout(self):
         pb = self.pb
         nu, nq, npk, nf = 3 * self.soft_nodes.size, 6 * self.n_bodies, self.keep_p.size, pb.nf
-        ends = np.cumsum([nu, nq, npk, nf])
-        #: slices of xi: 0 matrix u, 1 (t, w) per body, 2 kept pressures, 3 free Fbar
-        self.sl = tuple(slice(int(e - n), int(e)) for e, n in zip(ends, (nu, nq, npk, nf)))
+        # under a field the potential and the free Hbar components are unknowns of xi as they are
+        nphi, nh = (pb.nv, pb.nh) if pb.has_phi else (0, 0)
+        sizes = (nu, nq, npk, nf, nphi, nh)
+        ends = np.cumsum(sizes)
+        #: slices of xi: 0 matrix u, 1 (t, w) per body, 2 kept pressures, 3 free Fbar, 4 phi, 5 free Hbar
+        self.sl = tuple(slice(int(e - n), int(e)) for e, n in zip(ends, sizes))
         self.size = int(ends[-1])
 
     def set_state(self, u, Fbar):
@@ -194,6 +198,9 @@ class RigidBodies:
         if pb.has_p:
             x[pb.slices[1]][self.keep_p] = xi[s[2]]
         x[pb.slices[2]] = xi[s[3]]
+        if pb.has_phi:  # Z is the identity on (phi, free Hbar)
+            x[pb.slices[3]] = xi[s[4]]
+            x[pb.slices[4]] = xi[s[5]]
         return x
 
     def moments(self, ru):
@@ -214,6 +221,9 @@ class RigidBodies:
         if pb.has_p:
             xi[s[2]] = x[pb.slices[1]][self.keep_p]
         xi[s[3]] = x[pb.slices[2]] - self.moments(xu).ravel()[pb.free_idx]
+        if pb.has_phi:
+            xi[s[4]] = x[pb.slices[3]]
+            xi[s[5]] = x[pb.slices[4]]
         return xi
 
     def apply(self, xi):
@@ -273,6 +283,10 @@ class RigidBodies:
                 zk -= zk.mean()
             z[s[2]] = zk
         z[s[3]] = pb.Cff_inv @ r[s[3]]
+        if pb.has_phi:  # the magnetic blocks of M0 as they are (the potential lives on every node)
+            pb.mprecond.apply(r[s[4]], self._zphi)
+            z[s[4]] = self._zphi.ravel()
+            z[s[5]] = pb.Chh_inv * r[s[5]]
         return z
 
     def project_gauge(self, b):
@@ -310,7 +324,8 @@ class RigidBodies:
         pb, s = self.pb, self.sl
         n = pb.nv * pb.mu0
         ue = slice(s[0].start, s[1].stop)
-        eu = float(np.sqrt(max(float(r[ue] @ Mr[ue]), 0.0) / n))
+        eu = float(r[ue] @ Mr[ue]) + (float(r[s[4]] @ Mr[s[4]]) if pb.has_phi else 0.0)
+        eu = float(np.sqrt(max(eu, 0.0) / n))
         ej = 0.0
         if pb.has_constraint:
             e = pb.Jbar - 1.0
@@ -322,6 +337,8 @@ class RigidBodies:
         else:
             pb.J_raw = 0.0
         ef = float(np.abs(r[s[3]]).max()) / n if pb.nf else 0.0
+        if pb.has_phi and pb.nh:
+            ef = max(ef, float(np.abs(r[s[5]]).max()) / pb.nv)
         merit = max(float(r @ Mr), 0.0) / n
         return eu, ej, ef, merit
 
