@@ -226,17 +226,6 @@ def test_auto_engages_only_where_it_applies():
     assert err.value.result.info["rigid_particles"] is False
 
 
-def test_magnetic_field_not_supported_yet():
-    particle = fftmre.paper_materials()[1].with_(mu=CONTRAST * MATRIX.mu)
-    free = dict(F=[["x"] * 3, [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", 0]])
-    step = Step(b=[0, 0, 0.01], increments=1, **free)
-    with pytest.raises(ValueError, match="magnetic field are not supported yet"):
-        fftmre.solve(_sc(6), [MATRIX, particle], step, rigid_particles=True)
-    with pytest.raises(ConvergenceError) as err:  # stopped at once: only the set-up is asked for
-        fftmre.solve(_sc(6), [MATRIX, particle], step, rigid_particles="auto", max_wall_time=1e-9)
-    assert err.value.result.info["rigid_particles"] is False
-
-
 def test_clear_errors():
     rve, mats, step = _sc(8), _materials(), _uniaxial(0.98, 1)
     with pytest.raises(ValueError, match="rigid_particles must be one of 'auto', True, False, got 'yes'"):

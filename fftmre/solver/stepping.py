@@ -638,7 +638,10 @@ def _fields(problem, sigma0, phase, units):
     p_paper[~problem.model.incompressible_mask] = 0.0
     if problem.bodies is not None:  # a rigid particle has no pressure of its own: its reaction's mean
         inside = problem.bodies.inside
-        sig = np.einsum("nij,nkj->nik", Pv[inside] / sigma0, Fv[inside]) / J[inside, None, None]
+        Pm = Pv[inside] / sigma0
+        if problem.has_phi:  # the mechanical stress's: the field's stress there is evaluated at F = R
+            Pm = Pm - np.tensordot(problem.magnetic.P.reshape(problem.nv, problem.nq, 3, 3), w, axes=(1, 0))[inside]
+        sig = np.einsum("nij,nkj->nik", Pm, Fv[inside]) / J[inside, None, None]
         p_paper[inside] = -np.trace(sig, axis1=1, axis2=2) / 3.0
     energy = _energy_density(problem) @ w * sigma0
     out = {
