@@ -199,12 +199,16 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         reaction to the matrix: ``Result.P`` includes it (the virial of the reaction forces on their
         nodes); ``fields=True`` reports each particle's mean reaction stress in its voxels (the stress
         distribution inside a rigid particle is not resolved), its pressure field there is that
-        stress's -tr(sigma) / 3, and J = 1 there. ``"auto"`` uses it with ``"fe"``, the mixed
-        formulation, without a field and without ``particle_split=True``, when every stiff region is at least
-        RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a laminate layer, a
-        spanning cluster) and no two share a node; ``Result.info["rigid_particles"]`` says whether it
-        did. True raises a ValueError where it cannot apply (another discretization, a magnetic
-        field: not supported yet, percolating or touching particles, ``particle_split=True``).
+        stress's -tr(sigma) / 3 (under a field: of its mechanical stress, the field's left out), and
+        J = 1 there. Under a field the potential and the field stay unknowns as they are and the
+        particles' magnetization is that of their rotation (SC 20 % at 8e7, 12^3, stress-free
+        magnetostriction to 30 mT: 96-201 GMRES iterations per Newton step, the full system
+        589-1411; bench/studies/RIGID_FIELD.md). ``"auto"`` uses it with ``"fe"``, the mixed
+        formulation (with or without a field) and without ``particle_split=True``, when every stiff
+        region is at least RIGID_MIN_RATIO = 1e6 x the matrix, none percolates through the cell (a
+        laminate layer, a spanning cluster) and no two share a node; ``Result.info["rigid_particles"]``
+        says whether it did. True raises a ValueError where it cannot apply (another discretization,
+        percolating or touching particles, ``particle_split=True``).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 

@@ -37,6 +37,20 @@ equilibrium with the matrix (their net force and torque vanish). The macroscopic
 it, <P> - (1/N) sum_particle nodes R_u X^T (the virial of the reactions, the Fbar rows of Z^T R),
 and that is what the control acts on and the solver reports.
 
+Under a magnetic field the Newton unknowns gain the nodal potential phi and the free components of
+Hbar (:class:`fftmre.solver.increment.CellProblem`); Z and Z^T are the identity on them, B0 keeps
+the magnetic blocks of M0 (:class:`fftmre.preconditioner.MagneticPreconditioner` on phi, 1/(N mu_ref)
+on Hbar) and the Newton norms gain the field's equilibrium and control rows. The field's stress
+P_mag(F, H) is evaluated at the particles' own F, a rotation R, where an isotropic magnetization
+sees |F^-T H| = |H|: the particles' torque and their pull on the matrix come from the field
+distribution, not from a strain. R_u on a particle's nodes is the full residual's, the field's
+stress included, so the reaction is what the particle's mechanical stress would carry there, and its
+virial goes into <P_mech> (both measures of docs/physics.md section 6) as into <P>. SC 20 %,
+stress free, b3 = 20 mT, 8^3 against the full system: the magnetostrictive strain to 3.4 /
+contrast, <B>, <H>, <m> to 0.04-0.15 / contrast (1e6 and 1e7); at 8e7, 12^3, b3 to 30 mT in two
+increments, 96-201 GMRES iterations per Newton step (the full system 589-1411, 154 s CPU against
+9 s) (tests/test_rigid_field.py, bench/studies/RIGID_FIELD.md).
+
 What it changes in the answer: the particles' own strain, O(1/contrast) relative (one Newton step of
 SC 20 %, 2 % compression, relative change of dP33 / dFbar11 against the full system:
 contrast 1e2 7.5e-2 / 1.8e-8, 1e4 8.0e-4 / 1.9e-8, 7.9e7 1.8e-7 / 1.9e-8 at 12^3; at 10 %
