@@ -190,3 +190,18 @@ def test_staggered_coupling_and_fixed_cell_with_rigid_particles():
     # measured 1.04e-5 (10 / contrast: the particles' own strain under the magnetic load) and 1.3e-10
     assert _rel(rigid.P_mech[-1], full.P_mech[-1]) < 1.5e-5
     assert _rel(rigid.B[-1], full.B[-1]) < 1e-8
+
+
+def test_danas_measure_matches_full_system():
+    """With the vacuum-Maxwell stress measure the control acts on <P> - the vacuum Maxwell stress, to
+    which the particles' reactions add as to <P>: the full system's stress-free magnetostriction at
+    1e6 to O(1/contrast) (measured: the strain, an elongation here, to 17 / contrast, <B> to 0.18 /
+    contrast, at 1e6 and 1e7)."""
+    rve, mats, step = _sc(8), _materials(1e6), _magnetostriction(0.02, 1)
+    full = fftmre.solve(rve, mats, step, rigid_particles=False, stress_measure="danas")
+    rigid = fftmre.solve(rve, mats, step, rigid_particles=True, stress_measure="danas")
+    assert rigid.info["rigid_particles"]
+    assert rigid.F[-1][2, 2] > 1.0 + 5e-3  # the measure's Maxwell load stretches the cell along b
+    assert _rel(rigid.F[-1] - np.eye(3), full.F[-1] - np.eye(3)) < 25.0 / 1e6
+    assert _rel(rigid.P[-1], full.P[-1]) < 1e-6
+    assert _rel(rigid.B[-1], full.B[-1]) < 0.3 / 1e6
