@@ -191,7 +191,8 @@ def main(argv=None):
             for mode in a.modes.split(","):
                 r = run(n, mode, a.increments, a.cap, log=lambda s: print(s, flush=True))
                 print(f"{n}^3 {mode} (rigid {r['rigid']}): {r['finished']}/{r['increments']} increments"
-                      f"{'' if r['converged'] else ' (' + r['error'] + ')'}, Newton {r['newton']}, Krylov {r['krylov']} "
+                      f"{'' if r['converged'] else ' (' + r['error'] + ')'}, Newton {r['newton']}, "
+                      f"Krylov {r['krylov']} "
                       f"({r['krylov_per_newton']}/Newton), {r['wall']:.1f} s wall, {r['cpu']:.1f} s CPU, "
                       f"b3 {r['b3_mT']:.1f} mT, F11 {r['F11']:.8f}, F33 {r['F33']:.8f}, <m>3 {r['m3']:.6g} A/m",
                       flush=True)
