@@ -37,6 +37,20 @@ equilibrium with the matrix (their net force and torque vanish). The macroscopic
 it, <P> - (1/N) sum_particle nodes R_u X^T (the virial of the reactions, the Fbar rows of Z^T R),
 and that is what the control acts on and the solver reports.
 
+Under a magnetic field the Newton unknowns gain the nodal potential phi and the free components of
+Hbar (:class:`fftmre.solver.increment.CellProblem`); Z and Z^T are the identity on them, B0 keeps
+the magnetic blocks of M0 (:class:`fftmre.preconditioner.MagneticPreconditioner` on phi, 1/(N mu_ref)
+on Hbar) and the Newton norms gain the field's equilibrium and control rows. The field's stress
+P_mag(F, H) is evaluated at the particles' own F, a rotation R, where an isotropic magnetization
+sees |F^-T H| = |H|: the particles' torque and their pull on the matrix come from the field
+distribution, not from a strain. R_u on a particle's nodes is the full residual's, the field's
+stress included, so the reaction is what the particle's mechanical stress would carry there, and its
+virial goes into <P_mech> (both measures of docs/physics.md section 6) as into <P>. SC 20 %,
+stress free, b3 = 20 mT, 8^3 against the full system: the magnetostrictive strain to 3.4 /
+contrast, <B>, <H>, <m> to 0.04-0.15 / contrast (1e6 and 1e7); at 8e7, 12^3, b3 to 30 mT in two
+increments, 96-201 GMRES iterations per Newton step (the full system 589-1411, 154 s CPU against
+9 s) (tests/test_rigid_field.py, bench/studies/RIGID_FIELD.md).
+
 What it changes in the answer: the particles' own strain, O(1/contrast) relative (one Newton step of
 SC 20 %, 2 % compression, relative change of dP33 / dFbar11 against the full system:
 contrast 1e2 7.5e-2 / 1.8e-8, 1e4 8.0e-4 / 1.9e-8, 7.9e7 1.8e-7 / 1.9e-8 at 12^3; at 10 %
@@ -184,6 +198,7 @@ class RigidBodies:
         self._zu = g.empty_real(3)
         self._rp = np.zeros(pb.nv)
         self._zp = np.zeros(pb.nv)
+        self._zphi = g.empty_real(1) if pb.has_phi else None
         # full-space work vectors of apply (Z xi and A Z xi), reused by every Krylov iteration; the
         # size follows the control (the free Fbar components), so they are made on first use
         self._x = self._Ax = np.zeros(0)
@@ -210,9 +225,12 @@ class RigidBodies:
     def _layout(self):
         pb = self.pb
         nu, nq, npk, nf = 3 * self.soft_nodes.size, 6 * self.n_bodies, self.keep_p.size, pb.nf
-        ends = np.cumsum([nu, nq, npk, nf])
-        #: slices of xi: 0 matrix u, 1 (t, w) per body, 2 kept pressures, 3 free Fbar
-        self.sl = tuple(slice(int(e - n), int(e)) for e, n in zip(ends, (nu, nq, npk, nf)))
+        # under a field the potential and the free Hbar components are unknowns of xi as they are
+        nphi, nh = (pb.nv, pb.nh) if pb.has_phi else (0, 0)
+        sizes = (nu, nq, npk, nf, nphi, nh)
+        ends = np.cumsum(sizes)
+        #: slices of xi: 0 matrix u, 1 (t, w) per body, 2 kept pressures, 3 free Fbar, 4 phi, 5 free Hbar
+        self.sl = tuple(slice(int(e - n), int(e)) for e, n in zip(ends, sizes))
         self.size = int(ends[-1])
 
     def set_state(self, u, Fbar):
@@ -256,6 +274,9 @@ class RigidBodies:
         if pb.has_p:
             x[pb.slices[1]][self.keep_p] = xi[s[2]]
         x[pb.slices[2]] = xi[s[3]]
+        if pb.has_phi:  # Z is the identity on (phi, free Hbar)
+            x[pb.slices[3]] = xi[s[4]]
+            x[pb.slices[4]] = xi[s[5]]
         return x
 
     def moments(self, ru):
@@ -276,6 +297,9 @@ class RigidBodies:
         if pb.has_p:
             xi[s[2]] = x[pb.slices[1]][self.keep_p]
         xi[s[3]] = x[pb.slices[2]] - self.moments(xu).ravel()[pb.free_idx]
+        if pb.has_phi:
+            xi[s[4]] = x[pb.slices[3]]
+            xi[s[5]] = x[pb.slices[4]]
         return xi
 
     def apply(self, xi):
@@ -335,6 +359,10 @@ class RigidBodies:
                 zk -= zk.mean()
             z[s[2]] = zk
         z[s[3]] = pb.Cff_inv @ r[s[3]]
+        if pb.has_phi:  # the magnetic blocks of M0 as they are (the potential lives on every node)
+            pb.mprecond.apply(r[s[4]], self._zphi)
+            z[s[4]] = self._zphi.ravel()
+            z[s[5]] = pb.Chh_inv * r[s[5]]
         return z
 
     def project_gauge(self, b):
@@ -372,7 +400,8 @@ class RigidBodies:
         pb, s = self.pb, self.sl
         n = pb.nv * pb.mu0
         ue = slice(s[0].start, s[1].stop)
-        eu = float(np.sqrt(max(float(r[ue] @ Mr[ue]), 0.0) / n))
+        eu = float(r[ue] @ Mr[ue]) + (float(r[s[4]] @ Mr[s[4]]) if pb.has_phi else 0.0)
+        eu = float(np.sqrt(max(eu, 0.0) / n))
         ej = 0.0
         if pb.has_constraint:
             e = pb.Jbar - 1.0
@@ -384,6 +413,8 @@ class RigidBodies:
         else:
             pb.J_raw = 0.0
         ef = float(np.abs(r[s[3]]).max()) / n if pb.nf else 0.0
+        if pb.has_phi and pb.nh:
+            ef = max(ef, float(np.abs(r[s[5]]).max()) / pb.nv)
         merit = max(float(r @ Mr), 0.0) / n
         return eu, ej, ef, merit
 
