@@ -24,12 +24,13 @@ from . import core
 SUITE = (("goose", 0.08), ("timing", 0.45), ("accuracy", 1.0))
 BUDGET = {"quick": 2400.0, "full": 3480.0}
 
-# benchmarks with their own command line, run as ``python -m bench NAME [options]``
-EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast": "linear_contrast",
-         "physics_switch": "physics_switch", "coupling": "coupling", "accuracy": "accuracy", "goose": "goose",
-         "timing": "timing", "report": "report", "hard_cases": "hard_cases", "magnetostriction": "magnetostriction",
-         "viscous_study": "viscous_study", "partial_volume": "partial_volume",
-         "deformed_krylov": "deformed_krylov", "spectrum": "spectrum"}
+# benchmarks with their own command line, run as ``python -m bench NAME [options]``: the suite's modules and
+# (``studies.``) the one-question studies of bench/studies/, each also ``python -m bench.studies.NAME``
+EXTRA = {"magnetic": "magnetic", "ensemble": "ensemble_study", "linear_contrast": "studies.linear_contrast",
+         "physics_switch": "studies.physics_switch", "coupling": "studies.coupling", "accuracy": "accuracy", "goose": "goose",
+         "timing": "timing", "report": "report", "hard_cases": "hard_cases", "magnetostriction": "studies.magnetostriction",
+         "viscous_study": "studies.viscous_study", "partial_volume": "partial_volume",
+         "deformed_krylov": "studies.deformed_krylov", "spectrum": "studies.spectrum"}
 
 
 def run_suite(argv):

@@ -212,7 +212,7 @@ def real_contrast(microstructure="sc", volume_fraction=0.2, size="ci", contrast=
         # the solver's default (rigid_particles="auto") makes particles this stiff in the mixed form
         # exact rigid bodies, which the particle split excludes; where that space does not engage (the
         # penalty form, a capped contrast) the split keeps MINRES from growing with the contrast
-        # (SC 20 %, quick: 13118 Krylov iterations instead of 28464, bench/PARTICLE_SPLIT.md). Random
+        # (SC 20 %, quick: 13118 Krylov iterations instead of 28464, bench/studies/PARTICLE_SPLIT.md). Random
         # draws with sub-voxel gaps gain nothing from the split
         opts["particle_split"] = True
     return rve, _materials(contrast, viscous=False), steps, opts
@@ -238,7 +238,7 @@ def close_particles(gap="min", size="ci", contrast=None):
     steps = [_pick(size, _uniaxial(0.95, 1.0, 2), _uniaxial(0.8, 1.0, 4), _uniaxial(0.8, 1.0, 20))]
     # the default pressure filter matters here: without it the minimum-gap draw stalls in
     # increment 1 and the one-voxel gap needs 42 Newton / 74410 Krylov instead of 16 / 15154
-    # (bench/PRESSURE_FILTER.md)
+    # (bench/studies/PRESSURE_FILTER.md)
     return rve, _materials(_contrast(size, contrast, 10.0), viscous=False), steps, _options(size)
 
 
@@ -271,7 +271,7 @@ def resolved_random(size="quick", contrast=None):
     rve.info["seed"] = seed
     _, materials, steps, opts = real_contrast("random", c, size, contrast)
     # no locked voxel: without the default pressure filter its plane-checkerboard pressures stall it
-    # in increment 1 (bench/PRESSURE_FILTER.md)
+    # in increment 1 (bench/studies/PRESSURE_FILTER.md)
     return rve, materials, steps, opts
 
 

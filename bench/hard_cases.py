@@ -522,7 +522,7 @@ def write_report(data, path=REPORT):
            "from the Newton log, which `Result` does not keep); "
            "**max abs(J-1)** over the accepted increments (incompressible voxels; with the pressure filter, the "
            "default, the part the filtered pressure controls, and in parentheses the raw voxel value where it is 10x larger: "
-           "plane checkerboards of J the filter leaves free, bench/PRESSURE_FILTER.md); **residual**: the largest "
+           "plane checkerboards of J the filter leaves free, bench/studies/PRESSURE_FILTER.md); **residual**: the largest "
            "`Result.residual` of the accepted increments, the solver's dimensionless equilibrium norm (the rms "
            "strain a reference medium needs to remove the residual, in the preconditioner's metric). It is the "
            "one norm of the div P residual and, under a field, the div B residual together: the solver does not "

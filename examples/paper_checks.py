@@ -35,7 +35,7 @@ and, reported without affecting the exit code (not among the issue's qualitative
   fig5_rate_stiffening   4.2  uniaxial compression (SC 20 %): |P33| at the end larger for the faster rate
   fig5_filler_stiffening 4.2  ... and larger with particles than for the matrix alone
   fig7_relaxation_time   4.3  relaxation time of P33 (fftmre.relaxation_time) larger with particles
-                              (the study over volume fractions is bench/viscous_study.py)
+                              (the study over volume fractions is bench/studies/viscous_study.py)
 
 The exit code is 0 when every check passes, 1 when a check fails (a case that does not converge
 fails its checks, with the solver's message), 2 on bad arguments. A table of the checks is printed
@@ -551,7 +551,7 @@ def study_fig7(ctx):
     check.passed = b.t_relax > a.t_relax
     check.measured = (f"t_relax {a.t_relax:.4f} -> {b.t_relax:.4f} s ({b.t_relax / a.t_relax - 1:+.1%}), tau "
                       f"{a.tau:.4f} -> {b.tau:.4f} s ({b.tau / a.tau - 1:+.1%})")
-    check.detail = "paper: up to ~40 % growth; bench/viscous_study.py scans 0-30 % for SC, BCC, random"
+    check.detail = "paper: up to ~40 % growth; bench/studies/viscous_study.py scans 0-30 % for SC, BCC, random"
     return [check]
 
 

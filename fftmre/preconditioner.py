@@ -270,7 +270,7 @@ class MechanicalPreconditioner:
         points of the softest phase(s), dP/dF (material + pressure geometric stiffness) and
         gamma cof (x) cof, and rebuilds the 3x3 inverse per frequency (same cost as the first build).
         Exact for a homogeneously deformed cell (tests/test_preconditioner.py); on the SC lattice it
-        is worse than the rest tangent (bench/DEFORMED_KRYLOV.md: the bulk-dominated average misfits
+        is worse than the rest tangent (bench/studies/DEFORMED_KRYLOV.md: the bulk-dominated average misfits
         the gaps further), hence an option. Must follow problem.evaluate() at the state (it uses
         problem.F, p, Jbar), and problem.set_control() after it (the macro block follows C0 + G0).
         """

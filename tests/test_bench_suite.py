@@ -91,13 +91,13 @@ def test_hard_case_evidence_follows_the_gap_a_field_closes():
 
 @pytest.mark.parametrize("n", [6, 8])
 def test_probed_displacement_block_is_the_operator(n):
-    """bench.deformed_krylov's coloured probing (period 3 at 6^3, 4 at 8^3) recovers A_uu exactly:
+    """bench.studies.deformed_krylov's coloured probing (period 3 at 6^3, 4 at 8^3) recovers A_uu exactly:
     A x equals the operator's displacement rows for a random x, and A is symmetric."""
     import numpy as np
 
     import fftmre
     from bench.core import build_problem, materials_for
-    from bench.deformed_krylov import probe_block
+    from bench.studies.deformed_krylov import probe_block
     pb, _ = build_problem(fftmre.lattice("sc", 0.2, n), materials_for(1e3), threads=1, planner="estimate")
     pb.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
     rng = np.random.default_rng(1)

@@ -11,7 +11,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from bench.spectrum import _dense, preconditioned_spectrum  # noqa: E402
+from bench.studies.spectrum import _dense, preconditioned_spectrum  # noqa: E402
 from bench.studies import eigen_scaling as es  # noqa: E402
 
 

@@ -195,10 +195,10 @@ def test_rigid_node_count_around_one_particle_voxel():
 
 
 def test_dense_preconditioned_spectrum_matches_the_eigenvalues_of_MA():
-    """bench.spectrum's diagonal scaling and M^1/2 factor give the eigenvalues of M A (A symmetric
+    """bench.studies.spectrum's diagonal scaling and M^1/2 factor give the eigenvalues of M A (A symmetric
     indefinite, M SPD with entries over many decades, as the solver's preconditioner has)."""
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from bench.spectrum import preconditioned_spectrum
+    from bench.studies.spectrum import preconditioned_spectrum
     rng = np.random.default_rng(4)
     n = 40
     B = rng.standard_normal((n, n))

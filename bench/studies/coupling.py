@@ -4,7 +4,7 @@ SC lattice 20 %, stress-free RVE, Eulerian b ramped to 15 mT along e3, particle 
 capped at 100 x the matrix's (the magnetic contrast, chi = 30, is the paper's). Per increment:
 Newton and Krylov iterations and wall time of each scheme, and the final stretch (they must agree).
 
-    python -m bench coupling [--n 8] [--increments 3] [--quick]
+    python -m bench.studies.coupling [--n 8] [--increments 3] [--quick]
 """
 import argparse
 import json
@@ -14,7 +14,7 @@ from pathlib import Path
 import fftmre
 from fftmre import Step
 
-OUT = Path(__file__).parent / "results" / "coupling.json"
+OUT = Path(__file__).parent.parent / "results" / "coupling.json"
 MD = Path(__file__).parent / "COUPLING.md"
 
 
@@ -41,7 +41,7 @@ def main(argv=None):
     OUT.parent.mkdir(exist_ok=True)
     OUT.write_text(json.dumps({"n": n, "increments": inc, "rows": rows}, indent=2))
     lines = ["# Monolithic versus staggered coupling\n",
-             f"`python -m bench coupling{' --quick' if a.quick else ''}`: SC 20 %, {n}^3 voxels, stress-free, "
+             f"`python -m bench.studies.coupling{' --quick' if a.quick else ''}`: SC 20 %, {n}^3 voxels, stress-free, "
              f"b = 15 mT along e3 in {inc} increments, particle modulus capped at 100 x the matrix's, `fe`. "
              "One run on a shared 2-core machine.\n",
              "| scheme | Newton per increment | Krylov per increment | time per increment (s) | final F33 |",

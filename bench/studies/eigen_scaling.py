@@ -663,8 +663,8 @@ def run_lanczos(n, contrast, variant, m, seed=0, nsmall=40, log=print, state=Non
 
 
 def run_dense(n, contrast, variant, log=print, state=None):
-    """The full spectrum of SC 20 % at rest (or at ``state``) by dense assembly (bench.spectrum's routines)."""
-    from bench.spectrum import _dense, preconditioned_spectrum
+    """The full spectrum of SC 20 % at rest (or at ``state``) by dense assembly (bench.studies.spectrum's routines)."""
+    from bench.studies.spectrum import _dense, preconditioned_spectrum
     t0 = time.perf_counter()
     problem, rve = rest_operator(n, contrast, variant) if state is None else state
     if variant.startswith("split") and problem.split is None:
@@ -699,7 +699,7 @@ def run_dense(n, contrast, variant, log=print, state=None):
 
 def deformed_state(n, contrast, F33=0.9, increments=2, max_krylov=4000):
     """SC 20 % solved to F33 (lateral faces stress free) in equal increments by newton_solve, with the
-    particle split where it applies (fftmre's choice at 20 % compression: bench/PARTICLE_SPLIT.md).
+    particle split where it applies (fftmre's choice at 20 % compression: bench/studies/PARTICLE_SPLIT.md).
     Returns (problem, rve, stats)."""
     from fftmre.solver.increment import NewtonOptions, newton_solve
     t0 = time.perf_counter()
@@ -787,7 +787,7 @@ def _cmd(mode, parts):
 CONCLUSION = """## Conclusion
 
 Measured on SC 20 % (one particle per cell) and on the homogeneous matrix; random packings, whose
-near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part of this study.
+near-contacts add their own small eigenvalues (bench/studies/SPECTRUM.md), are not part of this study.
 
 1. **The Q1-P0 pressure space sets the grid dependence, through a thin band of near-Nyquist pressure
    modes - not through contrast.**
@@ -845,7 +845,7 @@ near-contacts add their own small eigenvalues (bench/SPECTRUM.md), are not part 
   needs: the Q1-P0 band is real, falls like h^3-h^4, and is what every Newton step after the first
   pays for. At 16^3-32^3 it sits at 0.01-0.1, though, and it is not what makes the real-contrast
   solves cost thousands. Section 0's reading of "lambda_min ~ 5e-4 at 24^3" as the Q1-P0 band does not
-  hold on SC with the pressure filter on: bench/SPECTRUM.md's 4.8e-4 at 8^3 were the plane
+  hold on SC with the pressure filter on: bench/studies/SPECTRUM.md's 4.8e-4 at 8^3 were the plane
   checkerboards the filter now removes (dense 8^3 here: 0.30-0.39 at rest and at F33 = 0.9).
 - Section 6 item 2 (the particles as exact rigid bodies, section 5): the high cluster is the
   particles' own displacement unknowns (531 of 537, 1689 of 1695) and is all that contrast adds to
@@ -998,7 +998,7 @@ def write_report(data):
                   "number of the two-axis Nyquist lines (the band holds the fraction 'band modes' of all "
                   "wave vectors). SC 20 % has no locked voxels (matrix voxels whose 8 corners all touch the "
                   "particle, `bench.cases.locked_voxels`) on 8^3-32^3, so none of these modes is a locked-voxel "
-                  "mode; the random packings of bench/SPECTRUM.md have them.", "",
+                  "mode; the random packings of bench/studies/SPECTRUM.md have them.", "",
                   "| grid | contrast | variant | steps | smallest harmonic abs(theta) (residual) | converged of the 40 "
                   "smallest | smallest converged | max abs(theta) | Ritz values above 1e3 | s |",
                   "|---|---|---|---|---|---|---|---|---|---|"]

@@ -5,7 +5,7 @@ preconditioner norm, 'fe' discretization. Compares the incompressible saddle poi
 (MINRES, "mixed"), the augmented-Lagrangian penalty (CG, "penalty") and compressible
 matrices (CG) at nu = 0.49 and 0.3, each with the reference medium matched to the matrix.
 
-    python -m bench.linear_contrast [--n 16] [--penalty 50] [--contrasts 1e1 1e2 1e3 1e4 1e6]
+    python -m bench.studies.linear_contrast [--n 16] [--penalty 50] [--contrasts 1e1 1e2 1e3 1e4 1e6]
                                     [--pressure-block diagonal spectral] [--mixed-only]
 """
 import argparse

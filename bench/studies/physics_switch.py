@@ -4,7 +4,7 @@ Same RVE and mechanical load, solved (a) with a zero field forced on versus no f
 a viscous branch versus without; repeats interleaved, medians reported as ratios measured in one
 run. The answers agree to solver tolerance (tests/test_physics_switches.py).
 
-    python -m bench physics_switch [--n 12] [--repeats 3]
+    python -m bench.studies.physics_switch [--n 12] [--repeats 3]
 """
 import argparse
 import json
@@ -15,7 +15,7 @@ from pathlib import Path
 import fftmre
 from fftmre import Material, Step
 
-OUT = Path(__file__).parent / "results" / "physics_switch.json"
+OUT = Path(__file__).parent.parent / "results" / "physics_switch.json"
 MD = Path(__file__).parent / "PHYSICS_SWITCH.md"
 
 
@@ -52,7 +52,7 @@ def main(argv=None):
     OUT.parent.mkdir(exist_ok=True)
     OUT.write_text(json.dumps({"n": n, "repeats": reps, "median_s": med, "iterations": iters, "ratios": ratios},
                               indent=2))
-    lines = ["# Only the effects a load needs\n", f"`python -m bench physics_switch{' --quick' if a.quick else ''}`: "
+    lines = ["# Only the effects a load needs\n", f"`python -m bench.studies.physics_switch{' --quick' if a.quick else ''}`: "
              f"SC 20 %, {n}^3, 3 % compression in 2 increments, particle contrast 100, median of {reps} "
              "interleaved repeats on this machine (shared, noisy: read the ratios).\n",
              "| case | Newton | Krylov | median time (s) |", "|---|---|---|---|"]

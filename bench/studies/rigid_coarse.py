@@ -794,7 +794,7 @@ def _conclusion(rows, costs=()):
           "grow faster than n (exponents above, beside those of the plain block at contrast 1e2), so the "
           "rigid space alone does not meet issue #21's <= 200 at 32^3 and 64^3. What is left has no "
           "particle modulus in it: an incompressible matrix around rigid inclusions on Q1-P0, whose "
-          "near-null pressure band shrinks with h (bench/SPECTRUM.md; issue #21's small-strain rows) - "
+          "near-null pressure band shrinks with h (bench/studies/SPECTRUM.md; issue #21's small-strain rows) - "
           "the likely cause, not measured here. Scaling the pressure block of the interface voxels up by "
           "their number of rigid corners (`rigidP`) makes it worse; rebuilding the reference medium from "
           "the deformed matrix's tangent (`rigidT`) helps a little (bullet above) without changing the "

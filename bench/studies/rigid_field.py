@@ -5,7 +5,7 @@
     python -m bench.studies.rigid_field --grids 16 --ratio-only
 
 SC 20 %, the paper's materials (``fftmre.paper_materials()``: viscous PDMS matrix, CIP particles
-chi = 30, mu0 ms = 2.5 T, 7.94e7 x the matrix's modulus), as bench/magnetostriction.py sets them up;
+chi = 30, mu0 ms = 2.5 T, 7.94e7 x the matrix's modulus), as bench/studies/magnetostriction.py sets them up;
 every stress of the upper triangle and the diagonal zero, the lower triangle of Fbar zero, the
 Eulerian b3 ramped to 50 mT in 0.15 s (the scene's ramp, ``--increments`` equal increments, no hold).
 One thread (NUMBA_NUM_THREADS=1, threads=1). Per run: Newton and Krylov (GMRES: the stress control
@@ -43,7 +43,7 @@ RAMP_TIME = 0.15  # s, the scene's
 
 def _setup(n, contrast=None):
     import fftmre
-    from bench.magnetostriction import _materials, _rve
+    from bench.studies.magnetostriction import _materials, _rve
     matrix, particle = fftmre.paper_materials()
     mats = _materials(contrast or particle.mu / matrix.mu)
     return _rve(n), mats

@@ -193,7 +193,7 @@ Commands:
      but grows with the compression (47 -> 582 at 16^3) and in proportion to the augmentation modulus
      (16^3 compressed: 2002 / 582 / 214 / 200 at penalty 200 / 50 / 10 / 3, while the smallest stays
      0.03-0.09): the gaps' augmented term gamma (cof F : grad du)^2, which the F = I reference
-     misses (bench/DEFORMED_KRYLOV.md). The tangent reference brings it to 158 / 147 at 16^3 / 24^3.
+     misses (bench/studies/DEFORMED_KRYLOV.md). The tangent reference brings it to 158 / 147 at 16^3 / 24^3.
    The knobs that lower the top cut the count by a constant factor and leave the growth: Krylov per
    Newton from 16^3 to 24^3 x1.77 (default), x1.65 (penalty 10), x1.61 (tangent), x1.67 (both). A
    grid-independent count needs a pressure space without the band (a stable pressure discretization
@@ -219,7 +219,7 @@ Commands:
      tolerance).
 3. **Default changed**: `reference_medium="auto"` (the new default) takes the tangent reference where
    the particles are rigid bodies and the isotropic one elsewhere (on the full system the tangent
-   misfits the gaps further, bench/DEFORMED_KRYLOV.md). tests/test_krylov_bounds.py bounds its
+   misfits the gaps further, bench/studies/DEFORMED_KRYLOV.md). tests/test_krylov_bounds.py bounds its
    12^3 counts (943 Krylov against 1233 isotropic).
 4. **Target not met.** With the new default 97 / 156 / 258 Krylov per Newton step at 16^3 / 24^3 /
    32^3 (32^3: 19 Newton, 4903 Krylov, worst increment 364 per Newton step, 75.9 s CPU, P33 1.8e-8

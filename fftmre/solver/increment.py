@@ -179,7 +179,7 @@ class CellProblem:
         self._su = (g.empty_real(3), g.empty_real(3))
         # matrix voxels whose 8 nodes all move with clusters have no deformation of their own: their
         # J = 1 rows are (near-)dependent on the particles' rigid motions, pressure modes of eigenvalue
-        # ~1/kappa (bench/SPECTRUM.md); weighting them like particle voxels lifts them
+        # ~1/kappa (bench/studies/SPECTRUM.md); weighting them like particle voxels lifts them
         locked = split.locked_voxels() & self.model.incompressible_mask
         if locked.any():
             self._lock_scale = np.where(locked, float(split.kappa.max()), 1.0)
@@ -591,7 +591,7 @@ def _solve_in_metric(krylov, A, b, M, N, eta, maxiter, kw, passes=4, fallback=0.
     After ``fallback`` of the budget, the rest goes to N itself (the plain block preconditioner),
     started afresh: on a cell at rest the plain preconditioner can be far better than the split
     (random 20 % at 8e7, 20^3, first solve to 1e-8: 176 vs > 6000 iterations), on a deformed one far
-    worse (SC 20 %, 8e7, 20 % compression: 28170 plain vs 11165 in all; bench/PARTICLE_SPLIT.md)."""
+    worse (SC 20 %, 8e7, 20 % compression: 28170 plain vs 11165 in all; bench/studies/PARTICLE_SPLIT.md)."""
     nb = math.sqrt(max(float(b @ N(b)), 0.0))
     total = KrylovInfo()
     total.initial = nb

@@ -161,7 +161,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         (gamma + 4/3 mu per voxel), or the FFT inverse of the reference Schur complement scaled per
         voxel. They agree except on the Q1-P0 spurious pressure modes, which "spectral" weights up to
         100x; at finite strain those modes couple weakly and the diagonal block needs about half the
-        Krylov iterations (SC 20 %, 20 % compression; bench/DEFORMED_KRYLOV.md), and no more at F = I.
+        Krylov iterations (SC 20 %, 20 % compression; bench/studies/DEFORMED_KRYLOV.md), and no more at F = I.
     reference_medium : "auto" (default) | "isotropic" | "tangent"
         Reference medium of the displacement block: the matrix's rest tangent, or the tangent of the
         softest phase averaged at the start of every increment (exact for a homogeneously deformed
@@ -169,7 +169,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         8e7, F33 = 0.8 in 4 increments: 25 / 32 / 28 % fewer Krylov iterations than "isotropic" at
         16^3 / 24^3 / 32^3, the same at rest; bench/studies/RIGID_KNOBS.md), "isotropic" elsewhere
         (on the full system the bulk-averaged tangent misfits the gaps further,
-        bench/DEFORMED_KRYLOV.md); ``Result.info["reference_medium"]`` says which. Mechanics only: ignored under a field.
+        bench/studies/DEFORMED_KRYLOV.md); ``Result.info["reference_medium"]`` says which. Mechanics only: ignored under a field.
     particle_split : bool (default False)
         ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
         particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
@@ -178,7 +178,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         spreads with the contrast, and lattices under large strain need 4-5x fewer Krylov iterations
         at 8e7 (SC 20 %, 20 % compression: 8^3 6039 vs 26043, 24^3 36660 vs 185392); on a cell at
         rest the plain preconditioner is faster, and random packings with sub-voxel gaps gain nothing
-        (bench/PARTICLE_SPLIT.md, bench/CORE.md). MINRES falls back to the plain
+        (bench/studies/PARTICLE_SPLIT.md, bench/CORE.md). MINRES falls back to the plain
         preconditioner for the second half of its budget. The Newton norms are the same either way.
     pressure_filter : "auto" (default), True or False
         Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
@@ -191,7 +191,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         applies to ``"fe"``, mixed, every phase incompressible, the diagonal pressure block and a
         grid with an even pair of axes: ``"auto"`` uses it there (``Result.info["pressure_filter"]``
         says whether it did), True raises a ValueError elsewhere, False never uses it. No hard
-        case of bench/PRESSURE_FILTER.md needs more than 0.5 % more Krylov iterations with it, most
+        case of bench/studies/PRESSURE_FILTER.md needs more than 0.5 % more Krylov iterations with it, most
         need far fewer (the tilted chain and the random RVEs with gaps under a voxel converge in
         time only with it), and the stress moves by less than the discretization error (-0.40 % at
         12^3, -0.04 % at 24^3 on the one-voxel-gap draw; a sheared SC 30 % lattice's normal stress

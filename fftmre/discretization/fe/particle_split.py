@@ -92,7 +92,7 @@ class ParticleSplit:
     in the variables (du + E dFbar, dp, dFbar), where E dFbar = dFbar (X - X_c) on each cluster:
     a macroscopic strain then moves the particles rigidly instead of deforming them. The particle
     cluster collapses onto the matrix's spectrum (SC 20 %, 8^3, 8e7: |theta| from 4.8e-4..7.9e7 to
-    4.8e-4..28; bench/SPECTRUM.md). The cost is a second K0^-1 per application (6 FFTs more).
+    4.8e-4..28; bench/studies/SPECTRUM.md). The cost is a second K0^-1 per application (6 FFTs more).
     Nodes that two clusters share (sub-voxel gaps) stay out of both: the projection stays orthogonal.
     """
 

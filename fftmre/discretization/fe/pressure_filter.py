@@ -50,7 +50,7 @@ class SpuriousPressureFilter:
     they become near-null modes of the Schur complement: the Newton pressure fills with plane
     checkerboards, MINRES stalls on them, and |J - 1| stops falling (a random 20 % draw, 20^3, every
     gap >= 2 voxels, particles capped at 1e4: at its stalled Newton step 80 % of the pressure's energy lies within one
-    wave number of the two-axis Nyquist lines, 5.7 % of the Fourier modes; bench/PRESSURE_FILTER.md).
+    wave number of the two-axis Nyquist lines, 5.7 % of the Fourier modes; bench/studies/PRESSURE_FILTER.md).
 
     The filter takes them out of the preconditioner's pressure block in the metric of that block:
     M_p = D - V (V^T D^-1 V)^+ V^T (D: the diagonal pressure block), which is zero on D^-1 V and
