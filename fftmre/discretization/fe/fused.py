@@ -128,49 +128,52 @@ def _tile_gradient_dF(ws, ih, Fb, L):
     _tile_gradient(ws, ih, Fb, 9, L)
 
 
+@numba.njit(cache=True, inline="always")
+def divergence_rows(ws, blk, r, o, a, b, g, L):
+    """Rows o + a T = sum_q w X_q . dN[q, a, :] of the tile's voxels: the Q1 divergence (nodal forces or
+    fluxes) of the 3 rows r, r + T, r + 2 T of a flux X_q held at the 8 Gauss points in blocks of blk
+    (a, b, g: w / h per axis)."""
+    for k in range(L):
+        # sums along the derivative axis, at the two remaining Gauss coordinates
+        s0, s1, s2, s3 = _bil(ws[r + k] + ws[4 * blk + r + k], ws[blk + r + k] + ws[5 * blk + r + k],
+                              ws[2 * blk + r + k] + ws[6 * blk + r + k],
+                              ws[3 * blk + r + k] + ws[7 * blk + r + k])
+        t0, t1, t2, t3 = _bil(ws[r + T + k] + ws[2 * blk + r + T + k],
+                              ws[blk + r + T + k] + ws[3 * blk + r + T + k],
+                              ws[4 * blk + r + T + k] + ws[6 * blk + r + T + k],
+                              ws[5 * blk + r + T + k] + ws[7 * blk + r + T + k])
+        u0, u1, u2, u3 = _bil(ws[r + 2 * T + k] + ws[blk + r + 2 * T + k],
+                              ws[2 * blk + r + 2 * T + k] + ws[3 * blk + r + 2 * T + k],
+                              ws[4 * blk + r + 2 * T + k] + ws[5 * blk + r + 2 * T + k],
+                              ws[6 * blk + r + 2 * T + k] + ws[7 * blk + r + 2 * T + k])
+        s0 *= a
+        s1 *= a
+        s2 *= a
+        s3 *= a
+        t0 *= b
+        t1 *= b
+        t2 *= b
+        t3 *= b
+        u0 *= g
+        u1 *= g
+        u2 *= g
+        u3 *= g
+        # node a = 4 a1 + 2 a2 + a3: -+ s[a2, a3], -+ t[a1, a3], -+ u[a1, a2]
+        ws[o + k] = -s0 - t0 - u0
+        ws[o + T + k] = -s1 - t1 + u0
+        ws[o + 2 * T + k] = -s2 + t0 - u1
+        ws[o + 3 * T + k] = -s3 + t1 + u1
+        ws[o + 4 * T + k] = s0 - t2 - u2
+        ws[o + 5 * T + k] = s1 - t3 + u2
+        ws[o + 6 * T + k] = s2 + t2 - u3
+        ws[o + 7 * T + k] = s3 + t3 + u3
+
+
 @numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
 def _tile_divergence(ws, ih, w, L):
     """Rows _RO + 8 c + a = sum_q w dP_q[c, :] . dN[q, a, :], the nodal forces of voxel k (dP in rows 18-26)."""
-    a = w * ih[0]
-    b = w * ih[1]
-    g = w * ih[2]
     for c in range(3):
-        r = (18 + 3 * c) * T
-        o = _RO + 8 * c * T
-        for k in range(L):
-            # sums along the derivative axis, at the two remaining Gauss coordinates
-            s0, s1, s2, s3 = _bil(ws[r + k] + ws[4 * _BLOCK + r + k], ws[_BLOCK + r + k] + ws[5 * _BLOCK + r + k],
-                                  ws[2 * _BLOCK + r + k] + ws[6 * _BLOCK + r + k],
-                                  ws[3 * _BLOCK + r + k] + ws[7 * _BLOCK + r + k])
-            t0, t1, t2, t3 = _bil(ws[r + T + k] + ws[2 * _BLOCK + r + T + k],
-                                  ws[_BLOCK + r + T + k] + ws[3 * _BLOCK + r + T + k],
-                                  ws[4 * _BLOCK + r + T + k] + ws[6 * _BLOCK + r + T + k],
-                                  ws[5 * _BLOCK + r + T + k] + ws[7 * _BLOCK + r + T + k])
-            u0, u1, u2, u3 = _bil(ws[r + 2 * T + k] + ws[_BLOCK + r + 2 * T + k],
-                                  ws[2 * _BLOCK + r + 2 * T + k] + ws[3 * _BLOCK + r + 2 * T + k],
-                                  ws[4 * _BLOCK + r + 2 * T + k] + ws[5 * _BLOCK + r + 2 * T + k],
-                                  ws[6 * _BLOCK + r + 2 * T + k] + ws[7 * _BLOCK + r + 2 * T + k])
-            s0 *= a
-            s1 *= a
-            s2 *= a
-            s3 *= a
-            t0 *= b
-            t1 *= b
-            t2 *= b
-            t3 *= b
-            u0 *= g
-            u1 *= g
-            u2 *= g
-            u3 *= g
-            # node a = 4 a1 + 2 a2 + a3: -+ s[a2, a3], -+ t[a1, a3], -+ u[a1, a2]
-            ws[o + k] = -s0 - t0 - u0
-            ws[o + T + k] = -s1 - t1 + u0
-            ws[o + 2 * T + k] = -s2 + t0 - u1
-            ws[o + 3 * T + k] = -s3 + t1 + u1
-            ws[o + 4 * T + k] = s0 - t2 - u2
-            ws[o + 5 * T + k] = s1 - t3 + u2
-            ws[o + 6 * T + k] = s2 + t2 - u3
-            ws[o + 7 * T + k] = s3 + t3 + u3
+        divergence_rows(ws, _BLOCK, (18 + 3 * c) * T, _RO + 8 * c * T, w * ih[0], w * ih[1], w * ih[2], L)
 
 
 @numba.njit(cache=True, error_model="numpy")

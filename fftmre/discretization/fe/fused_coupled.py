@@ -19,8 +19,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .fused import (_BLOCK, _RO, _RS, _W2, _WS, T, _bil, _tile_accumulate, _tile_divergence, scatter,
-                    tile_mechanics)
+from .fused import (_BLOCK, _RO, _RS, _W2, _WS, T, _bil, _tile_accumulate, _tile_divergence, divergence_rows,
+                    scatter, tile_mechanics)
 
 # Magnetic work array ``wm``, beside the mechanical ``ws``: per Gauss point q a block of 12 rows of T
 # points at q * _MB (H_c in rows 0-2, dH_c in 3-5, dB_c in 6-8, S in 9-11), then the nodal phi and
@@ -259,44 +259,7 @@ def tile_magnetic_tangent(ws, q0, wm, m0, L):
 @numba.njit(cache=True, error_model="numpy")
 def _tile_flux(wm, ih, w, L):
     """Rows _MO + a = sum_q w dB_q . dN[q, a, :], the nodal fluxes of the tile's voxels (dB in rows 6-8)."""
-    a = w * ih[0]
-    b = w * ih[1]
-    g = w * ih[2]
-    r = 6 * T
-    for k in range(L):
-        # sums along the derivative axis, at the two remaining Gauss coordinates (as fused._tile_divergence)
-        s0, s1, s2, s3 = _bil(wm[r + k] + wm[4 * _MB + r + k], wm[_MB + r + k] + wm[5 * _MB + r + k],
-                              wm[2 * _MB + r + k] + wm[6 * _MB + r + k],
-                              wm[3 * _MB + r + k] + wm[7 * _MB + r + k])
-        t0, t1, t2, t3 = _bil(wm[r + T + k] + wm[2 * _MB + r + T + k],
-                              wm[_MB + r + T + k] + wm[3 * _MB + r + T + k],
-                              wm[4 * _MB + r + T + k] + wm[6 * _MB + r + T + k],
-                              wm[5 * _MB + r + T + k] + wm[7 * _MB + r + T + k])
-        u0, u1, u2, u3 = _bil(wm[r + 2 * T + k] + wm[_MB + r + 2 * T + k],
-                              wm[2 * _MB + r + 2 * T + k] + wm[3 * _MB + r + 2 * T + k],
-                              wm[4 * _MB + r + 2 * T + k] + wm[5 * _MB + r + 2 * T + k],
-                              wm[6 * _MB + r + 2 * T + k] + wm[7 * _MB + r + 2 * T + k])
-        s0 *= a
-        s1 *= a
-        s2 *= a
-        s3 *= a
-        t0 *= b
-        t1 *= b
-        t2 *= b
-        t3 *= b
-        u0 *= g
-        u1 *= g
-        u2 *= g
-        u3 *= g
-        o = _MO + k
-        wm[o] = -s0 - t0 - u0
-        wm[o + T] = -s1 - t1 + u0
-        wm[o + 2 * T] = -s2 + t0 - u1
-        wm[o + 3 * T] = -s3 + t1 + u1
-        wm[o + 4 * T] = s0 - t2 - u2
-        wm[o + 5 * T] = s1 - t3 + u2
-        wm[o + 6 * T] = s2 + t2 - u3
-        wm[o + 7 * T] = s3 + t3 + u3
+    divergence_rows(wm, _MB, 6 * T, _MO, w * ih[0], w * ih[1], w * ih[2], L)
 
 
 @numba.njit(cache=True, error_model="numpy")
