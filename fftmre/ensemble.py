@@ -54,6 +54,7 @@ import numpy as np
 
 from ._version import __version__
 from .options import CONTROL_OPTIONS, validate_options
+from .output import FORMATS, canonical_format
 
 __all__ = ["ensemble", "EnsembleResult", "Realisation", "default_seeds", "statistics",
            "CONVERGED", "FAILED", "CRASHED"]
@@ -67,7 +68,7 @@ FAILED = "failed"
 #: an exception in the generator or solver, or the worker process died; ``reason`` names it
 CRASHED = "crashed"
 
-FORMAT = "fftmre.ensemble"
+FORMAT = FORMATS["ensemble"]  # older files say "fftmre.ensemble" (output.LEGACY_FORMATS)
 FORMAT_VERSION = 1
 
 # solve() options that do not change the answer of a converged realisation, only how it is
@@ -466,7 +467,7 @@ def _same_physical_options(stored, requested):
 
 
 def _check_format(f, path):
-    if f.attrs.get("format") != FORMAT:
+    if canonical_format(f.attrs.get("format")) != FORMAT:
         raise ValueError(f"{path} is not an fftmre ensemble file (no format attribute {FORMAT!r})")
     if int(f.attrs.get("format_version", 0)) > FORMAT_VERSION:
         raise ValueError(f"{path} has format version {f.attrs['format_version']}, newer than this fftmre "
@@ -483,7 +484,7 @@ def _open_store(path, fingerprint):
     f = h5py.File(path, "a")
     try:
         if "realisations" not in f:
-            if len(f.keys()) or f.attrs.get("format") not in (None, FORMAT):
+            if len(f.keys()) or canonical_format(f.attrs.get("format")) not in (None, FORMAT):
                 raise ValueError(f"{path} exists and is not an fftmre ensemble file; choose another out")
             f.attrs["format"] = FORMAT
             f.attrs["format_version"] = FORMAT_VERSION

@@ -40,10 +40,21 @@ import numpy as np
 from ._version import __version__
 
 __all__ = ["ResultWriter", "read_history", "read_attrs", "read_snapshot", "list_snapshots", "read_result",
-           "read_checkpoint", "write_xdmf", "xdmf_path", "FORMAT", "OutputError"]
+           "read_checkpoint", "write_xdmf", "xdmf_path", "FORMAT", "FORMATS", "canonical_format", "OutputError"]
 
-FORMAT = "fftmre-result"
+#: the family of fftmre's HDF5 files: one name per kind, in one place (attribute ``format`` at the root)
+FORMATS = {"result": "fftmre-result", "ensemble": "fftmre-ensemble"}
+#: names earlier versions wrote, read as today's
+LEGACY_FORMATS = {"fftmre.ensemble": "fftmre-ensemble"}
+FORMAT = FORMATS["result"]
 FORMAT_VERSION = 1
+
+
+def canonical_format(name):
+    """The family's name of a file's ``format`` attribute (legacy names mapped; None stays None)."""
+    if isinstance(name, bytes):
+        name = name.decode()
+    return LEGACY_FORMATS.get(name, name)
 
 
 def _version():

@@ -315,3 +315,24 @@ def test_dask_records_failures_and_worker_death(dask_cluster, tmp_path):
     died = ("KilledWorker", "FutureCancelledError", "CancelledError")
     assert res.realisations[2].reason in died
     assert res.status[0] == CONVERGED or res.realisations[0].reason in died
+
+
+def test_one_family_of_file_formats_and_a_legacy_ensemble_file_resumes(reference, tmp_path):
+    """Results and ensembles carry names of one family; a file written under the earlier ensemble
+    name is read and resumed as today's (nothing recomputed, the same numbers)."""
+    import importlib
+
+    from fftmre import output
+    ensemble_module = importlib.import_module("fftmre.ensemble")  # the module, not the function
+    assert set(output.FORMATS.values()) == {output.FORMAT, ensemble_module.FORMAT}
+    assert all(name.startswith("fftmre-") for name in output.FORMATS.values())
+    ref, ref_path = reference
+    old = tmp_path / "old.h5"
+    old.write_bytes(ref_path.read_bytes())
+    with h5py.File(old, "a") as f:
+        f.attrs["format"] = "fftmre.ensemble"
+    ran = []
+    res = run(old, on_result=ran.append, workers=1)
+    assert ran == [] and res.status == [CONVERGED] * K
+    for name in res.histories:
+        np.testing.assert_array_equal(res.mean[name], ref.mean[name])
