@@ -287,7 +287,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     problem = build_cell_problem(phase, size, materials, options, magnetic=has_field)
     grid, model, precond, magnetic = problem.grid, problem.model, problem.precond, problem.magnetic
     if reference_medium == "auto":  # the deformed matrix's tangent pays where the particles are rigid bodies
-        reference_medium = "tangent" if problem.bodies is not None else "isotropic"
+        reference_medium = "tangent" if problem.bodies is not None and not has_field else "isotropic"
     sigma0 = model.scale
     opts = NewtonOptions(tol=nopt.tol, tol_J=nopt.tol_J, max_newton=nopt.max_newton, max_krylov=kopt.max_krylov,
                          coupling=nopt.coupling, krylov_growth=kopt.krylov_growth)
