@@ -10,6 +10,8 @@ import pytest
 import fftmre
 from fftmre import ConvergenceError, Material, Step
 
+from _rigid import directional_derivative
+
 MATRIX = fftmre.paper_materials()[0].with_(mu_v=0.0)
 CONTRAST = 7.94e7  # the paper's particle / matrix shear modulus ratio
 UNIAXIAL_F = [["x", "x", "x"], [0, "x", "x"], [0, 0, None]]
@@ -159,24 +161,9 @@ def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
     F = np.eye(3)
     F[0, 2] = 0.2
     newton_solve(pb, F, NewtonOptions(tol=1e-11))
-    bodies, s = pb.bodies, pb.slices
-    u0, p0, F0 = pb.u.copy(), pb.p.copy(), pb.Fbar.copy()
+    bodies = pb.bodies
     xi = np.random.default_rng(3).standard_normal(bodies.size)
-    dx = bodies.Z(xi)
-    du = dx[s[0]].reshape(u0.shape)
-    dF = np.zeros(9)
-    dF[pb.free_idx] = dx[s[2]]
-    dF = dF.reshape(3, 3)
-    fits = pb.rigid.rotations(u0, F0, du, dF)
-
-    def residual(e):
-        u = u0 + e * du + pb.rigid.correction(fits, e, pb.zu)
-        return pb.newton_residual(u, p0 + e * dx[s[1]], F0 + e * dF)[0]
-
-    eps = 1e-5
-    fd = (residual(eps) - residual(-eps)) / (2 * eps)
-    pb.newton_residual(u0, p0, F0)
-    Ax = bodies.apply(xi)
+    fd, Ax = directional_derivative(pb, xi)
     scale = np.abs(Ax).max()
     assert np.abs(fd - Ax).max() < 1e-6 * scale
     plain = bodies.ZT(pb.apply(bodies.Z(xi)))  # without the geometric stiffness

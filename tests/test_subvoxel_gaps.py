@@ -11,6 +11,8 @@ import pytest
 import fftmre
 from fftmre import Material, Step
 
+from _rigid import directional_derivative
+
 MATRIX = fftmre.paper_materials()[0].with_(mu_v=0.0)
 CONTRAST = 7.94e7
 #: MINRES iterations per Newton step of a 2 % compression of the two constructed pairs at 8e7 with
@@ -98,27 +100,11 @@ def test_newton_operator_is_the_derivative_with_joined_bodies_and_dropped_pressu
     given = np.zeros((3, 3), bool)
     given[2, 2] = given[1, 0] = given[2, 0] = given[2, 1] = True
     pb.set_control(~given, np.zeros((3, 3)))
-    s = pb.slices
     F = np.eye(3)
     F[2, 2] = 0.95
     newton_solve(pb, F, NewtonOptions(tol=1e-11))
-    u0, p0, F0 = pb.u.copy(), pb.p.copy(), pb.Fbar.copy()
     xi = np.random.default_rng(5).standard_normal(bodies.size)
-    dx = bodies.Z(xi)
-    du = dx[s[0]].reshape(u0.shape)
-    dF = np.zeros(9)
-    dF[pb.free_idx] = dx[s[2]]
-    dF = dF.reshape(3, 3)
-    fits = bodies.rigid.rotations(u0, F0, du, dF)
-
-    def residual(e):
-        u = u0 + e * du + bodies.rigid.correction(fits, e, pb.zu)
-        return pb.newton_residual(u, p0 + e * dx[s[1]], F0 + e * dF)[0]
-
-    eps = 1e-5
-    fd = (residual(eps) - residual(-eps)) / (2 * eps)
-    pb.newton_residual(u0, p0, F0)
-    Ax = bodies.apply(xi)
+    fd, Ax = directional_derivative(pb, xi)
     assert np.abs(fd - Ax).max() < 1e-6 * np.abs(Ax).max()
 
 
