@@ -147,3 +147,31 @@ def test_matrix_free_magnetic_tangent_equals_stored_hessian():
     mag.tangent_apply(dF, dH, dP1, dB1)
     assert np.abs(dP1 - dP0).max() <= 1e-12 * np.abs(dP0).max()
     assert np.abs(dB1 - dB0).max() <= 1e-12 * np.abs(dB0).max()
+
+
+@pytest.mark.parametrize("shape", [(6, 4, 8), (5, 7, 3), (4, 4, 19)])  # rows of one tile and of several
+def test_fused_walk_over_a_voxel_subset_partitions_the_operator(shape):
+    """The fused walk restricted to a voxel set (its ``tiles``) adds that set's voxels only: the
+    walks over a random set and over its complement sum to the whole walk (nodal forces, cell mean
+    of dP), and each leaves dc at 0 outside its set."""
+    pb = _problem("fe", CASES["viscous"], True, shape)
+    d = pb.disc
+    rng = np.random.default_rng(2)
+    active = rng.random(shape) < 0.6
+    du = rng.standard_normal((3, *shape))
+    dp = rng.standard_normal(pb.nv)
+    dFbar = 0.1 * rng.standard_normal((3, 3))
+    laws = pb.model.voxel_laws(pb.Jbar, pb.p)
+    outs = []
+    for tiles in (None, d.fused_tiles(active), d.fused_tiles(~active)):
+        out, dc = np.full((3, *shape), np.nan), np.full(pb.nv, np.nan)
+        dPbar = d.fused_apply(pb._u_lin, pb._Fbar_lin, pb._nhc, du, dFbar, laws, dp, out, dc, tiles=tiles)
+        outs.append((out, dc, dPbar))
+    (y, dc, dP), (ya, dca, dPa), (yb, dcb, dPb) = outs
+    scale = np.abs(y).max()
+    assert np.abs(ya + yb - y).max() < 1e-13 * scale
+    assert np.abs(dPa + dPb - dP).max() < 1e-13 * np.abs(dP).max()
+    assert np.array_equal(dca[~active.ravel()], np.zeros((~active).sum()))
+    assert np.array_equal(dcb[active.ravel()], np.zeros(active.sum()))
+    assert np.abs(dca + dcb - dc).max() < 1e-13 * np.abs(dc).max()
+    assert not np.isnan(ya).any() and not np.isnan(yb).any()

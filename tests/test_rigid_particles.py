@@ -172,6 +172,28 @@ def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
     assert np.abs(fd - plain)[q].max() > 1e-4 * np.abs(Ax[q]).max()
 
 
+def test_operator_skips_the_voxels_inside_the_bodies_without_changing_it():
+    """The rigid-space operator walks only the voxels not inside a body (a voxel inside one stays a
+    rotation with zero stress, so it adds nothing): at a sheared equilibrium it equals the walk over
+    every voxel to round-off of the particles' stiffness, and skips all of the particles' voxels."""
+    from fftmre.solver.increment import NewtonOptions, newton_solve
+    pb = _problem(_sc(8), _materials(1e3))
+    given = np.array([[0, 0, 1], [1, 0, 0], [1, 1, 0]], bool)
+    pb.set_control(~given, np.zeros((3, 3)))
+    F = np.eye(3)
+    F[0, 2] = 0.2
+    newton_solve(pb, F, NewtonOptions(tol=1e-11))
+    bodies = pb.bodies
+    row_ptr, seg = pb._rigid_tiles
+    stiff = pb.model.ref_modulus > 100 * pb.model.ref_modulus.min()
+    assert seg[:, 1].sum() == np.count_nonzero(~bodies.inside) <= np.count_nonzero(~stiff)
+    xi = np.random.default_rng(4).standard_normal(bodies.size)
+    skipped = bodies.apply(xi).copy()
+    pb._rigid_tiles = None
+    every = bodies.apply(xi)
+    assert np.abs(skipped - every).max() < 1e-9 * np.abs(every).max()
+
+
 def test_laminate_and_spanning_cluster_keep_the_full_system():
     """A stiff layer (and a stiff rod through the cell) percolates: it must deform with Fbar, so
     'auto' keeps the full system, whose laminate answers at 8e7 stay exact (a stretch along the

@@ -133,7 +133,7 @@ class CellProblem:
         identity on the magnetic unknowns (phi, free Hbar)."""
         if not (mode is True or mode is False or mode == "auto"):
             raise ValueError(f"rigid_particles must be 'auto', True or False, got {mode!r}")
-        self.bodies, self.rigid_reason = None, None
+        self.bodies, self.rigid_reason, self._rigid_tiles = None, None, None
         if mode is False:
             return False
         factory = getattr(self.disc, "rigid_bodies", None)
@@ -147,6 +147,10 @@ class CellProblem:
             why = bodies.unsupported(auto=mode == "auto")
         if why is None:
             self.bodies = bodies
+            if getattr(self.disc, "fused_tiles", None) is not None:
+                # a voxel inside a body stays a rotation with zero stress, so it adds nothing to
+                # Z^T A Z: the mechanical operator skips it (SC 20 %: a fifth of its cost)
+                self._rigid_tiles = self.disc.fused_tiles(~bodies.inside.reshape(self.grid.shape))
             return True
         self.rigid_reason = why
         if mode == "auto":
@@ -388,7 +392,8 @@ class CellProblem:
         laws = self.model.voxel_laws(self.Jbar, self.p)
         yu = y[s[0]].reshape(3, *self.grid.shape)
         if self._u_lin is not None:  # Q1: F recomputed from the nodal u
-            dPbar = self.disc.fused_apply(self._u_lin, self._Fbar_lin, self._nhc, du, dFbar, laws, dp, yu, self.dc)
+            dPbar = self.disc.fused_apply(self._u_lin, self._Fbar_lin, self._nhc, du, dFbar, laws, dp, yu, self.dc,
+                                          tiles=self._rigid_tiles)
         else:
             dPbar = self.disc.fused_apply(self.F, self._nhc, du, dFbar, laws, dp, yu, self.dc)
         if self.has_p:

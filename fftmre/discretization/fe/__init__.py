@@ -17,7 +17,7 @@ import numpy as np
 
 from ..base import Discretization
 from .clusters import RigidClusters
-from .fused import q1_fused_apply
+from .fused import q1_fused_apply, tiles
 from .fused_coupled import N_SUMS, q1_fused_coupled_apply
 from .nodes import _CORNERS, corner_sum, node_max
 from .particle_split import ParticleSplit
@@ -102,6 +102,7 @@ class TrilinearFE(Discretization):
         self.dN = shape_gradients(grid.voxel_size)
         self._ih = np.array([1.0 / h for h in grid.voxel_size])
         self._dPsum = None
+        self._all_tiles = None
         self._sums = None
 
     def symbols(self):
@@ -157,19 +158,29 @@ class TrilinearFE(Discretization):
             locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
         return SpuriousPressureFilter(self.grid.shape, exclude=locked)
 
-    def fused_apply(self, u, Fbar, nhc, du, dFbar, laws, dp, out, dc):
+    def fused_tiles(self, active=None):
+        """The voxel walk of :meth:`fused_apply` over the voxels ``active`` (bool, grid shape; None:
+        all), for its ``tiles`` argument."""
+        return tiles(self.grid.shape, active)
+
+    def fused_apply(self, u, Fbar, nhc, du, dFbar, laws, dp, out, dc, tiles=None):
         """out = G^T w dP and dc in one pass, dP the tangent action at F = Fbar + G u.
 
         ``nhc``: mu J^-2/3 per point (:func:`fftmre.materials.neohooke.isochoric_factor`); ``laws``:
         :meth:`fftmre.materials.model.MechanicsModel.voxel_laws`. Returns the cell average of dP (3, 3).
         Same result as gradient -> tangent_apply -> divergence, without per-point dF, dP fields.
+        ``tiles`` (:meth:`fused_tiles`): visit only these voxels (the others add nothing; their dc is 0).
         """
         mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym = laws
         if self._dPsum is None:
             self._dPsum = np.empty((self.grid.shape[0], 9))
+        if tiles is None:
+            if self._all_tiles is None:
+                self._all_tiles = self.fused_tiles()
+            tiles = self._all_tiles
         q1_fused_apply(u, np.ascontiguousarray(Fbar, dtype=np.float64), du,
                        np.ascontiguousarray(dFbar, dtype=np.float64), self._ih, float(self.weights[0]), nhc, inc, p,
-                       gamma, Jbar, dp, A_el, el_off, A_v, v_off, v_sym, out, dc, self._dPsum)
+                       gamma, Jbar, dp, A_el, el_off, A_v, v_off, v_sym, out, dc, self._dPsum, *tiles)
         return self._dPsum.sum(axis=0).reshape(3, 3) / self.grid.n_voxels
 
     fused_coupled = True  # has :meth:`fused_coupled_apply`

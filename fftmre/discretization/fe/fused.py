@@ -267,18 +267,49 @@ def scatter(out, ws, base, i, ip, j, jp, k0, L):
             row[kl] += ws[f1 + L - 1]
 
 
+def tiles(shape, active=None):
+    """The tiles of the fused operator's voxel walk: (row_ptr, seg), row (i, j) of the grid ``shape``
+    owning the tiles seg[row_ptr[i n2 + j]:row_ptr[i n2 + j + 1]] = (first k, length <= TILE).
+
+    ``active`` (bool, ``shape``): only these voxels are visited (runs of consecutive active voxels,
+    cut into tiles); None: every voxel. A voxel left out contributes nothing to the operator and its
+    dc is 0: for the voxels inside a rigid body whose stress is zero at every rigid motion.
+    """
+    n1, n2, n3 = shape
+    if active is None:
+        starts = np.arange(0, n3, T)
+        lens = np.minimum(T, n3 - starts)
+        seg = np.tile(np.stack([starts, lens], axis=1), (n1 * n2, 1)).astype(np.int64)
+        row_ptr = np.arange(n1 * n2 + 1, dtype=np.int64) * starts.size
+        return row_ptr, seg
+    act = np.asarray(active, bool).reshape(n1 * n2, n3)
+    edge = np.diff(np.concatenate([np.zeros((n1 * n2, 1), np.int8), act.astype(np.int8),
+                                   np.zeros((n1 * n2, 1), np.int8)], axis=1), axis=1)
+    rows, first = np.nonzero(edge == 1)
+    _, last = np.nonzero(edge == -1)  # row-major order: the k-th run's start and end pair up
+    count = np.zeros(n1 * n2, np.int64)
+    seg = []
+    for r, a, b in zip(rows, first, last):
+        for k0 in range(a, b, T):
+            seg.append((k0, min(T, b - k0)))
+            count[r] += 1
+    row_ptr = np.concatenate([[0], np.cumsum(count)]).astype(np.int64)
+    return row_ptr, np.array(seg, np.int64).reshape(-1, 2)
+
+
 @numba.njit(cache=True)
 def _slab(i, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, out, dc,
-          dPsum, ws):
+          dPsum, ws, row_ptr, seg):
     """One slab of voxels (first index i), row by row and tile by tile: scatter into node planes i, i + 1."""
-    n1, n2, n3 = out.shape[1], out.shape[2], out.shape[3]
+    n1, n2 = out.shape[1], out.shape[2]
     ip = (i + 1) % n1
     for r in range(9 * T):
         ws[_RS + r] = 0.0
     for j in range(n2):
         jp = (j + 1) % n2
-        for k0 in range(0, n3, T):
-            L = min(T, n3 - k0)
+        for t in range(row_ptr[i * n2 + j], row_ptr[i * n2 + j + 1]):
+            k0 = seg[t, 0]
+            L = seg[t, 1]
             tile_mechanics(ws, i, ip, j, jp, k0, L, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael,
                            el_off, Av, v_off, v_sym, dc)
             _tile_accumulate(ws, L)
@@ -293,7 +324,7 @@ def _slab(i, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_of
 
 @numba.njit(cache=True, parallel=True)
 def q1_fused_apply(u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, out, dc,
-                   dPsum):
+                   dPsum, row_ptr, seg):
     """y = G^T w (dP/dF : (G du + dFbar) + d(pressure terms)) on Q1 voxels, and dc, sum_q w dP.
 
     F = Fbar + G u at the Gauss points. Per point: isochoric neo-Hookean matrix-free with
@@ -301,12 +332,15 @@ def q1_fused_apply(u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael,
     v_off[e] + q of Av (flat rows, packed symmetric if v_sym; -1: none); inc[e]: the pressure terms of
     :func:`fftmre.materials.neohooke.pressure_tangent_apply`, writing dc[e]. dPsum (n1, 9):
     per-slab sums of sum_q w dP (their total / N is the cell average of dP). out (3, n1, n2, n3)
-    is overwritten.
+    is overwritten. (row_ptr, seg): the voxels visited, from :func:`tiles`; the others add nothing,
+    and their dc is 0.
     """
     n1 = out.shape[1]
+    m = dc.size // n1
     for i in numba.prange(n1):
         out[:, i] = 0.0
         dPsum[i] = 0.0
+        dc[i * m:(i + 1) * m] = 0.0
     odd = n1 % 2
     n_even = (n1 - odd + 1) // 2  # even slabs below n1 - odd
     for par in range(2):
@@ -314,8 +348,8 @@ def q1_fused_apply(u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael,
         for t in numba.prange(cnt):
             ws = np.empty(_WS)
             _slab(2 * t + par, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off,
-                  v_sym, out, dc, dPsum, ws)
+                  v_sym, out, dc, dPsum, ws, row_ptr, seg)
     if odd:
         ws = np.empty(_WS)
         _slab(n1 - 1, u, Fbar, du, dFbar, ih, w, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_off, v_sym, out,
-              dc, dPsum, ws)
+              dc, dPsum, ws, row_ptr, seg)

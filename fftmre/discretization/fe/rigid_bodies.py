@@ -83,6 +83,7 @@ of the voxel model, which moves the answer towards the finer grid's, not away fr
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from .clusters import RigidClusters
@@ -93,6 +94,66 @@ from .nodes import corner_sum
 #: step of SC 20 %; module docstring), so below 1e-5 from 1e6 on.
 RIGID_MIN_RATIO = 1e6
 
+
+
+# The rigid space's maps run once per Krylov iteration each (Z, Z^T and the two halves of B0); as
+# numpy fancy indexing they cost 3-4x the FFTs of the iteration at 32^3, as single loops over the
+# bodies' nodes a few per cent of it.
+@numba.njit(cache=True)
+def _rigid_motion(xu, nodes, cid, Y, X, q, G):
+    """xu[:, node] = t + w x y - G X on the bodies' nodes: a rigid increment (t, w) = q[c] of each body
+    c about its centroid (y: current offset, X: reference offset, m) under a macroscopic jump G."""
+    for n in range(nodes.size):
+        c = cid[n]
+        t0, t1, t2 = q[c, 0, 0], q[c, 0, 1], q[c, 0, 2]
+        w0, w1, w2 = q[c, 1, 0], q[c, 1, 1], q[c, 1, 2]
+        y0, y1, y2 = Y[n, 0], Y[n, 1], Y[n, 2]
+        X0, X1, X2 = X[n, 0], X[n, 1], X[n, 2]
+        k = nodes[n]
+        xu[0, k] = t0 + w1 * y2 - w2 * y1 - (G[0, 0] * X0 + G[0, 1] * X1 + G[0, 2] * X2)
+        xu[1, k] = t1 + w2 * y0 - w0 * y2 - (G[1, 0] * X0 + G[1, 1] * X1 + G[1, 2] * X2)
+        xu[2, k] = t2 + w0 * y1 - w1 * y0 - (G[2, 0] * X0 + G[2, 1] * X1 + G[2, 2] * X2)
+
+
+@numba.njit(cache=True)
+def _rigid_resultants(ru, nodes, cid, Y, X, q, M):
+    """q[c] = (sum f, sum y x f) over body c's nodes (net force, torque about the centroid) and
+    M = sum over all bodies' nodes of f X^T (the virial, N m), for nodal forces f = ru[:, node]."""
+    q[...] = 0.0
+    M[...] = 0.0
+    for n in range(nodes.size):
+        c = cid[n]
+        k = nodes[n]
+        f0, f1, f2 = ru[0, k], ru[1, k], ru[2, k]
+        y0, y1, y2 = Y[n, 0], Y[n, 1], Y[n, 2]
+        q[c, 0, 0] += f0
+        q[c, 0, 1] += f1
+        q[c, 0, 2] += f2
+        q[c, 1, 0] += y1 * f2 - y2 * f1
+        q[c, 1, 1] += y2 * f0 - y0 * f2
+        q[c, 1, 2] += y0 * f1 - y1 * f0
+        for a in range(3):
+            M[0, a] += f0 * X[n, a]
+            M[1, a] += f1 * X[n, a]
+            M[2, a] += f2 * X[n, a]
+
+
+@numba.njit(cache=True)
+def _take(xu, idx, out):
+    """out = xu[:, idx].ravel() (component-major)."""
+    m = idx.size
+    for c in range(3):
+        for n in range(m):
+            out[c * m + n] = xu[c, idx[n]]
+
+
+@numba.njit(cache=True)
+def _put(xu, idx, v):
+    """xu[:, idx] = v.reshape(3, -1)."""
+    m = idx.size
+    for c in range(3):
+        for n in range(m):
+            xu[c, idx[n]] = v[c * m + n]
 
 
 def _locking_voxels(on, inside):
@@ -114,11 +175,6 @@ def _locking_voxels(on, inside):
     per_node[on] = 0
     crowded = corner_sum(per_node >= 2) > 0
     return ((n_on == 8) & ~inside) | (seven & crowded)
-
-
-def _skew_apply(w, y):
-    """w x y row by row: w (K, 3), y (K, 3)."""
-    return np.cross(w, y)
 
 
 class RigidBodies:
@@ -199,6 +255,8 @@ class RigidBodies:
         self._rp = np.zeros(pb.nv)
         self._zp = np.zeros(pb.nv)
         self._zphi = g.empty_real(1) if pb.has_phi else None
+        self._G0 = np.zeros((3, 3))  # no macroscopic jump in the spread of B0
+        self._M = np.zeros((3, 3))
         # full-space work vectors of apply (Z xi and A Z xi), reused by every Krylov iteration; the
         # size follows the control (the free Fbar components), so they are made on first use
         self._x = self._Ax = np.zeros(0)
@@ -249,10 +307,6 @@ class RigidBodies:
         inertia = np.eye(3)[None] * np.trace(S, axis1=1, axis2=2)[:, None, None] - S
         self.Iinv = np.linalg.inv(inertia)
 
-    def _sum(self, v):
-        """Per-body sums of per-node rows v (K, 3) -> (n_bodies, 3)."""
-        return np.stack([np.bincount(self.cid, v[:, i], self.n_bodies) for i in range(3)], axis=1)
-
     def _macro(self, f):
         G = np.zeros(9)
         G[self.pb.free_idx] = f
@@ -266,11 +320,10 @@ class RigidBodies:
         if out is not None:
             x[...] = 0.0
         xu = x[pb.slices[0]].reshape(3, self.nn)
-        xu[:, self.soft_nodes] = xi[s[0]].reshape(3, -1)
-        q = xi[s[1]].reshape(-1, 2, 3)
-        G = self._macro(xi[s[3]])
+        _put(xu, self.soft_nodes, xi[s[0]])
         if self.n_bodies:
-            xu[:, self.nodes] = (q[self.cid, 0] + _skew_apply(q[self.cid, 1], self.Y) - self.X @ G.T).T
+            _rigid_motion(xu, self.nodes, self.cid, self.Y, self.X, xi[s[1]].reshape(-1, 2, 3),
+                          self._macro(xi[s[3]]))
         if pb.has_p:
             x[pb.slices[1]][self.keep_p] = xi[s[2]]
         x[pb.slices[2]] = xi[s[3]]
@@ -281,22 +334,22 @@ class RigidBodies:
 
     def moments(self, ru):
         """sum over the bodies' nodes of ru X^T (3, 3): the virial of nodal forces ru (3, n_nodes)."""
-        return ru[:, self.nodes] @ self.X
+        M = np.zeros((3, 3))
+        _rigid_resultants(ru, self.nodes, self.cid, self.Y, self.X, np.zeros((self.n_bodies, 2, 3)), M)
+        return M
 
     def ZT(self, x):
         """xi = Z^T x for a full Newton vector x (a residual)."""
         pb, s = self.pb, self.sl
         xi = np.empty(self.size)
         xu = x[pb.slices[0]].reshape(3, self.nn)
-        xi[s[0]] = xu[:, self.soft_nodes].ravel()
+        _take(xu, self.soft_nodes, xi[s[0]])
+        M = np.zeros((3, 3))
         if self.n_bodies:
-            r = xu[:, self.nodes].T
-            q = xi[s[1]].reshape(-1, 2, 3)
-            q[:, 0] = self._sum(r)
-            q[:, 1] = self._sum(np.cross(self.Y, r))
+            _rigid_resultants(xu, self.nodes, self.cid, self.Y, self.X, xi[s[1]].reshape(-1, 2, 3), M)
         if pb.has_p:
             xi[s[2]] = x[pb.slices[1]][self.keep_p]
-        xi[s[3]] = x[pb.slices[2]] - self.moments(xu).ravel()[pb.free_idx]
+        xi[s[3]] = x[pb.slices[2]] - M.ravel()[pb.free_idx]
         if pb.has_phi:
             xi[s[4]] = x[pb.slices[3]]
             xi[s[5]] = x[pb.slices[4]]
@@ -332,21 +385,21 @@ class RigidBodies:
         pb, s = self.pb, self.sl
         z = np.empty(self.size) if out is None else out
         ru = self._ru.reshape(3, -1)
-        ru[...] = 0.0
-        ru[:, self.soft_nodes] = r[s[0]].reshape(3, -1)
+        _put(ru, self.soft_nodes, r[s[0]])  # every node is a soft node or a body's: no zeroing needed
         if self.n_bodies:
             q = r[s[1]].reshape(-1, 2, 3)
-            tw = np.einsum("cij,cj->ci", self.Iinv, q[:, 1])
-            ru[:, self.nodes] = (q[self.cid, 0] / self.count[self.cid, None]
-                                 + _skew_apply(tw[self.cid], self.Y)).T
+            spread = np.empty((self.n_bodies, 2, 3))
+            spread[:, 0] = q[:, 0] / self.count[:, None]
+            spread[:, 1] = np.einsum("cij,cj->ci", self.Iinv, q[:, 1])
+            _rigid_motion(ru, self.nodes, self.cid, self.Y, self.X, spread, self._G0)
         pb.precond.apply_u(self._ru, self._zu)
         zu = self._zu.reshape(3, -1)
-        z[s[0]] = zu[:, self.soft_nodes].ravel()
+        _take(zu, self.soft_nodes, z[s[0]])
         if self.n_bodies:
-            d = zu[:, self.nodes].T
             zq = z[s[1]].reshape(-1, 2, 3)
-            zq[:, 0] = self._sum(d) / self.count[:, None]
-            zq[:, 1] = np.einsum("cij,cj->ci", self.Iinv, self._sum(np.cross(self.Y, d)))
+            _rigid_resultants(zu, self.nodes, self.cid, self.Y, self.X, zq, self._M)
+            zq[:, 0] /= self.count[:, None]
+            zq[:, 1] = np.einsum("cij,cj->ci", self.Iinv, zq[:, 1])
         if pb.has_p:
             rp, zp = self._rp, self._zp
             rp[...] = 0.0
