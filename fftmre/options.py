@@ -208,6 +208,9 @@ class Newton:
     max_cutbacks: int = _opt(6, _Number(0, integer=True), False, "halvings of an increment before the solve stops")
     coupling: str = _opt("monolithic", _Choice("monolithic", "staggered"), False,
                          "under a field: one coupled Newton solve, or alternating mechanical / magnetic steps")
+    predictor: str = _opt("quadratic", _Choice("quadratic", "linear", "none"), False,
+                          "start of an increment: extrapolated from the accepted states of its step, or the "
+                          "last accepted state")
 
 
 @dataclass(frozen=True)

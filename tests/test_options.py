@@ -26,7 +26,8 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*voxelised volume fraction")
 SOLVE_KEYWORDS = ("discretization", "tol", "tol_J", "max_newton", "max_krylov", "max_cutbacks", "threads",
                   "fft_backend", "planner", "fields", "verbose", "on_increment", "incompressibility", "penalty",
                   "viscous_update", "restart", "stress_measure", "coupling", "pressure_block", "reference_medium",
-                  "max_wall_time", "particle_split", "pressure_filter", "krylov_growth", "rigid_particles")
+                  "max_wall_time", "particle_split", "pressure_filter", "krylov_growth", "rigid_particles",
+                  "predictor")
 
 MATERIALS = [fftmre.Material(mu=1.0), fftmre.Material(mu=10.0)]
 STEPS = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
@@ -145,7 +146,7 @@ OTHER = dict(discretization="fourier", incompressibility="penalty", viscous_upda
              stress_measure="danas", pressure_filter=False, rigid_particles=False, tol=1e-6, tol_J=1e-5, max_newton=12, max_cutbacks=2,
              penalty=10.0, coupling="staggered", max_krylov=500, krylov_growth=1.0, pressure_block="spectral",
              reference_medium="tangent", particle_split=True, threads=2, fft_backend="scipy", planner="estimate",
-             verbose=1, max_wall_time=100.0)
+             verbose=1, max_wall_time=100.0, predictor="none")
 
 
 def test_other_values_are_valid_and_differ_from_the_defaults():

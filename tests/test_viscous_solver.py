@@ -22,8 +22,9 @@ def ramp_hold(lam=0.9, ramp=0.1, hold=0.4, n_ramp=10, n_hold=20):
 
 
 def test_homogeneous_equals_material_point_update():
-    """Same backward-Euler steps as the homogeneous material point: identical stress history."""
-    res = fftmre.solve(np.zeros((4, 4, 4), int), [MATRIX], ramp_hold())
+    """Same backward-Euler steps as the homogeneous material point: identical stress history (to a
+    tolerance below the comparison's: from a predicted start Newton stops as soon as it is within tol)."""
+    res = fftmre.solve(np.zeros((4, 4, 4), int), [MATRIX], ramp_hold(), tol=1e-11)
     ref = uniaxial_response(MATRIX.mu, MATRIX.mu_v, MATRIX.tau_v, res.time, res.F[:, 2, 2])
     assert np.allclose(res.P[:, 2, 2], ref, rtol=1e-9, atol=1e-9 * abs(ref).max())
     assert "viscosity (backward_euler)" in res.info["physics"]
@@ -91,8 +92,11 @@ def test_no_viscous_state_without_branch():
     assert "max_det_Fv_error" not in res.info
 
 
-def test_cut_back_matches_small_increments(monkeypatch):
-    """A failed increment is halved; the run ends where a run with those halves from the start does."""
+@pytest.mark.parametrize("predictor", ["none", "quadratic"])
+def test_cut_back_matches_small_increments(monkeypatch, predictor):
+    """A failed increment is halved; the run ends where a run with those halves from the start does.
+    With the predictor, a failure from a predicted start is first retried from the accepted state at
+    the same increment, so the second failure of that increment is the one that halves it."""
     phase = np.zeros((2, 2, 4), int)
     phase[:, :, 3] = 1
     mats = [MATRIX, Material(mu=20e3)]
@@ -101,17 +105,19 @@ def test_cut_back_matches_small_increments(monkeypatch):
 
     def failing_once(problem, F_target, opts, log=None, **kw):
         calls["n"] += 1
-        if calls["n"] == 2:  # the second increment fails once
+        if calls["n"] in ((2,) if predictor == "none" else (2, 3)):  # the second increment fails (twice)
             raise NewtonFailure("max_iterations", "forced failure", 0)
         return real(problem, F_target, opts, log, **kw)
 
     monkeypatch.setattr(stepping, "newton_solve", failing_once)
     lam, dt = 0.9, 0.025
-    cut = fftmre.solve(phase, mats, [uniaxial(lam, 4 * dt, 4)])
+    cut = fftmre.solve(phase, mats, [uniaxial(lam, 4 * dt, 4)], predictor=predictor, tol=1e-11)
     monkeypatch.setattr(stepping, "newton_solve", real)
     l1, l2 = 1 + (lam - 1) * 0.25, 1 + (lam - 1) * 0.5
-    ref = fftmre.solve(phase, mats, [uniaxial(l1, dt, 1), uniaxial(l2, dt, 2), uniaxial(lam, 2 * dt, 2)])
+    ref = fftmre.solve(phase, mats, [uniaxial(l1, dt, 1), uniaxial(l2, dt, 2), uniaxial(lam, 2 * dt, 2)],
+                       predictor=predictor, tol=1e-11)
     assert cut.cutbacks[2] == 1
+    assert cut.info.get("predictor_misses", 0) == (0 if predictor == "none" else 1)
     assert cut.P[-1, 2, 2] == pytest.approx(ref.P[-1, 2, 2], rel=1e-8)
     assert cut.P[2, 2, 2] == pytest.approx(ref.P[3, 2, 2], rel=1e-8)
 
@@ -131,6 +137,8 @@ def test_restart_from_checkpoint_continues_exactly():
     rest = fftmre.solve(phase, mats, steps, restart=saved)
     assert rest.n_increments == 2
     assert np.allclose(rest.time, full.time[4:])
-    assert np.allclose(rest.P, full.P[4:], rtol=1e-9, atol=1e-9)
+    # the checkpoint holds the predictor's states too: the restarted solve takes the same path
+    assert np.array_equal(rest.P, full.P[4:])
+    assert np.array_equal(rest.newton_iterations[1:], full.newton_iterations[5:])
     with pytest.raises(ValueError, match="increments"):
         fftmre.solve(phase, mats, ramp_hold(n_ramp=2, n_hold=3), restart=saved)

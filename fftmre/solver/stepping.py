@@ -25,6 +25,9 @@ from ..options import validate_options
 from ..result import Result
 from .errors import ConvergenceError, NewtonFailure, Reason
 from .increment import NewtonOptions, equilibrium_floor, krylov_hint, newton_solve
+from .predictor import extrapolate
+
+PREDICTOR_ORDER = {"linear": 1, "quadratic": 2}  # accepted states before the current one it uses
 
 logger = logging.getLogger("fftmre")
 
@@ -88,7 +91,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="auto", max_wall_time=None, particle_split=False,
-          pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto"):
+          pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto", predictor="quadratic"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -156,6 +159,13 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     coupling : "monolithic" (default) | "staggered"
         Under a field: one Newton-Krylov solve of the coupled (u, p, phi) system, or Newton steps
         alternating between the mechanical and the magnetic unknowns (for comparison).
+    predictor : "secant" (default) | "none"
+        Start state of each increment after the first of a step: the two accepted states before it
+        extrapolated linearly in time (every unknown; a rigid particle by its best rigid motion,
+        :mod:`fftmre.solver.predictor`), or the last accepted state. The converged answer is the
+        same within the tolerances; "secant" saves Newton steps along a smooth path, and an
+        increment whose predicted start fails is solved again from the accepted state
+        (``Result.info["predictor_misses"]`` counts them).
     pressure_block : "diagonal" (default) | "spectral"
         Pressure block of the preconditioner: the local augmented-Lagrangian scaling
         (gamma + 4/3 mu per voxel), or the FFT inverse of the reference Schur complement scaled per
@@ -266,6 +276,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     form, nopt, kopt, run = options.formulation, options.newton, options.krylov, options.run
     discretization, stress_measure, viscous_update = form.discretization, form.stress_measure, form.viscous_update
     reference_medium, max_cutbacks = kopt.reference_medium, nopt.max_cutbacks
+    predictor = nopt.predictor
     verbose, on_increment, restart = run.verbose, run.on_increment, run.restart
     t_setup = time.perf_counter()
     materials = _check_materials(materials, phase)
@@ -366,6 +377,10 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         dt_nom = dur / step.increments
         dt_sub = dt_nom
         successes = 0
+        # (time, state) of the accepted states of this step before the current one (the predictor's)
+        history = _restart_history(restart) if restart is not None and k_restart >= k_first else []
+        here["history"] = history
+        missed = False  # the prediction of this increment failed: retry it from the accepted state
         for i in range(1, step.increments + 1):
             k_inc += 1
             if k_inc <= k_restart:
@@ -400,11 +415,18 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 F_target = np.where(step.F_given, F_t, problem.Fbar)
                 snapshot = _snapshot(problem)
                 model.begin_increment(t_next - t)
+                predicted = (predictor != "none" and history and not missed and not opts.retry
+                             and extrapolate(problem, history[-PREDICTOR_ORDER[predictor]:], t, t_next, F_target))
                 try:
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                 except NewtonFailure as fail:
                     result.info["krylov_cap"] = opts.krylov_cap
                     _restore(problem, snapshot)
+                    if predicted and fail.reason != Reason.WALL_TIME:
+                        # the path bent: the same increment again from the last accepted state
+                        missed = True
+                        result.info["predictor_misses"] = result.info.get("predictor_misses", 0) + 1
+                        continue
                     if fail.reason == Reason.WALL_TIME:  # no cut-back: a smaller increment is not cheaper
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}",
@@ -435,6 +457,8 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     continue
                 result.info["krylov_cap"] = opts.krylov_cap
                 result.info["coarse_pressure"] = problem.coarse_on
+                history, missed = (history + [(t, snapshot)])[-2:], False
+                here["history"] = history
                 t = t_next
                 model.accept()
                 if t >= t_goal - 1e-12 * dur:
@@ -508,8 +532,25 @@ def _checkpoint(problem, model, result, here, n_total):
              "t_start": np.float64(here.get("t_start", 0.0)), "P": np.array(result.P[-1])}
     if problem.has_phi:
         state.update(phi=problem.phi.copy(), Hbar=problem.Hbar.copy(), mag_start=np.array(here["mag_start"]))
+    history = here.get("history") or []
+    if history:  # the predictor's states, so that a restarted solve takes the uninterrupted one's path
+        state["history_t"] = np.array([h[0] for h in history])
+        for i, name in enumerate(_HISTORY_KEYS[:len(history[0][1])]):
+            state[f"history_{name}"] = np.stack([h[1][i] for h in history])
     state.update(model.state())
     return state
+
+
+_HISTORY_KEYS = ("u", "p", "Fbar", "phi", "Hbar")  # the order of _snapshot
+
+
+def _restart_history(restart):
+    """The predictor's (time, state) list stored in a checkpoint (empty for one without it)."""
+    if "history_t" not in restart:
+        return []
+    keys = [k for k in _HISTORY_KEYS if f"history_{k}" in restart]
+    return [(float(t), [np.array(restart[f"history_{k}"][i]) for k in keys])
+            for i, t in enumerate(np.atleast_1d(restart["history_t"]))]
 
 
 def _apply_restart(problem, model, restart, n_total):
