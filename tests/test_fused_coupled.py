@@ -133,7 +133,8 @@ def _solve(fused, monkeypatch, steps, mats):
         if not fused:
             m.setattr(TrilinearFE, "fused_coupled", False)
         rve = fftmre.lattice("sc", 0.2, 8)
-        return fftmre.solve(rve, mats, steps, tol=1e-9)
+        # no predictor: the two operators' round-off would move its extrapolated starts apart
+        return fftmre.solve(rve, mats, steps, tol=1e-9, predictor="none")
 
 
 STRESS_FREE = dict(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", 0]])

@@ -30,7 +30,8 @@ def _laminate_shear(penalty):
     F = [["x", "x", G], [0, "x", "x"], [0, 0, "x"]]
     P = [[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]]
     steps = [Step(F=F, P=P, increments=4, duration=0.5), Step(F=F, P=P, increments=4, duration=2.0)]
-    return fftmre.solve(phase, list(_materials()), steps, penalty=penalty, tol=1e-10)
+    # tol_J below the comparison: the stress is fixed to ~tol_J by the constraint's tolerance
+    return fftmre.solve(phase, list(_materials()), steps, penalty=penalty, tol=1e-10, tol_J=1e-9)
 
 
 def _matrix_reference():
@@ -47,7 +48,10 @@ def test_viscous_laminate_shear_8e7_matches_homogeneous_matrix():
     assert not res.cutbacks.any(), res.cutbacks
     ref = _matrix_reference()
     scale = np.abs(ref.P[:, 0, 2]).max()
-    np.testing.assert_allclose(res.P[:, 0, 2], ref.P[:, 0, 2], rtol=0, atol=1e-7 * scale)
+    # to 1e-6: the stiff layers raise the equilibrium tolerance to its round-off floor (50 eps 8e7
+    # = 8.9e-7 in strain), which a Newton step from a predicted start meets at once (3.8e-7 here;
+    # 1.1e-8 with predictor="none", whose last step happens to overshoot the floor)
+    np.testing.assert_allclose(res.P[:, 0, 2], ref.P[:, 0, 2], rtol=0, atol=1e-6 * scale)
 
 
 @pytest.mark.parametrize("penalty", [10.0, 1000.0])

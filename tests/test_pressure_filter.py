@@ -95,7 +95,8 @@ def _lattice_compression(pressure_filter):
     """SC 20 % at the paper's contrast, 20 % compression in 4 increments, with the particle split."""
     from bench import cases
     rve, mats, steps, opts = cases.case("contrast8e7_sc_20", "quick")
-    opts = dict(opts, pressure_filter=pressure_filter, particle_split=True, threads=1)
+    # the filter's own effect: without the predictor, which cuts both counts (4819 against 6736)
+    opts = dict(opts, pressure_filter=pressure_filter, particle_split=True, threads=1, predictor="none")
     return fftmre.solve(rve, mats, steps, **opts)
 
 

@@ -708,7 +708,12 @@ def _fields(problem, sigma0, phase, units):
         if problem.has_phi:  # the mechanical stress's: the field's stress there is evaluated at F = R
             Pm = Pm - np.tensordot(problem.magnetic.P.reshape(problem.nv, problem.nq, 3, 3), w, axes=(1, 0))[inside]
         sig = np.einsum("nij,nkj->nik", Pm, Fv[inside]) / J[inside, None, None]
-        p_paper[inside] = -np.trace(sig, axis1=1, axis2=2) / 3.0
+        # one value per body: its voxels differ only by their own stress, the round-off of F = R at
+        # the particle's modulus (~1e-9 of the stress at 1e7)
+        body = problem.bodies.voxel_body[inside]
+        nb = problem.bodies.n_bodies
+        mean = np.bincount(body, -np.trace(sig, axis1=1, axis2=2) / 3.0, nb) / np.maximum(np.bincount(body, None, nb), 1)
+        p_paper[inside] = mean[body]
     energy = _energy_density(problem) @ w * sigma0
     out = {
         "F": Fv.reshape(*sh, 3, 3), "P": Pv.reshape(*sh, 3, 3), "pressure": (p_paper * sigma0).reshape(sh),
