@@ -74,13 +74,15 @@ def worker(name, size, path, threads=None):
         opts["threads"] = threads
     # closest pairs once: the gap at each converged Fbar is evidence for loads the affine end-of-load
     # estimate does not cover (a field pulling the particles together, shear)
+    # (the solver's own measure, fftmre.solver.diagnosis.particle_gap, which its stop reports too)
+    from fftmre.solver.diagnosis import particle_gap
     pairs, h = None, float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
     if rve.centres is not None and len(rve.radii):
-        from fftmre.microstructure.contact import candidate_pairs, contact_ratio, pair_gap
+        from fftmre.microstructure.contact import candidate_pairs
         pairs = candidate_pairs(rve.centres, rve.radii, rve.size, reach=3.0)
 
     def gap_voxels(F):
-        return pair_gap(*pairs, F) / h
+        return particle_gap(rve.centres, rve.radii, rve.size, h, F, pairs)["gap_voxels"]
 
     P13 = max((abs(float(s.P_value[0, 2])) for s in steps if not s.F_given[0, 2]), default=0.0)
     emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
@@ -159,7 +161,8 @@ def worker(name, size, path, threads=None):
         lo, hi = stretch_range(res)
         cr = gap = None
         if pairs is not None and len(pairs[1]):
-            cr, gap = contact_ratio(*pairs, res.F[-1]), gap_voxels(res.F[-1])
+            g = particle_gap(rve.centres, rve.radii, rve.size, h, res.F[-1], pairs)
+            cr, gap = g["contact_ratio"], g["gap_voxels"]
         emit(event="increment", k=k, stretch_min=lo, stretch_max=hi, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
              cutbacks=int(res.cutbacks[-1]), wall=float(res.wall_time[-1]), residual=float(res.residual[-1]),
              J=float(res.max_J_error[-1]), J_raw=float(res.info.get("max_J_raw", [res.max_J_error[-1]])[-1]),
@@ -173,7 +176,8 @@ def worker(name, size, path, threads=None):
         res, err = e.result, e
     bounds = hc.check_bounds(res, steps, opts) if res is not None else []
     summary = dict(event="done", converged=err is None, solve_time=(res.info.get("total_time") if res else None),
-                   bounds=bounds)
+                   bounds=bounds, stop=res.info.get("stop") if res is not None else None,
+                   bifurcation=res.info.get("bifurcation") if res is not None else None)
     if err is not None:
         summary.update(reason=err.reason, increment=err.increment, iteration=err.iteration,
                        voxel=list(err.voxel) if err.voxel is not None else None, message=str(err))
@@ -291,6 +295,9 @@ def summarize(name, size, events, wall, cap, timed_out, returncode, stderr):
         "converged": bool(done and done["converged"]),
         "bounds": done.get("bounds", []) if done else [],
         "final_F": incs[-1]["F"] if incs else None, "final_P": incs[-1]["P"] if incs else None,
+        # the solver's measured physical cause of a stop (Result.info["stop"]) and the bifurcation
+        # load it found on the way (Result.info["bifurcation"])
+        "stop": done.get("stop") if done else None, "bifurcation": done.get("bifurcation") if done else None,
     }
     if done and not done["converged"]:
         rec.update(status="ConvergenceError", reason=done["reason"], at_increment=done["increment"],

@@ -166,6 +166,25 @@ class _Checkpoint:
         return v
 
 
+class _Imperfection:
+    """None, an amplitude in (0, 0.1] or {"amplitude": that, "seed": an integer >= 0}; normalised
+    to None or {"amplitude": float, "seed": int} (seed 0 when not given)."""
+
+    allowed = ("must be None, an amplitude from 0 (excluded) to 0.1 (a shear stress over the matrix's shear "
+               "modulus) or a dict {'amplitude': that, 'seed': an integer >= 0}")
+    _amplitude = _Number(0, open_low=True, high=0.1)
+    _seed = _Number(0, integer=True)
+
+    def __call__(self, v):
+        if v is None:
+            return None
+        if isinstance(v, Mapping):
+            if set(v) - {"amplitude", "seed"} or "amplitude" not in v:
+                raise _Invalid
+            return {"amplitude": self._amplitude(v["amplitude"]), "seed": self._seed(v.get("seed", 0))}
+        return {"amplitude": self._amplitude(v), "seed": 0}
+
+
 def _opt(default, kind, changes_answer, doc, scene=True):
     """A field of an option group. ``scene``: settable in a scene's [solver] table (False: the
     scene layer sets it from [output] and its resume logic)."""
@@ -193,6 +212,10 @@ class Formulation:
                                    "take Q1-P0's spurious pressure modes out of the constraint")
     rigid_particles: object = _opt("auto", _Choice("auto", True, False), True,
                                    "stiff particles as exact rigid bodies (their strain, ~1/contrast, dropped)")
+    imperfection: object = _opt(None, _Imperfection(), True,
+                                "a small seeded shear stress on the stress-controlled shear components, as a "
+                                "fraction of the matrix's shear modulus: the solve follows the post-bifurcation "
+                                "path of a buckling instead of stopping at the bifurcation")
     penalty: float = _opt(50.0, _Number(0, open_low=True), True,
                           "augmentation modulus / shear modulus: conditions the saddle point; with the pressure "
                           "filter it also sets the plane-checkerboard part of J - 1 (~1e-4 of the stress)")

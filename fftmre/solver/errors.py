@@ -16,6 +16,8 @@ class Reason(str, Enum):
     - ``"stagnation"``: the merit stopped falling for several iterations.
     - ``"krylov"``: the Krylov solver broke down.
     - ``"negative_jacobian"``: every line-search step inverts a point (det F <= 0).
+    - ``"branch"``: with ``imperfection=``, the converged state jumped off the branch the
+      imperfection selects (its shear changed sign): an increment past a turn of the path.
     - ``"wall_time"``: the ``max_wall_time`` budget ran out (stops at once, no cut-back).
 
     All but ``"wall_time"`` cut the increment back first; past ``max_cutbacks`` the solve stops with
@@ -28,6 +30,7 @@ class Reason(str, Enum):
     STAGNATION = "stagnation"
     KRYLOV = "krylov"
     NEGATIVE_JACOBIAN = "negative_jacobian"
+    BRANCH = "branch"
     WALL_TIME = "wall_time"
 
     # the bare value everywhere a string is formed (Python 3.10-3.12 differ for mixed-in enums)

@@ -677,6 +677,7 @@ class NewtonOptions:
         self.krylov_tol_max = float(krylov_tol_max)
         self.retry_krylov_tol_max = float(retry_krylov_tol_max)
         self.retry = False  # set by the stepping between a failed attempt and the end of its increment
+        self.attempt = {}  # the statistics of the last Newton attempt (kept when it fails)
         self.deadline = None  # time.perf_counter() value after which no Newton iteration starts
         self.max_krylov = int(max_krylov)
         if not float(krylov_growth) >= 1.0:
@@ -887,6 +888,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
     free = problem.free
     given = ~free
     stats = {"newton": 0, "krylov": 0, "residual": [], "linear_rtol": [], "floor": 0.0}
+    opts.attempt = stats  # what a failed attempt met (negative curvature), for the diagnosis of a stop
     Fbar = problem.Fbar.copy()
     magnetic = problem.has_phi
     H_given = ~problem.H_free if magnetic else np.zeros(3, bool)

@@ -23,6 +23,7 @@ from ..materials.material import MU0, Material
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
 from ..options import validate_options
 from ..result import Result
+from .diagnosis import bifurcation_from_history, stop_cause
 from .errors import ConvergenceError, NewtonFailure, Reason
 from .increment import NewtonOptions, equilibrium_floor, krylov_hint, newton_solve
 
@@ -88,7 +89,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           fields=False, verbose=0, on_increment=None, incompressibility="mixed", penalty=50.0,
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="auto", max_wall_time=None, particle_split=False,
-          pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto"):
+          pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto", imperfection=None):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -220,6 +221,22 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         counts in ``Result.info["rigid_bodies"]``, None without rigid particles). True raises a
         ValueError where it cannot apply (another discretization, percolating particles,
         ``particle_split=True``).
+    imperfection : None (default), float in (0, 0.1], or {"amplitude": a, "seed": s}
+        A load imperfection that lets a buckling follow its post-bifurcation path: a shear stress of
+        magnitude ``a`` times the matrix's rest shear modulus (Pa / Pa; ``Material.rest_modulus`` of
+        phase 0) added to the prescribed stress of every stress-controlled off-diagonal component
+        (P_ij, i != j, free F_ij), along a direction drawn once from ``numpy.random.default_rng(s)``
+        (seed 0 when only the amplitude is given; restricted to each step's free shear components and
+        normalised there), ramped in with the first step and held. Without it a perfect cell reaches
+        the bifurcation on the symmetric path and either stops there (CG meets negative curvature;
+        ``result.info["stop"]["bifurcation"]`` holds the bifurcation load) or carries on along the
+        unstable symmetric branch (MINRES; ``result.info["bifurcation"]`` says where a shear
+        compliance changed sign). With it the state leaves that path continuously; an increment whose
+        converged state jumps to the opposite branch (the shear along the imperfection's direction
+        changes sign) is rejected and cut back (reason ``"branch"`` if the cut-backs run out). SC 30 %,
+        8^3, contrast 100, F33 -> 0.7 (mixed): ``imperfection=0.01`` in 24 increments follows the
+        buckled path to F13 = 0.53, P33 = -6.6 kPa, where the symmetric branch reaches -21.5 kPa.
+        Requires a step with a stress-controlled shear component (OptionError otherwise).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
 
@@ -316,10 +333,15 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         "coarse_pressure": False,
     }
     units = (sigma0, magnetic.H0, magnetic.B0) if has_field else (sigma0, 1.0, 1.0)
+    bias = _imperfection_direction(form.imperfection, steps, materials, sigma0)
+    # the shear stress it adds in the first step (Pa), as the solve applies it
+    result.info["imperfection"] = None if bias is None else {
+        **form.imperfection, "P": (_imperfection_stress(bias, ~steps[0].F_given) * sigma0).tolist()}
     n_total = sum(s.increments for s in steps)
     k_restart = 0
     if restart is not None:
         k_restart = _apply_restart(problem, model, restart, n_total)
+        result.info["restart_increment"] = k_restart  # row 0 of the result is this increment's state
     R0, info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)
     result.info["setup_time"] = time.perf_counter() - t_setup
     if verbose:
@@ -352,7 +374,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
             P_start = result.P_mech[-1] / sigma0
         here["F_start"], here["P_start"] = F_start.copy(), P_start * sigma0
         F_end = np.where(step.F_given, step.F_value, 0.0)
-        P_end = np.where(free, step.P_value / sigma0, 0.0)
+        P_end = np.where(free, step.P_value / sigma0, 0.0) + _imperfection_stress(bias, free)
         t0, dur = t, step.duration
         if restart is not None and k_restart >= k_first:
             t0 = float(restart["t_start"])
@@ -402,6 +424,8 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 model.begin_increment(t_next - t)
                 try:
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
+                    if bias is not None:
+                        _check_branch(bias, free, snapshot[2], problem.Fbar, st)
                 except NewtonFailure as fail:
                     result.info["krylov_cap"] = opts.krylov_cap
                     _restore(problem, snapshot)
@@ -429,9 +453,12 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                         reach = _progress_note(step, F_start, F_end, P_start * sigma0, P_end * sigma0,
                                                problem.Fbar, result.P_mech[-1], (t - t0) / dur,
                                                (t_next - t) / dur)
+                        last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
+                        cause = _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
+                                            (t_next - t0) / dur, materials, contact, k_inc, last)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
-                                       f"{max_cutbacks} cut-backs: {fail.message}; {reach}", hint) from None
+                                       f"{max_cutbacks} cut-backs: {fail.message}; {reach}", hint, cause) from None
                     continue
                 result.info["krylov_cap"] = opts.krylov_cap
                 result.info["coarse_pressure"] = problem.coarse_on
@@ -443,6 +470,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     agg[key] += st[key]
                 agg["norms"] = st["norms"]
                 agg["floor"] = max(agg["floor"], st["floor"])
+                agg["negative_curvature"] = agg.get("negative_curvature", 0) + st.get("negative_curvature", 0)
                 last_st = st
                 successes += 1
                 if successes >= 2 and dt_sub < dt_nom:
@@ -461,7 +489,50 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     if model.has_state:
         result.info["max_det_Fv_error"] = model.max_det_Fv_error()
     result.info["total_time"] = time.perf_counter() - t_setup
+    # a loss of stability passed on the way (negative curvature met and truncated, or a shear
+    # compliance through zero): the bifurcation load, None without one
+    result.info["bifurcation"] = bifurcation_from_history(result)
     return result.finalize()
+
+
+def _imperfection_direction(imperfection, steps, materials, sigma0):
+    """The scaled shear stress (3, 3) of the ``imperfection`` option over all six off-diagonal
+    components (restricted per step by :func:`_imperfection_stress`), or None without one."""
+    if imperfection is None:
+        return None
+    from ..options import OptionError
+    if not any((~s.F_given & ~np.eye(3, dtype=bool)).any() for s in steps):
+        raise OptionError("imperfection", imperfection, "needs a step with a stress-controlled shear component "
+                          "(a free off-diagonal F, its P prescribed)")
+    rng = np.random.default_rng(imperfection["seed"])
+    n = np.zeros((3, 3))
+    n[~np.eye(3, dtype=bool)] = rng.standard_normal(6)
+    return imperfection["amplitude"] * materials[0].rest_modulus / sigma0 * n / np.linalg.norm(n)
+
+
+def _imperfection_stress(bias, free):
+    """The imperfection's shear stress on the free off-diagonal components of a step (scaled), of the
+    imperfection's magnitude there; zeros without an imperfection or a free shear component."""
+    if bias is None:
+        return np.zeros((3, 3))
+    n = np.where(free & ~np.eye(3, dtype=bool), bias, 0.0)
+    norm = float(np.linalg.norm(n))
+    return n * (float(np.linalg.norm(bias)) / norm) if norm > 0 else n
+
+
+def _check_branch(bias, free, F_before, F_after, st):
+    """With an imperfection: a converged state whose shear along the imperfection's direction has
+    changed sign since the last accepted state jumped from the branch the imperfection selects to
+    the opposite one (or to the unstable symmetric path, past a bifurcation): rejected, to be cut
+    back like a failed attempt."""
+    n = np.where(free & ~np.eye(3, dtype=bool), bias, 0.0)
+    before = float(np.sum(F_before * n))  # the shear work-conjugate to the imperfection's stress
+    after = float(np.sum(F_after * n))
+    if before > 0 > after:
+        raise NewtonFailure(Reason.BRANCH, f"the converged state left the branch the imperfection selects (shear "
+                            f"along its direction {before:.3e} -> {after:.3e}): an increment past the turn of the "
+                            "post-bifurcation path", st["newton"],
+                            hint="try smaller increments near the bifurcation, or a larger imperfection.")
 
 
 def _progress_note(step, F_start, F_end, P_start, P_end, F_now, P_now, done, last_try):
@@ -488,15 +559,39 @@ def _progress_note(step, F_start, F_end, P_start, P_end, F_now, P_now, done, las
             f"{b:.6g}{unit}; the last try, {100 * last_try:.2g} % of the step, failed")
 
 
-def _stopped(result, t_setup, k_inc, fail, error, hint):
-    """Close ``result`` at its last converged increment; the ConvergenceError to raise."""
+def _stopped(result, t_setup, k_inc, fail, error, hint, cause=None):
+    """Close ``result`` at its last converged increment; the ConvergenceError to raise. ``cause``: the
+    (info, sentence) of :func:`_stop_cause`; the sentence goes into the message, the info into
+    ``result.info["stop"]`` (always set: {"cause": "wall_time"} or "numerical" without one)."""
+    stop, why = cause if cause is not None else ({"cause": "wall_time" if fail.reason == Reason.WALL_TIME
+                                                  else "numerical", "increment": int(k_inc),
+                                                  "reason": str(fail.reason)}, "")
     result.converged = False
-    result.error = error
+    result.error = error + (f"; {why}" if why else "")
     result.info["stop_reason"] = fail.reason
+    result.info["stop"] = stop
     result.info["total_time"] = time.perf_counter() - t_setup
     result.finalize()
-    return ConvergenceError(f"{error}. The result holds every converged increment; {hint}", reason=fail.reason,
+    return ConvergenceError(f"{result.error}. The result holds every converged increment; {hint}", reason=fail.reason,
                             increment=k_inc, iteration=fail.iteration, voxel=fail.voxel, result=result)
+
+
+def _stop_cause(result, fail, opts, particles, grid, step, F_start, done, tried, materials, contact, k_inc,
+                last=None):
+    """(info, sentence) of the measured physical cause of a stop (:func:`fftmre.solver.diagnosis.stop_cause`):
+    particle gaps at the last converged, the attempted and the extrapolated end-of-step Fbar, the
+    contact load, the bifurcation load. A failure of the diagnosis itself must not hide the stop."""
+    try:
+        return stop_cause(result, fail.reason, particles=particles, size=grid.size,
+                          voxel=float(np.min(grid.voxel_size)), step=step, F_start=F_start, done=done, tried=tried,
+                          incompressible=bool(materials[0].incompressible),
+                          contact_increment=None if contact is None else contact[0], increment=k_inc,
+                          negative_curvature_now=int(getattr(opts, "attempt", {}).get("negative_curvature", 0)),
+                          last=last)
+    except Exception as exc:  # pragma: no cover - the diagnosis is evidence; the stop is what matters
+        logger.warning(f"fftmre: the diagnosis of the stop failed: {exc!r}")
+        return {"cause": "numerical", "increment": int(k_inc), "reason": str(fail.reason),
+                "diagnosis_error": repr(exc)}, ""
 
 
 def _checkpoint(problem, model, result, here, n_total):
@@ -564,6 +659,9 @@ def _record(result, problem, t, Pmech, agg, units, st, Ptotal=None):
                residual=agg["norms"][0])
     result.info.setdefault("max_J_raw", []).append(float((st or {}).get("J_raw", agg["norms"][1])))
     result.info.setdefault("equilibrium_floor", []).append(float(agg.get("floor", 0.0)))
+    # CG solves of the accepted attempts that met negative curvature (a tangent no longer positive
+    # definite: the evidence of a loss of stability, fftmre.solver.diagnosis)
+    result.info.setdefault("negative_curvature", []).append(int(agg.get("negative_curvature", 0)))
     if problem.has_phi and st is not None and "Bbar" in st:
         Fb = problem.Fbar
         J = np.linalg.det(Fb)
