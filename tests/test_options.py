@@ -26,7 +26,8 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*voxelised volume fraction")
 SOLVE_KEYWORDS = ("discretization", "tol", "tol_J", "max_newton", "max_krylov", "max_cutbacks", "threads",
                   "fft_backend", "planner", "fields", "verbose", "on_increment", "incompressibility", "penalty",
                   "viscous_update", "restart", "stress_measure", "coupling", "pressure_block", "reference_medium",
-                  "max_wall_time", "particle_split", "pressure_filter", "krylov_growth", "rigid_particles")
+                  "max_wall_time", "particle_split", "pressure_filter", "krylov_growth", "rigid_particles",
+                  "imperfection")
 
 MATERIALS = [fftmre.Material(mu=1.0), fftmre.Material(mu=10.0)]
 STEPS = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
@@ -141,7 +142,7 @@ def test_newton_options_defaults_agree_with_the_table():
 # ---- changes the answer: one flag for solve, scenes and ensembles ------------------------------
 
 # a value other than the default for every option a scene or ensemble may carry
-OTHER = dict(discretization="fourier", incompressibility="penalty", viscous_update="exponential",
+OTHER = dict(imperfection={"amplitude": 0.01, "seed": 2}, discretization="fourier", incompressibility="penalty", viscous_update="exponential",
              stress_measure="danas", pressure_filter=False, rigid_particles=False, tol=1e-6, tol_J=1e-5, max_newton=12, max_cutbacks=2,
              penalty=10.0, coupling="staggered", max_krylov=500, krylov_growth=1.0, pressure_block="spectral",
              reference_medium="tangent", particle_split=True, threads=2, fft_backend="scipy", planner="estimate",

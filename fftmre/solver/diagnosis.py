@@ -235,6 +235,6 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
         return info, text
     info["cause"] = "numerical"
     text = ("no physical cause found (no contact"
-            + (f": closest particles {gap['attempt']['voxels']:.2f} voxel apart at the failed attempt's target" if gap
+            + (f": the closest particle gap is {gap['attempt']['voxels']:.2f} voxels at the failed attempt's target" if gap
                else "") + ", no negative curvature, no shear-compliance sign change): a numerical failure")
     return info, text
