@@ -38,6 +38,20 @@ def test_a_stop_at_contact_names_it_with_the_gap_in_voxels_and_the_contact_load(
     assert "physical cause: contact" in msg and f"{(0.8 - two_r) * 8:.2f} voxel" in msg
 
 
+def test_a_wall_time_stop_in_an_increment_into_contact_names_the_contact():
+    """The budget runs out at once (max_wall_time 1e-9 s): no cut-back, but the increment it ran out
+    in would press the particle onto its image, and the stop says so with the measured gap."""
+    rve = fftmre.lattice("sc", 0.3, 8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(fftmre.ConvergenceError) as err:
+            fftmre.solve(rve, [MATRIX, RIGID], uniaxial(0.8, 1), max_wall_time=1e-9, threads=1)
+    stop = err.value.result.info["stop"]
+    assert err.value.reason == "wall_time" and stop["reason"] == "wall_time" and stop["cause"] == "contact"
+    assert stop["gap"]["attempt"]["voxels"] == pytest.approx((0.8 - 2.0 * rve.radii[0]) * 8, rel=1e-9)
+    assert "the increment the budget ran out in: physical cause: contact" in str(err.value)
+
+
 def test_a_stop_after_the_gap_closed_below_a_voxel_measures_it_and_keeps_every_increment(monkeypatch):
     """SC 20 %, 8^3, F33 -> 0.92, 0.84, 0.76; the third increment forced to fail: the gap at the last
     converged Fbar (F33 = 0.84, lateral 0.84^-1/2) is (0.84 - 2 r) / h = 0.92 voxel, closing."""
@@ -102,6 +116,10 @@ def test_the_bifurcation_of_the_history_is_the_row_before_negative_curvature_or_
         P[2, 2] = -100.0 * k
         res.append(time=0.1 * k, F=F, P=P, P_mech=P, newton_iterations=0, krylov_iterations=0, cutbacks=0,
                    wall_time=0.0, max_J_error=0.0, residual=0.0, H=0, B=0, b=0, h=0, m=0)
+    assert shear_compliance_change(res.F, res.P_mech) == (2, 3, 0, 2)
+    # the round-off of a prescribed zero shear stress and of its strain is no compliance to read
+    for k in range(1, 5):
+        res.F[k][0, 1], res.P_mech[k][0, 1] = (-1) ** k * 1e-12, 1e-8
     assert shear_compliance_change(res.F, res.P_mech) == (2, 3, 0, 2)
     bif = bifurcation_from_history(res, negative_curvature=[0, 0, 0, 0, 0])
     assert bif["increment"] == 2 and bif["F"][2][2] == pytest.approx(0.9) and bif["P"][2][2] == -200.0

@@ -57,21 +57,27 @@ def particle_gap(centres, radii, size, voxel, F, pairs=None):
     return {"gap_voxels": float(pair_gap(d, s, F) / voxel), "contact_ratio": float(contact_ratio(d, s, F))}
 
 
-def extrapolated_F(step, F_start, F_now, done, incompressible=True):
-    """The macroscopic F at the end of ``step``: its prescribed components, and the free ones
-    extrapolated along the straight line from the step's start ``F_start`` through the last
-    converged ``F_now`` reached at the fraction ``done`` of the step. With nothing of the step done
+def extrapolated_F(step, F_start, F_now, done, incompressible=True, at=1.0):
+    """The macroscopic F at the fraction ``at`` of ``step`` (1: its end): its prescribed components
+    on the step's straight load path, and the free ones extrapolated at the constant logarithmic
+    strain rate that took the cell from the step's start ``F_start`` to the last converged ``F_now``
+    at the fraction ``done`` of the step, F_start expm(at / done logm(F_start^-1 F_now)) (which keeps
+    det F > 0 and an isochoric path isochoric, where a straight line through a strongly nonlinear
+    response, a field-driven magnetostriction, would soon invert F). With nothing of the step done
     yet, the free components of an incompressible cell are :func:`estimated_F`'s (stress-free
-    lateral faces), of a compressible one those of ``F_start``."""
+    lateral faces), of a compressible one those of ``F_start``, both on a straight line."""
+    from scipy.linalg import expm, logm
+
     given = np.asarray(step.F_given, bool)
     F_start, F_now = np.asarray(F_start, float), np.asarray(F_now, float)
+    path = F_start + (np.asarray(step.F_value, float) - F_start) * at
     if done > 1e-12:
-        free = F_start + (F_now - F_start) / done
-    elif incompressible:
-        free = estimated_F(given, step.F_value)
+        L = np.real(logm(np.linalg.solve(F_start, F_now)))
+        free = F_start @ np.real(expm(L * (at / done)))
     else:
-        free = F_start
-    return np.where(given, np.asarray(step.F_value, float), free)
+        end = estimated_F(given, step.F_value) if incompressible else F_start
+        free = F_start + (end - F_start) * at
+    return np.where(given, path, free)
 
 
 def shear_compliance_change(F_rows, P_rows, free=None):
@@ -89,12 +95,14 @@ def shear_compliance_change(F_rows, P_rows, free=None):
             if i == j or (free is not None and not free[i, j]):
                 continue
             P = P_rows[1:, i, j]
-            scale = float(np.abs(P_rows[:, i, i]).max() + np.abs(P).max())
-            if scale == 0 or not np.all(np.abs(P) > 1e-12 * scale) or np.any(np.sign(P) != np.sign(P[0])):
-                continue  # the shear stress is not held at a nonzero value: no compliance to read
+            # a held shear stress, not the round-off of a prescribed zero (the stress control meets
+            # its target to ~tol x the stress scale): above 1e-6 of the largest stress of the history
+            if not np.all(np.abs(P) > 1e-6 * float(np.abs(P_rows).max())) or np.any(np.sign(P) != np.sign(P[0])):
+                continue
             c = F_rows[1:, i, j] * np.sign(P)
+            noise = 1e-9 * float(np.abs(F_rows).max())  # a shear strain at round-off says nothing
             for k in range(1, len(c)):
-                if (c[k] > 0) != (c[k - 1] > 0) and c[k - 1] != 0:
+                if (c[k] > 0) != (c[k - 1] > 0) and abs(c[k - 1]) > noise and abs(c[k]) > noise:
                     return k, k + 1, i, j
     return None
 
@@ -164,7 +172,7 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
     "increment", "reason", "load" (increment, time (s), F and P (Pa) of the last converged state:
     the contact or bifurcation load), "gap" (None without spheres; else "voxels" and "contact_ratio"
     of the closest pair at "rest", the "last_converged" F, the failed attempt's F ("attempt") and
-    the affinely extrapolated end of the step ("end_of_step")), "F_end_of_step", "bifurcation"
+    the extrapolated end of the step ("end_of_step"), both by :func:`extrapolated_F`), "F_end_of_step", "bifurcation"
     (:func:`bifurcation_from_history`, or the last converged state when the failing attempt alone
     met negative curvature), "negative_curvature" (that count).
     """
@@ -175,9 +183,7 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
                 "P": _list(last[2]), "within_increment": int(increment)}
     F_now = np.asarray(load["F"], float)
     F_end = extrapolated_F(step, F_start, F_now, done, incompressible)
-    # on the straight line from the last converged state to the extrapolated end (for the prescribed
-    # components: the load path itself)
-    F_try = F_now + (F_end - F_now) * ((tried - done) / max(1.0 - done, 1e-12))
+    F_try = extrapolated_F(step, F_start, F_now, done, incompressible, at=tried)
     centres, radii = particles
     gap = None
     if centres is not None and np.asarray(centres).size:
@@ -199,19 +205,27 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
             "F_end_of_step": _list(F_end), "bifurcation": bif, "negative_curvature": int(negative_curvature_now)}
     at = f"at the last converged state, {where} ({_fmt_F(F_now)}, {_fmt_P(load['P'])})"
 
+    budget = str(reason) == "wall_time"
+    info, text = _classify(info, gap, bif, negative_curvature_now, contact_increment, increment, at)
+    if budget and info["cause"] == "numerical":  # the budget ran out with no physical cause in sight
+        info["cause"] = "wall_time"
+        return info, ""
+    return info, (f"the increment the budget ran out in: {text}" if budget else text)
+
+
+def _classify(info, gap, bif, negative_curvature_now, contact_increment, increment, at):
+    """The cause and its sentence, from the measurements (see :func:`stop_cause`)."""
+
     def gap_text(keys=("last_converged", "attempt", "end_of_step")):
         names = {"rest": "at rest", "last_converged": "at the last converged state", "attempt": "at the failed "
-                 "attempt's target", "end_of_step": "at the affinely extrapolated end of the step"}
+                 "attempt's target", "end_of_step": "at the extrapolated end of the step"}
         return ", ".join(f"{gap[k]['voxels']:.2f} voxel ({gap[k]['contact_ratio']:.3f} of the contact distance) "
                          f"{names[k]}" for k in keys)
 
-    if str(reason) == "wall_time":
-        info["cause"] = "wall_time"
-        return info, ""
     contact_now = gap is not None and gap["attempt"]["contact_ratio"] < 1.0
     if contact_now or (contact_increment is not None and increment >= contact_increment and gap is None):
         info["cause"] = "contact"
-        text = ("physical cause: contact. The closest near-rigid particles, moved affinely with Fbar, are "
+        text = ("physical cause: contact. The closest particles, moved affinely with Fbar, are "
                 + (gap_text() if gap is not None else f"in contact from increment {contact_increment} on")
                 + f"; contact load {at}")
         return info, text

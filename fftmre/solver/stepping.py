@@ -430,9 +430,13 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     result.info["krylov_cap"] = opts.krylov_cap
                     _restore(problem, snapshot)
                     if fail.reason == Reason.WALL_TIME:  # no cut-back: a smaller increment is not cheaper
+                        # what made it slow, where the physics says (an increment into contact)
+                        last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
+                        cause = _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
+                                            (t_next - t0) / dur, materials, contact, k_inc, last)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}",
-                                       "raise max_wall_time or restart from result.checkpoint().") from None
+                                       "raise max_wall_time or restart from result.checkpoint().", cause) from None
                     opts.retry = True
                     agg["cutbacks"] += 1
                     successes = 0
