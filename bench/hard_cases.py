@@ -17,6 +17,10 @@ recorded as "did not finish within X s" with the increments and Krylov iteration
 (accepted increments via on_increment; the increment in flight from the Newton log and, inside a
 Krylov solve, from a count of its operator applications).
 
+A worker gives its solve max_wall_time = 85 % of the cap (less its start-up) unless the case sets
+one: the solve then stops itself with reason "wall_time" and the solver's measured cause of the
+increment it ran out in (Result.info["stop"], recorded as "stop"), instead of being killed.
+
 Workers run with OMP_WAIT_POLICY=PASSIVE (unless set): with the OpenMP threading layer's default
 spinning, multi-threaded solves on a machine whose cores are shared are many times slower.
 
@@ -72,6 +76,11 @@ def worker(name, size, path, threads=None):
     rve, materials, steps, opts = built
     if threads:
         opts["threads"] = threads
+    budget = os.environ.get("FFTMRE_HARD_CASE_BUDGET")
+    if budget and opts.get("max_wall_time") is None:
+        # stop inside the solver before the driver's kill: the ConvergenceError (reason "wall_time")
+        # then carries the solver's measured cause of the increment it ran out in (Result.info["stop"])
+        opts["max_wall_time"] = max(float(budget) - (time.perf_counter() - t0), 1.0)
     # closest pairs once: the gap at each converged Fbar is evidence for loads the affine end-of-load
     # estimate does not cover (a field pulling the particles together, shear)
     # (the solver's own measure, fftmre.solver.diagnosis.particle_gap, which its stop reports too)
@@ -250,6 +259,8 @@ def run_case(name, size, cap, threads=None):
     os.close(fd)
     env = dict(os.environ)
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # the solve's own budget: 85 % of the cap less the start-up, leaving time to close the result
+    env["FFTMRE_HARD_CASE_BUDGET"] = f"{0.85 * cap:.3f}"
     env["PYTHONPATH"] = os.pathsep.join([ROOT] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     cmd = [sys.executable, "-m", "bench.hard_cases", "_worker", name, size, path] + ([str(threads)] if threads else [])
     t0 = time.perf_counter()
@@ -345,10 +356,26 @@ def evidence(rec, events, last_k):
     """What the Newton log of the failing (or unfinished) increment says, in a sentence or two."""
     notes = []
     if rec["status"] == "converged":
+        if rec.get("bifurcation"):
+            b = rec["bifurcation"]
+            notes.append(f"solver's bifurcation load: F33 = {b['F'][2][2]:.4f}, P33 = {b['P'][2][2]:.4g} Pa "
+                         f"({b['evidence']})")
         nc = sum(1 for e in events if e["event"] == "krylov" and e["negative_curvature"])
         if nc:
             notes.append(f"negative curvature met in {nc} CG solves on the way (truncated, then converged)")
         return "; ".join(notes + _shear_compliance(events, rec))
+    stop = rec.get("stop")
+    if stop:  # the solver's own measured cause (fftmre.solver.diagnosis), first
+        gap = stop.get("gap") or {}
+        load = stop.get("load") or {}
+        bif = stop.get("bifurcation")
+        notes.append(f"solver's stop cause: {stop['cause']}"
+                     + (f" (closest particle gap {gap['last_converged']['voxels']:.2f} voxel at the last converged "
+                        f"state, {gap['attempt']['voxels']:.2f} at the failed attempt's target)" if gap else "")
+                     + (f", load at t = {load['time']:.4g} s: F33 = {load['F'][2][2]:.4f}, P33 = {load['P'][2][2]:.4g} Pa"
+                        if load else "")
+                     + (f"; bifurcation load F33 = {bif['F'][2][2]:.4f}, P33 = {bif['P'][2][2]:.4g} Pa ({bif['evidence']})"
+                        if bif else ""))
     last = _last_attempt(events, last_k)
     newton = [e for e in last if e["event"] == "newton" and not e["loading"]]
     kry = [e for e in last if e["event"] == "krylov"]

@@ -180,3 +180,23 @@ def test_sc_buckling_follows_the_post_bifurcation_path_with_an_imperfection():
     assert bent.converged and bent.F[-1][2, 2] == pytest.approx(0.7)
     assert abs(bent.F[-1][0, 2]) > 0.3 and abs(bent.P[-1][2, 2]) < abs(plain.P[-1][2, 2]) / 3
     assert bent.info["bifurcation"] is None  # no compliance through zero on the path it followed
+
+
+def test_a_state_that_jumps_off_the_imperfections_branch_is_cut_back():
+    """The shear along the imperfection's direction, sum F_ij n_ij over the free shear components,
+    changing sign between accepted states: NewtonFailure "branch" (cut back like a failed attempt);
+    growing or shrinking with its sign kept: accepted."""
+    from fftmre.solver.stepping import _check_branch
+
+    bias = np.zeros((3, 3))
+    bias[0, 2], bias[1, 2] = 2.0, -1.0
+    free = np.ones((3, 3), bool)
+    before, after = np.eye(3), np.eye(3)
+    before[0, 2], before[1, 2] = 0.02, 0.01  # 2 * 0.02 - 0.01 = 0.03 > 0
+    after[0, 2], after[1, 2] = 0.01, 0.03   # 0.02 - 0.03 < 0: the other branch
+    with pytest.raises(NewtonFailure) as fail:
+        _check_branch(bias, free, before, after, {"newton": 5})
+    assert fail.value.reason == "branch" and fail.value.iteration == 5
+    after[1, 2] = 0.0
+    _check_branch(bias, free, before, after, {"newton": 5})  # still positive: accepted
+    _check_branch(bias, free, np.eye(3), before, {"newton": 5})  # from the symmetric start: no sign yet

@@ -227,15 +227,17 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         phase 0) added to the prescribed stress of every stress-controlled off-diagonal component
         (P_ij, i != j, free F_ij), along a direction drawn once from ``numpy.random.default_rng(s)``
         (seed 0 when only the amplitude is given; restricted to each step's free shear components and
-        normalised there), ramped in with the first step and held. Without it a perfect cell reaches
+        normalised there), ramped in over the first step that has one and held after it. Without it a perfect cell reaches
         the bifurcation on the symmetric path and either stops there (CG meets negative curvature;
         ``result.info["stop"]["bifurcation"]`` holds the bifurcation load) or carries on along the
         unstable symmetric branch (MINRES; ``result.info["bifurcation"]`` says where a shear
         compliance changed sign). With it the state leaves that path continuously; an increment whose
         converged state jumps to the opposite branch (the shear along the imperfection's direction
         changes sign) is rejected and cut back (reason ``"branch"`` if the cut-backs run out). SC 30 %,
-        8^3, contrast 100, F33 -> 0.7 (mixed): ``imperfection=0.01`` in 24 increments follows the
-        buckled path to F13 = 0.53, P33 = -6.6 kPa, where the symmetric branch reaches -21.5 kPa.
+        8^3, contrast 100, F33 -> 0.7 in 6 increments (mixed, P13 = 1e-3 mu prescribed):
+        ``imperfection=0.01`` follows the buckled path to F13 = -0.39, F23 = 0.40, P33 = -5.6 kPa,
+        where without it the symmetric branch reaches P33 = -21.5 kPa past a shear-compliance sign
+        change at F33 = 0.9 (tests/test_stop_diagnosis.py).
         Requires a step with a stress-controlled shear component (OptionError otherwise).
     restart : dict from ``Result.checkpoint()`` of a run with the same rve, materials and steps;
         the solve continues after the checkpoint's increment (row 0 of the result is that state).
