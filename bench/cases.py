@@ -289,7 +289,7 @@ def viscous_compression(size="ci", contrast=None):
     return rve, _materials(_contrast(size, contrast, 1e3), viscous=True), steps, _options(size)
 
 
-def sc_buckling(size="ci", contrast=None, incompressibility="penalty"):
+def sc_buckling(size="ci", contrast=None, incompressibility="penalty", imperfection=None):
     """The SC compression instability: SC 30 % compressed quasi-statically along its particle
     columns (elastic matrix) with the penalty formulation, whose truncated CG flags negative
     curvature of the tangent ("loss of stability"). With the shear faces stress free the macroscopic
@@ -303,6 +303,8 @@ def sc_buckling(size="ci", contrast=None, incompressibility="penalty"):
     ci: one 8^3 cell, 15 % in 3 increments, contrast 1e2.
     ``incompressibility="mixed"`` (case ``sc_buckling_mixed``): MINRES, which does not stop on an
     indefinite tangent, so the solve may pass the instability; the evidence is then F13 / P13.
+    ``imperfection`` (case ``sc_buckling_imperfect``, mixed): fftmre.solve's seeded shear-stress
+    imperfection, with which the solve follows the post-bifurcation (buckled) path.
     """
     P13 = 1e-3 * _MATRIX.mu
     if size == "paper":
@@ -318,6 +320,8 @@ def sc_buckling(size="ci", contrast=None, incompressibility="penalty"):
         opts = _options(size, incompressibility="penalty", max_newton=_pick(size, 30, 40, 60))
     else:
         opts = _options(size, incompressibility=incompressibility)
+    if imperfection is not None:
+        opts["imperfection"] = imperfection
     return rve, _materials(_contrast(size, contrast, 1e2, quick=1e2), viscous=False), steps, opts
 
 
@@ -423,6 +427,8 @@ def _registry():
     add("viscous_fast_compression", viscous_compression, "compression at 1/s, viscous stiffening")
     add("sc_buckling", sc_buckling, "SC 30 % compression along the columns: buckling-type instability (penalty, CG)")
     add("sc_buckling_mixed", sc_buckling, "the same with the mixed formulation (MINRES)", incompressibility="mixed")
+    add("sc_buckling_imperfect", sc_buckling, "the same, mixed, with imperfection=0.01 (fftmre.solve's seeded shear "
+        "stress): the post-bifurcation path", sizes=("quick", "paper"), incompressibility="mixed", imperfection=0.01)
     for b, tag in ((15e-3, "15mT"), (50e-3, "50mT"), (100e-3, "100mT"), (SATURATION_B, "saturation")):
         add(f"magnetostriction_{tag}", magnetostriction, f"stress-free magnetostriction, fast ramp to b3 = {b * 1e3:g} mT",
             b=b)

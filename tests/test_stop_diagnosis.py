@@ -100,7 +100,7 @@ def test_negative_curvature_in_the_failing_attempt_reports_the_bifurcation_load(
         fftmre.solve(rve, [MATRIX, fftmre.Material(mu=1.0e5)], uniaxial(0.9, 2), max_cutbacks=0, threads=1)
     res, stop = err.value.result, err.value.result.info["stop"]
     assert stop["cause"] == "bifurcation" and stop["negative_curvature"] == 3
-    assert stop["bifurcation"]["increment"] == 1
+    assert stop["bifurcation"]["time"] == res.time[1]
     np.testing.assert_array_equal(stop["bifurcation"]["F"], res.F[1])
     assert "bifurcation load" in str(err.value) and "imperfection=" in str(err.value)
 
@@ -200,3 +200,15 @@ def test_a_state_that_jumps_off_the_imperfections_branch_is_cut_back():
     after[1, 2] = 0.0
     _check_branch(bias, free, before, after, {"newton": 5})  # still positive: accepted
     _check_branch(bias, free, np.eye(3), before, {"newton": 5})  # from the symmetric start: no sign yet
+
+
+def test_the_stability_track_keeps_the_last_definite_state_before_negative_curvature():
+    from fftmre.solver.diagnosis import StabilityTrack
+
+    tr = StabilityTrack(0.0, np.eye(3), np.zeros((3, 3)))
+    assert tr.bifurcation() is None
+    tr.accept(0.25, 2 * np.eye(3), np.ones((3, 3)), 0)
+    tr.accept(0.375, 3 * np.eye(3), np.ones((3, 3)), 2)  # negative curvature met: the search ends here
+    tr.accept(0.5, 4 * np.eye(3), np.ones((3, 3)), 0)
+    bif = tr.bifurcation()
+    assert bif["time"] == 0.25 and bif["F"][0][0] == 2.0 and "t = 0.375 s" in bif["evidence"]

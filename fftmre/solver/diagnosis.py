@@ -24,7 +24,7 @@ import numpy as np
 
 from ..microstructure.contact import candidate_pairs, contact_ratio, estimated_F, pair_gap
 
-__all__ = ["particle_gap", "extrapolated_F", "shear_compliance_change", "bifurcation_from_history",
+__all__ = ["particle_gap", "extrapolated_F", "StabilityTrack", "shear_compliance_change", "bifurcation_from_history",
            "stop_cause", "CAUSES"]
 
 CAUSES = ("contact", "bifurcation", "gap_closing", "unresolved_gap", "wall_time", "numerical")
@@ -113,7 +113,7 @@ def _load(result, row):
             "time": float(result.time[row]), "F": _list(result.F[row]), "P": _list(result.P[row])}
 
 
-def bifurcation_from_history(result, negative_curvature=None):
+def bifurcation_from_history(result, negative_curvature=None, track=None):
     """The bifurcation load read from the converged history of ``result``, or None.
 
     ``negative_curvature``: per row, how many CG solves of that increment met negative curvature
@@ -121,7 +121,10 @@ def bifurcation_from_history(result, negative_curvature=None):
     positive definiteness: the load is that of the row before it, the last state whose tangent CG
     found positive definite. Failing that, the first sign change of a shear compliance
     (:func:`shear_compliance_change`): the load of the row before it. Returns {"evidence": sentence,
-    "increment", "time", "F", "P"} (F, P of that row; P in Pa)."""
+    "increment", "time", "F", "P"} (F, P of that row; P in Pa). ``track``: a :class:`StabilityTrack`
+    of the solve, whose sub-increment resolution takes precedence for negative curvature."""
+    if track is not None and track.met is not None:
+        return track.bifurcation()
     nc = list(result.info.get("negative_curvature", []) if negative_curvature is None else negative_curvature)
     first = next((k for k, n in enumerate(nc) if n), None)
     if first is not None and first >= 1:
@@ -142,6 +145,40 @@ def bifurcation_from_history(result, negative_curvature=None):
     return None
 
 
+class StabilityTrack:
+    """The last converged state whose tangent CG found positive definite, followed over every
+    accepted (sub-)increment: where negative curvature is first met, the state before it is the
+    bifurcation load, to within one sub-increment (finer than the rows of the result)."""
+
+    def __init__(self, t, F, P):
+        self.definite = (float(t), _list(F), _list(P))  # time (s), F, P (Pa)
+        self.met = None  # (time, count) of the first accepted attempt that met negative curvature
+
+    def accept(self, t, F, P, negative_curvature):
+        """After an accepted attempt ending at time t (s) in F, P (Pa), with that many CG solves that
+        met negative curvature."""
+        if self.met is not None:
+            return
+        if negative_curvature:
+            self.met = (float(t), int(negative_curvature))
+        else:
+            self.definite = (float(t), _list(F), _list(P))
+
+    def bifurcation(self, negative_curvature_now=0, increment=None):
+        """{"evidence", "time", "F", "P"} of the bifurcation load, or None without negative curvature
+        (``negative_curvature_now``: the count of a failed attempt, which ends the search there)."""
+        t, F, P = self.definite
+        if self.met is not None:
+            ev = (f"negative curvature of the tangent in {self.met[1]} CG solve(s) of the converged attempt ending "
+                  f"at t = {self.met[0]:.6g} s: positive definite up to t = {t:.6g} s")
+        elif negative_curvature_now:
+            ev = (f"negative curvature of the tangent in {negative_curvature_now} CG solve(s) of the failing "
+                  f"increment {increment}: positive definite up to t = {t:.6g} s, the last converged state")
+        else:
+            return None
+        return {"evidence": ev, "time": t, "F": F, "P": P}
+
+
 def _fmt_F(F):
     F = np.asarray(F, float)
     big = [(abs(F[i, j] - (i == j)), i, j) for i in range(3) for j in range(3)]
@@ -156,7 +193,7 @@ def _fmt_P(P):
 
 
 def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, tried, incompressible,
-               contact_increment, increment, negative_curvature_now=0, last=None):
+               contact_increment, increment, negative_curvature_now=0, last=None, track=None):
     """The measured physical cause of a stop at ``increment``: (info dict, sentence).
 
     result: the Result closed at its last converged increment (row -1). reason: the Reason of the
@@ -167,6 +204,7 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
     negative_curvature_now: CG solves of the last failed attempt that met negative curvature.
     last: (time (s), F, P (Pa)) of the last converged state when sub-increments of the failing
     increment converged after a cut-back (they are not rows of the result); None: row -1.
+    track: the solve's :class:`StabilityTrack` (the bifurcation load to within a sub-increment).
 
     The dict (``result.info["stop"]``, JSON-friendly): "cause" (one of :data:`CAUSES`),
     "increment", "reason", "load" (increment, time (s), F and P (Pa) of the last converged state:
@@ -195,10 +233,12 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
             for key, F in (("rest", np.eye(3)), ("last_converged", F_now), ("attempt", F_try), ("end_of_step", F_end)):
                 g = particle_gap(c, radii, size, voxel, F, pairs)
                 gap[key] = {"voxels": g["gap_voxels"], "contact_ratio": g["contact_ratio"]}
-    bif = bifurcation_from_history(result)
+    bif = bifurcation_from_history(result, track=track)
     where = (f"increment {load['increment']}" if "within_increment" not in load else
              f"t = {load['time']:.6g} s within increment {increment}")
-    if bif is None and negative_curvature_now:
+    if bif is None and negative_curvature_now and track is not None:
+        bif = track.bifurcation(negative_curvature_now, increment)
+    elif bif is None and negative_curvature_now:
         bif = dict(load, evidence=f"negative curvature of the tangent in {negative_curvature_now} CG solve(s) of the "
                                   f"failing increment {increment}: positive definite up to {where}")
     info = {"increment": int(increment), "reason": str(reason), "load": load, "gap": gap,

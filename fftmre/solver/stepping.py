@@ -23,7 +23,7 @@ from ..materials.material import MU0, Material
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
 from ..options import validate_options
 from ..result import Result
-from .diagnosis import bifurcation_from_history, stop_cause
+from .diagnosis import StabilityTrack, bifurcation_from_history, stop_cause
 from .errors import ConvergenceError, NewtonFailure, Reason
 from .increment import NewtonOptions, equilibrium_floor, krylov_hint, newton_solve
 
@@ -356,6 +356,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                                          floor=equilibrium_floor(problem)),
             units, info0, np.asarray(restart["P"]) if restart is not None else info0["Pbar"] * sigma0)
     here = {"F_start": problem.Fbar.copy(), "P_start": P0.copy(), "k": k_restart}
+    stability = StabilityTrack(t, problem.Fbar, result.P[-1])  # where the tangent stops being definite
     result._fields_fn = lambda: _fields(problem, sigma0, phase, units)
     mag_prev = None  # (kind, scaled end value) of the last magnetic control
     result._checkpoint_fn = lambda: _checkpoint(problem, model, result, here, n_total)
@@ -435,7 +436,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                         # what made it slow, where the physics says (an increment into contact)
                         last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
                         cause = _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
-                                            (t_next - t0) / dur, materials, contact, k_inc, last)
+                                            (t_next - t0) / dur, materials, contact, k_inc, last, stability)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}",
                                        "raise max_wall_time or restart from result.checkpoint().", cause) from None
@@ -461,7 +462,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                                                (t_next - t) / dur)
                         last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
                         cause = _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
-                                            (t_next - t0) / dur, materials, contact, k_inc, last)
+                                            (t_next - t0) / dur, materials, contact, k_inc, last, stability)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
                                        f"{max_cutbacks} cut-backs: {fail.message}; {reach}", hint, cause) from None
@@ -478,6 +479,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 agg["floor"] = max(agg["floor"], st["floor"])
                 agg["negative_curvature"] = agg.get("negative_curvature", 0) + st.get("negative_curvature", 0)
                 last_st = st
+                stability.accept(t, problem.Fbar, st["Pbar"] * sigma0, st.get("negative_curvature", 0))
                 successes += 1
                 if successes >= 2 and dt_sub < dt_nom:
                     dt_sub = min(2.0 * dt_sub, dt_nom)
@@ -497,7 +499,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     result.info["total_time"] = time.perf_counter() - t_setup
     # a loss of stability passed on the way (negative curvature met and truncated, or a shear
     # compliance through zero): the bifurcation load, None without one
-    result.info["bifurcation"] = bifurcation_from_history(result)
+    result.info["bifurcation"] = bifurcation_from_history(result, track=stability)
     return result.finalize()
 
 
@@ -583,7 +585,7 @@ def _stopped(result, t_setup, k_inc, fail, error, hint, cause=None):
 
 
 def _stop_cause(result, fail, opts, particles, grid, step, F_start, done, tried, materials, contact, k_inc,
-                last=None):
+                last=None, stability=None):
     """(info, sentence) of the measured physical cause of a stop (:func:`fftmre.solver.diagnosis.stop_cause`):
     particle gaps at the last converged, the attempted and the extrapolated end-of-step Fbar, the
     contact load, the bifurcation load. A failure of the diagnosis itself must not hide the stop."""
@@ -593,7 +595,7 @@ def _stop_cause(result, fail, opts, particles, grid, step, F_start, done, tried,
                           incompressible=bool(materials[0].incompressible),
                           contact_increment=None if contact is None else contact[0], increment=k_inc,
                           negative_curvature_now=int(getattr(opts, "attempt", {}).get("negative_curvature", 0)),
-                          last=last)
+                          last=last, track=stability)
     except Exception as exc:  # pragma: no cover - the diagnosis is evidence; the stop is what matters
         logger.warning(f"fftmre: the diagnosis of the stop failed: {exc!r}")
         return {"cause": "numerical", "increment": int(k_inc), "reason": str(fail.reason),
