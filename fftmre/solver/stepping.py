@@ -291,6 +291,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     # only the effects the load calls for: no magnetic keyword in any step, no magnetic solve
     has_field = any(s.magnetic is not None for s in steps)
     _check_fully_prescribed(steps, materials, phase)
+    _imperfection_direction(form.imperfection, steps, materials, 1.0)  # its OptionError before any set-up
     contact = first_contact(*particles, size, steps, materials)
     if contact is not None:
         contact = (contact[0], contact_message(*contact))
