@@ -591,12 +591,19 @@ def _stop_cause(result, fail, opts, particles, grid, step, F_start, done, tried,
     particle gaps at the last converged, the attempted and the extrapolated end-of-step Fbar, the
     contact load, the bifurcation load. A failure of the diagnosis itself must not hide the stop."""
     try:
-        return stop_cause(result, fail.reason, particles=particles, size=grid.size,
+        info, text = stop_cause(result, fail.reason, particles=particles, size=grid.size,
                           voxel=float(np.min(grid.voxel_size)), step=step, F_start=F_start, done=done, tried=tried,
                           incompressible=bool(materials[0].incompressible),
                           contact_increment=None if contact is None else contact[0], increment=k_inc,
                           negative_curvature_now=int(getattr(opts, "attempt", {}).get("negative_curvature", 0)),
                           last=last, track=stability)
+        uzawa = int(getattr(opts, "attempt", {}).get("uzawa", 0))
+        if info["cause"] == "numerical" and fail.reason == Reason.MAX_ITERATIONS and uzawa:
+            # the penalty formulation's multiplier updates share the Newton bound
+            info["multiplier_updates"] = uzawa
+            text += (f" ({uzawa} of the {opts.max_newton} Newton iterations of the last attempt were multiplier "
+                     "updates of the penalty formulation: raise max_newton, or use incompressibility='mixed')")
+        return info, text
     except Exception as exc:  # pragma: no cover - the diagnosis is evidence; the stop is what matters
         logger.warning(f"fftmre: the diagnosis of the stop failed: {exc!r}")
         return {"cause": "numerical", "increment": int(k_inc), "reason": str(fail.reason),
