@@ -289,6 +289,6 @@ def _classify(info, gap, bif, negative_curvature_now, contact_increment, increme
         return info, text
     info["cause"] = "numerical"
     text = ("no physical cause found (no contact"
-            + (f": the closest particle gap is {gap['attempt']['voxels']:.2f} voxels at the failed attempt's target" if gap
-               else "") + ", no negative curvature, no shear-compliance sign change): a numerical failure")
+            + (f": the closest particle gap is {gap['attempt']['voxels']:.2f} voxels at the failed attempt's "
+               "target" if gap else "") + ", no negative curvature, no shear-compliance sign change): a numerical failure")
     return info, text

@@ -227,9 +227,9 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         phase 0) added to the prescribed stress of every stress-controlled off-diagonal component
         (P_ij, i != j, free F_ij), along a direction drawn once from ``numpy.random.default_rng(s)``
         (seed 0 when only the amplitude is given; restricted to each step's free shear components and
-        normalised there), ramped in over the first step that has one and held after it. Without it a perfect cell reaches
-        the bifurcation on the symmetric path and either stops there (CG meets negative curvature;
-        ``result.info["stop"]["bifurcation"]`` holds the bifurcation load) or carries on along the
+        normalised there), ramped in over the first step that has one and held after it. Without it
+        a perfect cell reaches the bifurcation on the symmetric path and either stops there (CG meets
+        negative curvature; ``result.info["stop"]["bifurcation"]`` holds the bifurcation load) or carries on along the
         unstable symmetric branch (MINRES; ``result.info["bifurcation"]`` says where a shear
         compliance changed sign). With it the state leaves that path continuously; an increment whose
         converged state jumps to the opposite branch (the shear along the imperfection's direction
@@ -358,6 +358,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
             units, info0, np.asarray(restart["P"]) if restart is not None else info0["Pbar"] * sigma0)
     here = {"F_start": problem.Fbar.copy(), "P_start": P0.copy(), "k": k_restart}
     stability = StabilityTrack(t, problem.Fbar, result.P[-1])  # where the tangent stops being definite
+    last_st = None  # the statistics of the last accepted attempt
     result._fields_fn = lambda: _fields(problem, sigma0, phase, units)
     mag_prev = None  # (kind, scaled end value) of the last magnetic control
     result._checkpoint_fn = lambda: _checkpoint(problem, model, result, here, n_total)
