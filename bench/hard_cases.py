@@ -17,6 +17,10 @@ recorded as "did not finish within X s" with the increments and Krylov iteration
 (accepted increments via on_increment; the increment in flight from the Newton log and, inside a
 Krylov solve, from a count of its operator applications).
 
+A worker gives its solve max_wall_time = 85 % of the cap (less its start-up) unless the case sets
+one: the solve then stops itself with reason "wall_time" and the solver's measured cause of the
+increment it ran out in (Result.info["stop"], recorded as "stop"), instead of being killed.
+
 Workers run with OMP_WAIT_POLICY=PASSIVE (unless set): with the OpenMP threading layer's default
 spinning, multi-threaded solves on a machine whose cores are shared are many times slower.
 
@@ -72,15 +76,22 @@ def worker(name, size, path, threads=None):
     rve, materials, steps, opts = built
     if threads:
         opts["threads"] = threads
+    budget = os.environ.get("FFTMRE_HARD_CASE_BUDGET")
+    if budget and opts.get("max_wall_time") is None:
+        # stop inside the solver before the driver's kill: the ConvergenceError (reason "wall_time")
+        # then carries the solver's measured cause of the increment it ran out in (Result.info["stop"])
+        opts["max_wall_time"] = max(float(budget) - (time.perf_counter() - t0), 1.0)
     # closest pairs once: the gap at each converged Fbar is evidence for loads the affine end-of-load
     # estimate does not cover (a field pulling the particles together, shear)
+    # (the solver's own measure, fftmre.solver.diagnosis.particle_gap, which its stop reports too)
+    from fftmre.solver.diagnosis import particle_gap
     pairs, h = None, float(np.min(np.asarray(rve.size) / np.asarray(rve.shape)))
     if rve.centres is not None and len(rve.radii):
-        from fftmre.microstructure.contact import candidate_pairs, contact_ratio, pair_gap
+        from fftmre.microstructure.contact import candidate_pairs
         pairs = candidate_pairs(rve.centres, rve.radii, rve.size, reach=3.0)
 
     def gap_voxels(F):
-        return pair_gap(*pairs, F) / h
+        return particle_gap(rve.centres, rve.radii, rve.size, h, F, pairs)["gap_voxels"]
 
     P13 = max((abs(float(s.P_value[0, 2])) for s in steps if not s.F_given[0, 2]), default=0.0)
     emit(event="start", what=hc.describe(name, size, built), options=dict(opts),
@@ -159,7 +170,8 @@ def worker(name, size, path, threads=None):
         lo, hi = stretch_range(res)
         cr = gap = None
         if pairs is not None and len(pairs[1]):
-            cr, gap = contact_ratio(*pairs, res.F[-1]), gap_voxels(res.F[-1])
+            g = particle_gap(rve.centres, rve.radii, rve.size, h, res.F[-1], pairs)
+            cr, gap = g["contact_ratio"], g["gap_voxels"]
         emit(event="increment", k=k, stretch_min=lo, stretch_max=hi, newton=int(res.newton_iterations[-1]), krylov=int(res.krylov_iterations[-1]),
              cutbacks=int(res.cutbacks[-1]), wall=float(res.wall_time[-1]), residual=float(res.residual[-1]),
              J=float(res.max_J_error[-1]), J_raw=float(res.info.get("max_J_raw", [res.max_J_error[-1]])[-1]),
@@ -173,7 +185,8 @@ def worker(name, size, path, threads=None):
         res, err = e.result, e
     bounds = hc.check_bounds(res, steps, opts) if res is not None else []
     summary = dict(event="done", converged=err is None, solve_time=(res.info.get("total_time") if res else None),
-                   bounds=bounds)
+                   bounds=bounds, stop=res.info.get("stop") if res is not None else None,
+                   bifurcation=res.info.get("bifurcation") if res is not None else None)
     if err is not None:
         summary.update(reason=err.reason, increment=err.increment, iteration=err.iteration,
                        voxel=list(err.voxel) if err.voxel is not None else None, message=str(err))
@@ -246,6 +259,8 @@ def run_case(name, size, cap, threads=None):
     os.close(fd)
     env = dict(os.environ)
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # the solve's own budget: 85 % of the cap less the start-up, leaving time to close the result
+    env["FFTMRE_HARD_CASE_BUDGET"] = f"{0.85 * cap:.3f}"
     env["PYTHONPATH"] = os.pathsep.join([ROOT] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     cmd = [sys.executable, "-m", "bench.hard_cases", "_worker", name, size, path] + ([str(threads)] if threads else [])
     t0 = time.perf_counter()
@@ -291,6 +306,9 @@ def summarize(name, size, events, wall, cap, timed_out, returncode, stderr):
         "converged": bool(done and done["converged"]),
         "bounds": done.get("bounds", []) if done else [],
         "final_F": incs[-1]["F"] if incs else None, "final_P": incs[-1]["P"] if incs else None,
+        # the solver's measured physical cause of a stop (Result.info["stop"]) and the bifurcation
+        # load it found on the way (Result.info["bifurcation"])
+        "stop": done.get("stop") if done else None, "bifurcation": done.get("bifurcation") if done else None,
     }
     if done and not done["converged"]:
         rec.update(status="ConvergenceError", reason=done["reason"], at_increment=done["increment"],
@@ -338,10 +356,26 @@ def evidence(rec, events, last_k):
     """What the Newton log of the failing (or unfinished) increment says, in a sentence or two."""
     notes = []
     if rec["status"] == "converged":
+        if rec.get("bifurcation"):
+            b = rec["bifurcation"]
+            notes.append(f"solver's bifurcation load: F33 = {b['F'][2][2]:.4f}, P33 = {b['P'][2][2]:.4g} Pa "
+                         f"({b['evidence']})")
         nc = sum(1 for e in events if e["event"] == "krylov" and e["negative_curvature"])
         if nc:
             notes.append(f"negative curvature met in {nc} CG solves on the way (truncated, then converged)")
         return "; ".join(notes + _shear_compliance(events, rec))
+    stop = rec.get("stop")
+    if stop:  # the solver's own measured cause (fftmre.solver.diagnosis), first
+        gap = stop.get("gap") or {}
+        load = stop.get("load") or {}
+        bif = stop.get("bifurcation")
+        notes.append(f"solver's stop cause: {stop['cause']}"
+                     + (f" (closest particle gap {gap['last_converged']['voxels']:.2f} voxel at the last converged "
+                        f"state, {gap['attempt']['voxels']:.2f} at the failed attempt's target)" if gap else "")
+                     + (f", load at t = {load['time']:.4g} s: F33 = {load['F'][2][2]:.4f}, P33 = {load['P'][2][2]:.4g} Pa"
+                        if load else "")
+                     + (f"; bifurcation load F33 = {bif['F'][2][2]:.4f}, P33 = {bif['P'][2][2]:.4g} Pa ({bif['evidence']})"
+                        if bif else ""))
     last = _last_attempt(events, last_k)
     newton = [e for e in last if e["event"] == "newton" and not e["loading"]]
     kry = [e for e in last if e["event"] == "krylov"]
