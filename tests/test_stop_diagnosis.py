@@ -61,7 +61,7 @@ def test_a_stop_after_the_gap_closed_below_a_voxel_measures_it_and_keeps_every_i
 
     def failing(*a, **k):
         calls[0] += 1
-        if calls[0] == 3:
+        if calls[0] in (3, 4):  # the predicted start of increment 3 and its retry from the accepted state
             raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
         return real(*a, **k)
 
@@ -89,7 +89,7 @@ def test_negative_curvature_in_the_failing_attempt_reports_the_bifurcation_load(
 
     def failing(problem, F_target, opts, **k):
         calls[0] += 1
-        if calls[0] == 2:
+        if calls[0] in (2, 3):  # the predicted start of increment 2 and its retry
             opts.attempt = {"negative_curvature": 3}
             raise NewtonFailure("stagnation", "Newton stagnated (forced)", 4)
         return real(problem, F_target, opts, **k)
