@@ -72,11 +72,14 @@ def test_sc_real_contrast_matches_full_system(F33, increments):
     assert np.allclose(P.mean(axis=(0, 1, 2)), rigid.P[-1], rtol=0, atol=1e-9 * abs(rigid.P[-1][2, 2]))
     phase = rigid.fields["phase"]
     assert abs(P[phase == 1][:, 2, 2].mean()) > abs(P[phase == 0][:, 2, 2].mean())
-    # and its pressure field is that stress's mean (not mu_particle, from a constitutive law it left)
+    # and its pressure field is that stress's mean over the particle, one value (not mu_particle, from
+    # a constitutive law it left; its voxels differ by their own stress at F = R, a strain of ~1e-10
+    # at 8e7: 3e-6 of it here)
     Fv = rigid.fields["F"][phase == 1]
     sig = np.einsum("nij,nkj->nik", P[phase == 1], Fv)
-    assert np.allclose(rigid.fields["pressure"][phase == 1], -np.trace(sig, axis1=1, axis2=2) / 3, rtol=1e-12,
-                       atol=1e-9 * abs(rigid.P[-1][2, 2]))
+    assert np.allclose(rigid.fields["pressure"][phase == 1], np.mean(-np.trace(sig, axis1=1, axis2=2) / 3),
+                       rtol=1e-12, atol=1e-9 * abs(rigid.P[-1][2, 2]))
+    assert np.ptp(rigid.fields["pressure"][phase == 1]) == 0.0
     F, J = _particle_F(rigid)
     assert _rotation_error(F) < 1e-10
     assert np.abs(J - 1.0).max() < 1e-12
