@@ -58,7 +58,7 @@ def extrapolate(problem, history, t_now, t_next, F_target):
     u = u0 + du
     bodies = problem.bodies
     if bodies is not None and bodies.n_bodies:
-        _rigid_motion(u, u0, F0, du, dF, bodies.rigid.clusters)
+        _rigid_motion(u, u0, F0, du, dF, bodies.rigid)
     if not _min_jacobian(problem, u, F0 + dF) > 0.0:
         return False
     problem.u[...] = u
@@ -70,17 +70,13 @@ def extrapolate(problem, history, t_now, t_next, F_target):
     return True
 
 
-def _rigid_motion(u, u0, F0, du, dF, clusters):
-    """u on each cluster's nodes: its rigid motion closest to the increment (du, dF) from (u0, F0)."""
+def _rigid_motion(u, u0, F0, du, dF, rigid):
+    """u on each cluster's nodes: its rigid motion closest to the increment (du, dF) from (u0, F0),
+    the finite rotation of the least-squares fit (:meth:`RigidClusters.rotations`) and the
+    centroid's translation."""
     uf, u0f, duf = u.reshape(3, -1), u0.reshape(3, -1), du.reshape(3, -1)
-    for flat, X in clusters:  # X: reference offsets from the cluster's centroid (m)
-        y = X @ F0.T + u0f[:, flat].T
-        y -= y.mean(axis=0)
-        d = X @ dF.T + duf[:, flat].T
-        t = d.mean(axis=0)
-        d -= t
-        inertia = np.eye(3) * np.einsum("ni,ni->", y, y) - y.T @ y
-        w = np.linalg.solve(inertia, np.cross(y, d).sum(axis=0))  # least squares d ~ w x y
+    for (flat, X), (w, y) in zip(rigid.clusters, rigid.rotations(u0, F0, du, dF)):
+        t = duf[:, flat].mean(axis=1)  # X is centred: dF X adds nothing to the centroid's motion
         R = Rotation.from_rotvec(w).as_matrix()
         uf[:, flat] = (u0f[:, flat].T + t + y @ R.T - y - X @ dF.T).T
 
