@@ -642,6 +642,28 @@ def store_json(data, path, default=None):
     os.replace(tmp, path)
 
 
+def git_commit():
+    """The short hash of the checkout's HEAD ("" outside a git checkout)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True).stdout.strip()
+    except OSError:
+        return ""
+
+
+def load_rows(path):
+    """The list of result rows a study keeps in ``path`` ([] before its first run)."""
+    rows = load_json(path)
+    return rows if isinstance(rows, list) else []
+
+
+def store_row(path, row, key):
+    """Replace the row of ``path`` whose ``key(row)`` matches this one's (or add it), atomically."""
+    rows = [r for r in load_rows(path) if key(r) != key(row)]
+    rows.append(row)
+    store_json(sorted(rows, key=key), path)
+
+
 def store_results(data, path):
     """Stamp a results dict with the machine and date ("_meta") and store it (:func:`store_json`)."""
     data["_meta"] = {"machine": _machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}

@@ -152,11 +152,8 @@ def _problem(rve, mats):
     return CellProblem(disc, model, precond, pressure_filter="auto", rigid_particles=True)
 
 
-def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
-    """At a sheared equilibrium (reaction forces on the particle's nodes) the rigid-space operator
-    is the central difference of the rigid-space residual along the finite update Newton takes
-    (exp of the rotation): Z^T A Z plus the reactions' geometric stiffness; Z^T A Z alone is off by
-    4e-4 of the torque rows there, 3e4 x the difference quotient's own error."""
+def _sheared_equilibrium():
+    """The rigid-body CellProblem of SC 20 %, 8^3, 1e3, at equilibrium under 20 % shear (F13 given)."""
     from fftmre.solver.increment import NewtonOptions, newton_solve
     pb = _problem(_sc(8), _materials(1e3))
     given = np.array([[0, 0, 1], [1, 0, 0], [1, 1, 0]], bool)
@@ -164,6 +161,15 @@ def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
     F = np.eye(3)
     F[0, 2] = 0.2
     newton_solve(pb, F, NewtonOptions(tol=1e-11))
+    return pb
+
+
+def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
+    """At a sheared equilibrium (reaction forces on the particle's nodes) the rigid-space operator
+    is the central difference of the rigid-space residual along the finite update Newton takes
+    (exp of the rotation): Z^T A Z plus the reactions' geometric stiffness; Z^T A Z alone is off by
+    4e-4 of the torque rows there, 3e4 x the difference quotient's own error."""
+    pb = _sheared_equilibrium()
     bodies = pb.bodies
     xi = np.random.default_rng(3).standard_normal(bodies.size)
     fd, Ax = directional_derivative(pb, xi)
@@ -179,13 +185,7 @@ def test_operator_skips_the_voxels_inside_the_bodies_without_changing_it():
     """The rigid-space operator walks only the voxels not inside a body (a voxel inside one stays a
     rotation with zero stress, so it adds nothing): at a sheared equilibrium it equals the walk over
     every voxel to round-off of the particles' stiffness, and skips all of the particles' voxels."""
-    from fftmre.solver.increment import NewtonOptions, newton_solve
-    pb = _problem(_sc(8), _materials(1e3))
-    given = np.array([[0, 0, 1], [1, 0, 0], [1, 1, 0]], bool)
-    pb.set_control(~given, np.zeros((3, 3)))
-    F = np.eye(3)
-    F[0, 2] = 0.2
-    newton_solve(pb, F, NewtonOptions(tol=1e-11))
+    pb = _sheared_equilibrium()
     bodies = pb.bodies
     row_ptr, seg = pb._rigid_tiles
     stiff = pb.model.ref_modulus > 100 * pb.model.ref_modulus.min()

@@ -26,11 +26,12 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import time
 import warnings
 
 import numpy as np
+
+from bench import core
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 JSON = os.path.join(HERE, "..", "results", "predictor.json")
@@ -67,30 +68,19 @@ def run(name, n, predictor, threads):
             "newton_inc": newton.tolist(), "krylov_inc": krylov.tolist(),
             "misses": int(res.info.get("predictor_misses", 0)), "cutbacks": int(np.asarray(res.cutbacks).sum()),
             "cpu": cpu, "wall": wall, "P33": float(res.P[-1][2, 2]), "load": os.getloadavg()[0],
-            "commit": _commit()}
+            "commit": core.git_commit()}
 
 
-def _commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
-                              text=True).stdout.strip()
-    except OSError:
-        return ""
+def _key(r):
+    return (r["case"], r["n"], r["predictor"], r["threads"])
 
 
 def load_rows():
-    if not os.path.exists(JSON):
-        return []
-    with open(JSON) as f:
-        return json.load(f)
+    return core.load_rows(JSON)
 
 
 def save(row):
-    rows = [r for r in load_rows() if (r["case"], r["n"], r["predictor"], r["threads"])
-            != (row["case"], row["n"], row["predictor"], row["threads"])]
-    rows.append(row)
-    with open(JSON, "w") as f:
-        json.dump(rows, f, indent=1)
+    core.store_row(JSON, row, _key)
 
 
 def report():

@@ -30,6 +30,8 @@ import subprocess
 import sys
 import time
 
+from bench import core
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 JSON = os.path.join(HERE, "..", "results", "rigid_iteration.json")
 REPORT = os.path.join(HERE, "RIGID_ITERATION.md")
@@ -102,30 +104,19 @@ def measure(n, threads, iters):
     return {"n": n, "threads": threads, "iters": iters, "iteration": (it_wall, it_cpu), "parts": parts,
             "voxels_inside": inside, "voxels": int(g.n_voxels), "bodies": int(bodies.n_bodies),
             "unknowns": int(bodies.size), "build_s": t_build, "plan_s": float(getattr(g, "plan_time", 0.0)),
-            "fft_threads": int(g.threads), "load": os.getloadavg()[0], "commit": _commit()}
+            "fft_threads": int(g.threads), "load": os.getloadavg()[0], "commit": core.git_commit()}
 
 
-def _commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
-                              text=True).stdout.strip()
-    except OSError:
-        return ""
+def _key(r):
+    return (r["n"], r["threads"])
 
 
 def load_rows():
-    if not os.path.exists(JSON):
-        return []
-    with open(JSON) as f:
-        return json.load(f)
+    return core.load_rows(JSON)
 
 
 def save(row):
-    rows = [r for r in load_rows() if (r["n"], r["threads"]) != (row["n"], row["threads"])]
-    rows.append(row)
-    rows.sort(key=lambda r: (r["n"], r["threads"]))
-    with open(JSON, "w") as f:
-        json.dump(rows, f, indent=1)
+    core.store_row(JSON, row, _key)
 
 
 def report():
