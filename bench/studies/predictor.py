@@ -11,6 +11,8 @@ elastic matrix of Table 1, uniaxial compression with stress-free lateral faces):
 
 - ``sc20``, ``bcc20``: the lattice at 20 %, F33 = 0.8 in the paper's 20 increments (the load of
   ``contrast8e7_sc_20`` at paper size, bench/cases.py), on the grid given;
+- ``random20_voxel``: the paper's random RVE (20 spheres, c = 0.2, seed 1) drawn with every gap at
+  least one voxel of the grid given, under the lattices' load;
 - ``random_resolved``: bench/cases.py's ``resolved_random`` at quick size (20^3, 5 spheres, every gap
   >= 2 voxels, F33 = 0.8 in 4 increments); the grid option does not apply.
 
@@ -44,10 +46,18 @@ def _case(name, n):
     if name == "random_resolved":
         rve, mats, steps, _ = cases.resolved_random("quick", contrast=cases.PAPER_CONTRAST)
         return rve, mats, steps
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import fftmre
-        rve = fftmre.lattice(name[:-2], 0.2, n)
+    if name == "random20_voxel":  # the paper's 20 spheres at c = 0.2, every gap >= one voxel
+        from fftmre import random_spheres
+        r = (3.0 * 0.2 / (4.0 * np.pi * 20)) ** (1.0 / 3.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rve = random_spheres(n, 20, 0.2, min_gap=(1.0 / n) / r, seed=1)
+        name = "sc20"  # the load and materials below
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import fftmre
+            rve = fftmre.lattice(name[:-2], 0.2, n)
     mats = cases._materials(cases.PAPER_CONTRAST, viscous=False)
     step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.8]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
                 increments=20, duration=1.0)
