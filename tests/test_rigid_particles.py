@@ -181,6 +181,29 @@ def test_newton_operator_is_the_derivative_on_the_rotation_manifold():
     assert np.abs(fd - plain)[q].max() > 1e-4 * np.abs(Ax[q]).max()
 
 
+def test_rigid_space_maps_are_their_definitions_and_adjoint():
+    """Z puts t + w x y - G X on a body's nodes (y its current offsets, X its reference ones, G the
+    free Fbar increment), Z^T is its transpose, and B0 = W^T M0 W is symmetric: the numba maps of
+    the rigid space against their definitions in numpy, on a sheared equilibrium."""
+    pb = _sheared_equilibrium()
+    b = pb.bodies
+    rng = np.random.default_rng(7)
+    xi, eta = rng.standard_normal(b.size), rng.standard_normal(b.size)
+    x = rng.standard_normal(pb.size)
+    z = b.Z(xi)
+    q = xi[b.sl[1]].reshape(-1, 2, 3)
+    G = np.zeros(9)
+    G[pb.free_idx] = xi[b.sl[3]]
+    G = G.reshape(3, 3)
+    want = q[b.cid, 0] + np.cross(q[b.cid, 1], b.Y) - b.X @ G.T
+    zu = z[pb.slices[0]].reshape(3, -1)
+    assert np.abs(zu[:, b.nodes].T - want).max() < 1e-14 * np.abs(want).max()
+    assert np.array_equal(zu[:, b.soft_nodes].ravel(), xi[b.sl[0]])
+    assert abs(b.ZT(x) @ xi - x @ z) < 1e-12 * np.abs(x).sum() * np.abs(z).max()
+    Ma, Mb = b.metric(xi), b.metric(eta)
+    assert abs(Ma @ eta - Mb @ xi) < 1e-12 * np.abs(Ma).max() * np.abs(eta).sum()
+
+
 def test_operator_skips_the_voxels_inside_the_bodies_without_changing_it():
     """The rigid-space operator walks only the voxels not inside a body (a voxel inside one stays a
     rotation with zero stress, so it adds nothing): at a sheared equilibrium it equals the walk over
