@@ -68,16 +68,22 @@ def run(name, n, predictor, threads):
     import fftmre
     rve, mats, steps = _case(name, n)
     t0, c0 = time.perf_counter(), time.process_time()
+    stop = ""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fftmre.solve(rve, mats, steps, threads=threads, predictor=predictor, max_krylov=4000)
+        try:
+            res = fftmre.solve(rve, mats, steps, threads=threads, predictor=predictor, max_krylov=4000)
+        except fftmre.ConvergenceError as err:  # a stop keeps its converged increments and names its cause
+            res = err.result
+            stop = f"stopped in increment {res.n_increments + 1}: {res.info.get('stop', {}).get('cause', '')}"
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     newton, krylov = res.newton_iterations[1:].astype(int), res.krylov_iterations[1:].astype(int)
     return {"case": name, "n": int(np.asarray(rve.phase).shape[0]), "predictor": predictor, "threads": threads,
             "rigid": bool(res.info["rigid_particles"]), "newton": int(newton.sum()), "krylov": int(krylov.sum()),
             "newton_inc": newton.tolist(), "krylov_inc": krylov.tolist(),
             "misses": int(res.info.get("predictor_misses", 0)), "cutbacks": int(np.asarray(res.cutbacks).sum()),
-            "cpu": cpu, "wall": wall, "P33": float(res.P[-1][2, 2]), "load": os.getloadavg()[0],
+            "cpu": cpu, "wall": wall, "P33": float(res.P[-1][2, 2]), "load": os.getloadavg()[0], "stop": stop,
+            "F33": float(res.F[-1][2, 2]),
             "commit": core.git_commit()}
 
 
@@ -106,17 +112,20 @@ def report():
         "end of the run; CPU time is what a quiet machine's wall time would be on one thread).",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores.", "",
         "| case | grid | predictor | threads | Newton | Krylov | Krylov / Newton | Newton per increment | CPU s | wall s "
-        "| load | P33 (Pa) | rel. to none | misses | commit |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        "| load | P33 (Pa) | rel. to none | misses | stop | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ref = next((q for q in rows if (q["case"], q["n"], q["threads"], q["predictor"])
                     == (r["case"], r["n"], r["threads"], "none")), None)
-        rel = "" if ref is None or r is ref else f"{(r['P33'] - ref['P33']) / abs(ref['P33']):+.1e}"
+        stop = r.get("stop", "")
+        if stop:
+            stop += f" (F33 = {r['F33']:.4f} reached)"
+        rel = "" if ref is None or r is ref or r.get("stop") or ref.get("stop") else f"{(r['P33'] - ref['P33']) / abs(ref['P33']):+.1e}"
         dk = "" if ref is None or r is ref else f" ({100 * (r['krylov'] / ref['krylov'] - 1):+.0f} %)"
         lines.append(f"| {r['case']} | {r['n']}^3 | {r['predictor']} | {r['threads']} | {r['newton']} | "
                      f"{r['krylov']}{dk} | {r['krylov'] / max(r['newton'], 1):.0f} | "
                      f"{' '.join(map(str, r['newton_inc']))} | {r['cpu']:.1f} | {r['wall']:.1f} | {r['load']:.1f} | "
-                     f"{r['P33']:.6f} | {rel} | {r['misses']} | {r['commit']} |")
+                     f"{r['P33']:.6f} | {rel} | {r['misses']} | {stop} | {r['commit']} |")
     with open(REPORT, "w") as f:
         f.write("\n".join(lines) + "\n")
     print(f"wrote {REPORT}")
