@@ -123,12 +123,13 @@ def budget_left():
     return None if not d else float(d) - time.time()
 
 
-def run_case(module, kind, spec, timeout, env=None):
+def run_case(module, kind, spec, timeout, env=None, python=None):
     """Run ``python -m module _case kind spec`` in a subprocess started here, killed after ``timeout`` s.
 
-    Returns (list of RESULT dicts printed before the end, status, stderr tail, elapsed s).
+    ``python``: the interpreter of the worker (default: this one), e.g. a virtual environment that holds a
+    peer code. Returns (list of RESULT dicts printed before the end, status, stderr tail, elapsed s).
     """
-    cmd = [sys.executable, "-m", module, "_case", kind, json.dumps(spec)]
+    cmd = [python or sys.executable, "-m", module, "_case", kind, json.dumps(spec)]
     global BUDGET_CUTS
     left = budget_left()
     budget_cut = left is not None and left < timeout

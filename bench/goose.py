@@ -38,12 +38,12 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results", "goose.json")
 PUBLISHED_P12 = 1.12770
 MATRIX = dict(K=0.833, mu=0.386)
-PARTS = ("reference", "fftmre")
+PARTS = ("reference", "fftmre", "peers")
 MODES = {
     "quick": dict(n=32, ref_loads=[1.0, 0.5], loads=[1.0, 0.5], threads=[1, 2], fail_threads=[1, 2], max_cutbacks=0,
-                  path_increments=None, cap=600.0),
+                  path_increments=None, cap=600.0, peer_sizes=[32]),
     "full": dict(n=32, ref_loads=[1.0, 0.8, 0.7, 0.6, 0.5], loads=[1.0, 0.7, 0.5], threads=[1, 2], fail_threads=[1, 2],
-                 max_cutbacks=6, path_increments=10, cap=1800.0),
+                 max_cutbacks=6, path_increments=10, cap=1800.0, peer_sizes=[32, 64]),
 }
 
 
@@ -59,14 +59,14 @@ def phase_map(n=32, size=9):
 # F_ij = delta_ij + du_i/dX_j, P = F S, div P = 0 (the published <P>_12 = 1.12770 is reproduced)
 # ----------------------------------------------------------------------------------------------
 
-def goose_reference(n=32, F12=1.0, newton_tol=1e-5, cg_tol=1e-8, workers=1, max_newton=50, nyquist="vector"):
+def goose_reference(n=32, F12=1.0, newton_tol=1e-5, cg_tol=1e-8, workers=1, max_newton=50, nyquist="vector", size=9):
     """nyquist="vector": GooseFFT's even-grid variant (a frequency with any Nyquist component is dropped);
     "axis": only the Nyquist component of the wave vector is zeroed (fftmre's "fourier" symbols)."""
     import numpy as np
     import scipy.fft as sfft
     import scipy.sparse.linalg as sla
     M = n ** 3
-    ph = phase_map(n).ravel() > 0
+    ph = phase_map(n, size).ravel() > 0
     K = np.where(ph, 10 * MATRIX["K"], MATRIX["K"])
     mu = np.where(ph, 10 * MATRIX["mu"], MATRIX["mu"])
     lam = K - 2.0 * mu / 3.0
@@ -102,7 +102,7 @@ def goose_reference(n=32, F12=1.0, newton_tol=1e-5, cg_tol=1e-8, workers=1, max_
               + mu[:, None, None, None, None] * (np.einsum("mil,mkj->mijkl", F, F) + np.einsum("mik,jl->mijkl", FFt, I)))
         return P, K4.reshape(M, 9, 9)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     F = np.broadcast_to(I, (M, 3, 3)).copy()
     P, K4 = constitutive(F)
     ncg = [0]
@@ -128,18 +128,19 @@ def goose_reference(n=32, F12=1.0, newton_tol=1e-5, cg_tol=1e-8, workers=1, max_
         it += 1
         if (hist[-1] < newton_tol and it > 1) or it >= max_newton:
             break
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     detF = np.linalg.det(F)
     Pbar = P.mean(axis=0)
     return {"n": n, "F12": F12, "P12": float(Pbar[0, 1]), "P21": float(Pbar[1, 0]), "Pbar": Pbar.tolist(),
             "newton": it, "cg_matvecs": ncg[0], "newton_history": hist, "detF_min": float(detF.min()),
-            "inverted_points": int((detF <= 0).sum()), "wall": wall, "workers": workers, "nyquist": nyquist,
+            "inverted_points": int((detF <= 0).sum()), "wall": wall, "cpu": cpu, "workers": workers, "nyquist": nyquist,
+            "inclusion": size,
             "converged": hist[-1] < newton_tol}
 
 
 def case_reference(spec):
     for F12 in spec["loads"]:
-        emit(goose_reference(spec["n"], F12, workers=spec.get("workers", 1)))
+        emit(goose_reference(spec["n"], F12, workers=spec.get("workers", 1), size=spec.get("size", 9)))
     for F12 in spec.get("axis_loads", []):  # fftmre's Nyquist treatment, to separate it from solver differences
         emit(goose_reference(spec["n"], F12, workers=spec.get("workers", 1), nyquist="axis"))
 
@@ -157,9 +158,12 @@ def case_fftmre(spec):
                  discretization=disc, tol=1e-5)
     for F12, incs, cut in spec["runs"]:
         step = fftmre.Step(F=[[1, F12, 0], [0, 1, 0], [0, 0, 1]], P=[["x"] * 3] * 3, increments=incs)
-        res, rec = _timed_solve(phase_map(n), mats, step, discretization=disc, tol=spec["tol"], threads=threads,
-                                max_cutbacks=cut, max_krylov=5000, fields=True)
+        c0 = time.process_time()
+        res, rec = _timed_solve(phase_map(n, spec.get("size", 9)), mats, step, discretization=disc, tol=spec["tol"],
+                                threads=threads, max_cutbacks=cut, max_krylov=5000, fields=True)
+        rec["cpu"] = time.process_time() - c0  # set-up + solve, this process (all threads)
         rec.update(disc=disc, n=n, F12_target=F12, increments=incs, max_cutbacks=cut, threads_requested=threads,
+                   inclusion=spec.get("size", 9),
                    F12_reached=float(res.F[-1][0, 1]) if len(res.F) else None,
                    P12=float(res.P[-1][0, 1]) if rec["converged"] else None,
                    P21=float(res.P[-1][1, 0]) if rec["converged"] else None,
@@ -170,7 +174,87 @@ def case_fftmre(spec):
         emit(rec)
 
 
-CASES = {"reference": case_reference, "fftmre": case_fftmre}
+# ----------------------------------------------------------------------------------------------
+# muSpectre (pip package ``muspectre``), driven through its Python API on the same problem
+# ----------------------------------------------------------------------------------------------
+
+MUSPECTRE_PYTHON_ENV = "FFTMRE_MUSPECTRE_PYTHON"
+MUSPECTRE_STENCIL = "averaged_upwind"
+
+
+def _young_poisson(K, mu):
+    """(E, nu) of bulk modulus K and shear modulus mu (muSpectre's elastic laws take E and nu)."""
+    return 9.0 * K * mu / (3.0 * K + mu), (3.0 * K - 2.0 * mu) / (2.0 * (3.0 * K + mu))
+
+
+def muspectre_python():
+    """(interpreter that imports muSpectre, None) or (None, why not).
+
+    Looked for in $FFTMRE_MUSPECTRE_PYTHON (e.g. a virtual environment's python where
+    ``pip install muspectre`` succeeded), then in this interpreter.
+    """
+    import subprocess
+    tried = []
+    for exe in [os.environ.get(MUSPECTRE_PYTHON_ENV), sys.executable]:
+        if not exe:
+            continue
+        try:
+            p = subprocess.run([exe, "-c", "import muSpectre, muFFT; print(muSpectre.version.description())"],
+                               capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.TimeoutExpired) as e:
+            tried.append(f"{exe}: {e}")
+            continue
+        if p.returncode == 0:
+            return exe, None
+        tried.append(f"{exe}: {(p.stderr.strip().splitlines() or ['import failed'])[-1]}")
+    return None, ("muSpectre is not importable (" + "; ".join(tried) + "). Install it with `pip install muspectre` "
+                  f"(a virtual environment is fine: point ${MUSPECTRE_PYTHON_ENV} at its python).")
+
+
+def case_muspectre(spec):
+    """One muSpectre Newton-CG solve of the shared problem; wall and CPU time of set-up and solve.
+
+    muSpectre's Fourier derivative accepts odd grids only ("Only an odd number of grid points is
+    supported by this stencil"), so on the even grids of this problem its projection uses a discrete
+    gradient stencil (default ``averaged_upwind``: the derivative at the voxel centre averaged over the
+    voxel's edges, one quadrature point, i.e. a trilinear hexahedron with one-point integration).
+    MaterialLinearElastic1 under finite strain is Saint-Venant-Kirchhoff (S = C : E, P = F S).
+    Stopping: CG relative residual ``cg_tol``; Newton stops when |dF|/|Delta F| < tol or the stress
+    divergence norm < tol, whichever comes first (muSpectre's two criteria).
+    """
+    import numpy as np
+    import muSpectre as msp
+    import muFFT
+    n, size, F12 = spec["n"], spec.get("size", 9), spec["F12"]
+    stencil = spec.get("stencil", MUSPECTRE_STENCIL)
+    t0, c0 = time.perf_counter(), time.process_time()
+    grad = list(getattr(muFFT.Stencils3D, stencil))
+    nq = len(grad) // 3
+    cell = msp.Cell([n] * 3, [1.0] * 3, msp.Formulation.finite_strain, grad,
+                    weights=[1.0 / nq] * nq if nq > 1 else None)
+    law = msp.material.MaterialLinearElastic1_3d
+    matrix = law.make(cell, "matrix", *_young_poisson(MATRIX["K"], MATRIX["mu"]))
+    incl = law.make(cell, "inclusion", *_young_poisson(10 * MATRIX["K"], 10 * MATRIX["mu"]))
+    # muSpectre numbers pixels with x fastest (column-major): pixel id = x + n y + n^2 z
+    ph = phase_map(n, size).ravel(order="F")
+    for pid in range(n ** 3):
+        (incl if ph[pid] else matrix).add_pixel(pid)
+    cell.initialise()
+    krylov = msp.solvers.KrylovSolverCG(cell, spec.get("cg_tol", 1e-8), spec.get("max_cg", 5000),
+                                        msp.Verbosity.Silent)
+    t1, c1 = time.perf_counter(), time.process_time()
+    DF = np.zeros((3, 3))
+    DF[0, 1] = F12
+    r = msp.solvers.newton_cg(cell, DF, krylov, spec.get("tol", 1e-5), spec.get("tol", 1e-5), msp.Verbosity.Silent)
+    t2, c2 = time.perf_counter(), time.process_time()
+    P = np.asarray(r.stress).reshape(-1, nq, 9).mean(axis=(0, 1))  # column-major 3x3: P_ij at i + 3 j
+    emit({"n": n, "inclusion": size, "F12": F12, "stencil": stencil, "P12": float(P[3]), "P21": float(P[1]),
+          "converged": bool(r.success), "message": str(r.message), "newton": int(r.nb_it), "cg_matvecs": int(r.nb_fev),
+          "setup_time": t1 - t0, "solve_time": t2 - t1, "wall": t2 - t0, "cpu": c2 - c0, "solve_cpu": c2 - c1,
+          "version": msp.version.description()})
+
+
+CASES = {"reference": case_reference, "fftmre": case_fftmre, "muspectre": case_muspectre}
 
 
 def run_reference(cfg):
@@ -210,7 +294,46 @@ def run_fftmre(cfg):
     return {"rows": rows, "notes": notes}
 
 
-RUNNERS = {"reference": run_reference, "fftmre": run_fftmre}
+def run_peers(cfg):
+    """GooseFFT's scheme (transcription), muSpectre and fftmre side by side, one after the other in this run.
+
+    Every code on one thread, F12 = 1 in one increment, the inclusion scaled with the grid
+    (9 n / 32 voxels: the same geometry refined). Times: wall and CPU of set-up + solve per code.
+    """
+    rows, notes = [], []
+    exe, why = muspectre_python()
+    if why:
+        notes.append(why)
+        say(f"[peers] no muSpectre column: {why}")
+    for n in cfg["peer_sizes"]:
+        size = round(9 * n / 32)
+        cap = cfg["cap"] * (n / 32) ** 3
+        res, status, err, _ = run_case("bench.goose", "reference", {"n": n, "size": size, "loads": [1.0]}, cap)
+        rows += [dict(r, code="GooseFFT scheme (numpy transcription)", disc="fourier, vector Nyquist") for r in res]
+        if status != "ok":
+            notes.append(f"GooseFFT transcription {n}^3: {status}: {err[-300:]}")
+        for disc in ("fourier", "fe"):
+            spec = {"n": n, "size": size, "disc": disc, "threads": 1, "tol": 1e-5, "runs": [(1.0, 1, 0)]}
+            res, status, err, _ = run_case("bench.goose", "fftmre", spec, cap)
+            rows += [dict(r, code="fftmre", F12=r["F12_target"], wall=(r.get("setup_time") or 0.0) + r["solve_time"],
+                          cg_matvecs=r["krylov"]) for r in res]
+            if status != "ok":
+                notes.append(f"fftmre {disc} {n}^3: {status}: {err[-300:]}")
+        if exe:
+            spec = {"n": n, "size": size, "F12": 1.0, "stencil": MUSPECTRE_STENCIL, "tol": 1e-5, "cg_tol": 1e-8}
+            res, status, err, _ = run_case("bench.goose", "muspectre", spec, cap, python=exe)
+            rows += [dict(r, code=f"muSpectre {r.get('version', '')}", disc=f"projection, {r['stencil']} stencil")
+                     for r in res]
+            if status != "ok":
+                notes.append(f"muSpectre {n}^3: {status}: {err[-300:]}")
+        for r in rows:
+            if r["n"] == n:
+                say(f"   {n}^3 {r['code']:38s} {r['disc']:34s} <P>_12 {r.get('P12')}, Newton {r.get('newton')}, "
+                    f"mat-vecs {r.get('cg_matvecs')}, wall {r['wall']:.1f} s, CPU {r.get('cpu', float('nan')):.1f} s")
+    return {"rows": rows, "notes": notes, "muspectre_python": exe}
+
+
+RUNNERS = {"reference": run_reference, "fftmre": run_fftmre, "peers": run_peers}
 
 
 def main(argv=None):
@@ -222,8 +345,12 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--parts", default=",".join(PARTS))
+    ap.add_argument("--peer-sizes", default=None, help="grid sizes of the peers part, e.g. 32,64")
     args = ap.parse_args(argv)
-    return run_parts(ap, args, "goose", RESULTS, RUNNERS, PARTS, MODES["quick" if args.quick else "full"])
+    cfg = dict(MODES["quick" if args.quick else "full"])
+    if args.peer_sizes:
+        cfg["peer_sizes"] = [int(x) for x in args.peer_sizes.split(",")]
+    return run_parts(ap, args, "goose", RESULTS, RUNNERS, PARTS, cfg)
 
 
 if __name__ == "__main__":

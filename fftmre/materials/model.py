@@ -232,6 +232,8 @@ class MechanicsModel:
                 b["A"] = self._A_v[r:r + n]
                 r += n
         self._v_sym = sym
+        if not sym:  # the packing scratch serves the symmetric storage only
+            self._A_scratch = None
 
     def voxel_laws(self, Jbar, p):
         """Per-voxel description of the tangent for a fused operator (state of the last :meth:`stress`).

@@ -75,9 +75,10 @@ class CellProblem:
             self.phi[...] = 0.0
             self.Hbar = np.zeros(3)
             self.H = np.empty((nv, nq, 1, 3))
-            self.dH = np.empty_like(self.H)
-            self.dB = np.empty((nv * nq, 3))
             self.zphi = g.empty_real(1)
+        # per-point dH, dB of the unfused coupled operator: allocated on first use like dF, dP (the fused
+        # coupled operator never touches them: 2 x 24 bytes a point that a Q1 solve would hold unused)
+        self._dH = self._dB = None
         self.P_offset = np.zeros((3, 3))  # <P> - <P_mech> of the last evaluation (lagged in the Jacobian)
         # fused operator (Q1 mechanics): one pass over the voxels, no per-point dF, dP fields; the
         # unfused path stays as the reference (self.fused = False)
@@ -204,6 +205,26 @@ class CellProblem:
     @dP.setter
     def dP(self, value):
         self._dP = value
+
+    @property
+    def dH(self):
+        if self._dH is None and self.has_phi:
+            self._dH = np.empty_like(self.H)
+        return self._dH
+
+    @dH.setter
+    def dH(self, value):
+        self._dH = value
+
+    @property
+    def dB(self):
+        if self._dB is None and self.has_phi:
+            self._dB = np.empty((self.nv * self.nq, 3))
+        return self._dB
+
+    @dB.setter
+    def dB(self, value):
+        self._dB = value
 
     # -- control -----------------------------------------------------------
     def set_control(self, free, P_target, H_free=None, B_target=None, stress_measure="paper"):
@@ -868,9 +889,12 @@ def newton_solve(problem, F_target, opts, log=None, H_target=None):
     NewtonFailure.
     """
     t0 = time.perf_counter()
-    u0, p0 = problem.u.copy(), problem.p.copy()
+    # only a coarse-pressure restart goes back to the start state, and it can happen only where the
+    # correction can act and is not on yet: elsewhere no copy of u, p is held through the solve
+    may_restart = bool(opts.coarse_pressure and problem.coarse_applicable and not problem.coarse_on)
+    u0, p0 = (problem.u.copy(), problem.p.copy()) if may_restart else (None, None)
     try:
-        return _newton_attempt(problem, F_target, opts, log, H_target, may_restart=True)
+        return _newton_attempt(problem, F_target, opts, log, H_target, may_restart=may_restart)
     except _CoarseRestart as restart:  # once: the correction stays in force from here on
         problem.u[...], problem.p[...] = u0, p0
         spent = restart.args[0]
@@ -911,6 +935,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                                 f"{problem.model.failed_points} points", it)
         MR = problem.metric(R)
         eu, ej, ef, merit = problem.norms(R, MR)
+        del MR  # a full-size vector that would otherwise live through the Krylov solve
         # the residual of this state is only known to round-off: no tolerance below that
         floor = equilibrium_floor(problem)
         stats["floor"] = max(stats["floor"], floor)
@@ -948,6 +973,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             R, info = problem.newton_residual(problem.u, problem.p, Fbar)
             MR = problem.metric(R)
             eu, ej, ef, merit = problem.norms(R, MR)
+            del MR
             if log:
                 log(f"  multiplier update {stats['uzawa']}: equilibrium {eu:.3e}  stress {ef:.3e}")
         converged = not has_jump and eu <= tol and ej <= opts.tol_J and ef <= tol
@@ -989,7 +1015,8 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                                     hint=hint)
         # right-hand side: -R minus the linear response to the remaining prescribed jump
         b = -R
-        x_jump = np.zeros(problem.size)
+        # the jump's displacement: only a prescribed jump or the rigid bodies' expansion read it
+        x_jump = np.zeros(problem.size) if has_jump or bodies is not None else None
         u_jump = None
         if has_jump:
             if problem.split is not None:
@@ -1001,6 +1028,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                 bodies.add_affine(jump, x_jump)
             y_jump = problem.apply(x_jump, dFbar_given=jump, dHbar_given=hjump)
             b -= y_jump if bodies is None else bodies.ZT(y_jump)
+            del y_jump
         if problem.gauge and problem.has_p and bodies is not None:
             bodies.project_gauge(b)
         elif problem.gauge and problem.has_p:
@@ -1009,6 +1037,7 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             b[problem.slices[1]] -= b[problem.slices[1]].mean()
         Mb = problem.metric(b)
         eb = math.sqrt(max(float(b @ Mb), 0.0) / (problem.nv * problem.mu0))
+        del Mb
         # inexact Newton forcing on an absolute scale: the rhs of a load jump is dominated by the
         # stiff particles' response, so a relative tolerance would mean nothing there
         e_ref = max(float(np.abs(jump).max()), float(np.abs(hjump).max()) if magnetic else 0.0) if has_jump else eu

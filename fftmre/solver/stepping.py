@@ -320,7 +320,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     k_restart = 0
     if restart is not None:
         k_restart = _apply_restart(problem, model, restart, n_total)
-    R0, info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)
+    info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)[1]  # its averages; the residual is not kept
     result.info["setup_time"] = time.perf_counter() - t_setup
     if verbose:
         logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}"
