@@ -858,6 +858,8 @@ def main(argv=None):
     ap.add_argument("--parts", default=",".join(PARTS), help=f"comma list of {', '.join(PARTS)}")
     ap.add_argument("--sizes", default=None, help="grid sizes of the iteration part, e.g. 32,64,128")
     ap.add_argument("--memory-sizes", default=None, help="grid sizes of the memory part, e.g. 64,128")
+    ap.add_argument("--memory-physics", default=None,
+                    help=f"problems of the memory part, comma list of {', '.join(MEMORY_PHYSICS)}")
     ap.add_argument("--threads", type=int, default=None,
                     help="iteration part: FFT and numba threads (default: fftmre's defaults)")
     ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
@@ -878,6 +880,11 @@ def main(argv=None):
         cfg["sizes"] = [int(s) for s in args.sizes.split(",")]
     if args.memory_sizes:
         cfg["memory_sizes"] = [int(s) for s in args.memory_sizes.split(",")]
+    if args.memory_physics:
+        cfg["memory_physics"] = [s.strip() for s in args.memory_physics.split(",") if s.strip()]
+        bad = [s for s in cfg["memory_physics"] if s not in MEMORY_PHYSICS]
+        if bad:
+            ap.error(f"unknown --memory-physics {bad}; use {', '.join(MEMORY_PHYSICS)}")
     if args.cap:
         cfg["contrast_cap"] = args.cap
     if args.threads:
@@ -913,6 +920,8 @@ def main(argv=None):
             cmd += f" --threads {args.threads}"
         if p == "memory" and args.memory_sizes:
             cmd += f" --memory-sizes {args.memory_sizes}"
+        if p == "memory" and args.memory_physics:
+            cmd += f" --memory-physics {args.memory_physics}"
         if p == "contrast" and args.cap:
             cmd += f" --cap {args.cap:g}"
         if p == "contrast" and args.series:
@@ -942,8 +951,10 @@ def main(argv=None):
             out["rows"] = sorted(old + out["rows"], key=lambda r: (str(r.get("threads_setting", "default")),
                                                                    r.get("n", 0), r.get("discretization", "")))
             out["command"] = "see the command column"
-        if p == "memory" and mode in data and "memory" in data[mode] and args.memory_sizes:
-            old = [r for r in data[mode]["memory"].get("rows", []) if r.get("n") not in cfg["memory_sizes"]]
+        if p == "memory" and mode in data and "memory" in data[mode] and (args.memory_sizes or args.memory_physics):
+            phys = cfg.get("memory_physics", MEMORY_PHYSICS)
+            old = [r for r in data[mode]["memory"].get("rows", [])
+                   if r.get("n") not in cfg["memory_sizes"] or r.get("physics", "mechanics") not in phys]
             out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("physics", "mechanics"),
                                                                    r.get("discretization", "")))
             out["command"] = cmd + (" (other sizes from an earlier run)" if old else "")

@@ -2,6 +2,7 @@
 
     python -m bench.goose --quick       # reference transcription + fftmre, F12 = 1 and 0.5 (~5 min)
     python -m bench.goose               # full mode: also the load path F12 = 0.1 .. 1 and more loads
+    FFTMRE_MUSPECTRE_PYTHON=/path/to/venv/bin/python python -m bench.goose --parts peers   # vs muSpectre
 
 Problem: 32^3 grid, a 9^3-voxel cubic inclusion at a corner (phase[-9:, :9, -9:] = 1), Saint-Venant-
 Kirchhoff phases, matrix K = 0.833, mu = 0.386, inclusion 10x both; Fbar = I + e1 (x) e2 (F12 = 1)
@@ -20,6 +21,14 @@ fftmre     fftmre.solve with discretization "fourier" (Moulinec-Suquet collocati
            fftmre's line search accepts inverted points (det F <= 0) only when every phase's energy
            is defined there, as Saint-Venant-Kirchhoff's is; the GooseFFT solution at F12 = 1 has
            such points. The same problem at F12 = 0.5 (no inversion) is compared as well.
+
+peers      GooseFFT's scheme (the transcription), fftmre ("fourier" and "fe") and muSpectre one after the
+           other in one run at 32^3 and 64^3 (full mode; quick: 32^3; ``--peer-sizes``), F12 = 1, one
+           thread each, the inclusion scaled with the grid: wall and CPU time side by side. muSpectre is
+           the pip package ``muspectre`` (0.27.0 installs from a manylinux wheel for CPython 3.11), run
+           in the interpreter $FFTMRE_MUSPECTRE_PYTHON names (else this one); without it the part
+           records why the column is missing. Its Fourier derivative rejects even grids, so it runs
+           with its ``averaged_upwind`` gradient stencil (see case_muspectre).
 
 Results: bench/results/goose.json; `python -m bench.report` writes the table into bench/REPORT.md.
 """

@@ -419,6 +419,31 @@ def report_goose(g, L):
                      "vs GooseFFT scheme, axis Nyquist", "Newton",
                      "Krylov", "set-up (s)", "FFT plans (s)", "solve (s)", "min J", "failure"], rows)
         L += [""] + notes + [""]
+    pe = g.get("peers")
+    if pe:
+        L += ["### Peers side by side (one run)", "",
+              f"Command: `{pe['command']}` (muSpectre from `pip install muspectre` in the interpreter "
+              "$FFTMRE_MUSPECTRE_PYTHON names). F12 = 1 in one increment, every code on one thread, one after "
+              "the other in the same run; the inclusion is scaled with the grid (9 n / 32 voxels). Time = set-up + "
+              "solve (wall, and CPU of the solving process). GooseFFT: the numpy transcription of its even-grid "
+              "Newton-CG above (CG tol 1e-8). muSpectre: Newton-CG (CG tol 1e-8, Newton tol 1e-5 on |dF|/|Delta F| "
+              "or the stress divergence) with the `averaged_upwind` gradient stencil, because its Fourier "
+              "derivative accepts odd grids only; MaterialLinearElastic1 under finite strain is Saint-Venant-"
+              "Kirchhoff. So muSpectre's <P>_12 carries its stencil's discretization error, as fftmre's `fe` does.",
+              ""]
+        rows = []
+        for n in sorted({r["n"] for r in pe["rows"]}):
+            sub = [r for r in pe["rows"] if r["n"] == n]
+            ref = next((r for r in sub if r["code"].startswith("GooseFFT")), None)
+            mus = next((r for r in sub if r["code"].startswith("muSpectre")), None)
+            for r in sub:
+                rows.append([f"{n}^3", r["code"], r["disc"], _f(r.get("P12"), ".6f"), r.get("newton"),
+                             r.get("cg_matvecs"), _f(r["wall"], ".1f"), _f(r.get("cpu"), ".1f"),
+                             _f(r["wall"] / ref["wall"], ".3f") if ref else "-",
+                             _f(r["wall"] / mus["wall"], ".3f") if mus else "-"])
+        L += _table(["grid", "code", "discretization", "<P>_12", "Newton", "CG / Krylov mat-vecs", "wall (s)",
+                     "CPU (s)", "wall / GooseFFT", "wall / muSpectre"], rows)
+        L += [""] + [f"Note: {x}" for x in pe.get("notes", [])] + ([""] if pe.get("notes") else [])
     return True
 
 

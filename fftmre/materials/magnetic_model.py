@@ -45,8 +45,10 @@ def coupled_tangent_apply(dPdF, dPdH, dBdH, dF, dH, dP, dB):
 
 
 @numba.njit(cache=True, parallel=True)
-def magnetic_state(F, H, pts, chi, ms, P, B, S):
+def magnetic_state(F, H, pts, chi, ms, P, B, S, add):
     """P, B of the magnetic energy at the points pts and the scalars S = (mu0 J (1+g), mu0 J g'/s, J psi_m).
+
+    ``add``: P += P_mag (the total stress built in place, no per-point magnetic stress array), else P = P_mag.
 
     Physics: P = cc h (x) F^-1 h - J psi_m F^-T, B = cc F^-1 h (mu0 = 1), as magnetic_tangents; the
     three scalars are all the Hessian needs beyond F and H (see :func:`magnetic_tangent_action`).
@@ -66,7 +68,11 @@ def magnetic_state(F, H, pts, chi, ms, P, B, S):
             Jpsi = J * psi
             for i in range(3):
                 for j in range(3):
-                    P[m, i, j] = cc * (h[i] * k[j]) - Jpsi * Fi[j, i]
+                    v = cc * (h[i] * k[j]) - Jpsi * Fi[j, i]
+                    if add:
+                        P[m, i, j] += v
+                    else:
+                        P[m, i, j] = v
                 B[m, i] = cc * k[i]
             S[m, 0] = cc
             S[m, 1] = J * gam
@@ -167,7 +173,9 @@ class MagneticModel:
             ms = float(mat.mu0_ms) / MU0 / self.H0 if chi > 0 else 0.0
             self.groups.append((pts, chi, ms))
         M = int(n_points)
-        self.P = np.zeros((M, 3, 3))
+        self.M = M
+        # no per-point magnetic stress is kept (72 bytes a point): evaluate adds it into the total
+        # stress, and stress() recomputes it for the output
         self.B = np.zeros((M, 3))
         # the Hessian is applied matrix-free from (F, H) and three scalars per point: 24 bytes a point
         # instead of the 936 of stored dP/dF, dP/dH, dB/dH, and faster than reading those back
@@ -178,17 +186,24 @@ class MagneticModel:
         """P += P_mag(F, H); self.B = B(F, H); the state is kept for :meth:`tangent_apply`.
 
         F (M, 3, 3), H (M, 3) at all points (held by reference: they must not change before the
-        tangent is applied); returns the magnetic part of the stress (M, 3, 3).
+        tangent is applied); returns P (M, 3, 3), the total stress.
         """
         for pts, chi, ms in self.groups:
-            magnetic_state(F, H, pts, chi, ms, self.P, self.B, self.S)
+            magnetic_state(F, H, pts, chi, ms, P, self.B, self.S, True)
         self._F, self._H = F, H
-        P += self.P
-        return self.P
+        return P
+
+    def stress(self):
+        """The magnetic part of the stress (M, 3, 3) at the state of the last :meth:`evaluate` (a new array)."""
+        P = np.zeros((self.M, 3, 3))
+        B, S = np.empty_like(self.B), np.empty_like(self.S)  # the state's B, S stay as they are
+        for pts, chi, ms in self.groups:
+            magnetic_state(self._F, self._H, pts, chi, ms, P, B, S, False)
+        return P
 
     def stored_tangents(self):
         """dP/dF, dP/dH, dB/dH at every point of the last state (reference and tests; allocates ~1 kB a point)."""
-        M = self.P.shape[0]
+        M = self.M
         dPdF = np.empty((M, 3, 3, 3, 3))
         dPdH = np.empty((M, 3, 3, 3))
         dBdH = np.empty((M, 3, 3))

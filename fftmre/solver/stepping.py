@@ -665,7 +665,7 @@ def _fields(problem, sigma0, phase, units):
         inside = problem.bodies.inside
         Pm = Pv[inside] / sigma0
         if problem.has_phi:  # the mechanical stress's: the field's stress there is evaluated at F = R
-            Pm = Pm - np.tensordot(problem.magnetic.P.reshape(problem.nv, problem.nq, 3, 3), w, axes=(1, 0))[inside]
+            Pm = Pm - np.tensordot(problem.magnetic.stress().reshape(problem.nv, problem.nq, 3, 3), w, axes=(1, 0))[inside]
         sig = np.einsum("nij,nkj->nik", Pm, Fv[inside]) / J[inside, None, None]
         p_paper[inside] = -np.trace(sig, axis1=1, axis2=2) / 3.0
     energy = _energy_density(problem) @ w * sigma0
