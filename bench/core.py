@@ -1199,14 +1199,21 @@ def _report_memory(sec):
                      _f(r["wall"], ".0f"), "completed" if r["solve_completed"] else "stopped at the bound"])
     L.append(_table(["grid", "disc.", "physics", "RSS increase (MiB)", "bytes/voxel (RSS)",
                      "bytes/voxel (tracemalloc)", "solve wall (s)", "solve"], rows))
+    L += ["", "The bound caps the GMRES restart at 20 (its basis V, M V: 2 x 21 vectors of 5 doubles per voxel, "
+          "1.7 kB); an unbounded solve restarts after max(40, 512 MB / (16 bytes x unknowns)) iterations, so at "
+          "128^3 its basis alone is 3.3 kB per voxel. Every array, with its bytes per voxel from the code, and "
+          "what would bring the problem under 1.5 kB: bench/studies/MEMORY.md."]
     big = [r for r in sec["rows"] if r.get("breakdown") and r.get("physics") == "coupled"]
     if big:
-        n = max(r["n"] for r in big)
-        L += ["", f"Where the bytes of the fully coupled viscous problem are ({n}^3; live numpy/pyFFTW arrays at the "
-              "15th operator call, inside the Krylov solve; place = allocating line <- its caller, code = the "
-              "caller's line):", ""]
+        largest = {}
+        for r in big:  # per discretization its largest grid measured
+            largest[r["discretization"]] = max(largest.get(r["discretization"], 0), r["n"])
+        L += ["", "Where the bytes of the fully coupled viscous problem are ("
+              + ", ".join(f"{d} {n}^3" for d, n in sorted(largest.items()))
+              + "; live numpy/pyFFTW arrays at the 15th operator call, inside the Krylov solve; place = allocating "
+              "line <- its caller, code = the caller's line):", ""]
         for r in big:
-            if r["n"] != n:
+            if r["n"] != largest[r["discretization"]]:
                 continue
             brows = []
             for entry in r["breakdown"][:10]:

@@ -140,10 +140,18 @@ class FourierCollocation(Discretization):
         return D[None]
 
     def _buffers(self, c):
+        """Spectra and real work arrays of a c-component gradient or divergence: leading slices of one
+        set sized for the most components asked so far (the displacement's 3 and the potential's 1
+        share it: every call uses them only inside itself, and a leading slice starts as aligned as
+        the whole, so the FFT plans run on it in place)."""
         if c not in self._uh:
-            self._uh[c] = self.grid.empty_complex(c)
-            self._Fh[c] = self.grid.empty_complex(3 * c)
-            self._Fr[c] = self.grid.empty_real(3 * c)
+            cmax = max([c] + list(self._uh))
+            if cmax not in self._uh or self._uh[cmax].shape[0] != cmax:
+                uh, Fh, Fr = self.grid.empty_complex(cmax), self.grid.empty_complex(3 * cmax), \
+                    self.grid.empty_real(3 * cmax)
+                self._uh, self._Fh, self._Fr = {cmax: uh}, {cmax: Fh}, {cmax: Fr}
+            uh, Fh, Fr = self._uh[cmax], self._Fh[cmax], self._Fr[cmax]
+            self._uh[c], self._Fh[c], self._Fr[c] = uh[:c], Fh[:3 * c], Fr[:3 * c]
         return self._uh[c], self._Fh[c], self._Fr[c]
 
     def gradient(self, u, out):
