@@ -1014,7 +1014,9 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                                        "stability: buckling, or an increment too large)" if nc else ""), it,
                                     hint=hint)
         # right-hand side: -R minus the linear response to the remaining prescribed jump
-        b = -R
+        # R is this iteration's own array (evaluate's), not read again: negated in place, one
+        # full-size vector less through the Krylov solve (the rigid bodies' reduction may keep its own)
+        b = np.negative(R, out=R) if bodies is None else -R
         # the jump's displacement: only a prescribed jump or the rigid bodies' expansion read it
         x_jump = np.zeros(problem.size) if has_jump or bodies is not None else None
         u_jump = None
