@@ -225,6 +225,12 @@ class MechanicsModel:
         """(Re)allocate the flat viscous tangent rows: 45 (packed symmetric) or 81 entries per point."""
         width = 45 if sym else 81
         if self._A_v.shape[1] != width or self._A_v.shape[0] == 0:
+            # the old rows go before the new ones are allocated (the stress call rewrites every row):
+            # a switch from packed to full storage would otherwise hold both for a moment, the peak
+            # of the whole solve (45 + 81 doubles a viscous point)
+            self._A_v = np.empty((0, width))
+            for b in self.branches:
+                b["A"] = None
             self._A_v = np.empty((sum(b["pts"].size for b in self.branches), width))
             r = 0
             for b in self.branches:
