@@ -22,7 +22,7 @@ fftmre     fftmre.solve with discretization "fourier" (Moulinec-Suquet collocati
            is defined there, as Saint-Venant-Kirchhoff's is; the GooseFFT solution at F12 = 1 has
            such points. The same problem at F12 = 0.5 (no inversion) is compared as well.
 
-peers      GooseFFT's scheme (the transcription), fftmre ("fourier" and "fe") and muSpectre one after the
+peers      (only with --parts peers) GooseFFT's scheme (the transcription), fftmre ("fourier" and "fe") and muSpectre one after the
            other in one run at 32^3 and 64^3 (full mode; quick: 32^3; ``--peer-sizes``), F12 = 1, one
            thread each, the inclusion scaled with the grid: wall and CPU time side by side. muSpectre is
            the pip package ``muspectre`` (0.27.0 installs from a manylinux wheel for CPython 3.11), run
@@ -48,6 +48,9 @@ RESULTS = os.path.join(HERE, "results", "goose.json")
 PUBLISHED_P12 = 1.12770
 MATRIX = dict(K=0.833, mu=0.386)
 PARTS = ("reference", "fftmre", "peers")
+# the suite (python -m bench) runs the default parts within its budget; the peers part (tens of minutes at
+# 64^3, and muSpectre installed apart) runs when asked for with --parts peers
+DEFAULT_PARTS = ("reference", "fftmre")
 MODES = {
     "quick": dict(n=32, ref_loads=[1.0, 0.5], loads=[1.0, 0.5], threads=[1, 2], fail_threads=[1, 2], max_cutbacks=0,
                   path_increments=None, cap=600.0, peer_sizes=[32]),
@@ -353,7 +356,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m bench.goose", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--parts", default=",".join(PARTS))
+    ap.add_argument("--parts", default=",".join(DEFAULT_PARTS), help=f"comma list of {', '.join(PARTS)}")
     ap.add_argument("--peer-sizes", default=None, help="grid sizes of the peers part, e.g. 32,64")
     args = ap.parse_args(argv)
     cfg = dict(MODES["quick" if args.quick else "full"])
