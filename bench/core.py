@@ -880,6 +880,8 @@ def main(argv=None):
     ap.add_argument("--parts", default=",".join(PARTS), help=f"comma list of {', '.join(PARTS)}")
     ap.add_argument("--sizes", default=None, help="grid sizes of the iteration part, e.g. 32,64,128")
     ap.add_argument("--memory-sizes", default=None, help="grid sizes of the memory part, e.g. 64,128")
+    ap.add_argument("--memory-physics", default=None,
+                    help=f"problems of the memory part, comma list of {', '.join(MEMORY_PHYSICS)}")
     ap.add_argument("--threads", type=int, default=None,
                     help="iteration part: FFT and numba threads (default: fftmre's defaults)")
     ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
@@ -900,6 +902,11 @@ def main(argv=None):
         cfg["sizes"] = [int(s) for s in args.sizes.split(",")]
     if args.memory_sizes:
         cfg["memory_sizes"] = [int(s) for s in args.memory_sizes.split(",")]
+    if args.memory_physics:
+        cfg["memory_physics"] = [s.strip() for s in args.memory_physics.split(",") if s.strip()]
+        bad = [s for s in cfg["memory_physics"] if s not in MEMORY_PHYSICS]
+        if bad:
+            ap.error(f"unknown --memory-physics {bad}; use {', '.join(MEMORY_PHYSICS)}")
     if args.cap:
         cfg["contrast_cap"] = args.cap
     if args.threads:
@@ -935,6 +942,8 @@ def main(argv=None):
             cmd += f" --threads {args.threads}"
         if p == "memory" and args.memory_sizes:
             cmd += f" --memory-sizes {args.memory_sizes}"
+        if p == "memory" and args.memory_physics:
+            cmd += f" --memory-physics {args.memory_physics}"
         if p == "contrast" and args.cap:
             cmd += f" --cap {args.cap:g}"
         if p == "contrast" and args.series:
@@ -964,8 +973,10 @@ def main(argv=None):
             out["rows"] = sorted(old + out["rows"], key=lambda r: (str(r.get("threads_setting", "default")),
                                                                    r.get("n", 0), r.get("discretization", "")))
             out["command"] = "see the command column"
-        if p == "memory" and mode in data and "memory" in data[mode] and args.memory_sizes:
-            old = [r for r in data[mode]["memory"].get("rows", []) if r.get("n") not in cfg["memory_sizes"]]
+        if p == "memory" and mode in data and "memory" in data[mode] and (args.memory_sizes or args.memory_physics):
+            phys = cfg.get("memory_physics", MEMORY_PHYSICS)
+            old = [r for r in data[mode]["memory"].get("rows", [])
+                   if r.get("n") not in cfg["memory_sizes"] or r.get("physics", "mechanics") not in phys]
             out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("n", 0), r.get("physics", "mechanics"),
                                                                    r.get("discretization", "")))
             out["command"] = cmd + (" (other sizes from an earlier run)" if old else "")
@@ -1210,14 +1221,21 @@ def _report_memory(sec):
                      _f(r["wall"], ".0f"), "completed" if r["solve_completed"] else "stopped at the bound"])
     L.append(_table(["grid", "disc.", "physics", "RSS increase (MiB)", "bytes/voxel (RSS)",
                      "bytes/voxel (tracemalloc)", "solve wall (s)", "solve"], rows))
+    L += ["", "The bound caps the GMRES restart at 20 (its basis V, M V: 2 x 21 vectors of 5 doubles per voxel, "
+          "1.7 kB); an unbounded solve restarts after max(40, 512 MB / (16 bytes x unknowns)) iterations, so at "
+          "128^3 its basis alone is 3.3 kB per voxel. Every array, with its bytes per voxel from the code, and "
+          "what would bring the problem under 1.5 kB: bench/studies/MEMORY.md."]
     big = [r for r in sec["rows"] if r.get("breakdown") and r.get("physics") == "coupled"]
     if big:
-        n = max(r["n"] for r in big)
-        L += ["", f"Where the bytes of the fully coupled viscous problem are ({n}^3; live numpy/pyFFTW arrays at the "
-              "15th operator call, inside the Krylov solve; place = allocating line <- its caller, code = the "
-              "caller's line):", ""]
+        largest = {}
+        for r in big:  # per discretization its largest grid measured
+            largest[r["discretization"]] = max(largest.get(r["discretization"], 0), r["n"])
+        L += ["", "Where the bytes of the fully coupled viscous problem are ("
+              + ", ".join(f"{d} {n}^3" for d, n in sorted(largest.items()))
+              + "; live numpy/pyFFTW arrays at the 15th operator call, inside the Krylov solve; place = allocating "
+              "line <- its caller, code = the caller's line):", ""]
         for r in big:
-            if r["n"] != n:
+            if r["n"] != largest[r["discretization"]]:
                 continue
             brows = []
             for entry in r["breakdown"][:10]:

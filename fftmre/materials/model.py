@@ -225,6 +225,12 @@ class MechanicsModel:
         """(Re)allocate the flat viscous tangent rows: 45 (packed symmetric) or 81 entries per point."""
         width = 45 if sym else 81
         if self._A_v.shape[1] != width or self._A_v.shape[0] == 0:
+            # the old rows go before the new ones are allocated (the stress call rewrites every row):
+            # a switch from packed to full storage would otherwise hold both for a moment, the peak
+            # of the whole solve (45 + 81 doubles a viscous point)
+            self._A_v = np.empty((0, width))
+            for b in self.branches:
+                b["A"] = None
             self._A_v = np.empty((sum(b["pts"].size for b in self.branches), width))
             r = 0
             for b in self.branches:
@@ -232,6 +238,8 @@ class MechanicsModel:
                 b["A"] = self._A_v[r:r + n]
                 r += n
         self._v_sym = sym
+        if not sym:  # the packing scratch serves the symmetric storage only
+            self._A_scratch = None
 
     def voxel_laws(self, Jbar, p):
         """Per-voxel description of the tangent for a fused operator (state of the last :meth:`stress`).

@@ -357,7 +357,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     if restart is not None:
         k_restart = _apply_restart(problem, model, restart, n_total)
         result.info["restart_increment"] = k_restart  # row 0 of the result is this increment's state
-    R0, info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)
+    info0 = problem.evaluate(problem.u, problem.p, problem.Fbar)[1]  # its averages; the residual is not kept
     result.info["setup_time"] = time.perf_counter() - t_setup
     if verbose:
         logger.info(f"fftmre: {grid.shape} voxels, {discretization}, physics: {', '.join(result.info['physics'])}"
@@ -822,7 +822,7 @@ def _fields(problem, sigma0, phase, units):
         inside = problem.bodies.inside
         Pm = Pv[inside] / sigma0
         if problem.has_phi:  # the mechanical stress's: the field's stress there is evaluated at F = R
-            Pm = Pm - np.tensordot(problem.magnetic.P.reshape(problem.nv, problem.nq, 3, 3), w, axes=(1, 0))[inside]
+            Pm = Pm - np.tensordot(problem.magnetic.stress().reshape(problem.nv, problem.nq, 3, 3), w, axes=(1, 0))[inside]
         sig = np.einsum("nij,nkj->nik", Pm, Fv[inside]) / J[inside, None, None]
         # one value per body: its voxels differ only by their own stress, the round-off of F = R at
         # the particle's modulus (~1e-9 of the stress at 1e7)
