@@ -18,7 +18,8 @@ thread count is fixed per process). Per iteration, in one run:
 - ``Z``, ``Z^T``, ``B0 spread/fit``: the rigid space's maps (B0 without its FFT block);
 - the rest of the iteration (MINRES vector updates, the pressure block and filter, glue).
 
-Ratios are to the ``FFT pair`` of the same process. Rows accumulate in
+Each time is the fastest of several rounds (three solves; five rounds of calls per part). Ratios are
+to the ``FFT pair`` of the same process. Rows accumulate in
 bench/results/rigid_iteration.json; bench/studies/RIGID_ITERATION.md is written from it.
 """
 from __future__ import annotations
@@ -37,13 +38,18 @@ JSON = os.path.join(HERE, "..", "results", "rigid_iteration.json")
 REPORT = os.path.join(HERE, "RIGID_ITERATION.md")
 
 
-def _timed(fn, reps):
-    """(wall, cpu) seconds per call of fn over reps calls (after one warm-up call)."""
+def _timed(fn, reps, rounds=5):
+    """(wall, cpu) seconds per call of fn: the fastest of ``rounds`` rounds of ``reps`` calls (after
+    one warm-up call), so that another job's burst on the shared machine does not count."""
     fn()
-    t0, c0 = time.perf_counter(), time.process_time()
-    for _ in range(reps):
-        fn()
-    return (time.perf_counter() - t0) / reps, (time.process_time() - c0) / reps
+    best = (float("inf"), float("inf"))
+    for _ in range(rounds):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(reps):
+            fn()
+        w, c = (time.perf_counter() - t0) / reps, (time.process_time() - c0) / reps
+        best = min(best, (w, c))
+    return best
 
 
 def measure(n, threads, iters):
@@ -76,11 +82,14 @@ def measure(n, threads, iters):
     def A_stamped(x, out=None):
         stamps.append((time.perf_counter(), time.process_time()))
         return A(x)
-    minres(A_stamped, b, M, rtol=0.0, maxiter=iters)
     k = iters - 1  # first to last operator call: whole iterations without the solve's set-up
-    it_wall = (stamps[iters - 1][0] - stamps[0][0]) / k
-    it_cpu = (stamps[iters - 1][1] - stamps[0][1]) / k
-    reps = max(5, iters // 2)
+    it_wall = it_cpu = float("inf")
+    for _ in range(3):  # the fastest of three solves
+        stamps.clear()
+        minres(A_stamped, b, M, rtol=0.0, maxiter=iters)
+        it_wall = min(it_wall, (stamps[iters - 1][0] - stamps[0][0]) / k)
+        it_cpu = min(it_cpu, (stamps[iters - 1][1] - stamps[0][1]) / k)
+    reps = max(4, iters // 10)
     xi = np.random.default_rng(1).standard_normal(bodies.size)
     x = bodies.Z(xi)
     out = np.zeros(pb.size)
