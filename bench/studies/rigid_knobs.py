@@ -176,6 +176,7 @@ Commands:
     python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default,pen10,pen5,tangent --load rest
     python -m bench.studies.rigid_knobs --grids 16 --variants default@tight,pen10_tangent@tight,pen10@tight,tangent@tight
     python -m bench.studies.rigid_knobs --grids 16,24,32 --variants default --contrast 10
+    python -m bench.studies.rigid_knobs --grids 16,32,64 --variants auto --load rest
 
 (spectral4, fp15 and ktol1 beyond 16^3 and pen10_tangent at 32^3 were left out for time: 32^3 runs took
 15-30 min of wall time on the loaded machine.)
@@ -221,7 +222,9 @@ Commands:
    the particles are rigid bodies and the isotropic one elsewhere (on the full system the tangent
    misfits the gaps further, bench/studies/DEFORMED_KRYLOV.md). tests/test_krylov_bounds.py bounds its
    12^3 counts (943 Krylov against 1233 isotropic).
-4. **Target not met.** With the new default 97 / 156 / 258 Krylov per Newton step at 16^3 / 24^3 /
+4. **Target not met.** At rest with the current defaults (`--grids 16,32,64 --variants auto --load rest`)
+   42 / 105 / 398 Krylov per Newton step at 16^3 / 32^3 / 64^3, the smallest |theta| 0.23 / 0.031 /
+   0.0024: the pressure band keeps falling (h^3.7 from 32^3 to 64^3) and sets the count. With the new default 97 / 156 / 258 Krylov per Newton step at 16^3 / 24^3 /
    32^3 (32^3: 19 Newton, 4903 Krylov, worst increment 364 per Newton step, 75.9 s CPU, P33 1.8e-8
    from the default's); the target asks <= 200 at 16^3, 32^3 and 64^3 with a largest/smallest ratio
    <= 1.3 (here 2.7 from 16^3 to 32^3). Penalty 10 with it: 66 / 110 at 16^3 / 24^3 (32^3 not run;
