@@ -91,16 +91,8 @@ def _key(r):
     return (r["case"], r["n"], r["predictor"], r["threads"])
 
 
-def load_rows():
-    return core.load_rows(JSON)
-
-
-def save(row):
-    core.store_row(JSON, row, _key)
-
-
 def report():
-    rows = load_rows()
+    rows = core.load_rows(JSON)
     order = {"none": 0, "linear": 1, "quadratic": 2}
     rows.sort(key=lambda r: (r["case"], r["n"], r["threads"], order[r["predictor"]]))
     lines = [
@@ -144,7 +136,7 @@ def main(argv=None):
             for n in ([20] if name == "random_resolved" else [int(g) for g in a.grids.split(",")]):
                 for p in a.predictors.split(","):
                     row = run(name, n, p, a.threads)
-                    save(row)
+                    core.store_row(JSON, row, _key)
                     print(json.dumps({k: v for k, v in row.items() if not k.endswith("_inc")}), flush=True)
     report()
 

@@ -161,77 +161,15 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     coupling : "monolithic" (default) | "staggered"
         Under a field: one Newton-Krylov solve of the coupled (u, p, phi) system, or Newton steps
         alternating between the mechanical and the magnetic unknowns (for comparison).
-    predictor : "secant" (default) | "none"
-        Start state of each increment after the first of a step: the two accepted states before it
-        extrapolated linearly in time (every unknown; a rigid particle by its best rigid motion,
-        :mod:`fftmre.solver.predictor`), or the last accepted state. The converged answer is the
-        same within the tolerances; "secant" saves Newton steps along a smooth path, and an
-        increment whose predicted start fails is solved again from the accepted state
-        (``Result.info["predictor_misses"]`` counts them).
-    pressure_block : "diagonal" (default) | "spectral"
-        Pressure block of the preconditioner: the local augmented-Lagrangian scaling
-        (gamma + 4/3 mu per voxel), or the FFT inverse of the reference Schur complement scaled per
-        voxel. They agree except on the Q1-P0 spurious pressure modes, which "spectral" weights up to
-        100x; at finite strain those modes couple weakly and the diagonal block needs about half the
-        Krylov iterations (SC 20 %, 20 % compression; bench/studies/DEFORMED_KRYLOV.md), and no more at F = I.
-    reference_medium : "auto" (default) | "isotropic" | "tangent"
-        Reference medium of the displacement block: the matrix's rest tangent, or the tangent of the
-        softest phase averaged at the start of every increment (exact for a homogeneously deformed
-        cell). "auto": "tangent" where the particles are rigid bodies (``rigid_particles``; SC 20 %,
-        8e7, F33 = 0.8 in 4 increments: 25 / 32 / 28 % fewer Krylov iterations than "isotropic" at
-        16^3 / 24^3 / 32^3, the same at rest; bench/studies/RIGID_KNOBS.md), "isotropic" elsewhere
-        (on the full system the bulk-averaged tangent misfits the gaps further,
-        bench/studies/DEFORMED_KRYLOV.md); ``Result.info["reference_medium"]`` says which. Mechanics only: ignored under a field.
-    particle_split : bool (default False)
-        ``"fe"`` with particles stiffer than 1e4 x the matrix: the Krylov preconditioner splits each
-        particle's nodal fields into its rigid motion (preconditioned at the matrix's scale) and its
-        own deformation (at the particle's), and a prescribed strain jump moves the particles rigidly
-        (:class:`fftmre.discretization.fe.particle_split.ParticleSplit`). The preconditioned spectrum then no longer
-        spreads with the contrast, and lattices under large strain need 4-5x fewer Krylov iterations
-        at 8e7 (SC 20 %, 20 % compression: 8^3 6039 vs 26043, 24^3 36660 vs 185392); on a cell at
-        rest the plain preconditioner is faster, and random packings with sub-voxel gaps gain nothing
-        (bench/studies/PARTICLE_SPLIT.md, bench/CORE.md). MINRES falls back to the plain
-        preconditioner for the second half of its budget. The Newton norms are the same either way.
-    pressure_filter : "auto" (default), True or False
-        Take Q1-P0's spurious pressure modes (the voxel checkerboard of any grid plane, which the
-        undeformed Q1 divergence does not see) out of the pressure block of the preconditioner
-        (:class:`fftmre.discretization.fe.pressure_filter.SpuriousPressureFilter`). In a deformed cell they turn into
-        near-null modes that stall MINRES and leave |J - 1| stuck (random RVEs under compression,
-        particles closer than a voxel); with the filter the constraint is enforced on the rest and
-        ``Result.max_J_error`` measures that part (``Result.info["max_J_raw"]``: the full max
-        |Jbar - 1| per increment). Cells whose fields vary along one axis only are unchanged. It
-        applies to ``"fe"``, mixed, every phase incompressible, the diagonal pressure block and a
-        grid with an even pair of axes: ``"auto"`` uses it there (``Result.info["pressure_filter"]``
-        says whether it did), True raises a ValueError elsewhere, False never uses it. No hard
-        case of bench/studies/PRESSURE_FILTER.md needs more than 0.5 % more Krylov iterations with it, most
-        need far fewer (the tilted chain and the random RVEs with gaps under a voxel converge in
-        time only with it), and the stress moves by less than the discretization error (-0.40 % at
-        12^3, -0.04 % at 24^3 on the one-voxel-gap draw; a sheared SC 30 % lattice's normal stress
-        +7.3 % at 8^3, +2.9 % at 12^3, where the 8^3 -> 12^3 change is +17-22 %).
-    rigid_particles : "auto" (default), True or False
-        ``"fe"``: make every stiff particle (a face-connected region at least 100 x the matrix's
-        modulus) an exact rigid body, 6 unknowns each, its own strain dropped
-        (:mod:`fftmre.discretization.fe.rigid_bodies`). The Krylov iterations per Newton step then no
-        longer grow with the contrast (SC 20 %, 8e7: 30-43 MINRES iterations per Newton system at rest,
-        62-104 at 10 % compression, where the plain preconditioner needs 305-3269 and > 4000;
-        bench/studies/RIGID_COARSE.md). The answer moves by the particles' own strain, about
-        8 / contrast relative in the stress (1.8e-7 at 7.9e7). The particles' stress is then their
-        reaction to the matrix: ``Result.P`` includes it (the virial of the reaction forces on their
-        nodes); ``fields=True`` reports each particle's mean reaction stress in its voxels (the stress
-        distribution inside a rigid particle is not resolved), its pressure field there is that
-        stress's -tr(sigma) / 3 (under a field: of its mechanical stress, the field's left out), and
-        J = 1 there. Under a field the potential and the field stay unknowns as they are and the
-        particles' magnetization is that of their rotation (SC 20 % at 8e7, 12^3, stress-free
-        magnetostriction to 30 mT: 96-201 GMRES iterations per Newton step, the full system
-        589-1411; bench/studies/RIGID_FIELD.md). ``"auto"`` uses it with ``"fe"``, the mixed
-        formulation (with or without a field) and without ``particle_split=True``, when every stiff
-        region is at least RIGID_MIN_RATIO = 1e6 x the matrix and none percolates through the cell (a
-        laminate layer, a spanning cluster); ``Result.info["rigid_particles"]`` says whether it did.
-        Particles closer than a voxel that share a node become one body, and the matrix voxels
-        between bodies whose J = 1 would lock them lose that constraint (docs/physics.md section 9.3;
-        counts in ``Result.info["rigid_bodies"]``, None without rigid particles). True raises a
-        ValueError where it cannot apply (another discretization, percolating particles,
-        ``particle_split=True``).
+    predictor : "quadratic" (default) | "linear" | "none"
+        Start state of each increment after the first of a step: the polynomial in time through the
+        step's last three (quadratic) or two (linear) accepted states, evaluated at the increment's
+        end (every unknown; the prescribed Fbar components at their target; a rigid particle by its
+        closest rigid motion, :mod:`fftmre.solver.predictor`), or the last accepted state ("none").
+        The converged answer is the same within the tolerances; SC 20 % at 8e7, 20 increments to
+        F33 = 0.8: 45-47 % fewer Krylov iterations at 16^3-32^3 (bench/studies/PREDICTOR.md). An
+        increment whose predicted start fails is solved again from the accepted state before any
+        cut-back (``Result.info["predictor_misses"]`` counts them).
     imperfection : None (default), float in (0, 0.1], or {"amplitude": a, "seed": s}
         A load imperfection that lets a buckling follow its post-bifurcation path: a shear stress of
         magnitude ``a`` times the matrix's rest shear modulus (Pa / Pa; ``Material.rest_modulus`` of
@@ -445,6 +383,13 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 model.begin_increment(t_next - t)
                 predicted = (predictor != "none" and history and not missed and not opts.retry
                              and extrapolate(problem, history[-PREDICTOR_ORDER[predictor]:], t, t_next, F_target))
+
+                def stop_here(fail):
+                    """The physical cause of a stop in this attempt (contact, a closing gap, a bifurcation)."""
+                    # the last converged state, when a sub-increment converged inside the failing increment
+                    last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
+                    return _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
+                                       (t_next - t0) / dur, materials, contact, k_inc, last, stability)
                 try:
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                     if bias is not None:
@@ -459,9 +404,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                         continue
                     if fail.reason == Reason.WALL_TIME:  # no cut-back: a smaller increment is not cheaper
                         # what made it slow, where the physics says (an increment into contact)
-                        last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
-                        cause = _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
-                                            (t_next - t0) / dur, materials, contact, k_inc, last, stability)
+                        cause = stop_here(fail)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}): {fail.message}",
                                        "raise max_wall_time or restart from result.checkpoint().", cause) from None
@@ -485,9 +428,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                         reach = _progress_note(step, F_start, F_end, P_start * sigma0, P_end * sigma0,
                                                problem.Fbar, result.P_mech[-1], (t - t0) / dur,
                                                (t_next - t) / dur)
-                        last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
-                        cause = _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
-                                            (t_next - t0) / dur, materials, contact, k_inc, last, stability)
+                        cause = stop_here(fail)
                         raise _stopped(result, t_setup, k_inc, fail,
                                        f"increment {k_inc} (t = {t:.6g} s, step {n_step}) did not converge after "
                                        f"{max_cutbacks} cut-backs: {fail.message}; {reach}", hint, cause) from None
