@@ -18,10 +18,11 @@ from fftmre import Material, Step
 MATRIX = fftmre.paper_materials()[0].with_(mu_v=0.0)
 CONTRAST = 7.94e7
 N = 12
-#: (Newton, Krylov) bounds at 12^3 with the defaults: F33 = 0.8 in 4 increments (measured 17 / 943;
-#: the isotropic reference 17 / 1233) and F33 = 0.98 in one (3 / 103; isotropic 3 / 104)
-COMPRESSION_BOUND = (19, 1040)
-REST_BOUND = (3, 115)
+#: (Newton, Krylov) bounds at 12^3 with the defaults: F33 = 0.8 in 4 increments (measured 16 / 1207)
+#: and F33 = 0.98 in one (4 / 138), converged to tol = 1e-8 (the round-off floor leaves the rigid
+#: particles' modulus out; with it in, the floor ~1e-6 stopped Newton earlier: 14 / 755 and 3 / 103)
+COMPRESSION_BOUND = (18, 1330)
+REST_BOUND = (4, 152)
 
 
 def _solve(F33, increments, **kw):

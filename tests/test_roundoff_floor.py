@@ -169,3 +169,21 @@ def test_stagnation_message_names_each_unmet_quantity():
     msg, _ = increment.stagnation_message(3e-6, 3e-4, 0.0, 8.8e-7, Opts, 8.8e-7, 3e-4)
     assert "equilibrium residual 3.00e-06 (tolerance 8.8e-07), |J-1| 3.00e-04 (tol_J 1.0e-06)" in msg
     assert "round-off floor" in msg and "met:" not in msg
+
+
+def test_rigid_particles_do_not_raise_the_floor():
+    """Particles solved as exact rigid bodies carry no stress in the reduced system, so their modulus
+    is not in the floor: SC 20 % at 8e7 (rigid) converges to the requested tol, and its floor is
+    the matrix's, the same at contrast 1e4 and 8e7 (where, with the particle modulus in it, it
+    would be ~1e-6 and Newton would stop a hundred times above tol)."""
+    mats = _materials()
+    floors = {}
+    for contrast in (1e4, 7.94e7):
+        res = fftmre.solve(fftmre.lattice("sc", 0.2, 8), [mats[0], fftmre.Material(mu=contrast * mats[0].mu)],
+                           _compression(0.98, 1), threads=1,
+                           rigid_particles=True)
+        assert res.info["rigid_particles"]
+        floors[contrast] = res.info["equilibrium_floor"][-1]
+        assert res.residual[-1] <= 1e-8
+    assert floors[7.94e7] < 1e-12
+    assert floors[7.94e7] == pytest.approx(floors[1e4], rel=1e-3)

@@ -833,11 +833,17 @@ def equilibrium_floor(problem):
     points) and their non-random part. At rest T = mu_max, the stiffest phase's modulus; it grows
     with the stretch and the pressure the load forces on the stiff phase."""
     eps = np.finfo(float).eps
-    F = problem.F
-    fmax = max(1.0, float(np.abs(F).max()))
-    pmax = float(np.abs(problem.p).max()) if problem.p.size else 0.0
-    T = max(problem.model.max_modulus, pmax) * fmax * fmax
-    T = max(T, float(np.abs(problem.P).max()))
+    F, P, p, mod = problem.F, problem.P, problem.p, problem.model.ref_modulus
+    if problem.bodies is not None:
+        # a voxel inside a rigid body has no stress of its own in the Newton system (Z^T R), so
+        # its modulus rounds nothing: the floor is that of the deformable voxels
+        keep = ~problem.bodies.inside
+        F, P, mod = F[keep], P[keep], mod[keep]
+        p = p[keep] if p.size == keep.size else p
+    fmax = max(1.0, float(np.abs(F).max())) if F.size else 1.0
+    pmax = float(np.abs(p).max()) if p.size else 0.0
+    T = max(float(mod.max()) if mod.size else 0.0, pmax) * fmax * fmax
+    T = max(T, float(np.abs(P).max()) if P.size else 0.0)
     return ROUNDOFF_FACTOR * eps * T / problem.mu0
 
 

@@ -109,7 +109,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         Equilibrium and stress-control tolerance: rms strain of the reference-medium correction (-).
         An increment converges at ``max(tol, floor)``, the floor being the round-off of the
         residual at the stress and tangent the state reaches (50 eps max(mu_max, |p|) |F|^2 / mu0,
-        :func:`fftmre.solver.increment.equilibrium_floor`; 8.8e-7 at rest at contrast 8e7):
+        :func:`fftmre.solver.increment.equilibrium_floor`, over the voxels outside rigid bodies;
+        8.8e-7 at rest at contrast 8e7 when the particles deform, ~1e-14 when they are rigid bodies):
         ``result.info["equilibrium_floor"]`` holds, per row, the largest floor that applied.
     tol_J : float
         max |J - 1| in incompressible voxels. A MINRES solve that makes no progress at all switches
