@@ -144,6 +144,8 @@ def solve(rve, contrast, mode, F33=0.98, increments=1, cap=900.0):
     except fftmre.ConvergenceError as err:
         res = err.result
         row["converged"] = False
+        row["stop"] = {"reason": str(err.reason), "cause": res.info.get("stop", {}).get("cause"),
+                       "message": str(err)[:400]}
     row.update(wall=time.perf_counter() - t0, cpu=time.process_time() - c0)
     newton, krylov = res.newton_iterations[1:], res.krylov_iterations[1:]
     row.update(rigid=res.info["rigid_particles"], rigid_bodies=res.info.get("rigid_bodies"),
@@ -184,7 +186,8 @@ def cmd_bench(a):
     print(f"{a.grid}^3 seed {a.seed} {a.contrast:.3g} F33 {a.F33} in {a.increments}: {r['mode']} (rigid "
           f"{r['rigid']}, {r['rigid_bodies']}) converged {r['converged']}: {r['newton']} Newton, {r['krylov']} "
           f"Krylov ({r['krylov_per_newton']:.0f}/Newton), {r['wall']:.0f} s wall, {r['cpu']:.0f} s CPU, "
-          f"{r['increments_done']} increments done ({r['cutbacks']} cutbacks, F33 {r['F33_reached']:.4f}), P33 {r['P33']}",
+          f"{r['increments_done']} increments done ({r['cutbacks']} cutbacks, F33 {r['F33_reached']:.4f}), P33 {r['P33']}"
+          + (f"; stop: {r['stop']['cause']} ({r['stop']['reason']}): {r['stop']['message']}" if "stop" in r else ""),
           flush=True)
     _save([r], "bench")
 

@@ -1,0 +1,158 @@
+"""Krylov iterations per Newton step of the default solver against the grid and the contrast: the
+measurement behind the target "<= 200 per Newton step, largest over smallest grid <= 1.3, contrast
+8e7 over 1e1 <= 1.3" (the real-contrast solver issue, item 1).
+
+    python -m bench.studies.krylov_flatness --cases sc20 --grids 16,32 --loads rest,compress --contrasts 1e1,7.94e7
+    python -m bench.studies.krylov_flatness --cases sc20 --grids 64 --loads rest --contrasts 1e1,7.94e7
+    python -m bench.studies.krylov_flatness --cases bcc20,fcc20,random20_voxel --grids 16,32 --loads rest
+    python -m bench.studies.krylov_flatness --report-only
+
+Cases: the lattices at 20 % (``sc20``, ``bcc20``, ``fcc20``) and the paper's random RVE of 20 spheres at
+c = 0.2 with every gap at least one voxel of the grid (``random20_voxel``, seed 1), the incompressible
+elastic matrix of Table 1, particles ``contrast`` x its modulus (exact rigid bodies from 1e6 on, the
+default; the full system below), uniaxial compression with stress-free lateral faces. Loads: ``rest``
+F33 = 0.98 in one increment; ``compress`` F33 = 0.8 in 4 increments. Default options (tol 1e-8,
+tol_J 1e-6), one thread (NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1), ``--cap`` seconds of wall time per
+solve (``max_wall_time``). Rows accumulate in bench/results/krylov_flatness.json; KRYLOV_FLATNESS.md
+is written from it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+
+import numpy as np
+
+from bench import core
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+JSON = os.path.join(HERE, "..", "results", "krylov_flatness.json")
+REPORT = os.path.join(HERE, "KRYLOV_FLATNESS.md")
+LOADS = {"rest": (0.98, 1), "compress": (0.8, 4)}
+TARGET, RATIO = 200.0, 1.3
+CONCLUSION = [
+    "## Conclusion", "",
+    "- **The count grows with the grid at every contrast**: SC 20 % at rest 36 / 67 / 188 Krylov per Newton "
+    "step at 16^3 / 32^3 / 64^3 at contrast 1e1 (full system), 45 / 117 / 474 at 8e7 (rigid bodies). The growth "
+    "is there with soft particles too, so it is the Q1-P0 pressure band (smallest preconditioned eigenvalue "
+    "~h^4 on the homogeneous cell, bench/studies/EIGEN_SCALING.md), not the contrast.",
+    "- **Contrast 8e7 over 1e1** on the same grid: 1.27 / 1.75 / 2.52 (SC at rest, 16^3 / 32^3 / 64^3), "
+    "1.5-2.3 for BCC and FCC, 2.9-4.0 for the random RVE with one-voxel gaps, whose locked and near-locked "
+    "voxels between bodies add their own small eigenvalues.",
+    "- **Under compression** (F33 = 0.8 in 4 increments) at 8e7: SC 128 / 366, BCC 73 / 204, FCC 74 / 197 at "
+    "16^3 / 32^3: only FCC stays under 200 at 32^3.",
+    "- What would meet the target: a pressure space without the band (the jump-stabilised Q1-P0 of "
+    "bench/studies/PRESSURE_STABILISATION.md flattens the rest count, 32^3 / 16^3 = 1.27, but not the compressed "
+    "one, 1.69, where displacement modes of the deformed cell set it).",
+]
+
+
+def _case(name, n, contrast, load):
+    import fftmre
+    from fftmre import Step
+    from bench import cases
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if name == "random20_voxel":
+            r = (3.0 * 0.2 / (4.0 * np.pi * 20)) ** (1.0 / 3.0)
+            rve = fftmre.random_spheres(n, 20, 0.2, min_gap=(1.0 / n) / r, seed=1)
+        else:
+            rve = fftmre.lattice(name[:-2], 0.2, n)
+    F33, inc = LOADS[load]
+    step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, F33]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                increments=inc, duration=1.0)
+    return rve, cases._materials(contrast, viscous=False), [step]
+
+
+def run(name, n, load, contrast, cap):
+    import fftmre
+    rve, mats, steps = _case(name, n, contrast, load)
+    t0, c0 = time.perf_counter(), time.process_time()
+    stop = ""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            res = fftmre.solve(rve, mats, steps, threads=1, max_wall_time=cap)
+        except fftmre.ConvergenceError as err:
+            res = err.result
+            stop = f"stopped in increment {res.n_increments + 1}: {res.info.get('stop', {}).get('cause', err.reason)}"
+    newton, krylov = res.newton_iterations[1:].astype(int), res.krylov_iterations[1:].astype(int)
+    per_inc = [k / max(m, 1) for m, k in zip(newton, krylov)]
+    return {"case": name, "n": n, "load": load, "contrast": float(contrast), "rigid": bool(res.info["rigid_particles"]),
+            "newton": int(newton.sum()), "krylov": int(krylov.sum()),
+            "per_newton": float(krylov.sum() / max(newton.sum(), 1)), "worst": float(max(per_inc, default=0.0)),
+            "cpu": time.process_time() - c0, "wall": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
+            "P33": float(res.P[-1][2, 2]) if len(res.P) > 1 else None, "stop": stop, "commit": core.git_commit()}
+
+
+def _key(r):
+    return (r["case"], r["load"], r["contrast"], r["n"])
+
+
+def report():
+    rows = core.load_rows(JSON)
+    lines = ["# Krylov iterations per Newton step against the grid and the contrast", "",
+             "Generated by `python -m bench.studies.krylov_flatness --report-only` (bench/studies/krylov_flatness.py)",
+             "from bench/results/krylov_flatness.json; the module docstring gives the cases, loads and commands.",
+             "Default options, one thread; CPU seconds are what a quiet machine's wall time would be (the machine",
+             "was shared: load column). Krylov / Newton = all Krylov iterations over all Newton steps of the solve;",
+             "worst = the largest ratio of one increment. Target: <= 200, largest / smallest grid <= 1.3,",
+             "8e7 / 1e1 <= 1.3 on the same problem.", "", *CONCLUSION, "",
+             "| case | load | contrast | grid | rigid bodies | Newton | Krylov | Krylov / Newton | worst increment "
+             "| CPU s | load | P33 (Pa) | stop | commit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        p33 = "" if r["P33"] is None else f"{r['P33']:.6f}"
+        lines.append(f"| {r['case']} | {r['load']} | {r['contrast']:.3g} | {r['n']}^3 | {'yes' if r['rigid'] else 'no'} | "
+                     f"{r['newton']} | {r['krylov']} | {r['per_newton']:.0f} | {r['worst']:.0f} | {r['cpu']:.1f} | "
+                     f"{r['load_avg']:.1f} | {p33} | {r['stop']} | {r['commit']} |")
+    lines += ["", "Against the target (ratios of Krylov / Newton on the same case and load):", ""]
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["case"], r["load"]), []).append(r)
+    for (case, load), rs in sorted(groups.items()):
+        for c in sorted({r["contrast"] for r in rs}):
+            g = sorted((r for r in rs if r["contrast"] == c and not r["stop"]), key=lambda r: r["n"])
+            if len(g) > 1:
+                lo, hi = g[0], g[-1]
+                counts = " / ".join(f"{r['per_newton']:.0f}" for r in g)
+                grids = " / ".join(f"{r['n']}^3" for r in g)
+                lines.append(f"- {case}, {load}, contrast {c:.3g}: {counts} at {grids}; {hi['n']}^3 over {lo['n']}^3 = "
+                             f"{hi['per_newton'] / lo['per_newton']:.2f} (target <= {RATIO}); max "
+                             f"{max(r['per_newton'] for r in g):.0f} (target <= {TARGET:.0f}).")
+        for n in sorted({r["n"] for r in rs}):
+            pair = {r["contrast"]: r for r in rs if r["n"] == n and not r["stop"]}
+            if 10.0 in pair and len(pair) > 1:
+                top = pair[max(pair)]
+                lines.append(f"- {case}, {load}, {n}^3: contrast {max(pair):.3g} over 1e1 = "
+                             f"{top['per_newton'] / pair[10.0]['per_newton']:.2f} (target <= {RATIO}).")
+    with open(REPORT, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print(f"wrote {REPORT}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", default="sc20")
+    ap.add_argument("--grids", default="16,32")
+    ap.add_argument("--loads", default="rest")
+    ap.add_argument("--contrasts", default="1e1,7.94e7")
+    ap.add_argument("--cap", type=float, default=1800.0)
+    ap.add_argument("--report-only", action="store_true")
+    a = ap.parse_args(argv)
+    if not a.report_only:
+        for name in a.cases.split(","):
+            for load in a.loads.split(","):
+                for c in (float(v) for v in a.contrasts.split(",")):
+                    for n in (int(g) for g in a.grids.split(",")):
+                        row = run(name, n, load, c, a.cap)
+                        core.store_row(JSON, row, _key)
+                        print(json.dumps(row), flush=True)
+    report()
+
+
+if __name__ == "__main__":
+    main()
