@@ -5,6 +5,7 @@ measurement behind the target "<= 200 per Newton step, largest over smallest gri
     python -m bench.studies.krylov_flatness --cases sc20 --grids 16,32 --loads rest,compress --contrasts 1e1,7.94e7
     python -m bench.studies.krylov_flatness --cases sc20 --grids 64 --loads rest --contrasts 1e1,7.94e7
     python -m bench.studies.krylov_flatness --cases bcc20,fcc20,random20_voxel --grids 16,32 --loads rest
+    python -m bench.studies.krylov_flatness --cases sc20,random20_voxel --grids 16,32 --loads rest,compress --contrasts 7.94e7 --variants spectral0.1
     python -m bench.studies.krylov_flatness --report-only
 
 Cases: the lattices at 20 % (``sc20``, ``bcc20``, ``fcc20``) and the paper's random RVE of 20 spheres at
@@ -67,21 +68,36 @@ def _case(name, n, contrast, load):
     return rve, cases._materials(contrast, viscous=False), [step]
 
 
-def run(name, n, load, contrast, cap):
+def _variant(variant):
+    """Solve options of a variant: "default", or "spectral<floor>" (pressure_block="spectral" with the
+    reference Schur complement floored at that fraction of its maximum; the floor is a class
+    attribute of MechanicalPreconditioner, set here for the study only)."""
+    from fftmre import preconditioner
+    preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = 1e-2
+    if variant == "default":
+        return {}
+    if variant.startswith("spectral"):
+        preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = float(variant[len("spectral"):] or 1e-2)
+        return {"pressure_block": "spectral"}
+    raise ValueError(f"unknown variant {variant!r}")
+
+
+def run(name, n, load, contrast, cap, variant="default"):
     import fftmre
     rve, mats, steps = _case(name, n, contrast, load)
+    kw = _variant(variant)
     t0, c0 = time.perf_counter(), time.process_time()
     stop = ""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            res = fftmre.solve(rve, mats, steps, threads=1, max_wall_time=cap)
+            res = fftmre.solve(rve, mats, steps, threads=1, max_wall_time=cap, **kw)
         except fftmre.ConvergenceError as err:
             res = err.result
             stop = f"stopped in increment {res.n_increments + 1}: {res.info.get('stop', {}).get('cause', err.reason)}"
     newton, krylov = res.newton_iterations[1:].astype(int), res.krylov_iterations[1:].astype(int)
     per_inc = [k / max(m, 1) for m, k in zip(newton, krylov)]
-    return {"case": name, "n": n, "load": load, "contrast": float(contrast), "rigid": bool(res.info["rigid_particles"]),
+    return {"case": name, "n": n, "load": load, "contrast": float(contrast), "variant": variant, "rigid": bool(res.info["rigid_particles"]),
             "newton": int(newton.sum()), "krylov": int(krylov.sum()),
             "per_newton": float(krylov.sum() / max(newton.sum(), 1)), "worst": float(max(per_inc, default=0.0)),
             "cpu": time.process_time() - c0, "wall": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
@@ -89,7 +105,7 @@ def run(name, n, load, contrast, cap):
 
 
 def _key(r):
-    return (r["case"], r["load"], r["contrast"], r["n"])
+    return (r["case"], r["load"], r["contrast"], r.get("variant", "default"), r["n"])
 
 
 def report():
@@ -101,33 +117,34 @@ def report():
              "was shared: load column). Krylov / Newton = all Krylov iterations over all Newton steps of the solve;",
              "worst = the largest ratio of one increment. Target: <= 200, largest / smallest grid <= 1.3,",
              "8e7 / 1e1 <= 1.3 on the same problem.", "", *CONCLUSION, "",
-             "| case | load | contrast | grid | rigid bodies | Newton | Krylov | Krylov / Newton | worst increment "
+             "| case | load | contrast | variant | grid | rigid bodies | Newton | Krylov | Krylov / Newton | worst increment "
              "| CPU s | load | P33 (Pa) | stop | commit |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p33 = "" if r["P33"] is None else f"{r['P33']:.6f}"
-        lines.append(f"| {r['case']} | {r['load']} | {r['contrast']:.3g} | {r['n']}^3 | {'yes' if r['rigid'] else 'no'} | "
+        lines.append(f"| {r['case']} | {r['load']} | {r['contrast']:.3g} | {r.get('variant', 'default')} | {r['n']}^3 | {'yes' if r['rigid'] else 'no'} | "
                      f"{r['newton']} | {r['krylov']} | {r['per_newton']:.0f} | {r['worst']:.0f} | {r['cpu']:.1f} | "
                      f"{r['load_avg']:.1f} | {p33} | {r['stop']} | {r['commit']} |")
     lines += ["", "Against the target (ratios of Krylov / Newton on the same case and load):", ""]
     groups = {}
     for r in rows:
-        groups.setdefault((r["case"], r["load"]), []).append(r)
-    for (case, load), rs in sorted(groups.items()):
+        groups.setdefault((r["case"], r["load"], r.get("variant", "default")), []).append(r)
+    for (case, load, variant), rs in sorted(groups.items()):
+        tag = "" if variant == "default" else f" [{variant}]"
         for c in sorted({r["contrast"] for r in rs}):
             g = sorted((r for r in rs if r["contrast"] == c and not r["stop"]), key=lambda r: r["n"])
             if len(g) > 1:
                 lo, hi = g[0], g[-1]
                 counts = " / ".join(f"{r['per_newton']:.0f}" for r in g)
                 grids = " / ".join(f"{r['n']}^3" for r in g)
-                lines.append(f"- {case}, {load}, contrast {c:.3g}: {counts} at {grids}; {hi['n']}^3 over {lo['n']}^3 = "
+                lines.append(f"- {case}{tag}, {load}, contrast {c:.3g}: {counts} at {grids}; {hi['n']}^3 over {lo['n']}^3 = "
                              f"{hi['per_newton'] / lo['per_newton']:.2f} (target <= {RATIO}); max "
                              f"{max(r['per_newton'] for r in g):.0f} (target <= {TARGET:.0f}).")
         for n in sorted({r["n"] for r in rs}):
             pair = {r["contrast"]: r for r in rs if r["n"] == n and not r["stop"]}
             if 10.0 in pair and len(pair) > 1:
                 top = pair[max(pair)]
-                lines.append(f"- {case}, {load}, {n}^3: contrast {max(pair):.3g} over 1e1 = "
+                lines.append(f"- {case}{tag}, {load}, {n}^3: contrast {max(pair):.3g} over 1e1 = "
                              f"{top['per_newton'] / pair[10.0]['per_newton']:.2f} (target <= {RATIO}).")
     with open(REPORT, "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -141,14 +158,15 @@ def main(argv=None):
     ap.add_argument("--loads", default="rest")
     ap.add_argument("--contrasts", default="1e1,7.94e7")
     ap.add_argument("--cap", type=float, default=1800.0)
+    ap.add_argument("--variants", default="default", help="default, spectral<floor> (e.g. spectral0.1)")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
     if not a.report_only:
         for name in a.cases.split(","):
             for load in a.loads.split(","):
                 for c in (float(v) for v in a.contrasts.split(",")):
-                    for n in (int(g) for g in a.grids.split(",")):
-                        row = run(name, n, load, c, a.cap)
+                    for n, v in ((int(g), v) for g in a.grids.split(",") for v in a.variants.split(",")):
+                        row = run(name, n, load, c, a.cap, v)
                         core.store_row(JSON, row, _key)
                         print(json.dumps(row), flush=True)
     report()
