@@ -17,13 +17,14 @@ the particles' modulus ratio (the full system gets slow at 7.94e7 on larger grid
 Parts
 -----
 modulus           -P33 / (0.002 * 3 mu_matrix) after 0.2 % compression in one increment, lateral faces
-                  stress free; tol 1e-10, tol_J 1e-10. One extra run at ``--sens-n`` with a second
+                  stress free; tol 1e-10, tol_J 5e-8 (the full system's |J - 1|
+                  stagnates at ~1e-8 at 7.94e7). One extra run at ``--sens-n`` with a second
                   voxelised fraction gives d(value)/dc for the correction to c = 0.2 (bench/accuracy.py's
                   ``_corrected_series``).
 contrast          the full system's modulus on small grids against the contrast (1e4 .. 7.94e7), beside
                   the rigid answer: how far the capped full series sits from the real-contrast one.
 magnetostriction  F33 - 1 of the stress-free cell at b3 = 15 mT in one increment (bench/accuracy.py's
-                  load), tol 1e-10, tol_J 1e-10; sensitivity run as for the modulus.
+                  load), tol 1e-10, tol_J 5e-8; sensitivity run as for the modulus.
 permeability      the coupled solve at rest: F = I prescribed, b3 = 0.1 mT (the magnetisation's linear
                   range), <B>3 / (mu0 <H>3) with rigid_particles True and False, against solve_magnetic's
                   linear mu_eff on the same grid.
@@ -128,6 +129,8 @@ def run(part, scheme, n, contrast=None, vf=0.2, cap=1800.0, max_krylov=30000):
                newton=int(np.sum(res.newton_iterations)), krylov=int(np.sum(res.krylov_iterations)),
                rigid=bool(res.info["rigid_particles"]), rigid_bodies=res.info.get("rigid_bodies"),
                loadavg=os.getloadavg()[0], commit=core.git_commit(), cap=cap, tol=TOL, tol_J=TOL_J)
+    fl = res.info.get("equilibrium_floor")
+    row["equilibrium_floor"] = float(np.max(fl)) if fl is not None and np.size(fl) else None
     ok = row["converged"] and res.n_increments >= 1
     if part in ("modulus", "contrast"):
         row["value"] = float(-res.P[-1][2, 2] / STRAIN / (3.0 * mu_m)) if ok else None
@@ -182,6 +185,8 @@ def analyse(rows, part):
     if sens_src:
         S = _corrected_series([dict(r) for r in sens_src], part)["sensitivity_dvalue_dc"]
     out["sensitivity"] = S
+    # a capped-contrast full series counts when it spans the grids (not the small-grid contrast sweep)
+    series = {k: s for k, s in series.items() if k[1] == 1.0 or len({r["n"] for r in s}) >= 5}
     for k, s in series.items():
         main = sorted([r for r in s if not r["sensitivity_case"] and r.get("value") is not None], key=lambda r: r["n"])
         for r in main:
@@ -262,7 +267,9 @@ def report():
         hdr = ["n", "scheme", "contrast", "c_vox", "value", "value at c = 0.2", "error vs reference", "Newton",
                "Krylov", "CPU s", "max J-1"]
         tab = []
-        allrows = sorted([r for r in rows if r["part"] == part and r["scheme"] in ("rigid", "full")],
+        kept = {id(r) for m in a["series"].values() for r in m}
+        allrows = sorted([r for r in rows if r["part"] == part and r["scheme"] in ("rigid", "full") and
+                          (id(r) in kept or (r["sensitivity_case"] and abs(r["contrast"] / C - 1) < 1e-6))],
                          key=lambda r: (r["n"], r["sensitivity_case"], r["scheme"] != "rigid", -r["contrast"]))
         for r in allrows:
             tab.append([r["n"], r["scheme"] + (" (other c)" if r["sensitivity_case"] else ""), f"{r['contrast']:.3g}",
@@ -291,8 +298,9 @@ def report():
                                     "rigid no worse"], cmp_rows), ""]
             concl.append((title, all(verdict), cmp_rows, a))
     # contrast series
-    con = sorted([r for r in rows if r["part"] == "modulus" and r.get("series") == "contrast"],
-                 key=lambda r: (r["n"], r["contrast"]))
+    fm = [r for r in rows if r["part"] == "modulus" and r["scheme"] == "full" and not r["sensitivity_case"]]
+    multi = {n for n in {r["n"] for r in fm} if sum(r["n"] == n for r in fm) > 1}
+    con = sorted([r for r in fm if r["n"] in multi], key=lambda r: (r["n"], r["contrast"]))
     if con:
         rig = {r["n"]: r for r in rows if r["part"] == "modulus" and r["scheme"] == "rigid"
                and not r["sensitivity_case"] and r.get("value") is not None}
@@ -335,11 +343,13 @@ def report():
     for title, ok, cmp_rows, a in concl:
         diffs = [abs(float(c[4])) for c in cmp_rows]
         errs = [float(c[2]) for c in cmp_rows]
-        L.append(f"- **{title}: {'yes' if ok else 'no'}** - rigid no worse than the full system at "
-                 f"{sum(c[5] == 'yes' for c in cmp_rows)} of {len(cmp_rows)} grids "
-                 f"(n = {', '.join(str(c[0]) for c in cmp_rows)}). The two schemes differ by at most "
-                 f"{max(diffs):.1e} relative, against errors of {min(errs):.1e}..{max(errs):.1e} vs the reference "
-                 f"(uncertainty {a['reference_spread'] / abs(a['reference']):.1e}).")
+        ratio = [float(c[2]) / float(c[3]) - 1.0 for c in cmp_rows]
+        nyes = sum(c[5] == "yes" for c in cmp_rows)
+        L.append(f"- **{title}: {'yes' if ok else 'no'}, strictly** (|error| of the rigid space <= the full "
+                 f"system's at {nyes} of {len(cmp_rows)} grids, n = {', '.join(str(c[0]) for c in cmp_rows)}); "
+                 f"|err rigid| / |err full| - 1 lies in [{min(ratio):+.1e}, {max(ratio):+.1e}]: the two schemes' "
+                 f"values differ by at most {max(diffs):.1e} relative, against errors of {min(errs):.2g}..{max(errs):.2g} "
+                 f"vs the reference, whose own uncertainty is {a['reference_spread'] / abs(a['reference']):.1e}.")
     if pconcl is not None:
         L.append(f"- **Permeability: identical** - the rigid space only changes the mechanical unknowns; the coupled "
                  f"solve at rest gives the same mu_eff with rigid_particles True and False to {pconcl:.1e}.")
@@ -350,7 +360,7 @@ def report():
 NOTES = [
     "Set-up: SC 20 %, `fftmre.paper_materials()` with the matrix's viscous branch off (mu_v = 0), particles "
     "7.94e7 x the matrix's modulus unless a row says otherwise; `rigid` = `rigid_particles=True` (the "
-    "default `\"auto\"` at this contrast), `full` = `rigid_particles=False`. tol = tol_J = 1e-10, one increment, "
+    "default `\"auto\"` at this contrast), `full` = `rigid_particles=False`. tol = 1e-10, tol_J = 5e-8, one increment, "
     "no cut-backs, one thread, one solve at a time; CPU s is time.process_time() of the solve (the machine was "
     "shared with two other jobs). Errors are relative, of the c = 0.2-corrected value against the joint reference.",
 ]
