@@ -180,11 +180,16 @@ def analyse(rows, part):
             series.setdefault((r["scheme"], round(r["contrast"] / C, 12)), []).append(r)
     out = {"series": {}}
     # the one sensitivity d(value)/dc: of the rigid series (the schemes differ by ~1/contrast)
-    sens_src = next((s for k, s in series.items() if k[0] == "rigid"), None)
-    S = None
-    if sens_src:
-        S = _corrected_series([dict(r) for r in sens_src], part)["sensitivity_dvalue_dc"]
+    # on the finest grid that has a second-fraction run (the voxelised gap changes by a voxel between
+    # the two fractions of a small grid, so a coarse grid's slope says more about the gap than about c)
+    sens_src = series.get(("rigid", 1.0), [])
+    out["sensitivities"] = {}
+    for sr in (r for r in sens_src if r["sensitivity_case"] and r.get("value") is not None):
+        pair = [r for r in sens_src if r["n"] == sr["n"] and not r["sensitivity_case"]] + [sr]
+        out["sensitivities"][sr["n"]] = _corrected_series([dict(r) for r in pair], part)["sensitivity_dvalue_dc"]
+    S = out["sensitivities"][max(out["sensitivities"])] if out["sensitivities"] else None
     out["sensitivity"] = S
+    out["sensitivity_n"] = max(out["sensitivities"]) if out["sensitivities"] else None
     # a capped-contrast full series counts when it spans the grids (not the small-grid contrast sweep)
     series = {k: s for k, s in series.items() if k[1] == 1.0 or len({r["n"] for r in s}) >= 5}
     for k, s in series.items():
@@ -250,8 +255,10 @@ def report():
             body += ["Command:", "",
                      "    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python -m bench.studies.rigid_accuracy --part "
                      "magnetostriction --schemes rigid,full --grids 8,10,12,16", ""]
-        body += [f"Sensitivity to the voxelised fraction d(value)/dc = {_f(a['sensitivity'], '.5g')} (rigid, two "
-                 "fractions on one grid); every value is corrected to c = 0.2 with it (raw values in the json).", ""]
+        sens = ", ".join(f"{v:.4g} at {n}^3" for n, v in sorted(a["sensitivities"].items()))
+        body += [f"Sensitivity to the voxelised fraction d(value)/dc (rigid, two fractions on one grid): {sens}; "
+                 f"every value is corrected to c = 0.2 with the one of the finest grid, {_f(a['sensitivity'], '.4g')} "
+                 "(raw values in the table and the json).", ""]
         for k, f in sorted(a["own"].items()):
             body.append(f"- own Richardson reference of {k[0]} at contrast {k[1] * C:.3g}: {f['reference']:.7g} "
                         f"({f['reference_kind']}; order-1 fit {f['ref_order1']:.7g}, rms {f['fit_rms']:.2g})")
