@@ -217,7 +217,11 @@ def analyse(rows, part):
     ref = out["joint"]["reference"] if out["joint"] else (fits[("rigid", 1.0)]["reference"]
                                                           if ("rigid", 1.0) in fits else None)
     out["reference"] = ref
-    cands = [f["reference"] for f in fits.values()] + [f["ref_order1"] for f in fits.values()]
+    # the reference's uncertainty: the spread of the joint fits (free order, order 1) and of the own fits of
+    # the series that reach the finest grid; a series stopped on coarser grids gives a cruder own fit (listed)
+    nmax = max((max(r["n"] for r in m) for m in out["series"].values() if m), default=0)
+    fine = [f for k, f in fits.items() if max(r["n"] for r in out["series"][k]) == nmax]
+    cands = [f["reference"] for f in fine] + [f["ref_order1"] for f in fine]
     if out["joint"]:
         cands += [out["joint"]["reference"], out["joint"]["ref_order1"]]
     out["reference_spread"] = (max(cands) - min(cands)) if cands else None
@@ -230,6 +234,31 @@ def analyse(rows, part):
 
 def _f(x, fmt=".6g"):
     return "-" if x is None else format(x, fmt)
+
+
+def contrast_table(rows, part):
+    """The full system against the contrast on the grids that have several, relative to the rigid space."""
+    fm = [r for r in rows if r["part"] == part and r["scheme"] == "full" and not r["sensitivity_case"]]
+    multi = {n for n in {r["n"] for r in fm} if sum(r["n"] == n for r in fm) > 1}
+    con = sorted([r for r in fm if r["n"] in multi], key=lambda r: (r["n"], r["contrast"]))
+    if not con:
+        return []
+    rig = {r["n"]: r for r in rows if r["part"] == part and r["scheme"] == "rigid"
+           and not r["sensitivity_case"] and r.get("value") is not None}
+    body = [f"## The full system's {part} against the contrast", "",
+            "Commands (each `NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python -m bench.studies.rigid_accuracy ...`; "
+            "the 7.94e7 rows are the table above's):", ""] + [f"    ... {c}" for c in COMMANDS["contrast_" + part]] + [
+            "", "Relative to the rigid space on the same grid (the infinite-contrast limit of the same mesh); "
+            "`floor` is the equilibrium tolerance the increment converged at, max(tol, round-off floor), where "
+            "recorded:", ""]
+    tab = []
+    for r in con:
+        rv = rig.get(r["n"])
+        tab.append([r["n"], f"{r['contrast']:.3g}", _f(r.get("value"), ".10g"),
+                    _f((r["value"] - rv["value"]) / abs(rv["value"]) if rv and r.get("value") is not None else None,
+                       "+.2e"), _f(r.get("equilibrium_floor"), ".1e"), r["newton"], r["krylov"], f"{r['cpu']:.1f}"])
+    return body + [core.md_table(["n", "contrast", "value", "(full - rigid) / |rigid|", "floor", "Newton", "Krylov",
+                                  "CPU s"], tab), ""]
 
 
 def report():
@@ -247,14 +276,8 @@ def report():
         if not a["series"]:
             continue
         body += [f"## {title} ({unit})", ""]
-        if part == "modulus":
-            body += ["Commands:", "",
-                     "    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python -m bench.studies.rigid_accuracy --part modulus "
-                     "--schemes rigid,full --grids 8,10,12,16,20,24,32", ""]
-        else:
-            body += ["Command:", "",
-                     "    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python -m bench.studies.rigid_accuracy --part "
-                     "magnetostriction --schemes rigid,full --grids 8,10,12,16", ""]
+        body += ["Commands (each `NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python -m bench.studies.rigid_accuracy ...`):",
+                 ""] + [f"    ... {c}" for c in COMMANDS[part]] + [""]
         sens = ", ".join(f"{v:.4g} at {n}^3" for n, v in sorted(a["sensitivities"].items()))
         body += [f"Sensitivity to the voxelised fraction d(value)/dc (rigid, two fractions on one grid): {sens}; "
                  f"every value is corrected to c = 0.2 with the one of the finest grid, {_f(a['sensitivity'], '.4g')} "
@@ -268,7 +291,9 @@ def report():
                         f"{j['reference']:.7g}, {j['reference_kind']}; order-1 joint {j['ref_order1']:.7g}; rms "
                         f"{j['fit_rms']:.2g}")
         if a["reference_spread"] is not None and a["reference"]:
-            body.append(f"- uncertainty of the reference (spread of all fits above, free order and order 1): "
+            body.append(f"- uncertainty of the reference (spread of the joint fits and of the own fits over the "
+                        f"finest grids, {max(max(r['n'] for r in m) for m in a['series'].values())}^3, free order "
+                        "and order 1): "
                         f"{a['reference_spread']:.3g} = {a['reference_spread'] / abs(a['reference']):.2e} relative")
         body.append("")
         hdr = ["n", "scheme", "contrast", "c_vox", "value", "value at c = 0.2", "error vs reference", "Newton",
@@ -304,24 +329,8 @@ def report():
                      core.md_table(["n", "full at contrast", "|err| rigid", "|err| full", "rigid/full - 1",
                                     "rigid no worse"], cmp_rows), ""]
             concl.append((title, all(verdict), cmp_rows, a))
-    # contrast series
-    fm = [r for r in rows if r["part"] == "modulus" and r["scheme"] == "full" and not r["sensitivity_case"]]
-    multi = {n for n in {r["n"] for r in fm} if sum(r["n"] == n for r in fm) > 1}
-    con = sorted([r for r in fm if r["n"] in multi], key=lambda r: (r["n"], r["contrast"]))
-    if con:
-        rig = {r["n"]: r for r in rows if r["part"] == "modulus" and r["scheme"] == "rigid"
-               and not r["sensitivity_case"] and r.get("value") is not None}
-        body += ["## The full system's modulus against the contrast", "", "Command:", "",
-                 "    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python -m bench.studies.rigid_accuracy --part contrast "
-                 "--grids 8,12", "",
-                 "Relative to the rigid space on the same grid (its infinite-contrast limit):", ""]
-        tab = []
-        for r in con:
-            rv = rig.get(r["n"])
-            tab.append([r["n"], f"{r['contrast']:.3g}", _f(r.get("value"), ".10g"),
-                        _f((r["value"] - rv["value"]) / rv["value"] if rv and r.get("value") is not None else None,
-                           "+.2e"), r["newton"], r["krylov"], f"{r['cpu']:.1f}"])
-        body += [core.md_table(["n", "contrast", "value", "full/rigid - 1", "Newton", "Krylov", "CPU s"], tab), ""]
+    for part in ("modulus", "magnetostriction"):
+        body += contrast_table(rows, part)
     perm = sorted([r for r in rows if r["part"] == "permeability"], key=lambda r: (r["n"], r["scheme"]))
     pconcl = None
     if perm:
@@ -364,6 +373,22 @@ def report():
     core.write_markdown(L, REPORT)
 
 
+COMMANDS = {
+    "modulus": ["--part modulus --schemes rigid,full --grids 8,10,12,14,16,18,20,24,28,32 --sens-n 12",
+                "--part modulus --schemes rigid --grids 40,48,56,64 --sens-n 0",
+                "--part modulus --schemes full --grids 40,48 --sens-n 0",
+                "--part modulus --schemes full --grids 56,64 --sens-n 0 --cap 1500",
+                "--part modulus --schemes rigid --grids 32 --sens-n 32",
+                "--part modulus --schemes rigid --grids 48 --sens-n 48"],
+    "magnetostriction": ["--part magnetostriction --schemes rigid --grids 8,10,12,14,16,18,20,24,28,32,40 --sens-n 10",
+                         "--part magnetostriction --schemes full --grids 8,10,12,14,16,18,20 --sens-n 10",
+                         "--part magnetostriction --schemes rigid --grids 24 --sens-n 24"],
+    "contrast_modulus": ["--part contrast --grids 8 --contrasts 1e3", "--part contrast --grids 8,12,16 "
+                         "--contrasts 1e4,1e5,1e6,1e7,3e7"],
+    "contrast_magnetostriction": ["--part contrast --quantity magnetostriction --grids 8,10,12 "
+                                  "--contrasts 1e5,1e6,1e7,3e7"],
+}
+
 NOTES = [
     "Set-up: SC 20 %, `fftmre.paper_materials()` with the matrix's viscous branch off (mu_v = 0), particles "
     "7.94e7 x the matrix's modulus unless a row says otherwise; `rigid` = `rigid_particles=True` (the "
@@ -380,6 +405,8 @@ def main(argv=None):
     ap.add_argument("--grids", default="8,10,12")
     ap.add_argument("--contrast", type=float, default=None)
     ap.add_argument("--contrasts", default="1e4,1e5,1e6,1e7")
+    ap.add_argument("--quantity", default="modulus", choices=["modulus", "magnetostriction"],
+                    help="what --part contrast sweeps")
     ap.add_argument("--sens-n", type=int, default=12, help="grid of the second-fraction run (0: none)")
     ap.add_argument("--cap", type=float, default=1800.0, help="max_wall_time of each solve (s)")
     ap.add_argument("--report-only", action="store_true")
@@ -399,7 +426,7 @@ def main(argv=None):
     if a.part == "contrast":
         for n in grids:
             for c in [float(v) for v in a.contrasts.split(",")]:
-                row = run("contrast", "full", n, c, cap=a.cap)
+                row = run("contrast" if a.quantity == "modulus" else a.quantity, "full", n, c, cap=a.cap)
                 row["series"] = "contrast"
                 keep(row)
         report()
