@@ -1,9 +1,13 @@
 """Discretization error of the rigid-body space against the full fe system at the real contrast (issue item 4).
 
-    python -m bench.studies.rigid_accuracy --part modulus --schemes rigid,full --grids 8,10,12,16,20,24,32
-    python -m bench.studies.rigid_accuracy --part modulus --schemes full --contrast 1e6 --grids 8,10,12,16,20,24,32
-    python -m bench.studies.rigid_accuracy --part contrast --grids 8,12
-    python -m bench.studies.rigid_accuracy --part magnetostriction --schemes rigid,full --grids 8,10,12,16
+    python -m bench.studies.rigid_accuracy --part modulus --schemes rigid,full --grids 8,10,12,14,16,18,20,24,28,32 --sens-n 12
+    python -m bench.studies.rigid_accuracy --part modulus --schemes rigid --grids 40,48,56,64 --sens-n 0
+    python -m bench.studies.rigid_accuracy --part modulus --schemes full --grids 40,48,56,64 --sens-n 0 --cap 1500
+    python -m bench.studies.rigid_accuracy --part modulus --schemes rigid --grids 48 --sens-n 48
+    python -m bench.studies.rigid_accuracy --part contrast --grids 8,12,16 --contrasts 1e4,1e5,1e6,1e7,3e7
+    python -m bench.studies.rigid_accuracy --part magnetostriction --schemes rigid --grids 8,10,12,14,16,18,20,24,28,32,40 --sens-n 24
+    python -m bench.studies.rigid_accuracy --part magnetostriction --schemes full --grids 8,10,12,14,16,18,20,24 --sens-n 10
+    python -m bench.studies.rigid_accuracy --part contrast --quantity magnetostriction --grids 8,10,12 --contrasts 1e5,1e6,1e7,3e7
     python -m bench.studies.rigid_accuracy --part permeability --grids 8,12,16
     python -m bench.studies.rigid_accuracy --report-only
 
@@ -12,7 +16,8 @@ SC 20 %, the materials of Table 1 (``fftmre.paper_materials()``: matrix mu = 1.0
 quantities are the elastic cell's). ``rigid`` is ``rigid_particles=True`` (what the default "auto"
 chooses at this contrast: six unknowns per particle, their own strain dropped), ``full`` is
 ``rigid_particles=False`` (the full Q1-P0 system with deformable particles). ``--contrast`` replaces
-the particles' modulus ratio (the full system gets slow at 7.94e7 on larger grids).
+the particles' modulus ratio (not needed in the end: the full system converges at 7.94e7 on every
+grid run, only slowly).
 
 Parts
 -----
@@ -382,6 +387,7 @@ COMMANDS = {
                 "--part modulus --schemes rigid --grids 48 --sens-n 48"],
     "magnetostriction": ["--part magnetostriction --schemes rigid --grids 8,10,12,14,16,18,20,24,28,32,40 --sens-n 10",
                          "--part magnetostriction --schemes full --grids 8,10,12,14,16,18,20 --sens-n 10",
+                         "--part magnetostriction --schemes full --grids 24 --sens-n 0 --cap 1100",
                          "--part magnetostriction --schemes rigid --grids 24 --sens-n 24"],
     "contrast_modulus": ["--part contrast --grids 8 --contrasts 1e3", "--part contrast --grids 8,12,16 "
                          "--contrasts 1e4,1e5,1e6,1e7,3e7"],
@@ -392,9 +398,45 @@ COMMANDS = {
 NOTES = [
     "Set-up: SC 20 %, `fftmre.paper_materials()` with the matrix's viscous branch off (mu_v = 0), particles "
     "7.94e7 x the matrix's modulus unless a row says otherwise; `rigid` = `rigid_particles=True` (the "
-    "default `\"auto\"` at this contrast), `full` = `rigid_particles=False`. tol = 1e-10, tol_J = 5e-8, one increment, "
-    "no cut-backs, one thread, one solve at a time; CPU s is time.process_time() of the solve (the machine was "
-    "shared with two other jobs). Errors are relative, of the c = 0.2-corrected value against the joint reference.",
+    "default `\"auto\"` at this contrast), `full` = `rigid_particles=False` (the full Q1-P0 system with deformable "
+    "particles). tol = 1e-10, tol_J = 5e-8 (the full system's |J - 1| stagnates at 1.1-1.4e-8 at 7.94e7), one "
+    "increment, no cut-backs, one thread, one solve at a time; CPU s is time.process_time() of the solve (the "
+    "machine was shared with two other jobs). Errors are relative, of the c = 0.2-corrected value against the "
+    "joint reference. No SC 20 % grid here has particles closer than a voxel (the gap is 0.27 of the period, "
+    "2 voxels at 8^3), so the rigid space drops no matrix constraint (`rigid_bodies.dropped_pressures` 0 in "
+    "every row): what differs is only the particles' own strain.",
+    "",
+    "Reading:",
+    "",
+    "- The full system at 7.94e7 converges on every grid run (modulus to 64^3 in 614 s CPU, 7164 MINRES "
+    "iterations; magnetostriction to 20^3 in 440 s CPU, 11067 GMRES iterations, where the rigid space takes "
+    "76 s and 10 s), so no capped contrast was needed: the comparison is at the real contrast on every grid.",
+    "- On each grid the two schemes give the same value to 3.6e-5 (modulus) and 1.9e-6 (magnetostriction), "
+    "three to four orders below the discretization error; |err rigid| and |err full| differ by at most 1.7e-4 "
+    "(modulus) and 7.9e-5 (magnetostriction) OF THE ERROR ITSELF. Since both errors have the same sign at every n "
+    "and are far larger than the difference of the values, which scheme's |error| is the smaller one does not "
+    "depend on the reference: it is whether the rigid value lies on the reference's side of the full one. That "
+    "is what the strict yes/no counts, and it flips from grid to grid for the modulus.",
+    "- The difference is not the rigid limit's 1/contrast (~1e-7 at 7.94e7): the contrast tables show the full "
+    "system approaching the rigid value like 1/contrast up to 1e6-1e7 (modulus at 8^3: -7.4e-3 at 1e3, -7.5e-4, "
+    "-7.8e-5, -1.0e-5 at 1e6), then moving away again at 7.94e7 (-2.8e-5 at 8^3, -3.1e-5 at 12^3), and crossing it "
+    "for the magnetostriction between 1e7 and 3e7. Both schemes stop at fftmre's round-off floor of the equilibrium "
+    "norm, ~9e-7 (50 eps mu_max / mu0 with the particles' modulus, `Result.info[\"equilibrium_floor\"]`), not at "
+    "tol = 1e-10; at a 0.2 % strain that floor is a relative stress accuracy of order 1e-5, the size of the "
+    "differences seen. The difference between the schemes is the algebraic accuracy of the solves at this "
+    "contrast, not a discretization effect of the rigid space.",
+    "- The reference is the weak point, for both schemes alike: SC 20 % converges slowly (fitted orders 0.7 for "
+    "the modulus over 40-64^3, 1.1-1.8 for the magnetostriction over 24-40^3), through the voxelised gap between "
+    "the particles along the load, and the voxelised fraction jumps between grids (d(modulus)/dc is 20 at 12^3, "
+    "where the gap changes by a voxel between the two fractions, 10.3-10.9 at 32-48^3). The free-order and "
+    "order-1 fits differ by 4 % (modulus) and 5 % (magnetostriction), of the size of the finest grids' errors, "
+    "so the errors of the finest grids are not resolved by this reference; the comparison of the schemes is "
+    "(last point).",
+    "- Permeability: the rigid space's maps Z, Z^T are the identity on the potential and on Hbar "
+    "(fftmre/discretization/fe/rigid_bodies.py), and `solve_magnetic` has no mechanical unknowns at all. The coupled "
+    "solve with the cell held at F = I under b3 = 0.1 mT gives mu_eff equal with rigid_particles True and False "
+    "and equal to solve_magnetic's linear mu_p = 31 answer to the solver tolerances (table at the end); the "
+    "permeability error of the rigid default is today's fe scheme's, row for row.",
 ]
 
 
