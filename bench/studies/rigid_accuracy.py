@@ -422,16 +422,16 @@ NOTES = [
     "-7.8e-5, -1.0e-5 at 1e6), then moving away again at 7.94e7 (-2.8e-5 at 8^3, -3.1e-5 at 12^3), and crossing it "
     "for the magnetostriction between 1e7 and 3e7. Both schemes stop at fftmre's round-off floor of the equilibrium "
     "norm, ~9e-7 (50 eps mu_max / mu0 with the particles' modulus, `Result.info[\"equilibrium_floor\"]`), not at "
-    "tol = 1e-10; at a 0.2 % strain that floor is a relative stress accuracy of order 1e-5, the size of the "
-    "differences seen. The difference between the schemes is the algebraic accuracy of the solves at this "
+    "tol = 1e-10; as an rms strain correction that floor is 4.5e-4 of the applied 0.2 % strain, room for the "
+    "1e-6..4e-5 differences seen. The difference between the schemes is the algebraic accuracy of the solves at this "
     "contrast, not a discretization effect of the rigid space.",
     "- The reference is the weak point, for both schemes alike: SC 20 % converges slowly (fitted orders 0.7 for "
     "the modulus over 40-64^3, 1.1-1.8 for the magnetostriction over 24-40^3), through the voxelised gap between "
     "the particles along the load, and the voxelised fraction jumps between grids (d(modulus)/dc is 20 at 12^3, "
     "where the gap changes by a voxel between the two fractions, 10.3-10.9 at 32-48^3). The free-order and "
-    "order-1 fits differ by 4 % (modulus) and 5 % (magnetostriction), of the size of the finest grids' errors, "
-    "so the errors of the finest grids are not resolved by this reference; the comparison of the schemes is "
-    "(last point).",
+    "order-1 fits differ by 4 % (modulus) and 5 % (magnetostriction), while the finest grids' errors are 10 % "
+    "(64^3, modulus) and 1.9 % (40^3, magnetostriction): the magnitudes of the finest grids' errors are uncertain by "
+    "that much; the comparison of the schemes does not depend on the reference (second point).",
     "- Permeability: the rigid space's maps Z, Z^T are the identity on the potential and on Hbar "
     "(fftmre/discretization/fe/rigid_bodies.py), and `solve_magnetic` has no mechanical unknowns at all. The coupled "
     "solve with the cell held at F = I under b3 = 0.1 mT gives mu_eff equal with rigid_particles True and False "
