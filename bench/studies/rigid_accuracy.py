@@ -409,8 +409,8 @@ NOTES = [
     "Reading:",
     "",
     "- The full system at 7.94e7 converges on every grid run (modulus to 64^3 in 614 s CPU, 7164 MINRES "
-    "iterations; magnetostriction to 20^3 in 440 s CPU, 11067 GMRES iterations, where the rigid space takes "
-    "76 s and 10 s), so no capped contrast was needed: the comparison is at the real contrast on every grid.",
+    "iterations; magnetostriction to 24^3 in 957 s CPU, 21435 GMRES iterations, where the rigid space takes "
+    "76 s and 18 s), so no capped contrast was needed: the comparison is at the real contrast on every grid.",
     "- On each grid the two schemes give the same value to 3.6e-5 (modulus) and 1.9e-6 (magnetostriction), "
     "three to four orders below the discretization error; |err rigid| and |err full| differ by at most 1.7e-4 "
     "(modulus) and 7.9e-5 (magnetostriction) OF THE ERROR ITSELF. Since both errors have the same sign at every n "
@@ -426,11 +426,13 @@ NOTES = [
     "1e-6..4e-5 differences seen. The difference between the schemes is the algebraic accuracy of the solves at this "
     "contrast, not a discretization effect of the rigid space.",
     "- The reference is the weak point, for both schemes alike: SC 20 % converges slowly (fitted orders 0.7 for "
-    "the modulus over 40-64^3, 1.1-1.8 for the magnetostriction over 24-40^3), through the voxelised gap between "
+    "the modulus over 40-64^3; for the magnetostriction 1.84 from the rigid series alone over 24-40^3, but 0.5, "
+    "the scan's lower end, for it in the joint fit with the full series' coarser 16-24^3, so the points do not "
+    "pin the order), through the voxelised gap between "
     "the particles along the load, and the voxelised fraction jumps between grids (d(modulus)/dc is 20 at 12^3, "
     "where the gap changes by a voxel between the two fractions, 10.3-10.9 at 32-48^3). The free-order and "
-    "order-1 fits differ by 4 % (modulus) and 5 % (magnetostriction), while the finest grids' errors are 10 % "
-    "(64^3, modulus) and 1.9 % (40^3, magnetostriction): the magnitudes of the finest grids' errors are uncertain by "
+    "order-1 fits differ by 4.1 % (modulus) and 4.2 % (magnetostriction), while the finest grids' errors are 10 % "
+    "(64^3, modulus) and 5.0 % (40^3, magnetostriction): the magnitudes of the finest grids' errors are uncertain by "
     "that much; the comparison of the schemes does not depend on the reference (second point).",
     "- Permeability: the rigid space's maps Z, Z^T are the identity on the potential and on Hbar "
     "(fftmre/discretization/fe/rigid_bodies.py), and `solve_magnetic` has no mechanical unknowns at all. The coupled "
