@@ -22,12 +22,13 @@ CI = hc.names("ci")
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _floor(materials, rve):
+def _floor(materials, rve, rigid=False):
     """The solver's rounding floor on the equilibrium tolerance at rest (increment.equilibrium_floor):
-    50 eps times the stiffest present phase's rest modulus over the softest's."""
+    50 eps times the stiffest deformable phase's rest modulus over the softest's; with the particles
+    as rigid bodies only the matrix (the softest phase) deforms."""
     present = np.unique(rve.phase)
     mod = [materials[i].mu + materials[i].mu_v for i in present]
-    return 50.0 * np.finfo(float).eps * max(mod) / min(mod)
+    return 50.0 * np.finfo(float).eps * (min(mod) if rigid else max(mod)) / min(mod)
 
 
 def _run(name, **changes):
@@ -70,9 +71,9 @@ def test_hard_case_converges_or_fails_documented(name):
         if err.voxel is not None:
             assert len(err.voxel) == 3 and all(0 <= v < n for v, n in zip(err.voxel, rve.shape))
     # every accepted increment met the tolerances: tol, or the round-off floor that applied, which
-    # is never below the stiffest modulus's (its value at rest)
+    # is never below the stiffest deformable modulus's (its value at rest)
     floor = np.asarray(res.info["equilibrium_floor"])
-    assert np.all(floor >= _floor(materials, rve) * (1 - 1e-9)), floor
+    assert np.all(floor >= _floor(materials, rve, res.info["rigid_particles"]) * (1 - 1e-9)), floor
     tol = np.maximum(opts["tol"], floor[1:]) * (1 + 1e-9)
     assert np.all(res.residual[1:] <= tol), res.residual
     assert np.all(res.max_J_error[1:] <= opts["tol_J"] * (1 + 1e-9)), res.max_J_error
