@@ -48,6 +48,13 @@ CONCLUSION = [
     "- What would meet the target: a pressure space without the band (the jump-stabilised Q1-P0 of "
     "bench/studies/PRESSURE_STABILISATION.md flattens the rest count, 32^3 / 16^3 = 1.27, but not the compressed "
     "one, 1.69, where displacement modes of the deformed cell set it).",
+    "- **The spectral pressure block** (variants `spectral0.01`, `spectral0.1`: `pressure_block=\"spectral\"`, "
+    "the reference Schur symbol floored at that fraction of its maximum, pressure filter off) preconditions the "
+    "band at rest: SC 8e7 37 / 58 / 103 at 16^3 / 32^3 / 64^3 (floor 0.01; 0.1: 37 / 62 / 190) against 45 / 117 / "
+    "474. It is worse compressed (201 / 394 and 154 / 343 against 128 / 366 at 16^3 / 32^3) and fails on the "
+    "random RVE with one-voxel gaps (16^3 at rest: no increment within the 900 s cap, where the default needs 2 s "
+    "of CPU): without the pressure filter the plane checkerboards and the locked voxels' modes return. Not a "
+    "default.",
 ]
 
 
@@ -146,8 +153,7 @@ def report():
                 top = pair[max(pair)]
                 lines.append(f"- {case}{tag}, {load}, {n}^3: contrast {max(pair):.3g} over 1e1 = "
                              f"{top['per_newton'] / pair[10.0]['per_newton']:.2f} (target <= {RATIO}).")
-    with open(REPORT, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    core.write_markdown(lines + [""], REPORT)
     print(f"wrote {REPORT}")
 
 
