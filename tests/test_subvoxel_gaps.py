@@ -1,12 +1,8 @@
-"""The paper's kind of random RVE with gaps under a voxel, at the real contrast, with default options.
-
-Twenty spheres, c = 0.2, drawn with a minimum surface gap of 0.186 r: on 16^3 (r = 2.15 voxels) the
-closest pair of this draw is 0.43 voxel apart, so the voxelised spheres touch along edges and at
-corners. The solver makes the particles exact rigid bodies (``rigid_particles="auto"`` at 8e7),
-joins the regions that share a node into one body and drops the J = 1 constraint of the matrix
-voxels locked between two bodies (bench/studies/SUBVOXEL_GAPS.md). A percolating join (a chain of
-contacts around the cell) still falls back to the full system; this draw has none.
-"""
+"""Rigid particles closer than a voxel (the paper's 0.1 r gaps on 32^3-64^3 grids): particles that
+share a node are joined into one rigid body, and the matrix voxels whose J = 1 would lock the
+bodies lose that constraint; the rigid space then still holds its exact Newton operator, converges
+in a bounded number of Krylov iterations, and leaves the stress of a resolved draw where the full
+system has it."""
 import warnings
 
 import numpy as np
@@ -15,9 +11,128 @@ import pytest
 import fftmre
 from fftmre import Material, Step
 
+from _rigid import directional_derivative
+
 MATRIX = fftmre.paper_materials()[0].with_(mu_v=0.0)
 CONTRAST = 7.94e7
-N = 16
+#: MINRES iterations per Newton step of a 2 % compression of the two constructed pairs at 8e7 with
+#: the rigid space (measured 55 on the corner pair, 29 on the gap pair); the full system needs 146 and 346
+KRYLOV_PER_NEWTON = 80
+
+
+def _mats(contrast=CONTRAST):
+    return [MATRIX, Material(mu=contrast * MATRIX.mu)]
+
+
+def _uniaxial(F33=0.98):
+    return Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, F33]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                increments=1)
+
+
+def corner_pair(n=10):
+    """Two 3-voxel cubes touching at one corner node (closer than a voxel along the diagonal)."""
+    phase = np.zeros((n, n, n), np.int8)
+    phase[2:5, 2:5, 2:5] = 1
+    phase[5:8, 5:8, 5:8] = 1
+    return phase
+
+
+def gap_pair(n=10):
+    """Two 3-voxel cubes one voxel apart face to face: no shared node, the 9 matrix voxels between
+    them have all 8 nodes on the two cubes."""
+    phase = np.zeros((n, n, n), np.int8)
+    phase[2:5, 2:5, 2:5] = 1
+    phase[6:9, 2:5, 2:5] = 1
+    return phase
+
+
+def _problem(phase, contrast=CONTRAST):
+    from fftmre.cell import build_cell_problem
+    return build_cell_problem(phase, np.ones(3), _mats(contrast), {"rigid_particles": True})
+
+
+def test_rigid_clusters_join_at_shared_nodes():
+    from fftmre.discretization.fe.clusters import RigidClusters
+    mod = np.where(corner_pair() > 0, 1e8, 1.0)
+    apart = RigidClusters(mod, np.ones(3))
+    joined = RigidClusters(mod, np.ones(3), merge_shared=True)
+    assert (len(apart), apart.shared_nodes, apart.merged_pairs, apart.merged) == (2, 1, 1, 0)
+    assert (len(joined), joined.shared_nodes, joined.merged) == (1, 1, 1)
+    assert joined.clusters[0][0].size == 2 * 64 - 1  # the corner node once
+    # across the periodic faces: the same pair shifted by half a cell joins alike
+    shifted = np.roll(mod, 5, axis=(0, 1, 2))
+    wrapped = RigidClusters(shifted, np.ones(3), merge_shared=True)
+    assert (len(wrapped), wrapped.percolating) == (1, 0)
+    X = np.sort(np.abs(wrapped.clusters[0][1]).ravel())
+    assert np.allclose(X, np.sort(np.abs(joined.clusters[0][1]).ravel()))
+    # a diagonal chain of cubes touching its own image at a corner percolates once joined
+    chain = np.zeros((6, 6, 6))
+    chain[0:3, 0:3, 0:3] = chain[3:6, 3:6, 3:6] = 1e8
+    chain[chain == 0] = 1.0
+    assert RigidClusters(chain, np.ones(3), merge_shared=True).percolating == 1
+
+
+@pytest.mark.parametrize("scene, counts", [
+    (corner_pair, {"bodies": 1, "joined": 1, "joined_nodes": 1, "dropped_pressures": 0}),
+    (gap_pair, {"bodies": 2, "joined": 0, "joined_nodes": 0, "dropped_pressures": 9}),
+])
+def test_touching_particles_get_the_rigid_space(scene, counts):
+    """A 2 % compression at 8e7 converges on the rigid space (no fallback to the full system, whose
+    Krylov count per Newton step the bound excludes), with the joins and drops counted."""
+    res = fftmre.solve(scene(), _mats(), _uniaxial(), threads=1)
+    assert res.info["rigid_particles"] is True
+    assert res.info["rigid_bodies"] == counts
+    per = res.krylov_iterations[1:].sum() / res.newton_iterations[1:].sum()
+    assert per < KRYLOV_PER_NEWTON
+    assert res.P[-1][2, 2] < 0
+
+
+def test_newton_operator_is_the_derivative_with_joined_bodies_and_dropped_pressures():
+    """At a compressed equilibrium of a joined pair with a third cube one voxel away (dropped
+    pressures between them), Z^T A Z plus the geometric stiffness is the central difference of
+    Z^T R along the finite update Newton takes (the joined clusters' rotations)."""
+    from fftmre.solver.increment import NewtonOptions, newton_solve
+    phase = corner_pair(12)
+    phase[2:5, 2:5, [10, 11, 0]] = 1  # one voxel below the first cube, across the periodic face
+    pb = _problem(phase, 1e3)
+    bodies = pb.bodies
+    assert bodies is not None and (bodies.n_bodies, bodies.joined) == (2, 1) and bodies.between.sum() == 9
+    given = np.zeros((3, 3), bool)
+    given[2, 2] = given[1, 0] = given[2, 0] = given[2, 1] = True
+    pb.set_control(~given, np.zeros((3, 3)))
+    F = np.eye(3)
+    F[2, 2] = 0.95
+    newton_solve(pb, F, NewtonOptions(tol=1e-11))
+    xi = np.random.default_rng(5).standard_normal(bodies.size)
+    fd, Ax = directional_derivative(pb, xi)
+    assert np.abs(fd - Ax).max() < 1e-6 * np.abs(Ax).max()
+
+
+def test_resolved_draw_keeps_the_full_system_stress():
+    """Five spheres (c = 0.2) whose closest gaps are ~1.3 voxels at 16^3 (one shared node, 6
+    crowded voxels): at contrast 1e4, 2 % compression, the rigid treatment's P33 is the full
+    system's to 1e-3 (measured 3.5e-4, below the ~8 / contrast that dropping the particles' own
+    strain costs on SC 20 %)."""
+    from fftmre.microstructure.rve import RVE
+    from fftmre.microstructure.voxelize import voxelize_spheres
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        base = fftmre.random_spheres(12, 5, 0.2, min_gap=0.37, seed=3)
+    rve = RVE(phase=voxelize_spheres((16, 16, 16), np.ones(3), base.centres, base.radii), size=np.ones(3),
+              centres=base.centres, radii=base.radii, info={})
+    mats, step = _mats(1e4), _uniaxial()
+    full = fftmre.solve(rve, mats, step, threads=1, rigid_particles=False)
+    rigid = fftmre.solve(rve, mats, step, threads=1, rigid_particles=True)
+    assert rigid.info["rigid_bodies"]["joined"] == 1 and rigid.info["rigid_bodies"]["dropped_pressures"] == 6
+    assert abs(rigid.P[-1][2, 2] / full.P[-1][2, 2] - 1) < 1e-3
+
+
+# The paper's kind of random RVE, 20 spheres at c = 0.2 drawn with a minimum surface gap of 0.186 r:
+# on 16^3 (r = 2.15 voxels) the closest pair of this draw is 0.43 voxel apart, so the voxelised
+# spheres touch along edges and at corners; with default options the particles become rigid bodies,
+# joined where they share nodes, with the locked voxels' J = 1 dropped. A percolating join (a chain
+# of contacts around the cell) still falls back to the full system; this draw has none.
+RANDOM_N = 16
 
 
 def _closest_gap_voxels(rve):
@@ -26,29 +141,29 @@ def _closest_gap_voxels(rve):
     d -= np.round(d)  # minimum image in the unit cell
     dist = np.sqrt((d ** 2).sum(-1))
     np.fill_diagonal(dist, np.inf)
-    return float((dist - (r[:, None] + r[None, :])).min()) * N
+    return float((dist - (r[:, None] + r[None, :])).min()) * RANDOM_N
 
 
 @pytest.fixture(scope="module")
-def rve():
+def random_rve():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return fftmre.random_spheres(N, 20, 0.2, min_gap=0.186, seed=3)
+        return fftmre.random_spheres(RANDOM_N, 20, 0.2, min_gap=0.186, seed=3)
 
 
-def test_the_draw_has_sub_voxel_gaps(rve):
-    assert 0.35 < _closest_gap_voxels(rve) < 0.5
+def test_the_random_draw_has_sub_voxel_gaps(random_rve):
+    assert 0.35 < _closest_gap_voxels(random_rve) < 0.5
 
 
-def test_random_rve_with_sub_voxel_gaps_converges_at_8e7_with_defaults(rve):
+def test_random_rve_with_sub_voxel_gaps_converges_at_8e7_with_defaults(random_rve):
     step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.98]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fftmre.solve(rve, [MATRIX, Material(mu=CONTRAST * MATRIX.mu)], step, threads=1)
+        res = fftmre.solve(random_rve, [MATRIX, Material(mu=CONTRAST * MATRIX.mu)], step, threads=1)
     assert res.converged and res.info["rigid_particles"]
     bodies = res.info["rigid_bodies"]
     assert bodies["joined"] > 0 and bodies["dropped_pressures"] > 0  # the sub-voxel gaps were met
-    assert res.residual[-1] <= 1e-6 * (1 + 1e-9) and res.max_J_error[-1] <= 1e-6 * (1 + 1e-9)
+    assert res.residual[-1] <= 1e-8 * (1 + 1e-9) and res.max_J_error[-1] <= 1e-6 * (1 + 1e-9)  # defaults met
     P = res.P[-1]
     # the lateral faces are free, and the rigid filler stiffens the response well beyond the
     # homogeneous matrix's -mu (lam - lam^-2) (and beyond its dilute bound 1 + 2.5 c at c = 0.2)

@@ -831,7 +831,9 @@ def equilibrium_floor(problem):
 
     with the factor 50 covering the sums of a few dozen terms per node (8 elements x their
     points) and their non-random part. At rest T = mu_max, the stiffest phase's modulus; it grows
-    with the stretch and the pressure the load forces on the stiff phase."""
+    with the stretch and the pressure the load forces on the stiff phase. The voxels inside exact
+    rigid bodies (:meth:`CellProblem.use_rigid_bodies`) are left out: their stress is not in the
+    reduced residual Z^T R, so a rigid particle's modulus does not raise the floor."""
     eps = np.finfo(float).eps
     F, P, p, mod = problem.F, problem.P, problem.p, problem.model.ref_modulus
     if problem.bodies is not None:
