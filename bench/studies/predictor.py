@@ -118,8 +118,7 @@ def report():
                      f"{r['krylov']}{dk} | {r['krylov'] / max(r['newton'], 1):.0f} | "
                      f"{' '.join(map(str, r['newton_inc']))} | {r['cpu']:.1f} | {r['wall']:.1f} | {r['load']:.1f} | "
                      f"{r['P33']:.6f} | {rel} | {r['misses']} | {stop} | {r['commit']} |")
-    with open(REPORT, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    core.write_markdown(lines + [""], REPORT)
     print(f"wrote {REPORT}")
 
 

@@ -144,8 +144,7 @@ def report():
     lines += ["", "Two threads over one, per iteration (wall): " + ", ".join(
         f"{n}^3 {by[(n, 1)]['iteration'][0] / by[(n, 2)]['iteration'][0]:.2f}x"
         for n in sorted({r['n'] for r in rows}) if (n, 1) in by and (n, 2) in by) + "."]
-    with open(REPORT, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    core.write_markdown(lines + [""], REPORT)
     print(f"wrote {REPORT}")
 
 

@@ -1,18 +1,20 @@
-"""The start state of an increment: extrapolated along the load path from the two accepted states
-before it (a secant predictor).
+"""The start state of an increment: extrapolated in time along the load path from the step's
+accepted states before it.
 
 Newton from the last accepted state spends its first iteration on the load jump alone (the
 tangent, or Euler, predictor) and the next ones on the path's curvature. Along a smooth path the
-accepted states x_(k-1), x_k of the last increment give the next one to second order,
+polynomial in time through the last accepted states, evaluated at the increment's end, is a start
+next to the solution: through two states (``predictor="linear"``)
 
     x_pred = x_k + r (x_k - x_(k-1)),   r = dt_(k+1) / dt_k,
 
-for every unknown of the cell problem: the nodal fluctuation u, the pressures, the average
-gradient Fbar (its prescribed components are then set to the target, so the increment starts with
-no jump left), and under a field the potential and the free components of Hbar. A rigid body
-must stay rigid (its own strain is not an unknown, and a linear extrapolation of a rotation
-strains it by ~ angle^2, at the particles' modulus): its nodes move by the best rigid fit of
-the extrapolated motion, the finite rotation exp(w) about its centroid plus the centroid's
+through three (``"quadratic"``, the default) the Lagrange polynomial of :func:`lagrange_weights`.
+It applies to every unknown of the cell problem: the nodal fluctuation u, the pressures, the
+average gradient Fbar (its prescribed components are then set to the target, so the increment
+starts with no jump left), and under a field the potential and the free components of Hbar. A
+rigid body must stay rigid (its own strain is not an unknown, and a linear extrapolation of a
+rotation strains it by ~ angle^2, at the particles' modulus): its nodes move by the best rigid fit
+of the extrapolated motion, the finite rotation exp(w) about its centroid plus the centroid's
 translation. The converged answer is the one Newton finds from the last state, within the
 tolerances; only the iterations change.
 """
