@@ -72,9 +72,11 @@ def uniaxial_steps(strain, increments):
 
 
 def build_problem(rve, materials, discretization="fe", incompressibility="mixed", penalty=50.0,
-                  threads=None, planner=None, particle_split=False, pressure_filter="auto", rigid_particles=False):
+                  threads=None, planner=None, particle_split=False, pressure_filter="auto", rigid_particles=False,
+                  pressure_stabilisation="auto"):
     """(CellProblem, stress unit sigma0 in Pa) of ``fftmre.solve`` with these options at rest, built by
-    the package's own set-up (the pressure filter included where it applies, ``solve``'s default).
+    the package's own set-up (the pressure filter or the pressure-jump term where it applies, ``solve``'s
+    defaults).
     ``rigid_particles`` is False here, unlike ``solve``'s "auto": the studies built on this measure the
     full system's operators (the particles' own degrees of freedom); pass "auto" or True for the
     rigid-body space."""
@@ -85,7 +87,8 @@ def build_problem(rve, materials, discretization="fe", incompressibility="mixed"
                                  dict(discretization=discretization, incompressibility=incompressibility,
                                       penalty=penalty, threads=threads, planner=planner,
                                       particle_split=particle_split, pressure_filter=pressure_filter,
-                                      rigid_particles=rigid_particles))
+                                      rigid_particles=rigid_particles,
+                                      pressure_stabilisation=pressure_stabilisation))
     return problem, problem.model.scale
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .discretization import SCHEMES, make_discretization
+from .discretization.fe.pressure_jumps import PressureJumps
 from .grid import Grid
 from .materials.magnetic_model import MagneticModel
 from .materials.model import MechanicsModel
@@ -16,7 +17,18 @@ from .options import SolverOptions, validate_options
 from .preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from .solver.increment import CellProblem
 
-__all__ = ["build_cell_problem"]
+__all__ = ["build_cell_problem", "DEFAULT_DELTA", "STAB_PENALTY"]
+
+#: the pressure-jump weight of 'fe' with 'mixed' incompressibility (fe/pressure_jumps.py): the
+#: smallest that made SC 20 %'s MINRES count flat in the grid at rest
+#: (bench/studies/PRESSURE_STABILISATION.md); it moves SC 20 %'s modulus by -0.59 % at 32^3, toward
+#: the grid-converged value (bench/studies/STABILISED_PRESSURES.md)
+DEFAULT_DELTA = 1e-2
+#: the augmentation modulus / shear modulus of every incompressible phase with stabilised pressures
+#: (``penalty`` sets it for plain ones): SC 20 % at 8e7, 12^3 / 24^3 at rest, 67 / 90 MINRES iterations
+#: against 76 / 98 without augmentation and 135 / 188 at 50; without it a laminate under a field
+#: converges to a slightly deformed state (1e-5 off its closed form)
+STAB_PENALTY = 10.0
 
 
 def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
@@ -52,7 +64,20 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
     beta = options.formulation.penalty
     model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,
                            viscous_update=form.viscous_update)
-    if model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
+    delta = _stabilisation(form, model, disc)
+    if model.inc_vox.size and delta:
+        # stabilised pressures: one fixed augmentation STAB_PENALTY in every incompressible phase,
+        # not the user's penalty. J - 1 = -G p at the solution of a stabilised phase, so gamma enters its
+        # answer (the jump term acts as c G (I + gamma c G)^-1): a fixed gamma keeps the discrete problem
+        # one (SC 20 %, 12^3, 2 % compression: P33 moved by 1.2 % from penalty 10 to 1000 with the
+        # user's), on the equilibrium shear modulus there so that a relaxed viscous branch is no branch
+        model.penalty = STAB_PENALTY
+        model.gamma[model.inc_vox] *= STAB_PENALTY / beta
+        for pid, vox in PressureJumps.phases(model):
+            mat = materials[pid]
+            model.gamma[vox] = STAB_PENALTY * mat.elastic_law.rest_shear(mat) / sigma0
+        lam0, gamma0 = -2.0 / 3.0, STAB_PENALTY
+    elif model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
         lam0, gamma0 = -2.0 / 3.0, beta
     else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
         lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
@@ -64,7 +89,23 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
         mprecond = MagneticPreconditioner(disc, mag.reference_permeability())
     return CellProblem(disc, model, precond, mu0=1.0, mixed=form.incompressibility == "mixed",
                        particle_split=options.krylov.particle_split, pressure_filter=form.pressure_filter,
+                       pressure_stabilisation=delta,
                        magnetic=mag, magnetic_precond=mprecond, rigid_particles=form.rigid_particles)
+
+
+def _stabilisation(form, model, disc):
+    """The pressure-jump weight delta of the cell (0: none): 'auto' gives DEFAULT_DELTA where the
+    scheme's pressures have a spurious band (fe), the constraint is mixed and an incompressible
+    phase exists."""
+    delta = form.pressure_stabilisation
+    applies = (form.incompressibility == "mixed" and model.inc_vox.size > 0
+               and disc.pressure_jumps is not None)
+    if delta == "auto":
+        return DEFAULT_DELTA if applies else 0.0
+    if delta and not applies:
+        raise ValueError("pressure_stabilisation > 0 needs discretization 'fe', incompressibility 'mixed' and an "
+                         "incompressible phase; pass pressure_stabilisation=0")
+    return float(delta)
 
 
 def _reference_lambda(materials, present, sigma0):

@@ -148,6 +148,19 @@ class _Verbosity(_Number):
         return int(v) if _is_bool(v) else super().__call__(v)
 
 
+class _AutoOrNumber(_Number):
+    """"auto" or a number in [low, inf)."""
+
+    def __init__(self, low, note=""):
+        super().__init__(low, note=note)
+        self.allowed = "must be 'auto' or " + self.allowed[len("must be "):]
+
+    def __call__(self, v):
+        if isinstance(v, str) and v == "auto":
+            return "auto"
+        return super().__call__(v)
+
+
 class _Callable:
     allowed = "must be a callable(result, k) or None"
 
@@ -209,7 +222,11 @@ class Formulation:
     stress_measure: str = _opt("paper", _Choice("paper", "danas"), True,
                                "the average stress that Step P prescribes under a field")
     pressure_filter: object = _opt("auto", _Choice("auto", True, False), True,
-                                   "take Q1-P0's spurious pressure modes out of the constraint")
+                                   "take Q1-P0's spurious pressure modes out of the constraint (where the "
+                                   "pressures are not stabilised)")
+    pressure_stabilisation: object = _opt("auto", _AutoOrNumber(0, note="0: off"), True,
+                                          "weight delta of the pressure-jump term of 'fe' with 'mixed' "
+                                          "incompressibility; 'auto': 1e-2 there, else off")
     rigid_particles: object = _opt("auto", _Choice("auto", True, False), True,
                                    "stiff particles as exact rigid bodies (their strain, ~1/contrast, dropped)")
     imperfection: object = _opt(None, _Imperfection(), True,
@@ -217,8 +234,10 @@ class Formulation:
                                 "fraction of the matrix's shear modulus: the solve follows the post-bifurcation "
                                 "path of a buckling instead of stopping at the bifurcation")
     penalty: float = _opt(50.0, _Number(0, open_low=True), True,
-                          "augmentation modulus / shear modulus: conditions the saddle point; with the pressure "
-                          "filter it also sets the plane-checkerboard part of J - 1 (~1e-4 of the stress)")
+                          "augmentation modulus / shear modulus of plain pressures (pressure_stabilisation=0): "
+                          "conditions the saddle point; with the pressure filter it also sets the "
+                          "plane-checkerboard part of J - 1 (~1e-4 of the stress); stabilised pressures use "
+                          "a fixed 10")
 
 
 @dataclass(frozen=True)

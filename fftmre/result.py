@@ -18,8 +18,9 @@ class Result:
     P_mech : (n+1, 3, 3) average mechanical stress (Pa); equals P without a field
     newton_iterations, krylov_iterations, cutbacks : (n+1,) int, summed over sub-increments
     wall_time : (n+1,) s spent on each increment
-    max_J_error : (n+1,) max |Jbar - 1| over incompressible voxels at convergence (with the pressure
-        filter: the part its pressures control; ``info["max_J_raw"]`` holds the full voxel value)
+    max_J_error : (n+1,) max |Jbar - 1| over incompressible voxels at convergence (with stabilised
+        pressures, docs/physics.md section 4.7, the constraint row's max |Jbar - 1 + G p|; with the
+        pressure filter: the part its pressures control; ``info["max_J_raw"]`` holds the full voxel value)
     residual : (n+1,) final equilibrium residual (dimensionless strain)
     H, B : (n+1, 3) average Lagrangian field (A/m) and induction (T); zero without a field
     b, h, m : (n+1, 3) Eulerian average induction b = J^-1 Fbar <B> (T), field h = Fbar^-T Hbar (A/m)

@@ -159,10 +159,11 @@ def test_coupled_solve_same_history_fused_or_not(monkeypatch, load):
     # b, 314, 1064 against 306, 1064 for H) - not by more
     ka, kb = a.krylov_iterations, b.krylov_iterations
     assert np.all(np.abs(ka - kb) <= 0.05 * kb + 2), (ka, kb)
-    # each history against its own scale; the stresses against the matrix modulus (the stress unit:
-    # the stress-free controls drive P_mech to ~ tol * mu, which is no scale of its own)
+    # each history against its own scale, to the solves' tolerance (tol = 1e-9: two Newton paths to the
+    # same solution agree to it, not to round-off); the stresses against the matrix modulus (the stress
+    # unit: the stress-free controls drive P_mech to ~ tol * mu, which is no scale of its own)
     for key, floor in (("F", 1.0), ("P", mats[0].mu), ("P_mech", mats[0].mu), ("b", 0.0), ("h", 0.0)):
         va, vb = np.asarray(getattr(a, key)), np.asarray(getattr(b, key))
         scale = max(np.abs(vb).max(), floor)
         assert scale > 0.0
-        assert np.abs(va - vb).max() <= 1e-10 * scale, (key, np.abs(va - vb).max() / scale)
+        assert np.abs(va - vb).max() <= 1e-9 * scale, (key, np.abs(va - vb).max() / scale)

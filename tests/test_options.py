@@ -27,7 +27,7 @@ SOLVE_KEYWORDS = ("discretization", "tol", "tol_J", "max_newton", "max_krylov", 
                   "fft_backend", "planner", "fields", "verbose", "on_increment", "incompressibility", "penalty",
                   "viscous_update", "restart", "stress_measure", "coupling", "pressure_block", "reference_medium",
                   "max_wall_time", "particle_split", "pressure_filter", "krylov_growth", "rigid_particles",
-                  "predictor", "imperfection")
+                  "predictor", "imperfection", "pressure_stabilisation")
 
 MATERIALS = [fftmre.Material(mu=1.0), fftmre.Material(mu=10.0)]
 STEPS = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
@@ -47,6 +47,8 @@ BAD = [
     ("viscous_update", "implicit", "one of"), ("stress_measure", "cauchy", "one of"),
     ("coupling", "weak", "one of"), ("pressure_block", "full", "one of"), ("reference_medium", "soft", "one of"),
     ("pressure_filter", 1, "one of 'auto', True, False"), ("pressure_filter", "on", "one of"),
+    ("pressure_stabilisation", -0.1, "'auto' or a finite number >= 0"), ("pressure_stabilisation", "on", "'auto' or"),
+    ("pressure_stabilisation", True, "'auto' or"),
     ("particle_split", "yes", "True or False"), ("fields", 1, "True or False"),
     ("verbose", 3, "0, 1 or 2"), ("on_increment", 5, "callable"), ("restart", [1, 2], "Result.checkpoint()"),
     ("fft_backend", "fftw", "one of 'auto', 'pyfftw', 'scipy'"), ("planner", "fast", "one of"),
@@ -146,7 +148,7 @@ OTHER = dict(imperfection={"amplitude": 0.01, "seed": 2}, discretization="fourie
              stress_measure="danas", pressure_filter=False, rigid_particles=False, tol=1e-6, tol_J=1e-5, max_newton=12, max_cutbacks=2,
              penalty=10.0, coupling="staggered", max_krylov=500, krylov_growth=1.0, pressure_block="spectral",
              reference_medium="tangent", particle_split=True, threads=2, fft_backend="scipy", planner="estimate",
-             verbose=1, max_wall_time=100.0, predictor="none")
+             verbose=1, max_wall_time=100.0, predictor="none", pressure_stabilisation=0.0)
 
 
 def test_other_values_are_valid_and_differ_from_the_defaults():

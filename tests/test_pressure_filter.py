@@ -96,7 +96,8 @@ def _lattice_compression(pressure_filter):
     from bench import cases
     rve, mats, steps, opts = cases.case("contrast8e7_sc_20", "quick")
     # the filter's own effect: without the predictor, which cuts both counts (4819 against 6736)
-    opts = dict(opts, pressure_filter=pressure_filter, particle_split=True, threads=1, predictor="none")
+    opts = dict(opts, pressure_filter=pressure_filter, particle_split=True, threads=1, predictor="none",
+                pressure_stabilisation=0)
     return fftmre.solve(rve, mats, steps, **opts)
 
 
@@ -120,7 +121,7 @@ def _locked_draw(pressure_filter):
     steps = [fftmre.Step(F=[["x", 0, 0], [0, "x", 0], [0, 0, 0.95]], P=[[0, "x", "x"], ["x", 0, "x"], ["x", "x", "x"]],
                          duration=1.0, increments=1)]
     return fftmre.solve(rve, mats, steps, tol=1e-7, max_newton=25, max_krylov=3000, max_cutbacks=0,
-                        pressure_filter=pressure_filter, threads=1)
+                        pressure_filter=pressure_filter, threads=1, pressure_stabilisation=0)
 
 
 def test_filter_leaves_locked_voxels_alone_and_converges_a_random_draw_faster():
@@ -145,13 +146,15 @@ def test_pressure_filter_option_is_checked():
 
 
 def test_auto_uses_the_filter_exactly_where_it_applies():
-    """The default "auto": on for fe / mixed / all incompressible / an even axis pair, off elsewhere;
-    off and on reach the same lattice stress."""
+    """"auto": on for fe / mixed / all incompressible / an even axis pair with unstabilised pressures,
+    off elsewhere; off and on reach the same lattice stress. The default stabilises the pressures
+    (fe / mixed), and then the filter is off: the plane checkerboards are no null modes."""
     mats = [Material(mu=1.0), Material(mu=10.0)]
     steps = [fftmre.Step(F=[["x", 0, 0], [0, "x", 0], [0, 0, 0.99]], P=[[0, "x", "x"], ["x", 0, "x"], ["x", "x", "x"]],
                          duration=1.0, increments=1)]
 
     def used(rve, materials=mats, **kw):
+        kw.setdefault("pressure_stabilisation", 0)
         r = fftmre.solve(rve, materials, steps, threads=1, planner="estimate", **kw)
         return r.info["pressure_filter"], r
 
@@ -167,3 +170,6 @@ def test_auto_uses_the_filter_exactly_where_it_applies():
     assert not used(even, discretization="fourier")[0]
     assert not used(even, incompressibility="penalty")[0]
     assert not used(even, [Material(mu=1.0), Material(mu=10.0, kappa=100.0)])[0]
+    assert not used(even, pressure_stabilisation="auto")[0]
+    with pytest.raises(ValueError, match="no pressure stabilisation"):
+        used(even, pressure_filter=True, pressure_stabilisation="auto")

@@ -9,6 +9,7 @@ import pytest
 
 import fftmre
 from fftmre import ConvergenceError, Material, Step
+from fftmre.cell import DEFAULT_DELTA
 
 from _rigid import directional_derivative
 
@@ -101,11 +102,12 @@ def test_particles_stay_rigid_at_finite_rotation():
 
 def test_shear_matches_full_system():
     """10 % shear at contrast 1e6 (the full system still converges in a few seconds): the shear
-    stress and the lateral stretch of the full system, the pressure filter on in both."""
+    stress and the lateral stretch of the full system, the matrix's pressures stabilised in both
+    (one discrete problem: the same faces carry the jump term)."""
     rve, mats, step = _sc(8), _materials(1e6), _shear(0.1, 1)
     full = fftmre.solve(rve, mats, step, rigid_particles=False)
     rigid = fftmre.solve(rve, mats, step, rigid_particles=True)
-    assert rigid.info["pressure_filter"] and full.info["pressure_filter"]
+    assert rigid.info["pressure_stabilisation"] == full.info["pressure_stabilisation"] == DEFAULT_DELTA
     assert rigid.P[-1][0, 2] == pytest.approx(full.P[-1][0, 2], rel=1e-5)
     assert rigid.F[-1][0, 0] == pytest.approx(full.F[-1][0, 0], rel=1e-6)
 

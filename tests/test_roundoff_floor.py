@@ -66,13 +66,17 @@ def _dense_solve(A, b, M, rtol=1e-6, maxiter=500, **kw):
 
 def test_laminate_normal_compression_8e7_newton_with_exact_linear_solves(monkeypatch):
     """With exact linear solves Newton converges to the closed form at 8e7 in one increment: the
-    nonlinear problem is well posed and its converged state, at round-off, passes the floor."""
+    nonlinear problem is well posed and its converged state, at round-off, passes the floor. Plain
+    pressures: with the jump term this least-squares solve does not converge (|J - 1 + G p| stays at
+    0.13 from the first step; the operator matches finite differences of the residual there), while
+    MINRES with the coarse pressure correction does (the next test, default options)."""
     monkeypatch.setattr(increment, "minres", _dense_solve)
     mats = _materials()
     phase = np.zeros((4, 4, 8), np.int8)
     phase[:, :, 3:5] = 1
     lam = 0.9
-    res = fftmre.solve(phase, mats, _compression(lam, 1), tol=1e-10, max_cutbacks=0, pressure_filter=False)
+    res = fftmre.solve(phase, mats, _compression(lam, 1), tol=1e-10, max_cutbacks=0, pressure_filter=False,
+                       pressure_stabilisation=0)
     assert res.P[-1][2, 2] == pytest.approx(_exact_P33(mats, phase, lam), rel=1e-9)
     np.testing.assert_allclose(np.diag(res.F[-1])[:2], lam ** -0.5, rtol=1e-10)
     assert np.abs(res.P[-1] - np.diag(np.diag(res.P[-1]))).max() < 1e-9 * abs(res.P[-1][2, 2])

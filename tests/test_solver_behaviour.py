@@ -24,17 +24,20 @@ def test_newton_converges_quadratically(caplog):
             hist.append(float(msg.split("equilibrium")[1].split()[0]))
     assert res.converged and len(hist) >= 3
     e = np.array(hist)
-    e = e[e > 1e-13]
-    # observed order from the last three residuals above round-off
+    # observed order from the last three residuals above the linear solves' floor: the last Newton
+    # step's MINRES stops at 0.1 tol = 1e-12, so a residual within ~100x of that is the forcing's, not
+    # Newton's (the history ends 2.9e-9 -> 7.3e-13)
+    e = e[e > 1e-10]
     orders = np.log(e[2:] / 1.0) / np.log(e[1:-1])
     assert orders[-1] > 1.6, f"residual history {e}"
 
 
 def test_mixed_and_penalty_formulations_agree():
     """The saddle-point (MINRES) and augmented-Lagrangian (CG + multiplier updates) solves are two
-    routes to the same discrete problem: same stress, same J = 1."""
+    routes to the same discrete problem: same stress, same J = 1 (the mixed one without its pressure-jump
+    term, which the penalty formulation has no pressure unknowns for)."""
     rve = fftmre.lattice("sc", 0.2, 8)
-    a = fftmre.solve(rve, MATS, Step(**COMPRESS), tol=1e-10, incompressibility="mixed")
+    a = fftmre.solve(rve, MATS, Step(**COMPRESS), tol=1e-10, incompressibility="mixed", pressure_stabilisation=0)
     b = fftmre.solve(rve, MATS, Step(**COMPRESS), tol=1e-10, tol_J=1e-8, incompressibility="penalty",
                      max_newton=80)
     assert b.P[-1][2, 2] == pytest.approx(a.P[-1][2, 2], rel=1e-6)
@@ -165,7 +168,7 @@ def _sc_compression(n=6, contrast=1e5):
 
 @pytest.mark.filterwarnings("ignore:sc lattice:UserWarning")  # 6^3 voxelises 15 % for 20 %: a small hard cell
 def test_a_capped_krylov_solve_that_still_converges_raises_the_bound():
-    """SC 20 % at contrast 1e5 under 20 % compression: with a Krylov bound of 150 the Newton steps are
+    """SC 20 % at contrast 1e5 under 20 % compression: with a Krylov bound of 80 the Newton steps are
     too inexact to converge in 30 iterations; doubling the bound after such solves (krylov_growth)
     converges to the answer of an unstarved solve, and never past krylov_growth x max_krylov."""
     from bench.cases import check_bounds
@@ -173,16 +176,16 @@ def test_a_capped_krylov_solve_that_still_converges_raises_the_bound():
     rve, mats, steps = _sc_compression()
     common = dict(tol=1e-8, max_cutbacks=0, threads=1)
     with pytest.raises(fftmre.ConvergenceError) as err:
-        fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=1, **common)
+        fftmre.solve(rve, mats, steps, max_krylov=80, krylov_growth=1, **common)
     assert err.value.reason == "max_iterations"
-    assert err.value.result.info["krylov_cap"] == 150
-    assert "stopped at their largest bound (150 iterations) while still converging" in str(err.value)
+    assert err.value.result.info["krylov_cap"] == 80
+    assert "stopped at their largest bound (80 iterations) while still converging" in str(err.value)
     assert "raise max_krylov" in str(err.value)
-    raised = fftmre.solve(rve, mats, steps, max_krylov=150, krylov_growth=4, **common)
-    assert raised.converged and 150 < raised.info["krylov_cap"] <= 600
-    assert check_bounds(raised, steps, dict(max_krylov=150, krylov_growth=4, max_cutbacks=0)) == []
-    # and it was used: some increment averaged more than 150 Krylov iterations per Newton step
-    assert any("Krylov iterations" in v for v in check_bounds(raised, steps, dict(max_krylov=150, krylov_growth=1,
+    raised = fftmre.solve(rve, mats, steps, max_krylov=80, krylov_growth=4, **common)
+    assert raised.converged and 80 < raised.info["krylov_cap"] <= 320
+    assert check_bounds(raised, steps, dict(max_krylov=80, krylov_growth=4, max_cutbacks=0)) == []
+    # and it was used: some increment averaged more than 80 Krylov iterations per Newton step
+    assert any("Krylov iterations" in v for v in check_bounds(raised, steps, dict(max_krylov=80, krylov_growth=1,
                                                                                   max_cutbacks=0)))
     ref = fftmre.solve(rve, mats, steps, max_krylov=4000, krylov_growth=1, **common)
     assert raised.P[-1][2, 2] == pytest.approx(ref.P[-1][2, 2], rel=1e-6)

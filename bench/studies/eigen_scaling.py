@@ -84,6 +84,8 @@ COMPRESSIONS = (1.0, 0.9, 0.8)  # F33 of the homogeneous states of the symbol pa
 def _quiet_build(rve, materials, **kw):
     with warnings.catch_warnings():  # voxelised fraction off the request on coarse grids: expected
         warnings.simplefilter("ignore")
+        # the study measures plain Q1-P0 (the band the pressure-jump term removes) unless told otherwise
+        kw.setdefault("pressure_stabilisation", 0.0)
         problem, _ = build_problem(rve, materials, threads=1, **kw)
     return problem
 

@@ -5,7 +5,7 @@ measurement behind the target "<= 200 per Newton step, largest over smallest gri
     python -m bench.studies.krylov_flatness --cases sc20 --grids 16,32 --loads rest,compress --contrasts 1e1,7.94e7
     python -m bench.studies.krylov_flatness --cases sc20 --grids 64 --loads rest --contrasts 1e1,7.94e7
     python -m bench.studies.krylov_flatness --cases bcc20,fcc20,random20_voxel --grids 16,32 --loads rest
-    python -m bench.studies.krylov_flatness --cases sc20,random20_voxel --grids 16,32 --loads rest,compress --contrasts 7.94e7 --variants spectral0.1
+    python -m bench.studies.krylov_flatness --cases sc20,random20_voxel --grids 16,32 --loads rest,compress --contrasts 7.94e7 --variants plain-spectral0.1
     python -m bench.studies.krylov_flatness --report-only
 
 Cases: the lattices at 20 % (``sc20``, ``bcc20``, ``fcc20``) and the paper's random RVE of 20 spheres at
@@ -36,25 +36,28 @@ LOADS = {"rest": (0.98, 1), "compress": (0.8, 4)}
 TARGET, RATIO = 200.0, 1.3
 CONCLUSION = [
     "## Conclusion", "",
-    "- **The count grows with the grid at every contrast**: SC 20 % at rest 36 / 67 / 188 Krylov per Newton "
-    "step at 16^3 / 32^3 / 64^3 at contrast 1e1 (full system), 45 / 117 / 474 at 8e7 (rigid bodies). The growth "
-    "is there with soft particles too, so it is the Q1-P0 pressure band (smallest preconditioned eigenvalue "
-    "~h^4 on the homogeneous cell, bench/studies/EIGEN_SCALING.md), not the contrast.",
-    "- **Contrast 8e7 over 1e1** on the same grid: 1.27 / 1.75 / 2.52 (SC at rest, 16^3 / 32^3 / 64^3), "
-    "1.5-2.3 for BCC and FCC, 2.9-4.0 for the random RVE with one-voxel gaps, whose locked and near-locked "
-    "voxels between bodies add their own small eigenvalues.",
-    "- **Under compression** (F33 = 0.8 in 4 increments) at 8e7: SC 128 / 366, BCC 73 / 204, FCC 74 / 197 at "
-    "16^3 / 32^3: only FCC stays under 200 at 32^3.",
-    "- What would meet the target: a pressure space without the band (the jump-stabilised Q1-P0 of "
-    "bench/studies/PRESSURE_STABILISATION.md flattens the rest count, 32^3 / 16^3 = 1.27, but not the compressed "
-    "one, 1.69, where displacement modes of the deformed cell set it).",
-    "- **The spectral pressure block** (variants `spectral0.01`, `spectral0.1`: `pressure_block=\"spectral\"`, "
-    "the reference Schur symbol floored at that fraction of its maximum, pressure filter off) preconditions the "
-    "band at rest: SC 8e7 37 / 58 / 103 at 16^3 / 32^3 / 64^3 (floor 0.01; 0.1: 37 / 62 / 190) against 45 / 117 / "
-    "474. It is worse compressed (201 / 394 and 154 / 343 against 128 / 366 at 16^3 / 32^3) and fails on the "
-    "random RVE with one-voxel gaps (16^3 at rest: no increment within the 900 s cap, where the default needs 2 s "
-    "of CPU): without the pressure filter the plane checkerboards and the locked voxels' modes return. Not a "
-    "default.",
+    "Variants: `default` is fftmre's default since the jump-stabilised pressures (docs/physics.md section 4.7); "
+    "`plain` is `pressure_stabilisation=0`, the default before them (the rows measured at commits d849051-b736414 "
+    "are that default); `plain-spectral<floor>` adds `pressure_block=\"spectral\"` to plain pressures.",
+    "",
+    "- **With the jump-stabilised pressures every case is below 200 Krylov iterations per Newton step**: "
+    "at 8e7, SC 20 % at rest 25 / 33 / 45 (16^3 / 32^3 / 64^3) and compressed 51 / 82 / 90; BCC and FCC 23-39; "
+    "the random RVE with one-voxel gaps 46 / 46 / 63 at rest and 54 / 181 compressed at 32^3 / 64^3 (16^3 stops at "
+    "the gap closing in increment 4; the draw's gaps are one voxel of each grid, half as wide at 64^3 as at 32^3, "
+    "and close further under the load). With plain "
+    "pressures SC at rest took 45 / 117 / 474 and compressed 128 / 366 (16^3 / 32^3).",
+    "- **At contrast 1e1 (the full system) the count is flat in the grid**: SC 32 / 33 / 33 at rest and "
+    "40 / 46 / 52 compressed (64^3 / 16^3 = 1.04 and 1.29); BCC, FCC and the random RVE 31-51, 32^3 / 16^3 at "
+    "most 1.10. The Q1-P0 pressure band was what made the count grow: with plain pressures the same rows were "
+    "36 / 67 / 188 and 68 / 199.",
+    "- **What still grows is the rigid-body space at 8e7**: SC at rest 1.77 from 16^3 to 64^3, compressed 1.76; "
+    "BCC at rest 1.72 (22.7 to 39). The contrast ratio 8e7 / 1e1 is 0.7-1.0 on 16^3 and 32^3 except the SC lattice "
+    "compressed (1.78 at 32^3) and the random RVE at rest (1.28-1.31); 1.34 / 1.73 for SC at 64^3. The growth is in "
+    "the preconditioner of the bodies' motions (B0 spreads a body's force over its nodes, whose number grows like "
+    "n^3), not in the pressures; the exact coarse space of bench/studies/RIGID_COARSE.md is the candidate.",
+    "- **The spectral pressure block** on plain pressures (`plain-spectral0.01`, `plain-spectral0.1`) preconditioned "
+    "the band at rest (SC 8e7 37 / 58 / 103) but was worse compressed (201 / 394) and failed on the random RVE with "
+    "one-voxel gaps; the jump term removes the band instead.",
 ]
 
 
@@ -76,16 +79,19 @@ def _case(name, n, contrast, load):
 
 
 def _variant(variant):
-    """Solve options of a variant: "default", or "spectral<floor>" (pressure_block="spectral" with the
-    reference Schur complement floored at that fraction of its maximum; the floor is a class
+    """Solve options of a variant: "default"; "plain", plain Q1-P0 pressures (pressure_stabilisation=0,
+    the default before the jump term); "plain-spectral<floor>", plain pressures with pressure_block="spectral" and the
+    reference Schur complement floored at that fraction of its maximum (the floor is a class
     attribute of MechanicalPreconditioner, set here for the study only)."""
     from fftmre import preconditioner
     preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = 1e-2
     if variant == "default":
         return {}
-    if variant.startswith("spectral"):
-        preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = float(variant[len("spectral"):] or 1e-2)
-        return {"pressure_block": "spectral"}
+    if variant == "plain":
+        return {"pressure_stabilisation": 0.0}
+    if variant.startswith("plain-spectral"):
+        preconditioner.MechanicalPreconditioner.SCHUR_FLOOR = float(variant[len("plain-spectral"):] or 1e-2)
+        return {"pressure_block": "spectral", "pressure_stabilisation": 0.0}
     raise ValueError(f"unknown variant {variant!r}")
 
 
@@ -164,7 +170,8 @@ def main(argv=None):
     ap.add_argument("--loads", default="rest")
     ap.add_argument("--contrasts", default="1e1,7.94e7")
     ap.add_argument("--cap", type=float, default=1800.0)
-    ap.add_argument("--variants", default="default", help="default, spectral<floor> (e.g. spectral0.1)")
+    ap.add_argument("--variants", default="default",
+                    help="default, plain (no pressure-jump term), plain-spectral<floor> (e.g. plain-spectral0.1)")
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
     if not a.report_only:

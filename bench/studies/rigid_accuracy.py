@@ -112,8 +112,14 @@ def _warmup():
                 pass
 
 
-def run(part, scheme, n, contrast=None, vf=0.2, cap=1800.0, max_krylov=30000):
-    """One solve; returns its row (value None when it did not converge)."""
+#: the options every row of this study was measured with: plain Q1-P0 pressures (the default before
+#: the pressure-jump term; bench/studies/stabilised_pressures.py measures the stabilised ones against
+#: this study's reference)
+PLAIN = {"pressure_stabilisation": 0.0}
+
+
+def run(part, scheme, n, contrast=None, vf=0.2, cap=1800.0, max_krylov=30000, options=PLAIN):
+    """One solve with ``options`` (solve keywords); returns its row (value None when it did not converge)."""
     import fftmre
     mats, mu_m = materials(contrast)
     contrast = mats[1].mu / mu_m
@@ -126,7 +132,7 @@ def run(part, scheme, n, contrast=None, vf=0.2, cap=1800.0, max_krylov=30000):
         warnings.simplefilter("ignore")
         try:
             res = fftmre.solve(rve, mats, _steps(part), tol=TOL, tol_J=TOL_J, threads=1, max_krylov=max_krylov,
-                               max_cutbacks=0, rigid_particles=scheme == "rigid", max_wall_time=cap)
+                               max_cutbacks=0, rigid_particles=scheme == "rigid", max_wall_time=cap, **options)
         except fftmre.ConvergenceError as exc:
             res = exc.result
             row.update(converged=False, error=str(exc).splitlines()[0][:300])

@@ -76,8 +76,8 @@ def counts(rve):
         out[key] = {"clusters": len(rc), "percolating": rc.percolating, "locked": int(locked.sum()),
                     "locked_between": int(between.sum())}
         if merge:  # the pressures RigidBodies drops (RigidBodies.between)
-            from fftmre.discretization.fe.rigid_bodies import _locking_voxels
-            out[key]["dropped_pressures"] = int(_locking_voxels(lab >= 0, same >= 0).sum())
+            from fftmre.discretization.fe.rigid_bodies import locking_voxels
+            out[key]["dropped_pressures"] = int(locking_voxels(lab >= 0, same >= 0).sum())
         if not merge:
             out["shared_nodes"], out["sharing_pairs"] = rc.shared_nodes, rc.merged_pairs
         else:

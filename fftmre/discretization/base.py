@@ -62,6 +62,10 @@ class Discretization:
         """The filter of the spurious pressure modes (only where :meth:`has_spurious_pressures`)."""
         raise NotImplementedError(f"the {self.name!r} discretization has no spurious pressure filter")
 
+    #: the factory of the scheme's pressure-jump stabilisation term, ``pressure_jumps(model, delta,
+    #: clusters)`` (docs/physics.md section 4.7), or None where its pressures need none
+    pressure_jumps = None
+
     def __init__(self, grid):
         self.grid = grid
 

@@ -37,7 +37,7 @@ class CellProblem:
     """
 
     def __init__(self, disc, model, precond, mu0=1.0, mixed=True, magnetic=None, magnetic_precond=None,
-                 particle_split=False, pressure_filter=False, rigid_particles=False):
+                 particle_split=False, pressure_filter=False, rigid_particles=False, pressure_stabilisation=0.0):
         self.disc = disc
         self.grid = g = disc.grid
         self.model = model
@@ -103,13 +103,24 @@ class CellProblem:
         self._pdiag_krylov = self._lock_scale = self._pdiag_src = self._rt = None
         if particle_split:
             self.use_particle_split()
-        # Q1-P0's plane-checkerboard pressures: out of the pressure block (the scheme's pressure_filter)
+        # jump-stabilised pressures (the scheme's pressure_jumps): the constraint rows gain -G p, on
+        # every incompressible phase (jumps_all) or on the pressures the rigid bodies keep (jumps)
+        self.jumps_delta = float(pressure_stabilisation) if self.has_p else 0.0
+        self.jumps_all = self.jumps = None
+        if self.jumps_delta:
+            self.jumps_all = disc.pressure_jumps(model, self.jumps_delta, self.rigid)
+            self.jumps = self.jumps_all
+        self._gp = np.zeros(nv)  # G p at the last evaluated state
+        self._gdp = np.zeros(nv)
+        # Q1-P0's plane-checkerboard pressures: out of the pressure block (the scheme's pressure_filter);
+        # with the jump term they are no null modes, and the filter would keep the Krylov space off them
         self.pfilter = None
         applicable = (mixed and self.has_constraint and self._inc_all and disc.has_spurious_pressures()
-                      and precond.pressure_block == "diagonal")
+                      and precond.pressure_block == "diagonal" and self.jumps is None)
         if pressure_filter is True and not applicable:
             raise ValueError("pressure_filter=True needs discretization 'fe', incompressibility 'mixed', "
-                             "pressure_block 'diagonal', every phase incompressible and two even grid axes")
+                             "pressure_block 'diagonal', every phase incompressible, two even grid axes and "
+                             "no pressure stabilisation (pressure_stabilisation=0)")
         if pressure_filter and applicable:
             self.pfilter = disc.pressure_filter(self.rigid)
         self.J_raw = 0.0  # max |Jbar - 1| of the last norms(), filtered modes included
@@ -135,6 +146,7 @@ class CellProblem:
         if not (mode is True or mode is False or mode == "auto"):
             raise ValueError(f"rigid_particles must be 'auto', True or False, got {mode!r}")
         self.bodies, self.rigid_reason, self._rigid_tiles = None, None, None
+        self.jumps = self.jumps_all
         if mode is False:
             return False
         factory = getattr(self.disc, "rigid_bodies", None)
@@ -148,6 +160,8 @@ class CellProblem:
             why = bodies.unsupported(auto=mode == "auto")
         if why is None:
             self.bodies = bodies
+            if self.jumps_all is not None:  # no term on faces to pressures the bodies drop
+                self.jumps = self.jumps_all.without(bodies.free_J)
             if getattr(self.disc, "fused_tiles", None) is not None:
                 # a voxel inside a body stays a rotation with zero stress, so it adds nothing to
                 # Z^T A Z: the mechanical operator skips it (SC 20 %: a fifth of its cost)
@@ -314,6 +328,8 @@ class CellProblem:
         if self.has_p:
             rp = R[s[1]]
             rp[self.inc] = -(self.Jbar[self.inc] - 1.0)
+            if self.jumps is not None:
+                rp -= self.jumps.apply(p, self._gp)
         dPf = (info["Pmech"] - self.P_target).ravel()[self.free_idx]
         R[s[2]] = self.nv * dPf
         info["dP_free"] = dPf
@@ -340,7 +356,7 @@ class CellProblem:
         if self.has_phi:
             eu += float(R[s[3]] @ MR[s[3]])
         eu = math.sqrt(max(eu, 0.0) / n)
-        ej = float(np.abs(self.Jbar[self.inc] - 1.0).max()) if self.has_constraint else 0.0
+        ej = float(np.abs(self.constraint_error()[self.inc]).max()) if self.has_constraint else 0.0
         self.J_raw = ej
         if self.pfilter is not None:
             # the constraint is enforced where the filtered pressure acts; plane checkerboards of
@@ -351,6 +367,15 @@ class CellProblem:
             ef = max(ef, float(np.abs(R[s[4]]).max()) / self.nv)
         merit = max(float(R @ MR), 0.0) / n
         return eu, ej, ef, merit
+
+    def constraint_error(self):
+        """(n_voxels,) what the constraint rows ask to vanish at the last evaluated state: Jbar - 1,
+        plus G p with stabilised pressures (then J - 1 = -G p is the discrete incompressibility,
+        zero on the average over each connected stabilised region)."""
+        e = self.Jbar - 1.0
+        if self.jumps is not None:
+            e += self._gp
+        return e
 
     # -- linear operator ---------------------------------------------------
     def apply(self, x, dFbar_given=None, dHbar_given=None, out=None):
@@ -393,7 +418,7 @@ class CellProblem:
                 y[s[4]] = self.nv * (dBt - dBbar)[self.h_idx]
         self.disc.divergence(self.dP, y[s[0]].reshape(3, *self.grid.shape))
         if self.has_p:
-            self._pressure_rows(y[s[1]])
+            self._pressure_rows(y[s[1]], dp)
         if self.nf:
             if not self.has_phi:
                 dPc = self.disc.mean(self.dP)
@@ -418,7 +443,7 @@ class CellProblem:
         else:
             dPbar = self.disc.fused_apply(self.F, self._nhc, du, dFbar, laws, dp, yu, self.dc)
         if self.has_p:
-            self._pressure_rows(y[s[1]])
+            self._pressure_rows(y[s[1]], dp)
         if self.nf:
             y[s[2]] = self.nv * dPbar.ravel()[self.free_idx]
         return y
@@ -438,7 +463,7 @@ class CellProblem:
             x[s[3]].reshape(1, *shape), dHbar, laws, dp, y[s[0]].reshape(3, *shape), y[s[3]].reshape(1, *shape),
             self.dc)
         if self.has_p:
-            self._pressure_rows(y[s[1]])
+            self._pressure_rows(y[s[1]], dp)
         if self.nh:
             dBt = _directional(self._B_target, self._lin[0], dFbar) if callable(self.B_target) else 0.0
             y[s[4]] = self.nv * (dBt - dBbar)[self.h_idx]
@@ -451,13 +476,16 @@ class CellProblem:
             y[s[2]] = self.nv * dPc.ravel()[self.free_idx]
         return y
 
-    def _pressure_rows(self, yp):
-        """yp = -dc on the constrained voxels (the linearized J = 1 rows), 0 elsewhere."""
+    def _pressure_rows(self, yp, dp):
+        """yp = -dc on the constrained voxels (the linearized J = 1 rows), 0 elsewhere; minus G dp
+        with stabilised pressures."""
         if self._inc_all:  # no gather/scatter
             np.negative(self.dc, out=yp)
         else:
             yp[...] = 0.0
             yp[self.inc] = -self.dc[self.inc]
+        if self.jumps is not None:
+            yp -= self.jumps.apply(dp, self._gdp)
 
     def metric(self, r, out=None):
         """The block-diagonal preconditioner M0 r, which defines the Newton norms (:meth:`norms`); with
@@ -589,7 +617,11 @@ class CellProblem:
             self.precond.apply_u(r[s[0]].reshape(3, *self.grid.shape), self.zu)
             zu[...] = self.zu
         if self.has_p:
-            self.precond.apply_p(r[s[1]], z[s[1]], pdiag)
+            if self.jumps is not None:
+                self.jumps.precondition(r[s[1]], z[s[1]], self.precond.pdiag if pdiag is None else pdiag,
+                                        self.precond.Sinv if self.precond.pressure_block == "spectral" else None)
+            else:
+                self.precond.apply_p(r[s[1]], z[s[1]], pdiag)
             if self.pfilter is not None:
                 self.pfilter.correct(self.precond.pdiag if pdiag is None else pdiag, r[s[1]], z[s[1]])
             if self.gauge:  # keep the Krylov space off the undetermined mean pressure

@@ -93,7 +93,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
           viscous_update="backward_euler", restart=None, stress_measure="paper", coupling="monolithic",
           pressure_block="diagonal", reference_medium="auto", max_wall_time=None, particle_split=False,
           pressure_filter="auto", krylov_growth=4.0, rigid_particles="auto", predictor="quadratic",
-          imperfection=None):
+          imperfection=None, pressure_stabilisation="auto"):
     """Solve the periodic cell problem of ``rve`` under the load ``steps``.
 
     Parameters
@@ -126,10 +126,21 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         stays raised for the rest of the solve (``result.info["krylov_cap"]``). A starved Newton step
         costs more than a longer solve: SC 20 %, 8^3, contrast 1e5, 20 % compression fails with
         max_krylov 400 and a fixed bound, converges with it and krylov_growth 4. 1: a fixed bound.
+    pressure_stabilisation : "auto" (default) | float >= 0
+        Weight delta of the pressure-jump term of ``"fe"`` with ``"mixed"`` incompressibility
+        (docs/physics.md section 4.7): the constraint rows of the deformable incompressible phases
+        become -(Jbar - 1) - sum over same-phase faces of delta / mu (p - p_neighbour). It removes the
+        Q1-P0 pressure band that makes MINRES grow with the grid: SC 20 % at 8e7, the paper's 20
+        increments to F33 = 0.8 at 32^3 take 2770 Krylov iterations instead of 14665. Homogeneous cells
+        and laminates are unchanged; elsewhere the answer moves by O(h) toward the grid-converged one
+        (bench/studies/STABILISED_PRESSURES.md). "auto": 1e-2 with "fe" and "mixed", else off; 0: plain
+        Q1-P0 (then ``pressure_filter`` applies).
     penalty : float
         Augmented-Lagrangian modulus of the incompressibility constraint over the phase's shear
-        modulus. It conditions the saddle-point system. Where the pressure is imposed in every
-        voxel it does not change the converged answer; with the pressure filter (``"auto"`` on
+        modulus. It conditions the saddle-point system. With stabilised pressures (the default with
+        "fe") it is not used: fftmre's fixed STAB_PENALTY = 10 conditions every incompressible phase,
+        since a stabilised phase's converged J - 1 is not zero and gamma would enter its answer. With
+        plain pressures, imposed in every voxel, it does not change the converged answer; with the pressure filter (``"auto"`` on
         even grids of an all-incompressible cell) the plane checkerboards of J - 1, which no
         filtered pressure controls, are held by the augmentation term alone, so the answer moves
         with it at ~1e-4 (SC 20 %, 8^3, 10 % shear: P13 -8.4e-5 relative from 50 to 10,
@@ -273,6 +284,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                    + ([f"viscosity ({viscous_update})"] if model.has_state else [])
                    + ([f"magnetic field (stress measure: {stress_measure})"] if has_field else []),
         "pressure_filter": problem.pfilter is not None,
+        "pressure_stabilisation": problem.jumps_delta,
         "rigid_particles": problem.bodies is not None,
         "penalty": problem.model.penalty,
         "reference_medium": reference_medium,

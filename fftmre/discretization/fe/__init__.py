@@ -22,7 +22,8 @@ from .fused_coupled import N_SUMS, q1_fused_coupled_apply
 from .nodes import _CORNERS, corner_sum, node_max
 from .particle_split import ParticleSplit
 from .pressure_filter import SpuriousPressureFilter
-from .rigid_bodies import RigidBodies
+from .pressure_jumps import PressureJumps
+from .rigid_bodies import RigidBodies, locking_voxels
 
 _GAUSS = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
 def shape_gradients(h, points=None):
@@ -157,6 +158,18 @@ class TrilinearFE(Discretization):
             stiff = clusters.stiff.reshape(self.grid.shape)
             locked = (corner_sum(node_max(stiff)) == 8) & ~stiff
         return SpuriousPressureFilter(self.grid.shape, exclude=locked)
+
+    def pressure_jumps(self, model, delta, clusters=None):
+        """The jump-stabilisation term of the constraint rows
+        (:class:`~fftmre.discretization.fe.pressure_jumps.PressureJumps`), weight ``delta``, leaving
+        out the matrix voxels whose J the stiff ``clusters`` set (the pressures exact rigid bodies drop,
+        :func:`~fftmre.discretization.fe.rigid_bodies.locking_voxels`), so that the full system and
+        the rigid-body space carry the same term."""
+        locked = None
+        if clusters is not None:
+            stiff = clusters.stiff.reshape(self.grid.shape)
+            locked = locking_voxels(node_max(stiff) > 0, stiff)
+        return PressureJumps.of_model(model, self.grid, delta, exclude=locked)
 
     def fused_tiles(self, active=None):
         """The voxel walk of :meth:`fused_apply` over the voxels ``active`` (bool, grid shape; None:

@@ -67,7 +67,7 @@ all 8 nodes on particles. Two changes make the rigid space apply there:
   the two through the node anyway;
 - a matrix voxel not inside one body whose 8 nodes are all on bodies, or 7 of them with the free
   node being the free corner of another such voxel (a node in a narrowing gap or a dimple), loses
-  its constraint J = 1 and pressure unknown (:func:`_locking_voxels`, ``between``; 89-146 voxels
+  its constraint J = 1 and pressure unknown (:func:`locking_voxels`, ``between``; 89-146 voxels
   at 32^3 and 51-124 at 64^3): its J is set by the bodies' relative motion and at most one free
   node, and J = 1 there would constrain the bodies against each other, where the continuum gap
   lets the matrix flow out. With the 8-node ones alone MINRES still stalls on the paper's RVE
@@ -156,7 +156,7 @@ def _put(xu, idx, v):
             xu[c, idx[n]] = v[c * m + n]
 
 
-def _locking_voxels(on, inside):
+def locking_voxels(on, inside):
     """Matrix voxels whose J = 1 would lock the bodies (bool (n1, n2, n3)): those with all 8 corners
     on bodies (``on``: node on a body) but not inside one (a gap under a voxel between two bodies:
     J is a function of their relative motion), and those with 7 whose one free node is the free
@@ -230,7 +230,7 @@ class RigidBodies:
         # the bodies against each other, where the continuum gap lets the matrix flow out, and MINRES
         # stalls on it (the paper's RVE at 32^3, bench/studies/SUBVOXEL_GAPS.md): their
         # incompressibility constraint (pressure unknown) is dropped
-        self.between = _locking_voxels(lab3 >= 0, inside).ravel()
+        self.between = locking_voxels(lab3 >= 0, inside).ravel()
         self.free_J = self.inside | self.between  # voxels whose J the bodies set
         self.keep_p = np.flatnonzero(~self.free_J) if pb.has_p else np.zeros(0, np.int64)
         # the pressure filter on the kept pressures only: the solver's own filter weighs its plane
@@ -404,7 +404,11 @@ class RigidBodies:
             rp, zp = self._rp, self._zp
             rp[...] = 0.0
             rp[self.keep_p] = r[s[2]]
-            pb.precond.apply_p(rp, zp, None)
+            if pb.jumps is not None:
+                pb.jumps.precondition(rp, zp, pb.precond.pdiag,
+                                      pb.precond.Sinv if pb.precond.pressure_block == "spectral" else None)
+            else:
+                pb.precond.apply_p(rp, zp, None)
             if self.pfilter is not None:
                 self.pfilter.correct(pb.precond.pdiag, rp, zp)
             zk = zp[self.keep_p]
@@ -457,7 +461,7 @@ class RigidBodies:
         eu = float(np.sqrt(max(eu, 0.0) / n))
         ej = 0.0
         if pb.has_constraint:
-            e = pb.Jbar - 1.0
+            e = pb.constraint_error()
             e[self.free_J] = 0.0
             ej = float(np.abs(e[pb.inc]).max())
             pb.J_raw = ej
