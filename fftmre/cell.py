@@ -17,7 +17,7 @@ from .options import SolverOptions, validate_options
 from .preconditioner import MagneticPreconditioner, MechanicalPreconditioner
 from .solver.increment import CellProblem
 
-__all__ = ["build_cell_problem", "DEFAULT_DELTA", "STAB_PENALTY"]
+__all__ = ["build_cell_problem", "DEFAULT_DELTA", "STAB_PENALTY", "LOCKED_PENALTY"]
 
 #: the pressure-jump weight of 'fe' with 'mixed' incompressibility (fe/pressure_jumps.py): the
 #: smallest that made SC 20 %'s MINRES count flat in the grid at rest
@@ -29,6 +29,8 @@ DEFAULT_DELTA = 1e-2
 #: against 76 / 98 without augmentation and 135 / 188 at 50; without it a laminate under a field
 #: converges to a slightly deformed state (1e-5 off its closed form)
 STAB_PENALTY = 10.0
+#: the augmentation of the matrix voxels whose J stiff particles set (their pressures stay plain)
+LOCKED_PENALTY = 1000.0
 
 
 def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
@@ -65,6 +67,7 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
     model = MechanicsModel(materials, phase, disc.nq, disc.weights, sigma0, penalty=beta,
                            viscous_update=form.viscous_update)
     delta = _stabilisation(form, model, disc)
+    local = model.ref_modulus * model.incompressible_mask  # the pressure block's scaling (per voxel)
     if model.inc_vox.size and delta:
         # stabilised pressures: one fixed augmentation STAB_PENALTY in every incompressible phase,
         # not the user's penalty. J - 1 = -G p at the solution of a stabilised phase, so gamma enters its
@@ -76,13 +79,26 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
         for pid, vox in PressureJumps.phases(model):
             mat = materials[pid]
             model.gamma[vox] = STAB_PENALTY * mat.elastic_law.rest_shear(mat) / sigma0
+        # the matrix voxels the term leaves out because stiff particles set their J (a gap under a
+        # voxel) keep a plain pressure whose Schur complement the particles' stiffness makes tiny: a
+        # large augmentation with the matching pressure scaling conditions them (J = 1 exactly there,
+        # so it does not change the answer). 12^3, contrast 1e3, 0.42-voxel gaps: 27482 MINRES
+        # iterations instead of 99537 (plain pressures: 47892)
+        clusters = disc.rigid_clusters(model.ref_modulus.reshape(grid.shape))
+        if clusters is not None:
+            label = disc.pressure_jumps(model, delta, clusters).label
+            locked = np.zeros(model.n_voxels, bool)
+            for _, vox in PressureJumps.phases(model):
+                locked[vox] = label[vox] < 0
+            model.gamma[locked] *= LOCKED_PENALTY / STAB_PENALTY
+            local[locked] *= (LOCKED_PENALTY + 4.0 / 3.0) / (STAB_PENALTY + 4.0 / 3.0)
         lam0, gamma0 = -2.0 / 3.0, STAB_PENALTY
     elif model.inc_vox.size:  # incompressible matrix: deviatoric reference + gamma on the mean dilatation
         lam0, gamma0 = -2.0 / 3.0, beta
     else:  # compressible phases only: a plain isotropic reference with the softest phase's ratio
         lam0, gamma0 = _reference_lambda(materials, present, sigma0), 0.0
-    precond = MechanicalPreconditioner(disc, 1.0, model.ref_modulus * model.incompressible_mask,
-                                       lam0=lam0, gamma0=gamma0, pressure_block=options.krylov.pressure_block)
+    precond = MechanicalPreconditioner(disc, 1.0, local, lam0=lam0, gamma0=gamma0,
+                                       pressure_block=options.krylov.pressure_block)
     mag = mprecond = None
     if magnetic:
         mag = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
