@@ -52,9 +52,10 @@ CONCLUSION = [
     "36 / 67 / 188 and 68 / 199.",
     "- **What still grows is the rigid-body space at 8e7**: SC at rest 1.77 from 16^3 to 64^3, compressed 1.76; "
     "BCC at rest 1.72 (22.7 to 39). The contrast ratio 8e7 / 1e1 is 0.7-1.0 on 16^3 and 32^3 except the SC lattice "
-    "compressed (1.78 at 32^3) and the random RVE at rest (1.28-1.31); 1.34 / 1.73 for SC at 64^3. The growth is in "
-    "the preconditioner of the bodies' motions (B0 spreads a body's force over its nodes, whose number grows like "
-    "n^3), not in the pressures; the exact coarse space of bench/studies/RIGID_COARSE.md is the candidate.",
+    "compressed (1.78 at 32^3) and the random RVE at rest (1.28-1.31); 1.34 / 1.73 for SC at 64^3. The growth, "
+    "~n^0.4, is not in the pressures: it is that of the fictitious-domain preconditioner B0 of rigid inclusions "
+    "(interior Dirichlet constraints); the exact coarse space of the rigid motions (bench/studies/RIGID_COARSE.md) "
+    "did not change the count, an interface (capacitance) correction is the next candidate.",
     "- **The spectral pressure block** on plain pressures (`plain-spectral0.01`, `plain-spectral0.1`) preconditioned "
     "the band at rest (SC 8e7 37 / 58 / 103) but was worse compressed (201 / 394) and failed on the random RVE with "
     "one-voxel gaps; the jump term removes the band instead.",
