@@ -86,10 +86,10 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
         # iterations instead of 99537 (plain pressures: 47892)
         clusters = disc.rigid_clusters(model.ref_modulus.reshape(grid.shape))
         if clusters is not None:
-            label = disc.pressure_jumps(model, delta, clusters).label
             locked = np.zeros(model.n_voxels, bool)
             for _, vox in PressureJumps.phases(model):
-                locked[vox] = label[vox] < 0
+                locked[vox] = True
+            locked &= disc.locked_voxels(clusters).ravel()
             model.gamma[locked] *= LOCKED_PENALTY / STAB_PENALTY
             local[locked] *= (LOCKED_PENALTY + 4.0 / 3.0) / (STAB_PENALTY + 4.0 / 3.0)
         lam0, gamma0 = -2.0 / 3.0, STAB_PENALTY

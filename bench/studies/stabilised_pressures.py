@@ -76,8 +76,7 @@ def _store(row):
 # report
 # ----------------------------------------------------------------------------------------------
 
-def _f(x, fmt=".6g"):
-    return "-" if x is None else format(x, fmt)
+_f = ra._f
 
 
 def accuracy_table(rows, plain_rows, part):

@@ -165,11 +165,14 @@ class TrilinearFE(Discretization):
         out the matrix voxels whose J the stiff ``clusters`` set (the pressures exact rigid bodies drop,
         :func:`~fftmre.discretization.fe.rigid_bodies.locking_voxels`), so that the full system and
         the rigid-body space carry the same term."""
-        locked = None
-        if clusters is not None:
-            stiff = clusters.stiff.reshape(self.grid.shape)
-            locked = locking_voxels(node_max(stiff) > 0, stiff)
+        locked = self.locked_voxels(clusters) if clusters is not None else None
         return PressureJumps.of_model(model, self.grid, delta, exclude=locked)
+
+    def locked_voxels(self, clusters):
+        """(n1, n2, n3) bool: the voxels outside the stiff ``clusters`` whose J the clusters set
+        (:func:`~fftmre.discretization.fe.rigid_bodies.locking_voxels` on the clusters' nodes)."""
+        stiff = clusters.stiff.reshape(self.grid.shape)
+        return locking_voxels(node_max(stiff) > 0, stiff)
 
     def fused_tiles(self, active=None):
         """The voxel walk of :meth:`fused_apply` over the voxels ``active`` (bool, grid shape; None:
