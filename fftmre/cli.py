@@ -10,6 +10,8 @@ import time
 import traceback
 from pathlib import Path
 
+import numpy as np
+
 EXIT_OK = 0
 EXIT_NOT_CONVERGED = 1
 EXIT_BAD_INPUT = 2
@@ -153,6 +155,8 @@ def cmd_run(args):
 
     scene = load_scene(args.scene, overrides=_overrides(args.set))
     out = Path(args.out) if args.out else _default_out(scene, args.scene)
+    if scene.ensemble is not None:
+        return _run_ensemble(args, scene, out)
     if args.scheduler:
         return _run_on_scheduler(args, out)
     quiet = args.quiet
@@ -191,6 +195,108 @@ def cmd_run(args):
         print(f"final: F33 = {F[2, 2]:.6g}, P33 = {P[2, 2]:.6g} Pa, F23 = {F[1, 2]:.4g}, P23 = {P[1, 2]:.6g} Pa")
         print(f"wrote {out} and {xdmf_path(out).name}; see `fftmre info {out}` and `fftmre plot {out}`")
     return EXIT_OK
+
+
+# the histories `fftmre run` and `fftmre info` summarise for an ensemble: (label, name, index, unit)
+_ENSEMBLE_QUANTITIES = (("F11", "F", (0, 0), ""), ("F22", "F", (1, 1), ""), ("F33", "F", (2, 2), ""),
+                        ("F23", "F", (1, 2), ""), ("P11", "P_mech", (0, 0), "Pa"), ("P22", "P_mech", (1, 1), "Pa"),
+                        ("P33", "P_mech", (2, 2), "Pa"), ("P23", "P_mech", (1, 2), "Pa"), ("m3", "m", (2,), "A/m"),
+                        ("b3", "b", (2,), "T"))
+
+
+def ensemble_statistics(res, increment=-1, prescribed=()):
+    """Per-quantity statistics over the converged realisations of an EnsembleResult at one increment:
+    [{"quantity", "unit", "mean", "std", "cv", "ci95": [low, high]}], for the components of F, P_mech
+    (P if absent), m and b that are non-zero somewhere, except the labels in ``prescribed`` (e.g.
+    "F33": the load's own targets). SI units (Pa, A/m, T)."""
+    rows = []
+    for label, name, idx, unit in _ENSEMBLE_QUANTITIES:
+        if label in prescribed:
+            continue
+        if name == "P_mech" and name not in res.mean:
+            name = "P"
+        if name not in res.mean:
+            continue
+        stack = res.histories[name][(slice(None), increment) + idx]
+        if not np.any(stack != 0.0):
+            continue
+        at = (increment,) + idx
+        mean, std = float(res.mean[name][at]), float(res.std[name][at])
+        low, high = (float(x) for x in res.ci95[name][(slice(None),) + at])
+        rows.append({"quantity": label, "unit": unit, "mean": mean, "std": std,
+                     "cv": std / abs(mean) if mean != 0 else math.nan, "ci95": [low, high]})
+    return rows
+
+
+def _prescribed_labels(scene):
+    """The components of F and P the last step of ``scene`` prescribes ("F33", "P11", ...)."""
+    try:
+        step = scene.steps[-1]
+        given = np.asarray(step.F_given, dtype=bool)
+    except (AttributeError, IndexError, TypeError, ValueError):
+        return ()
+    return tuple(f"{'F' if given[i, j] else 'P'}{i + 1}{j + 1}" for i in range(3) for j in range(3))
+
+
+def _print_ensemble_statistics(res, indent="  ", prescribed=()):
+    good = int(res.converged.sum())
+    if not good:
+        print(f"{indent}no realisation converged: no statistics")
+        return
+    n_inc = res.histories["time"].shape[1] - 1 if "time" in res.histories else 0
+    t = float(res.mean["time"][-1]) if "time" in res.mean else math.nan
+    print(f"{indent}statistics over {good} converged realisation(s) at the last increment ({n_inc}, t = {t:.4g} s):")
+    if prescribed:
+        print(f"{indent}  (the load prescribes {', '.join(sorted(p for p in prescribed if p[1] <= p[2]))})")
+    print(f"{indent}  {'':<4} {'mean':>12} {'std':>11} {'cv':>9}   95 % CI of the mean")
+    for r in ensemble_statistics(res, prescribed=prescribed):
+        unit = f" {r['unit']}" if r["unit"] else ""
+        print(f"{indent}  {r['quantity']:<4} {r['mean']:>12.6g} {r['std']:>11.4g} {r['cv']:>9.3g}   "
+              f"[{r['ci95'][0]:.6g}, {r['ci95'][1]:.6g}]{unit}")
+    if res.representative_seed is not None:
+        print(f"{indent}representative realisation (closest to the mean P33 history): seed {res.representative_seed}")
+
+
+def _run_ensemble(args, scene, out):
+    """`fftmre run` of a scene with an [ensemble] table: every realisation into one HDF5 file."""
+    from .ensemble import CONVERGED
+
+    if args.force and out.exists():
+        out.unlink()
+    quiet = args.quiet
+    seeds = scene.ensemble_seeds
+    count = {"done": 0}
+    t0 = time.monotonic()
+
+    def report(rec):
+        count["done"] += 1
+        if quiet:
+            return
+        what = rec.status if rec.status == CONVERGED else f"{rec.status} ({rec.reason})"
+        p33 = ""
+        P = rec.histories.get("P_mech", rec.histories.get("P"))
+        if rec.converged and P is not None and len(P):
+            p33 = f", P33 = {P[-1][2][2]:.6g} Pa"
+        print(f"realisation {rec.index + 1} (seed {rec.seed}): {what} in {_fmt_time(rec.run.get('wall_time', math.nan))}"
+              f"{p33}  [{count['done']} this run, {_fmt_time(time.monotonic() - t0)}]", flush=True)
+
+    if not quiet and out.exists():
+        print(f"{out} exists: realisations stored there are kept, the others are run")
+    try:
+        res = scene.run_ensemble(out, executor=args.scheduler or None, echo=None if quiet else print,
+                                 on_result=report)
+    except KeyboardInterrupt:
+        _err(f"interrupted; {out} keeps every finished realisation; rerun the same command to continue")
+        return EXIT_INTERRUPTED
+    failed = len(res.failures)
+    if not quiet:
+        print(f"done: {len(seeds)} realisations in {out} ({count['done']} run now, {len(seeds) - count['done']} "
+              f"found in the file), {len(seeds) - failed} converged, {failed} failed")
+        _print_ensemble_statistics(res, prescribed=_prescribed_labels(scene))
+        print(f"see `fftmre info {out}`; rerun this command to resume or extend the ensemble")
+    for seed, status, reason, _ in res.failures:
+        _err(f"seed {seed}: {status} ({reason}); kept in {out}")
+    return EXIT_NOT_CONVERGED if failed else EXIT_OK
 
 
 def _remote_run(scene_path, scene_text, overrides, out, resume, force):
@@ -265,6 +371,8 @@ def cmd_info(args):
     if not path.exists():
         _err(f"{path}: no such file")
         return EXIT_BAD_INPUT
+    if _is_ensemble_file(path):
+        return _info_ensemble(args, path)
     try:
         attrs = read_attrs(path)
     except (OSError, ValueError) as exc:
@@ -327,6 +435,65 @@ def cmd_info(args):
               f"`fftmre run {scene_path} --out {path} --resume`")
     if args.scene:
         print("\n" + attrs.get("scene", ""))
+    return EXIT_OK
+
+
+def _is_ensemble_file(path):
+    import h5py
+
+    from .output import FORMATS, canonical_format
+
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            return canonical_format(f.attrs.get("format")) == FORMATS["ensemble"]
+    except OSError:
+        return False
+
+
+def _info_ensemble(args, path):
+    """`fftmre info` of an ensemble file: realisations, their status and per-quantity statistics."""
+    import h5py
+
+    from .ensemble import EnsembleResult
+
+    with h5py.File(path, "r", locking=False) as f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if isinstance(v, np.generic) else v)
+                 for k, v in f.attrs.items()}
+    res = EnsembleResult.from_file(path)
+    prescribed = ()
+    if attrs.get("scene"):
+        from .scene import SceneError, load_scene
+
+        try:
+            prescribed = _prescribed_labels(load_scene(str(attrs["scene"])))
+        except SceneError:  # a scene this version no longer reads: every component is shown
+            pass
+    stats = ensemble_statistics(res, prescribed=prescribed) if res.converged.any() else []
+    if args.json:
+        print(json.dumps({"format": attrs.get("format"), "fftmre_version": attrs.get("fftmre_version"),
+                          "realisations": len(res), "seeds": [int(s) for s in res.seeds], "status": res.status,
+                          "converged": int(res.converged.sum()), "representative_seed": res.representative_seed,
+                          "statistics": stats,
+                          "failures": [{"seed": int(s), "status": st, "reason": str(r)} for s, st, r, _ in res.failures]},
+                         indent=1))
+        return EXIT_OK
+    print(f"{path}: fftmre {attrs.get('fftmre_version')} ensemble, {len(res)} realisation(s) stored, "
+          f"{int(res.converged.sum())} converged")
+    if attrs.get("scene_name") or attrs.get("scene_path"):
+        print(f"  scene: {attrs.get('scene_name') or '(unnamed)'}"
+              + (f" from {attrs['scene_path']}" if attrs.get("scene_path") else ""))
+    print(f"  generator: {attrs.get('generator')}")
+    vf = res.volume_fraction
+    if len(vf):
+        print(f"  volume fraction (voxels): {np.nanmean(vf):.4f} mean, {np.nanmin(vf):.4f} .. {np.nanmax(vf):.4f}")
+    walls = [r.run.get("wall_time") for r in res.realisations if isinstance(r.run.get("wall_time"), float)]
+    if walls:
+        print(f"  wall time per realisation: {np.mean(walls):.3g} s mean, {np.max(walls):.3g} s max")
+    for seed, status, reason, _ in res.failures:
+        print(f"  seed {seed}: {status} ({reason})")
+    _print_ensemble_statistics(res, prescribed=prescribed)
+    if args.scene:
+        print("\n" + str(attrs.get("scene", "")))
     return EXIT_OK
 
 

@@ -36,6 +36,19 @@ A scene file has these sections (all SI units; ``fftmre validate FILE`` checks o
     every = 0                               # field snapshot every N increments (0: final state only)
     checkpoint_every = 1                    # restart data every N increments (0: never)
 
+    [ensemble]                              # optional: a Monte-Carlo ensemble of a random [rve]
+    realisations = 16                       # number of realisations K (>= 1)
+    # seeds = [11, 12, 13]                  # or one distinct integer >= 0 per realisation
+    # base_seed = 0                         # or: fftmre.default_seeds(K, base_seed) (default 0)
+    # workers = 4                           # local worker processes (default: the cores)
+    # threads_per_worker = 1                # FFT threads of each solve (default 1)
+    # scheduler = "tcp://host:8786"         # or: run on this Dask scheduler (not with workers)
+
+An ``[ensemble]`` table needs ``kind = "random"`` in ``[rve]`` without its ``seed`` (each realisation
+draws its spheres from its own seed) and no ``fields``, ``every`` or ``checkpoint_every`` in
+``[output]`` (an ensemble stores the histories of every realisation, not fields); ``fftmre run``
+then writes one ensemble HDF5 file (:func:`fftmre.ensemble`), resumed by rerunning the command.
+
 Errors name the offending key and its line in the file (:class:`SceneError`); they are raised
 before any solve. :meth:`Scene.active_physics` decides which effects the run needs.
 """
@@ -67,11 +80,15 @@ __all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "P
            "QUASI_STATIC_FACTOR"]
 
 PHASE_NAMES = ("matrix", "particle")
-TOP_KEYS = ("name", "description", "rve", "materials", "steps", "solver", "output")
+TOP_KEYS = ("name", "description", "rve", "materials", "steps", "solver", "output", "ensemble")
 STEP_KEYS = ("F", "P", "duration", "increments", "H", "B", "b", "label", "waveform", "period", "growth")
 # eta_v is the viscosity of the viscous branch (Pa s); tau_v, its former name, is still read
 MATERIAL_KEYS = ("base", "mu", "mu_v", "eta_v", "tau_v", "chi", "mu0_ms", "kappa", "law", "K", "name", "contrast")
 OUTPUT_KEYS = ("fields", "every", "checkpoint_every", "file")
+# the [ensemble] table (Monte-Carlo realisations of a random [rve], fftmre.ensemble)
+ENSEMBLE_KEYS = ("realisations", "seeds", "base_seed", "workers", "threads_per_worker", "scheduler")
+# [output] keys of a single run that an ensemble (histories only) has no use for
+SINGLE_RUN_OUTPUT_KEYS = ("fields", "every", "checkpoint_every")
 FIELD_NAMES = ("F", "P", "P_mech", "pressure", "J", "phase", "u", "H", "B", "b", "h", "m", "Fv")
 WAVEFORMS = ("linear", "sine")
 # solve() options that do not change the answer, only how it is reached (a resumed run may
@@ -360,6 +377,11 @@ class Scene:
     steps : list of Step / SceneStep
     solver : dict of keyword options of :func:`fftmre.solve`
     output : dict with "fields", "every", "checkpoint_every", "file"
+    ensemble : dict, optional
+        The ``[ensemble]`` table (``realisations``, ``seeds`` or ``base_seed``, ``workers``,
+        ``threads_per_worker``, ``scheduler``): the scene is then a Monte-Carlo ensemble of its
+        random ``rve`` (``kind = "random"``, no ``seed``), run by :meth:`run_ensemble` (and by
+        ``fftmre run``); :meth:`run` solves its first realisation only.
     """
 
     rve: object
@@ -371,6 +393,7 @@ class Scene:
     description: str = ""
     source: str | None = field(default=None, repr=False)   # the TOML text it was read from
     path: str | None = None                                 # the file it was read from
+    ensemble: dict | None = None                            # the [ensemble] table, if any
 
     def __post_init__(self):
         # phase ids whose material nobody gave: they take the paper's, which validation warns of
@@ -392,6 +415,8 @@ class Scene:
         self.steps = [_as_scene_step(s) for s in self.steps]
         self.solver = dict(self.solver)
         self.output = dict(self.output)
+        if isinstance(self.ensemble, dict):
+            self.ensemble = dict(self.ensemble)
         self._rve_cache = None
         self._checker = None
 
@@ -421,14 +446,14 @@ class Scene:
             chk.add(("rve",), "must be a table: [rve]")
         materials = _materials_from_data(data.get("materials", {}), chk)
         steps = _steps_from_data(data.get("steps"), chk)
-        for sec in ("solver", "output"):
+        for sec in ("solver", "output", "ensemble"):
             if sec in data and not isinstance(data[sec], dict):
                 chk.add((sec,), f"must be a table: [{sec}]")
         chk.check()
         scene = cls(rve=dict(rve), materials=materials, steps=steps, solver=data.get("solver", {}),
                     output=data.get("output", {}), name=data.get("name", ""),
                     description=data.get("description", "").strip(), source=source,
-                    path=str(file) if file else None)
+                    path=str(file) if file else None, ensemble=data.get("ensemble"))
         mats = data.get("materials", {})
         scene.default_phases = [i for i, nm in enumerate(PHASE_NAMES)
                                 if not (isinstance(mats, dict) and nm in mats)]
@@ -444,8 +469,11 @@ class Scene:
 
     def _validate(self, chk):
         self._checker = chk
+        is_ensemble = self.ensemble is not None
+        if is_ensemble:
+            self.ensemble = _check_ensemble(self.ensemble, self.rve, self.solver, self.output, chk)
         if isinstance(self.rve, dict):
-            self.rve = _check_rve(self.rve, chk)
+            self.rve = _check_rve(self.rve, chk, ensemble=is_ensemble)
         elif not hasattr(self.rve, "phase"):
             chk.add(("rve",), f"must be an rve spec (dict) or an fftmre.RVE, got {type(self.rve).__name__}")
         for i, m in enumerate(self.materials):
@@ -454,7 +482,7 @@ class Scene:
                         f"must be a fftmre.Material, got {type(m).__name__}")
         self._check_steps(chk)
         self.solver = _check_solver(self.solver, chk)
-        self.output = _check_output(self.output, chk)
+        self.output = _check_output(self.output, chk, ensemble=is_ensemble)
         chk.check()
         rve = self._build_rve(chk)
         chk.check()
@@ -569,13 +597,97 @@ class Scene:
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                rve = _make_rve(self.rve, self.path)
+                rve = _make_rve(self._realisation_spec(), self.path)
             self.build_warnings = [str(w.message) for w in caught]
         except (ValueError, RuntimeError, OSError, KeyError) as exc:
             chk.add(("rve", _rve_error_key(self.rve, exc)), str(exc).strip("'\""))
             return None
         self._rve_cache = rve
         return rve
+
+    def _realisation_spec(self, seed=None):
+        """The rve spec of one realisation: an ensemble's rve with ``seed`` (default: its first)."""
+        if self.ensemble is None or not isinstance(self.rve, dict):
+            return self.rve
+        return dict(self.rve, seed=self.ensemble_seeds[0] if seed is None else int(seed))
+
+    # ---- ensembles --------------------------------------------------------------------------
+
+    @property
+    def ensemble_seeds(self):
+        """The seeds of the ensemble's realisations, in order (``[]`` for a single-run scene): the
+        table's ``seeds``, else :func:`fftmre.ensemble.default_seeds` (``realisations``, ``base_seed``)."""
+        if self.ensemble is None:
+            return []
+        if self.ensemble.get("seeds") is not None:
+            return [int(s) for s in self.ensemble["seeds"]]
+        from .ensemble import default_seeds
+
+        return default_seeds(self.ensemble["realisations"], self.ensemble.get("base_seed", 0))
+
+    def realisation_generator(self):
+        """The picklable generator ``generator(seed=s) -> RVE`` of an ensemble's random rve: a
+        partial of :func:`fftmre.random_spheres` with the rve's n, particles, volume_fraction,
+        min_gap, size (m) and polydispersity; what :func:`fftmre.ensemble` calls on the workers."""
+        import functools
+
+        from .microstructure import random_spheres
+
+        if self.ensemble is None:
+            raise SceneError([("ensemble", None, "this scene has no [ensemble] table")], self.path)
+        self.build_rve()  # checks the spec
+        spec = self.rve
+        n = tuple(spec["n"]) if isinstance(spec["n"], list) else spec["n"]
+        return functools.partial(random_spheres, n, int(spec["particles"]), float(spec["volume_fraction"]),
+                                 min_gap=float(spec["min_gap"]), size=float(spec["size"]),
+                                 polydispersity=float(spec["polydispersity"]))
+
+    def run_ensemble(self, out=None, *, executor=None, workers=None, threads_per_worker=None, retry_failed=False,
+                     on_result=None, echo=print, **options):
+        """Run every realisation of an ensemble scene with :func:`fftmre.ensemble`; returns its
+        :class:`fftmre.EnsembleResult`.
+
+        out : the ensemble HDF5 file; realisations already stored in it are skipped (rerunning
+            resumes), a file of another ensemble is refused. The scene's TOML text is stored in its
+            ``scene`` attribute.
+        executor, workers, threads_per_worker : override the table's ``scheduler``, ``workers`` and
+            ``threads_per_worker`` (see :func:`fftmre.ensemble`); ``executor`` may be a Dask Client,
+            a cluster or a scheduler address.
+        retry_failed : also rerun stored realisations that failed or crashed.
+        on_result : callable(Realisation) after each realisation is written.
+        echo : callable for the start-of-run report; None for silence.
+        options : override [solver] options (not ``threads``: use ``threads_per_worker``).
+        """
+        from .ensemble import ensemble as run_ensemble
+
+        if self.ensemble is None:
+            raise SceneError([("ensemble", None, "this scene has no [ensemble] table; run it with Scene.run")],
+                             self.path)
+        physics = self.active_physics()
+        table = self.ensemble
+        if executor is None and workers is None:
+            executor = table.get("scheduler")
+        if workers is None and executor is None:
+            workers = table.get("workers")
+        if threads_per_worker is None:
+            threads_per_worker = table.get("threads_per_worker")
+        if echo:
+            echo(self.summary())
+            for w in getattr(self, "build_warnings", []):
+                echo(f"  warning: {w}")
+            echo(physics.report())
+        result = run_ensemble(self.realisation_generator(), self.solver_materials(physics), self.solver_steps(physics),
+                              seeds=self.ensemble_seeds, executor=executor, out=out,
+                              solve_options=self.solve_options(**options), threads_per_worker=threads_per_worker,
+                              workers=workers, retry_failed=retry_failed, on_result=on_result)
+        if out is not None and isinstance(self.rve, dict):
+            import h5py
+
+            with h5py.File(out, "a") as f:  # what `fftmre info FILE --scene` prints
+                f.attrs["scene"] = self.to_toml()
+                f.attrs["scene_name"] = self.name
+                f.attrs["scene_path"] = str(self.path or "")
+        return result
 
     # ---- physics ----------------------------------------------------------------------------
 
@@ -810,8 +922,16 @@ class Scene:
         what = {"lattice": f"{spec.get('lattice', '')} lattice", "random": f"{spec.get('particles')} random spheres",
                 "chain": f"chain of {spec.get('particles')} spheres, tilt {spec.get('tilt_deg')} deg"}.get(kind, kind)
         lines = [f"scene: {self.name or '(unnamed)'}" + (f" ({self.path})" if self.path else ""),
-                 f"  rve: {what}, {'x'.join(map(str, rve.shape))} voxels, volume fractions: {phases}",
-                 f"  load: {len(self.steps)} step(s), {self.total_increments} increments"]
+                 f"  rve: {what}, {'x'.join(map(str, rve.shape))} voxels, volume fractions: {phases}"]
+        if self.ensemble is not None:
+            seeds = self.ensemble_seeds
+            shown = ", ".join(map(str, seeds[:3])) + (", ..." if len(seeds) > 3 else "")
+            where = (f"on the Dask scheduler {self.ensemble['scheduler']}" if self.ensemble.get("scheduler")
+                     else f"{self.ensemble['workers']} local worker process(es)" if self.ensemble.get("workers")
+                     else "local worker processes, one per core")
+            lines[-1] += f" (the realisation of seed {seeds[0]})"
+            lines.append(f"  ensemble: {len(seeds)} realisations, seeds {shown}; {where}")
+        lines.append(f"  load: {len(self.steps)} step(s), {self.total_increments} increments")
         for i, s in enumerate(self.steps, 1):
             dur = "quasi-static" if s.quasi_static else f"{float(s.duration):g} s"
             extra = f", sine period {s.period:g} s" if s.waveform == "sine" else ""
@@ -869,6 +989,8 @@ class Scene:
             data["solver"] = {k: _plain(v) for k, v in self.solver.items()}
         if self.output:
             data["output"] = {k: _plain(v) for k, v in self.output.items()}
+        if self.ensemble is not None:
+            data["ensemble"] = {k: _plain(v) for k, v in self.ensemble.items() if v is not None}
         return data
 
     def to_toml(self):
@@ -898,7 +1020,7 @@ class Scene:
                     out.append(f"{k} = [" + f",\n{pad}".join(rows) + "]")
                 else:
                     out.append(f"{k} = {_toml(v)}")
-        for sec in ("solver", "output"):
+        for sec in ("solver", "output", "ensemble"):
             if sec in data:
                 out.append("")
                 out.append(f"[{sec}]")
@@ -921,6 +1043,8 @@ class Scene:
                            s.H, s.B, s.b, s.waveform, s.period, s.growth)).encode())
         opts = {k: _plain(v) for k, v in self.solver.items() if k not in NUMERICAL_CONTROLS}
         h.update(json.dumps(opts, sort_keys=True, default=str).encode())
+        if self.ensemble is not None:  # the realisations; not where or how many at a time they run
+            h.update(json.dumps({"ensemble_seeds": self.ensemble_seeds}).encode())
         return h.hexdigest()
 
     def with_(self, **changes):
@@ -1049,7 +1173,7 @@ def _is_int(v):
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
 
 
-def _check_rve(spec, chk):
+def _check_rve(spec, chk, ensemble=False):
     where = ("rve",)
     spec = dict(spec)
     kind = spec.get("kind")
@@ -1061,6 +1185,12 @@ def _check_rve(spec, chk):
         chk.add(where + ("kind",), f"unknown rve kind {kind!r}; use one of {', '.join(RVE_KINDS)}{hint}")
         return spec
     required, optional = RVE_KINDS[kind]
+    if ensemble:  # every realisation draws its spheres from its own seed ([ensemble])
+        optional = {k: v for k, v in optional.items() if k != "seed"}
+        if "seed" in spec:
+            chk.add(where + ("seed",), "an ensemble draws each realisation from its own seed: remove rve.seed "
+                                       "and give [ensemble] seeds = [...] or base_seed = ... instead")
+            spec.pop("seed")
     allowed = ("kind",) + required + tuple(optional)
     unknown = [k for k in spec if k not in allowed]
     for k in unknown:
@@ -1332,10 +1462,15 @@ def _check_solver(opts, chk):
     return out
 
 
-def _check_output(opts, chk):
-    out = {"fields": "all", "every": 0, "checkpoint_every": 1}
+def _check_output(opts, chk, ensemble=False):
+    # an ensemble stores the histories of every realisation, no fields and no restart data
+    out = {} if ensemble else {"fields": "all", "every": 0, "checkpoint_every": 1}
     for k, v in opts.items():
         p = ("output", k)
+        if ensemble and k in SINGLE_RUN_OUTPUT_KEYS:
+            chk.add(p, "an ensemble stores the histories of every realisation, not fields or restart data "
+                       "(it resumes realisation by realisation): remove it, or the [ensemble] table")
+            continue
         if k not in OUTPUT_KEYS:
             chk.add(p, f"unknown output option{_did_you_mean(k, OUTPUT_KEYS)}; allowed: {', '.join(OUTPUT_KEYS)}")
             continue
@@ -1355,6 +1490,81 @@ def _check_output(opts, chk):
         elif k == "file" and not isinstance(v, str):
             chk.add(p, f"must be a file name, got {v!r}")
         out[k] = v
+    return out
+
+
+def _check_ensemble(spec, rve, solver, output, chk):
+    """The [ensemble] table checked (every problem named by its key) and normalised."""
+    where = ("ensemble",)
+    if not isinstance(spec, dict):
+        chk.add(where, f"must be a table: [ensemble], got {spec!r}")
+        return None
+    out = {}
+    for k in spec:
+        if k not in ENSEMBLE_KEYS:
+            chk.add(where + (k,), f"unknown key{_did_you_mean(k, ENSEMBLE_KEYS)}; allowed: {', '.join(ENSEMBLE_KEYS)}")
+    k_given = spec.get("realisations")
+    if "realisations" in spec:
+        if not (_is_int(k_given) and k_given >= 1):
+            chk.add(where + ("realisations",), f"must be an integer >= 1 (the number of realisations), got {k_given!r}")
+            k_given = None
+        else:
+            out["realisations"] = int(k_given)
+    seeds = spec.get("seeds")
+    if "seeds" in spec:
+        p = where + ("seeds",)
+        if not isinstance(seeds, list) or not seeds:
+            chk.add(p, f"must be a non-empty list of integers >= 0, one per realisation, got {seeds!r}")
+        elif not all(_is_int(x) and 0 <= x < 2 ** 63 for x in seeds):
+            bad = next(x for x in seeds if not (_is_int(x) and 0 <= x < 2 ** 63))
+            chk.add(p, f"every seed must be an integer in [0, 2^63), got {bad!r}")
+        elif len(set(seeds)) != len(seeds):
+            dup = sorted({x for x in seeds if seeds.count(x) > 1})
+            chk.add(p, f"seeds must be distinct (a repeated seed is the same realisation twice), repeated: "
+                       f"{', '.join(map(str, dup))}")
+        elif k_given is not None and len(seeds) != k_given:
+            chk.add(p, f"{len(seeds)} seeds for realisations = {k_given}; give one seed per realisation "
+                       "(or leave out realisations)")
+        else:
+            out["seeds"] = [int(x) for x in seeds]
+            out["realisations"] = len(seeds)
+        if "base_seed" in spec:
+            chk.add(where + ("base_seed",), "give seeds or base_seed, not both")
+    elif "realisations" not in spec:
+        chk.add(where + ("realisations",), "missing key realisations (the number of realisations, >= 1), or a "
+                                           "list of seeds")
+    if "base_seed" in spec and "seeds" not in spec:
+        v = spec["base_seed"]
+        if not (_is_int(v) and v >= 0):
+            chk.add(where + ("base_seed",), f"must be an integer >= 0, got {v!r}")
+        else:
+            out["base_seed"] = int(v)
+    for k in ("workers", "threads_per_worker"):
+        if k in spec:
+            v = spec[k]
+            if not (_is_int(v) and v >= 1):
+                chk.add(where + (k,), f"must be an integer >= 1, got {v!r}")
+            else:
+                out[k] = int(v)
+    if "scheduler" in spec:
+        v = spec["scheduler"]
+        if not (isinstance(v, str) and v.strip()):
+            chk.add(where + ("scheduler",), f"must be the address of a Dask scheduler, e.g. \"tcp://host:8786\", "
+                                            f"got {v!r}")
+        elif "workers" in spec:
+            chk.add(where + ("workers",), "workers is the size of the local pool; with a scheduler the Dask "
+                                          "workers run the realisations: give one of workers, scheduler")
+        else:
+            out["scheduler"] = v.strip()
+    kind = rve.get("kind") if isinstance(rve, dict) else None
+    if kind != "random":
+        what = f"kind = {kind!r}" if isinstance(rve, dict) else "a ready RVE object"
+        chk.add(("rve", "kind") if isinstance(rve, dict) else ("rve",),
+                f"an [ensemble] needs a random microstructure (kind = \"random\"), whose realisations differ "
+                f"by their seed; this [rve] is {what}, the same in every realisation")
+    if isinstance(solver, dict) and "threads" in solver:
+        chk.add(("solver", "threads"), "in an ensemble every solve gets [ensemble] threads_per_worker threads: "
+                                      "remove solver.threads")
     return out
 
 

@@ -17,7 +17,7 @@ from .materials.material import paper_materials
 from .scene import Scene, SceneStep, graded_growth
 
 __all__ = ["uniaxial_compression", "compression_relaxation", "magnetostriction", "magnetic_relaxation",
-           "cyclic_shear", "chain_alignment", "all_scenes", "uniaxial_F", "stress_free", "fixed_F", "simple_shear",
+           "cyclic_shear", "chain_alignment", "random_ensemble", "all_scenes", "uniaxial_F", "stress_free", "fixed_F", "simple_shear",
            "hold"]
 
 X = "x"
@@ -253,11 +253,47 @@ def chain_alignment(tilt_deg=15.0, b=50e-3, *, ramp_time=1.0, hold_time=10.0, pa
         output={"fields": "all", "every": max(1, inc // 2)})
 
 
+def random_ensemble(strain=0.2, rate=0.1, *, realisations=None, particles=None, volume_fraction=0.2, min_gap=None,
+                    n=None, increments=None, base_seed=0, full=False):
+    """The Monte-Carlo study of random RVEs: ``realisations`` random packings under the paper's
+    uniaxial compression (``strain`` at ``rate`` 1/s, eq. 34), at the paper's particle modulus.
+
+    Scene with an ``[ensemble]`` table (seeds from :func:`fftmre.ensemble.default_seeds` of
+    ``base_seed``); ``fftmre run`` writes one ensemble HDF5 file with every realisation's histories
+    and ``fftmre info`` prints the mean, std, cv and 95 % CI per quantity.
+    ``full=True``: the paper's study, 16 realisations of 20 spheres, c = 0.2, minimum surface gap
+    0.1 r, 32^3 voxels, 40 increments. Default: 4 realisations of 4 spheres at 12^3 with a gap of
+    0.4 r (1.1 voxel: a gap the grid resolves), 5 increments, a minute on one core.
+    """
+    k = realisations or (16 if full else 4)
+    particles = particles or (20 if full else 4)
+    gap = min_gap if min_gap is not None else (0.1 if full else 0.4)
+    nn = n or (32 if full else 12)
+    F, P = uniaxial_F(1.0 - strain)
+    inc = increments or (40 if full else 5)
+    if full:
+        note = (f"Paper scale: {k} realisations of {particles} spheres, c = {volume_fraction:g}, gap >= {gap:g} r, "
+                f"{nn}^3 voxels, particle modulus of Table 1 (contrast ~8e7); gaps below a voxel are not "
+                f"resolved at this grid (random_spheres warns).")
+    else:
+        note = (f"Small default: {k} realisations of {particles} spheres at {nn}^3, gap >= {gap:g} r, particle "
+                f"modulus of Table 1 (real contrast, rigid particles); full=True: the paper's study.")
+    return Scene(
+        name=_name("random_ensemble", full),
+        description=(f"Monte-Carlo ensemble: {k} random RVEs under uniaxial compression by {strain:g} at {rate:g} 1/s "
+                     f"(reference study eq. 34, random microstructures). Check: the spread (cv, 95 % CI) of P33 "
+                     f"over the realisations.\n{note}"),
+        rve={"kind": "random", "volume_fraction": volume_fraction, "n": nn, "particles": particles, "min_gap": gap},
+        materials=_materials(True, DEFAULT_CONTRAST),
+        steps=[SceneStep(F=F, P=P, duration=float(f"{strain / rate:.12g}"), increments=inc, label="ramp")],
+        ensemble={"realisations": k, "base_seed": base_seed})
+
+
 def all_scenes(full=False):
     """Every ready-made scene at its defaults ({file stem: Scene}), as written to examples/."""
     out = {}
     for s in (uniaxial_compression(full=full), compression_relaxation(full=full), magnetostriction(full=full),
               magnetic_relaxation(full=full), cyclic_shear(period=1.0, full=full),
-              cyclic_shear(period=0.1, full=full), chain_alignment(full=full)):
+              cyclic_shear(period=0.1, full=full), chain_alignment(full=full), random_ensemble(full=full)):
         out[s.name] = s
     return out

@@ -17,7 +17,10 @@ class FirstIncrementDone(Exception):
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_example_scene_first_increment(path):
     n = 8 if path.stem.startswith("chain") else 6  # a chain of 3 spheres needs 8 voxels to resolve them
-    scene = fftmre.load_scene(path, overrides={"rve.n": n})
+    # a random ensemble at the paper's contrast keeps its own grid: a coarser one closes its particle
+    # gaps below a voxel, which rigid particles cannot be solved across (its first realisation runs)
+    ensemble = "[ensemble]" in path.read_text()
+    scene = fftmre.load_scene(path, overrides={} if ensemble else {"rve.n": n})
     seen = {}
 
     def stop(result, k, n_total):
