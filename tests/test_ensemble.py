@@ -336,3 +336,30 @@ def test_one_family_of_file_formats_and_a_legacy_ensemble_file_resumes(reference
     assert ran == [] and res.status == [CONVERGED] * K
     for name in res.histories:
         np.testing.assert_array_equal(res.mean[name], ref.mean[name])
+
+
+# ---- the paper's contrast ------------------------------------------------------------------------
+
+REAL_MATERIALS = [m.with_(mu_v=0.0, chi=0.0) for m in fftmre.paper_materials()]   # elastic matrix, no field
+REAL_STEPS = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.99]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                          duration=1.0, increments=1)]
+# 12^3, 4 spheres, gaps of 0.6 r (1.5 voxel): solvable at the real contrast in a fraction of a second
+REAL_GENERATOR = functools.partial(fftmre.random_spheres, 12, 4, 0.15, min_gap=0.6)
+
+
+def test_real_contrast_ensemble_is_bit_identical_on_the_pool_and_on_dask(dask_cluster, tmp_path):
+    """The paper's particle modulus (contrast ~8e7), default discretization and options, so the
+    rigid-particle path runs: the same seeds give the same stored bits on both executors."""
+    assert REAL_MATERIALS[1].mu / REAL_MATERIALS[0].mu > 7e7
+    _, client = dask_cluster
+    seeds = default_seeds(3, base_seed=25)
+    local = ensemble(REAL_GENERATOR, REAL_MATERIALS, REAL_STEPS, seeds=seeds, out=tmp_path / "pool.h5", workers=2)
+    on_dask = ensemble(REAL_GENERATOR, REAL_MATERIALS, REAL_STEPS, seeds=seeds, out=tmp_path / "dask.h5",
+                       executor=client)
+    assert local.status == [CONVERGED] * 3 and on_dask.status == [CONVERGED] * 3
+    p33 = local.histories["P_mech"][:, -1, 2, 2]
+    assert np.all(p33 < 0) and len(set(p33.tolist())) == 3          # three different packings, compressed
+    worker_pids = set(client.run(os.getpid).values())
+    assert {r.run["pid"] for r in on_dask.realisations} <= worker_pids
+    assert not {r.run["pid"] for r in local.realisations} & worker_pids
+    assert_same_contents(tmp_path / "pool.h5", tmp_path / "dask.h5")
