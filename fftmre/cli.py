@@ -28,8 +28,9 @@ a first session:
   paraview comp.xdmf                                 # the local fields in 3-D
 
 scene files are TOML with sections [rve], [materials.matrix], [materials.particle],
-[[steps]] (one per load step), [solver] and [output]; `fftmre example NAME` prints a
-complete one and `fftmre run --help` lists the options of a run. All units are SI.
+[[steps]] (one per load step), [solver], [output] and, for a Monte-Carlo ensemble of a
+random [rve], [ensemble]; `fftmre example NAME` prints a complete one and `fftmre run
+--help` lists the options of a run. All units are SI.
 
 exit codes (for scripts):
   0    success
@@ -628,10 +629,13 @@ def build_parser():
     r.add_argument("--out", "-o", metavar="FILE", help="HDF5 result file (default: [output] file, else SCENE "
                                                        "name with .h5 in the current directory)")
     r.add_argument("--resume", action="store_true", help="continue FILE from its last checkpoint (a fresh run "
-                                                         "if FILE does not exist)")
+                                                         "if FILE does not exist); an [ensemble] scene always "
+                                                         "resumes, keeping the stored realisations")
     r.add_argument("--force", action="store_true", help="overwrite an existing FILE")
     r.add_argument("--scheduler", metavar="ADDR", help="run on a Dask cluster (e.g. tcp://host:8786); the "
-                                                       "worker writes FILE, so it must see the same file system")
+                                                       "worker writes FILE, so it must see the same file system "
+                                                       "(an [ensemble] scene: the realisations run there and "
+                                                       "this process writes FILE)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene value, e.g. rve.n=16, "
                                                                        "solver.tol=1e-6 (repeatable)")
     r.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
