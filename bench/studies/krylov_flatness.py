@@ -55,7 +55,11 @@ CONCLUSION = [
     "compressed (1.78 at 32^3) and the random RVE at rest (1.28-1.31); 1.34 / 1.73 for SC at 64^3. The growth, "
     "~n^0.4, is not in the pressures: it is that of the fictitious-domain preconditioner B0 of rigid inclusions "
     "(interior Dirichlet constraints); the exact coarse space of the rigid motions (bench/studies/RIGID_COARSE.md) "
-    "did not change the count, an interface (capacitance) correction is the next candidate.",
+    "did not change the count. bench/studies/RIGID_MULTIPLIER.md measured the alternative of the literature, the "
+    "rigidity imposed by an augmented multiplier: flat in the grid on the lattices (SC 48^3 / 16^3 1.08 against the "
+    "null space's 1.51, linear systems at rest) but with a higher constant up to 48^3-64^3, and 10x the null space's "
+    "count on the random RVE with one-voxel gaps, whose squeeze stiffness its Schur block does not carry: it is not "
+    "the default.",
     "- **The spectral pressure block** on plain pressures (`plain-spectral0.01`, `plain-spectral0.1`) preconditioned "
     "the band at rest (SC 8e7 37 / 58 / 103) but was worse compressed (201 / 394) and failed on the random RVE with "
     "one-voxel gaps; the jump term removes the band instead.",

@@ -210,7 +210,29 @@ def run(name, n, rtol=1e-8, maxiter=4000, seed=0):
     return out
 
 
-CONCLUSION = []
+CONCLUSION = [
+    "## Conclusion", "",
+    "- **On well-separated particles the multiplier system is flat in the grid; the null space is not.** SC 20 %: "
+    "null space 52 / 68 / 80 / 88 / 103 / 116 (8^3, 16^3, 24^3, 32^3, 48^3, 64^3; random right-hand side), multiplier "
+    "97 / 105 / 113 / 113 / 113 / 115; 64^3 / 16^3 is 1.71 against 1.10, and 1.02 from 32^3 on. BCC 20 %: 71 / 90 against 109 / 113 (16^3 / 32^3). The null space's "
+    "growth, ~n^0.4, is what the Newton solves show (bench/studies/KRYLOV_FLATNESS.md) and what a "
+    "fictitious-domain preconditioner of interior Dirichlet constraints predicts; the multiplier's augmented "
+    "(1,1) block is the homogeneous reference medium, which M0 inverts exactly, and its Schur block is the "
+    "bodies' own stencil.",
+    "- **Its constant is higher**: the two counts meet at 64^3 (SC: 116 against 115). On the grids the paper's "
+    "studies use (32^3-64^3) it would not save iterations, and each iteration carries 3 more unknowns per body "
+    "node and the stencil A_I.",
+    "- **On close particles it fails**: the paper's random RVE with one-voxel gaps (16^3, 14 bodies from 6 joins) "
+    "needs 2323 iterations against the null space's 238. The Schur block A_I does not see the squeeze stiffness "
+    "of the incompressible matrix in a gap of one voxel (S_0^-1 >> A_I there): the separation the theory "
+    "assumes (inclusions apart by a multiple of their size) is what a random RVE at c = 0.2 does not have. "
+    "Joined bodies also leave A_I blind to their components' relative rigid motions, so the lambda block is "
+    "singular there and the two systems' solutions differ (1.9e-2); weighting those modes by A_I's diagonal "
+    "made the block definite but did not change the count (2282 / 1949 at 16^3).",
+    "- So the numbers do not choose the multiplier for fftmre's default: the null space stays. What a grid-flat "
+    "method for the random RVE needs is a Schur block that carries the gaps' stiffness; the multiplier's "
+    "flatness on lattices shows the growth is the interface, not the matrix or the pressures.",
+]
 
 
 def report():
