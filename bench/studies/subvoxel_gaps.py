@@ -17,7 +17,13 @@ between two bodies (their pressures are dropped from the rigid space).
 the full system converges), 2 % compression in one increment at a moderate contrast: the stress
 of the full system against the rigid particles, and the same particle centres at two grids.
 
-``bench``: the paper's RVE (seed 1) at 8e7, uniaxial compression: Newton, Krylov, CPU s.
+``bench``: the paper's RVE (seed 1) at 8e7, uniaxial compression: Newton, Krylov, CPU s, P33; with
+``--partial-volume reuss`` on the partial-volume voxelisation of the same spheres. The spheres are
+the same at every grid (random_spheres places them in the continuum), so a ladder of grids is a
+resolution study (SUBVOXEL_GAPS.md section 5):
+
+    python -m bench.studies.subvoxel_gaps bench --grid 128 --F33 0.98 --increments 1 --cap 3600
+    python -m bench.studies.subvoxel_gaps bench --grid 64 --F33 0.98 --increments 1 --partial-volume reuss
 
 One thread (NUMBA_NUM_THREADS=1, threads=1); results are appended to bench/results/subvoxel_gaps.json.
 """
@@ -127,18 +133,24 @@ def _materials(contrast):
     return [matrix, fftmre.Material(mu=float(contrast) * matrix.mu)]
 
 
-def solve(rve, contrast, mode, F33=0.98, increments=1, cap=900.0):
+def solve(rve, contrast, mode, F33=0.98, increments=1, cap=900.0, partial_volume=None):
     """One solve of ``rve`` (one thread): the iteration counts, times, P33 and F11, the rigid bodies'
-    info; ``mode`` "full" (rigid_particles=False), "rigid" (True) or "default"."""
+    info; ``mode`` "full" (rigid_particles=False), "rigid" (True) or "default". ``partial_volume``: a
+    rule of :meth:`fftmre.RVE.with_partial_volume` ("reuss", "voigt", ...; 4 bins, midpoint
+    fractions): the interface voxels become mixed phases of the same spheres."""
     import fftmre
     kw = {} if mode == "default" else {"rigid_particles": mode == "rigid"}
+    materials = _materials(contrast)
+    if partial_volume:
+        pv = rve.with_partial_volume(bins=4, rule=partial_volume, fraction="midpoint")
+        rve, materials = pv.rve, pv.materials(*materials)
     t0, c0 = time.perf_counter(), time.process_time()
     row = {"grid": int(np.asarray(rve.phase).shape[0]), "contrast": float(contrast), "mode": mode, "F33": F33,
-           "increments": increments}
+           "increments": increments, "partial_volume": partial_volume}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = fftmre.solve(rve, _materials(contrast), _uniaxial(F33, increments), threads=1,
+            res = fftmre.solve(rve, materials, _uniaxial(F33, increments), threads=1,
                                max_wall_time=cap, **kw)
         row["converged"] = True
     except fftmre.ConvergenceError as err:
@@ -181,9 +193,10 @@ def cmd_compare(a):
 
 def cmd_bench(a):
     rve = draw(a.grid, a.seed)
-    r = solve(rve, a.contrast, a.mode, a.F33, a.increments, cap=a.cap)
+    r = solve(rve, a.contrast, a.mode, a.F33, a.increments, cap=a.cap, partial_volume=a.partial_volume)
     r.update(seed=a.seed, census=counts(rve))
-    print(f"{a.grid}^3 seed {a.seed} {a.contrast:.3g} F33 {a.F33} in {a.increments}: {r['mode']} (rigid "
+    print(f"{a.grid}^3 seed {a.seed} {a.contrast:.3g} F33 {a.F33} in {a.increments}"
+          f"{', partial volume ' + a.partial_volume if a.partial_volume else ''}: {r['mode']} (rigid "
           f"{r['rigid']}, {r['rigid_bodies']}) converged {r['converged']}: {r['newton']} Newton, {r['krylov']} "
           f"Krylov ({r['krylov_per_newton']:.0f}/Newton), {r['wall']:.0f} s wall, {r['cpu']:.0f} s CPU, "
           f"{r['increments_done']} increments done ({r['cutbacks']} cutbacks, F33 {r['F33_reached']:.4f}), P33 {r['P33']}"
@@ -211,6 +224,7 @@ def main(argv=None):
     p.add_argument("--F33", type=float, default=0.98)
     p.add_argument("--increments", type=int, default=1)
     p.add_argument("--cap", type=float, default=900.0)
+    p.add_argument("--partial-volume", default=None, help="partial-volume rule of the interface voxels (e.g. reuss)")
     a = ap.parse_args(argv)
     if a.cmd == "compare":
         a.grids = [int(v) for v in a.grids.split(",")]
