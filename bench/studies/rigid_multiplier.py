@@ -57,17 +57,10 @@ ALPHA = 2.0
 
 
 def _problem(name, n):
-    """The rigid-body CellProblem of a case at rest, uniaxial control (lateral faces stress free)."""
-    import fftmre
-    from bench import cases
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        if name == "random20_voxel":
-            r = (3.0 * 0.2 / (4.0 * np.pi * 20)) ** (1.0 / 3.0)
-            rve = fftmre.random_spheres(n, 20, 0.2, min_gap=(1.0 / n) / r, seed=1)
-        else:
-            rve = fftmre.lattice(name[:-2], 0.2, n)
-    mats = cases._materials(CONTRAST, viscous=False)
+    """The rigid-body CellProblem of a case at rest (the cells of bench/studies/krylov_flatness.py),
+    uniaxial control (lateral faces stress free)."""
+    from bench.studies.krylov_flatness import _case
+    rve, mats, _ = _case(name, n, CONTRAST, "rest")
     pb, _ = core.build_problem(rve, mats, threads=1, rigid_particles=True)
     free = ~np.array(core.UNIAXIAL_F_GIVEN)
     pb.set_control(free, np.zeros((3, 3)))
