@@ -73,10 +73,11 @@ from .errors import SceneError
 from .loading import FREE_MARKS, LoadError, Step, validate_steps
 from .materials.material import LAWS, Material, paper_materials
 from .microstructure.contact import contact_message, first_contact
+from .microstructure.partial_volume import RESOLVED_GAP_VOXELS, VOXELISATIONS, choose_voxelisation, voxelised
 from .options import CONTROL_OPTIONS, OPTIONS, SCENE_MANAGED, OptionError, check_option
 from .run import run_scene
 
-__all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "PHASE_NAMES",
+__all__ = ["Scene", "SceneStep", "SceneError", "ActivePhysics", "load_scene", "random_realisation", "PHASE_NAMES",
            "QUASI_STATIC_FACTOR"]
 
 PHASE_NAMES = ("matrix", "particle")
@@ -104,13 +105,15 @@ QUASI_STATIC_FACTOR = 1e9
 
 # rve kind -> (required keys, optional keys with defaults)
 RVE_KINDS = {
-    "lattice": (("lattice", "volume_fraction", "n"), {"size": 1.0}),
-    "single_sphere": (("volume_fraction", "n"), {"size": 1.0}),
+    "lattice": (("lattice", "volume_fraction", "n"), {"size": 1.0, "voxelisation": "auto"}),
+    "single_sphere": (("volume_fraction", "n"), {"size": 1.0, "voxelisation": "auto"}),
     "random": (("volume_fraction", "n"),
-               {"particles": 20, "min_gap": 0.1, "seed": 0, "size": 1.0, "polydispersity": 0.0}),
+               {"particles": 20, "min_gap": 0.1, "seed": 0, "size": 1.0, "polydispersity": 0.0,
+                "voxelisation": "auto"}),
     "laminate": (("volume_fraction", "n"), {"normal": 2, "size": 1.0}),
-    "chain": (("volume_fraction", "n"), {"particles": 3, "tilt_deg": 0.0, "axis": 2, "gap": 0.1, "size": 1.0}),
-    "bcc_offset": (("volume_fraction", "n"), {"offset": [0.0, 0.0, 0.0], "size": 1.0}),
+    "chain": (("volume_fraction", "n"), {"particles": 3, "tilt_deg": 0.0, "axis": 2, "gap": 0.1, "size": 1.0,
+                                          "voxelisation": "auto"}),
+    "bcc_offset": (("volume_fraction", "n"), {"offset": [0.0, 0.0, 0.0], "size": 1.0, "voxelisation": "auto"}),
     "file": (("path",), {"dataset": "", "size": 1.0}),
 }
 LATTICES = ("sc", "bcc", "fcc")
@@ -419,6 +422,8 @@ class Scene:
             self.ensemble = dict(self.ensemble)
         self._rve_cache = None
         self._checker = None
+        self._partial_volume = None    # the PartialVolume of a partial-volume voxelisation
+        self.voxelisation = None       # (decided voxelisation, why), set when the RVE is built
 
     # ---- construction from files ------------------------------------------------------------
 
@@ -487,12 +492,13 @@ class Scene:
         rve = self._build_rve(chk)
         chk.check()
         ids = np.unique(rve.phase)
-        if ids.max() >= len(self.materials):
+        n_mats = len(self.phase_materials())
+        if ids.max() >= n_mats:
             chk.add(("rve",), f"the phase map uses ids {ids.tolist()} but the scene defines "
                               f"{len(self.materials)} materials ({', '.join(PHASE_NAMES)})")
             chk.check()
         n_used = max(int(ids.max()) + 1, len(PHASE_NAMES))
-        if len(self.materials) > n_used:  # as solve checks: a material no phase id selects
+        if n_mats > n_used:  # as solve checks: a material no phase id selects
             chk.add(("materials",), f"{len(self.materials)} materials for a phase map with ids {ids.tolist()}: "
                                     f"materials[{n_used}:] match no phase and would never be used; give one "
                                     "material per phase id (0 = matrix, 1 = particle)")
@@ -602,8 +608,38 @@ class Scene:
         except (ValueError, RuntimeError, OSError, KeyError) as exc:
             chk.add(("rve", _rve_error_key(self.rve, exc)), str(exc).strip("'\""))
             return None
+        if "voxelisation" in self.rve and len(self.materials) >= 2:
+            try:
+                self.voxelisation = choose_voxelisation(rve, self.materials[0], self.materials[1],
+                                                        self.rve["voxelisation"], gap_bound=self._gap_bound(rve))
+            except ValueError as exc:
+                chk.add(("rve", "voxelisation"), str(exc))
+                return None
+            rve, self._partial_volume = voxelised(rve, self.voxelisation[0])
+            if self._partial_volume is not None:
+                # the solver's particles are the fully covered voxels: the centre-sampled map's
+                # warning of gaps under a voxel no longer applies to them
+                self.build_warnings = [w for w in self.build_warnings if "less than one voxel apart" not in w]
         self._rve_cache = rve
         return rve
+
+    def _gap_bound(self, rve):
+        """A random rve's guaranteed surface gap ``min_gap * r`` (m): every realisation of an ensemble
+        then gets the same voxelisation, whatever its own closest pair."""
+        if self.rve.get("kind") != "random" or len(rve.radii) == 0:
+            return None
+        return float(self.rve["min_gap"]) * float(np.min(rve.radii))
+
+    def phase_materials(self, every_bin=False):
+        """The material of every phase id of the built RVE: the scene's materials, plus the interface
+        bins of a partial-volume voxelisation (ids 2 and up, mixed from matrix and particle). Bins
+        above the largest id of the built map are left out (solve refuses materials no voxel uses)
+        unless ``every_bin`` (an ensemble's list, the same for every realisation)."""
+        rve = self.build_rve()
+        if self._partial_volume is None:
+            return list(self.materials)
+        mats = self._partial_volume.materials(self.materials[0], self.materials[1])
+        return mats if every_bin else mats[:int(rve.phase.max()) + 1]
 
     def _realisation_spec(self, seed=None):
         """The rve spec of one realisation: an ensemble's rve with ``seed`` (default: its first)."""
@@ -627,20 +663,20 @@ class Scene:
 
     def realisation_generator(self):
         """The picklable generator ``generator(seed=s) -> RVE`` of an ensemble's random rve: a
-        partial of :func:`fftmre.random_spheres` with the rve's n, particles, volume_fraction,
-        min_gap, size (m) and polydispersity; what :func:`fftmre.ensemble` calls on the workers."""
+        partial of :func:`random_realisation` with the rve's n, particles, volume_fraction, min_gap,
+        size (m), polydispersity and the voxelisation decided for the ensemble (the same for every
+        realisation); what :func:`fftmre.ensemble` calls on the workers."""
         import functools
-
-        from .microstructure import random_spheres
 
         if self.ensemble is None:
             raise SceneError([("ensemble", None, "this scene has no [ensemble] table")], self.path)
-        self.build_rve()  # checks the spec
+        self.build_rve()  # checks the spec and decides the voxelisation of every realisation
         spec = self.rve
         n = tuple(spec["n"]) if isinstance(spec["n"], list) else spec["n"]
-        return functools.partial(random_spheres, n, int(spec["particles"]), float(spec["volume_fraction"]),
+        return functools.partial(random_realisation, n, int(spec["particles"]), float(spec["volume_fraction"]),
                                  min_gap=float(spec["min_gap"]), size=float(spec["size"]),
-                                 polydispersity=float(spec["polydispersity"]))
+                                 polydispersity=float(spec["polydispersity"]),
+                                 voxelisation=self.voxelisation[0] if self.voxelisation else "centre")
 
     def run_ensemble(self, out=None, *, executor=None, workers=None, threads_per_worker=None, retry_failed=False,
                      on_result=None, echo=print, **options):
@@ -676,7 +712,8 @@ class Scene:
             for w in getattr(self, "build_warnings", []):
                 echo(f"  warning: {w}")
             echo(physics.report())
-        result = run_ensemble(self.realisation_generator(), self.solver_materials(physics), self.solver_steps(physics),
+        result = run_ensemble(self.realisation_generator(), self.solver_materials(physics, every_bin=True),
+                              self.solver_steps(physics),
                               seeds=self.ensemble_seeds, executor=executor, out=out,
                               solve_options=self.solve_options(**options), threads_per_worker=threads_per_worker,
                               workers=workers, retry_failed=retry_failed, on_result=on_result)
@@ -693,7 +730,7 @@ class Scene:
 
     def phase_names(self):
         return [m.name or (PHASE_NAMES[i] if i < len(PHASE_NAMES) else f"phase {i}")
-                for i, m in enumerate(self.materials)]
+                for i, m in enumerate(self.phase_materials())]
 
     def active_physics(self):
         """Decide which effects this scene needs; returns :class:`ActivePhysics`.
@@ -707,7 +744,7 @@ class Scene:
         rve = self.build_rve()
         present = [int(i) for i in np.unique(rve.phase)]
         names = self.phase_names()
-        mats = self.materials
+        mats = self.phase_materials()
         fields = [s.magnetic for s in self.steps if s.magnetic is not None]
         applied = [f for f in fields if np.any(np.asarray(f[1], float) != 0.0)]
         magnetizable = tuple(names[i] for i in present if mats[i].magnetizable)
@@ -767,9 +804,10 @@ class Scene:
         names = self.phase_names()
         physics = physics or self.active_physics()
         rows = ["  materials:"]
+        mats = self.phase_materials()
         width = max(len(names[i]) for i in fr)
         for i in fr:
-            m = self.materials[i]
+            m = mats[i]
             tag = "  (default)" if i in getattr(self, "default_phases", []) else ""
             off = []
             if m.viscous and not physics.viscous:
@@ -779,20 +817,21 @@ class Scene:
             rows.append(f"    {names[i]:<{width}}  phase {i}, {fr[i]:.3f} of the cell: {_describe_material(m)}"
                         + (f" ({'; '.join(off)})" if off else "") + tag)
         if 0 in fr and len(fr) > 1:
-            mu0 = self.materials[0].mu
+            mu0 = mats[0].mu
             rows.append("    contrast (shear modulus over the matrix's): "
-                        + ", ".join(f"{names[i]} {self.materials[i].mu / mu0:.4g}" for i in fr if i != 0))
+                        + ", ".join(f"{names[i]} {mats[i].mu / mu0:.4g}" for i in fr if i != 0))
         for label, test in (("incompressible", lambda m: m.incompressible), ("viscous", lambda m: m.viscous),
                             ("magnetizable", lambda m: m.magnetizable)):
-            which = [names[i] for i in fr if test(self.materials[i])]
+            which = [names[i] for i in fr if test(mats[i])]
             rows.append(f"    {label + ':':<16}{', '.join(which) if which else 'none'}")
         return "\n".join(rows)
 
-    def solver_materials(self, physics=None):
-        """Materials as passed to solve: effects the scene does not need switched off."""
+    def solver_materials(self, physics=None, every_bin=False):
+        """Materials as passed to solve: effects the scene does not need switched off (``every_bin``:
+        see :meth:`phase_materials`)."""
         physics = physics or self.active_physics()
         out = []
-        for m in self.materials:
+        for m in self.phase_materials(every_bin):
             changes = {}
             if not physics.viscous and m.mu_v > 0:
                 changes["mu_v"] = 0.0
@@ -923,6 +962,8 @@ class Scene:
                 "chain": f"chain of {spec.get('particles')} spheres, tilt {spec.get('tilt_deg')} deg"}.get(kind, kind)
         lines = [f"scene: {self.name or '(unnamed)'}" + (f" ({self.path})" if self.path else ""),
                  f"  rve: {what}, {'x'.join(map(str, rve.shape))} voxels, volume fractions: {phases}"]
+        if self.voxelisation is not None:
+            lines.append(f"  voxels: {self.voxelisation[1]}")
         if self.ensemble is not None:
             seeds = self.ensemble_seeds
             shown = ", ".join(map(str, seeds[:3])) + (", ..." if len(seeds) > 3 else "")
@@ -1259,6 +1300,10 @@ def _check_rve(spec, chk, ensemble=False):
         elif k in ("path", "dataset"):
             if not isinstance(v, str):
                 chk.add(p, f"must be a string, got {v!r}")
+        elif k == "voxelisation":
+            if v not in VOXELISATIONS:
+                chk.add(p, f"unknown voxelisation {v!r}; use one of {', '.join(VOXELISATIONS)} (auto: partial-volume "
+                           f"voxels where two particle surfaces are under {RESOLVED_GAP_VOXELS:g} voxels apart)")
     return out
 
 
@@ -1271,6 +1316,21 @@ def _rve_error_key(spec, exc):
         if key in spec and any(w in msg for w in words):
             return key
     return "kind"
+
+
+def random_realisation(n, particles, volume_fraction, *, seed, min_gap=0.1, size=1.0, polydispersity=0.0,
+                       voxelisation="centre"):
+    """One realisation of an ensemble scene's random rve: :func:`fftmre.random_spheres` drawn from
+    ``seed``, voxelised as decided for the whole ensemble (``"centre"`` or ``"partial_volume"``,
+    :func:`fftmre.microstructure.voxelised`). Module level, so that workers can unpickle it."""
+    from .microstructure import UnresolvedGapWarning, random_spheres
+
+    with warnings.catch_warnings():
+        if voxelisation == "partial_volume":  # its gaps are not welded: the warning does not apply
+            warnings.simplefilter("ignore", UnresolvedGapWarning)
+        rve = random_spheres(n, particles, volume_fraction, min_gap=min_gap, seed=seed, size=size,
+                             polydispersity=polydispersity)
+    return voxelised(rve, voxelisation)[0]
 
 
 def _make_rve(spec, scene_path=None):

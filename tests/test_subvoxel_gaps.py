@@ -155,11 +155,19 @@ def test_the_random_draw_has_sub_voxel_gaps(random_rve):
     assert 0.35 < _closest_gap_voxels(random_rve) < 0.5
 
 
-def test_random_rve_with_sub_voxel_gaps_converges_at_8e7_with_defaults(random_rve):
-    step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.98]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])
+RANDOM_STEP = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.98]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]])
+
+
+@pytest.fixture(scope="module")
+def centre_sampled(random_rve):
+    """The draw solved as voxelised by random_spheres (centre sampling), with solve's defaults."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fftmre.solve(random_rve, [MATRIX, Material(mu=CONTRAST * MATRIX.mu)], step, threads=1)
+        return fftmre.solve(random_rve, [MATRIX, Material(mu=CONTRAST * MATRIX.mu)], RANDOM_STEP, threads=1)
+
+
+def test_random_rve_with_sub_voxel_gaps_converges_at_8e7_with_defaults(centre_sampled):
+    res = centre_sampled
     assert res.converged and res.info["rigid_particles"]
     bodies = res.info["rigid_bodies"]
     assert bodies["joined"] > 0 and bodies["dropped_pressures"] > 0  # the sub-voxel gaps were met
@@ -170,3 +178,25 @@ def test_random_rve_with_sub_voxel_gaps_converges_at_8e7_with_defaults(random_rv
     assert abs(P[0, 0]) < 1e-5 * MATRIX.mu and abs(P[1, 1]) < 1e-5 * MATRIX.mu
     matrix_only = MATRIX.mu * (0.98 - 0.98 ** -2)
     assert P[2, 2] / matrix_only > 1.5
+
+
+def test_a_scene_of_the_draw_gets_partial_volume_voxels_and_converges_softer_than_the_welded_bodies(centre_sampled):
+    """A scene's default voxelisation of sub-voxel gaps is partial volume (Reuss bins, no body
+    welded to another across a gap): it converges at 8e7 with defaults and is softer than the
+    centre-sampled map, whose joined bodies are stiff clusters the continuum does not have
+    (bench/studies/SUBVOXEL_GAPS.md: 57 % too stiff at 32^3 against 2.4 % partial volume)."""
+    from fftmre.scene import Scene
+
+    scene = Scene(rve={"kind": "random", "volume_fraction": 0.2, "n": RANDOM_N, "particles": 20,
+                       "min_gap": 0.186, "seed": 3},
+                  materials=_mats(), steps=[RANDOM_STEP], solver={"threads": 1}).validate()
+    assert scene.voxelisation[0] == "partial_volume"
+    ids = np.unique(scene.build_rve().phase)
+    assert ids.min() == 0 and ids.max() > 1
+    res = scene.run(echo=None)
+    assert res.converged
+    assert res.residual[-1] <= 1e-8 * (1 + 1e-9) and res.max_J_error[-1] <= 1e-6 * (1 + 1e-9)
+    P = res.P[-1]
+    assert abs(P[0, 0]) < 1e-5 * MATRIX.mu and abs(P[1, 1]) < 1e-5 * MATRIX.mu
+    matrix_only = MATRIX.mu * (0.98 - 0.98 ** -2)
+    assert 1.5 < P[2, 2] / matrix_only < centre_sampled.P[-1][2, 2] / matrix_only

@@ -9,19 +9,25 @@ h2, (k + .5) h3)`` with ``h = size / shape``; all cells are periodic.
 from .chains import bcc_offset, particle_chain
 from .contact import ContactWarning, first_contact
 from .lattices import laminate, lattice, single_sphere
-from .partial_volume import MIXING_RULES, PartialVolume, mix_modulus, partial_volume
+from .partial_volume import (AUTO_PARTIAL_VOLUME, MIXING_RULES, RESOLVED_GAP_VOXELS, VOXELISATIONS, PartialVolume,
+                             choose_voxelisation, closest_gap_voxels, mix_modulus, partial_volume, voxelised)
 from .random import random_spheres
 from .rve import RVE, UnresolvedGapWarning, VoxelFractionWarning, rotation90_matrix
 from .voxelize import sphere_volume_fractions, voxelize_spheres
 
 __all__ = [
+    "AUTO_PARTIAL_VOLUME",
     "ContactWarning",
     "MIXING_RULES",
     "PartialVolume",
+    "RESOLVED_GAP_VOXELS",
     "RVE",
+    "VOXELISATIONS",
     "VoxelFractionWarning",
     "UnresolvedGapWarning",
     "bcc_offset",
+    "choose_voxelisation",
+    "closest_gap_voxels",
     "first_contact",
     "laminate",
     "lattice",
@@ -32,5 +38,6 @@ __all__ = [
     "rotation90_matrix",
     "single_sphere",
     "sphere_volume_fractions",
+    "voxelised",
     "voxelize_spheres",
 ]

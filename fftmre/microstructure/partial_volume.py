@@ -64,7 +64,8 @@ from .voxelize import _MAX_PHASE_ID, sphere_volume_fractions
 if TYPE_CHECKING:  # for the annotations only: rve.py imports this module
     from .rve import RVE
 
-__all__ = ["PartialVolume", "partial_volume", "mix_modulus", "MIXING_RULES"]
+__all__ = ["PartialVolume", "partial_volume", "mix_modulus", "MIXING_RULES", "VOXELISATIONS", "AUTO_PARTIAL_VOLUME",
+           "RESOLVED_GAP_VOXELS", "choose_voxelisation", "closest_gap_voxels", "voxelised"]
 
 MIXING_RULES = ("voigt", "reuss", "geometric")
 _FRACTIONS = ("mean", "midpoint")
@@ -243,3 +244,88 @@ def partial_volume(rve: RVE, bins: int = 4, rule: str = "geometric", subvoxel: i
     return PartialVolume(rve=out_rve, fractions=frac, bins=bins, rule=rule, bin_edges=edges,
                          phase_fraction=rep, counts=counts,
                          info=dict(exact_particle_volume=exact, subvoxel=int(subvoxel), fraction=fraction))
+
+
+# ------------------------------------------------------------------- the default of a scene
+
+#: ways to voxelise a sphere RVE: decided from the geometry, centre-sampled, or partial volume
+VOXELISATIONS = ("auto", "centre", "partial_volume")
+#: the partial-volume voxelisation ``"auto"`` chooses: Reuss bins are matrix-like unless almost all
+#: particle, so no two bodies weld across a sub-voxel gap; midpoint fractions give every
+#: realisation of an ensemble the same materials (bench/studies/SUBVOXEL_GAPS.md, section 5)
+AUTO_PARTIAL_VOLUME = dict(bins=4, rule="reuss", fraction="midpoint", subvoxel=4)
+#: ``"auto"`` keeps centre sampling only where every surface gap is at least this many voxels
+#: (the resolution at which the centre-sampled answer is within a few per cent of the
+#: partial-volume one on the paper's random RVE, SUBVOXEL_GAPS.md)
+RESOLVED_GAP_VOXELS = 2.0
+
+
+def closest_gap_voxels(rve) -> float | None:
+    """Smallest surface gap between two spheres of ``rve`` (periodic images included), in voxels
+    of its coarsest direction; None without at least two spheres (or one and its images)."""
+    from .contact import closest_gap
+
+    if len(getattr(rve, "radii", ())) == 0:
+        return None
+    gap = closest_gap(rve.centres, rve.radii, rve.size, np.eye(3))
+    if gap is None:
+        return None
+    return float(gap) / float(np.max(rve.voxel_size))
+
+
+def mixable(matrix, particle) -> str:
+    """Why ``matrix`` and ``particle`` cannot be mixed in partial-volume voxels ("" if they can)."""
+    for what, m in (("matrix", matrix), ("particle", particle)):
+        if not isinstance(m, Material) or m.law != "neohooke":
+            return f"the {what} is not a neo-Hookean fftmre.Material"
+    if matrix.incompressible != particle.incompressible:
+        return "one phase is incompressible and the other is not"
+    return ""
+
+
+def choose_voxelisation(rve, matrix, particle, voxelisation: str = "auto",
+                        gap_bound: float | None = None) -> tuple[str, str]:
+    """The voxelisation a sphere RVE gets, and why: ``("centre" | "partial_volume", reason)``.
+
+    ``"auto"`` chooses partial volume (:data:`AUTO_PARTIAL_VOLUME`) when two particle surfaces
+    come closer than :data:`RESOLVED_GAP_VOXELS` voxels and the two materials can be mixed, else
+    centre sampling. ``gap_bound`` (m), when given, is a guaranteed lower bound of the gap used in
+    place of the drawn one (a random ensemble's ``min_gap * r``, so that every realisation gets
+    the same voxelisation). ``"partial_volume"`` raises ``ValueError`` where it cannot apply.
+    """
+    if voxelisation not in VOXELISATIONS:
+        raise ValueError(f"unknown voxelisation {voxelisation!r}; use one of {', '.join(VOXELISATIONS)}")
+    if voxelisation == "centre":
+        return "centre", "centre-sampled voxels (asked for)"
+    spheres = len(getattr(rve, "radii", ())) > 0
+    why_not = "" if spheres else "the RVE has no spheres"
+    why_not = why_not or mixable(matrix, particle)
+    if voxelisation == "partial_volume":
+        if why_not:
+            raise ValueError(f"partial-volume voxels cannot be used here: {why_not}")
+        return "partial_volume", "partial-volume voxels (asked for)"
+    if why_not:
+        return "centre", f"centre-sampled voxels ({why_not})"
+    gap = closest_gap_voxels(rve)
+    if gap_bound is not None:
+        bound = float(gap_bound) / float(np.max(rve.voxel_size))
+        gap = bound if gap is None else min(gap, bound)
+    if gap is None or gap >= RESOLVED_GAP_VOXELS:
+        return "centre", ("centre-sampled voxels (a single sphere)" if gap is None else
+                          f"centre-sampled voxels (closest surfaces {gap:.2f} voxels apart, resolved)")
+    p = AUTO_PARTIAL_VOLUME
+    return "partial_volume", (f"partial-volume voxels, {p['bins']} {p['rule'].capitalize()} bins (closest "
+                              f"surfaces {gap:.2f} voxel apart, under the {RESOLVED_GAP_VOXELS:g} voxels "
+                              "centre sampling resolves)")
+
+
+def voxelised(rve, voxelisation: str):
+    """``rve`` as the solver gets it under a decided voxelisation (``"centre"``: itself;
+    ``"partial_volume"``: :func:`partial_volume` with :data:`AUTO_PARTIAL_VOLUME`). Returns
+    ``(rve, PartialVolume or None)``."""
+    if voxelisation == "centre":
+        return rve, None
+    if voxelisation != "partial_volume":
+        raise ValueError(f"voxelisation must be decided ('centre' or 'partial_volume'), got {voxelisation!r}")
+    pv = partial_volume(rve, **AUTO_PARTIAL_VOLUME)
+    return pv.rve, pv

@@ -318,7 +318,8 @@ def _check_gaps(rve, min_gap):
             "the matrix between them, which then behaves as one stiff cluster"
             + (f"; a grid of n >= {need} resolves the minimum gap min_gap * r = {min_gap:g} r by one voxel"
                if need else "")
-            + ", or raise min_gap",
+            + ", or raise min_gap, or solve rve.with_partial_volume(rule=\"reuss\", fraction=\"midpoint\") "
+              "(partial-volume interface voxels, what a scene file uses for such gaps by default)",
             UnresolvedGapWarning,
             stacklevel=3,
         )
