@@ -207,9 +207,13 @@ _ENSEMBLE_QUANTITIES = (("F11", "F", (0, 0), ""), ("F22", "F", (1, 1), ""), ("F3
 
 def ensemble_statistics(res, increment=-1, prescribed=()):
     """Per-quantity statistics over the converged realisations of an EnsembleResult at one increment:
-    [{"quantity", "unit", "mean", "std", "cv", "ci95": [low, high]}], for the components of F, P_mech
+    [{"quantity", "unit", "mean", "std", "cv", "ci95": [low, high], "realisations_1pct"}] (the last:
+    realisations for a 95 % CI within +-1 % of the mean, :func:`fftmre.ensemble.realisations_for`,
+    None where cv is undefined), for the components of F, P_mech
     (P if absent), m and b that are non-zero somewhere, except the labels in ``prescribed`` (e.g.
     "F33": the load's own targets). SI units (Pa, A/m, T)."""
+    from .ensemble import realisations_for
+
     rows = []
     for label, name, idx, unit in _ENSEMBLE_QUANTITIES:
         if label in prescribed:
@@ -224,8 +228,10 @@ def ensemble_statistics(res, increment=-1, prescribed=()):
         at = (increment,) + idx
         mean, std = float(res.mean[name][at]), float(res.std[name][at])
         low, high = (float(x) for x in res.ci95[name][(slice(None),) + at])
-        rows.append({"quantity": label, "unit": unit, "mean": mean, "std": std,
-                     "cv": std / abs(mean) if mean != 0 else math.nan, "ci95": [low, high]})
+        cv = std / abs(mean) if mean != 0 else math.nan
+        k1 = realisations_for(cv) if math.isfinite(cv) else math.nan
+        rows.append({"quantity": label, "unit": unit, "mean": mean, "std": std, "cv": cv, "ci95": [low, high],
+                     "realisations_1pct": k1 if isinstance(k1, int) else None})
     return rows
 
 
@@ -249,11 +255,14 @@ def _print_ensemble_statistics(res, indent="  ", prescribed=()):
     print(f"{indent}statistics over {good} converged realisation(s) at the last increment ({n_inc}, t = {t:.4g} s):")
     if prescribed:
         print(f"{indent}  (the load prescribes {', '.join(sorted(p for p in prescribed if p[1] <= p[2]))})")
-    print(f"{indent}  {'':<4} {'mean':>12} {'std':>11} {'cv':>9}   95 % CI of the mean")
+    print(f"{indent}  {'':<4} {'mean':>12} {'std':>11} {'cv':>9} {'K(1 %)':>8}   95 % CI of the mean")
     for r in ensemble_statistics(res, prescribed=prescribed):
         unit = f" {r['unit']}" if r["unit"] else ""
-        print(f"{indent}  {r['quantity']:<4} {r['mean']:>12.6g} {r['std']:>11.4g} {r['cv']:>9.3g}   "
+        k1 = r["realisations_1pct"]
+        k1 = f"{k1:>8d}" if isinstance(k1, int) else f"{'-':>8}"
+        print(f"{indent}  {r['quantity']:<4} {r['mean']:>12.6g} {r['std']:>11.4g} {r['cv']:>9.3g} {k1}   "
               f"[{r['ci95'][0]:.6g}, {r['ci95'][1]:.6g}]{unit}")
+    print(f"{indent}  (K(1 %): realisations for a 95 % CI of the mean within +-1 % of it, from this cv)")
     if res.representative_seed is not None:
         print(f"{indent}representative realisation (closest to the mean P33 history): seed {res.representative_seed}")
 

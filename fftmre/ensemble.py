@@ -56,7 +56,7 @@ from ._version import __version__
 from .options import CONTROL_OPTIONS, validate_options
 from .output import FORMATS, canonical_format
 
-__all__ = ["ensemble", "EnsembleResult", "Realisation", "default_seeds", "statistics",
+__all__ = ["ensemble", "EnsembleResult", "Realisation", "default_seeds", "statistics", "realisations_for",
            "CONVERGED", "FAILED", "CRASHED"]
 
 logger = logging.getLogger("fftmre")
@@ -203,7 +203,7 @@ def _realise(payload, index, seed, threads):
     """
     from .solver import ConvergenceError, solve  # late: keeps this module importable without numba
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rec = Realisation(seed=int(seed), index=int(index))
     rec.run = {"host": socket.gethostname(), "pid": os.getpid(), "threads": int(threads),
                "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS", "")}
@@ -230,13 +230,21 @@ def _realise(payload, index, seed, threads):
             if key in info:
                 rec.run[key] = float(info[key])
     rec.run["wall_time"] = time.perf_counter() - t0
+    # CPU seconds of this worker process on this realisation (a worker runs one at a time)
+    rec.run["cpu_time"] = time.process_time() - c0
     return rec
 
 
 def _describe_rve(rec, rve):
     phase = np.asarray(getattr(rve, "phase", rve))
-    rec.volume_fraction = float(np.count_nonzero(phase) / phase.size) if phase.size else math.nan
     info = getattr(rve, "info", {}) or {}
+    rec.volume_fraction = float(np.count_nonzero(phase) / phase.size) if phase.size else math.nan
+    pv = info.get("partial_volume")
+    if pv and phase.size:  # interface bins count with their bin's mid fraction, not as whole particles
+        bins = int(pv["bins"])
+        weight = np.concatenate([[0.0, 1.0], (np.arange(bins) + 0.5) / bins])
+        counts = np.bincount(phase.ravel().astype(np.intp), minlength=bins + 2)[:bins + 2]
+        rec.volume_fraction = float(counts @ weight / phase.size)
     rec.requested_volume_fraction = float(info.get("requested_volume_fraction", math.nan))
     rec.centres = np.asarray(getattr(rve, "centres", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
     rec.radii = np.asarray(getattr(rve, "radii", np.zeros(0)), dtype=float).reshape(-1)
@@ -281,6 +289,43 @@ def statistics(stack, confidence=0.95):
         std = x.std(axis=0, ddof=1)
         half = student_t.ppf(0.5 + 0.5 * confidence, k - 1) * std / math.sqrt(k)
     return mean, std, np.stack([mean - half, mean + half])
+
+
+def realisations_for(cv, rel_halfwidth=0.01, confidence=0.95, max_realisations=10 ** 7):
+    """Realisations needed for a confidence interval of the mean within +- ``rel_halfwidth`` of it.
+
+    The smallest K >= 2 with ``t_{(1+confidence)/2, K-1} cv / sqrt(K) <= rel_halfwidth``, for a
+    coefficient of variation ``cv`` (std over |mean|) of one realisation, as estimated from an
+    ensemble (the interval of :func:`statistics`). NaN for a NaN cv; 2 for cv = 0.
+    """
+    from scipy.stats import t as student_t
+
+    cv = abs(float(cv))
+    if math.isnan(cv):
+        return math.nan
+    if rel_halfwidth <= 0:
+        raise ValueError(f"rel_halfwidth must be > 0, got {rel_halfwidth}")
+    q = 0.5 + 0.5 * confidence
+
+    def ok(k):
+        return student_t.ppf(q, k - 1) * cv / math.sqrt(k) <= rel_halfwidth
+
+    # the normal-quantile estimate is a lower bound (t > z); search up from it, then bisect
+    z = student_t.ppf(q, 10 ** 9)
+    lo = max(2, int((z * cv / rel_halfwidth) ** 2))
+    if ok(lo):
+        while lo > 2 and ok(lo - 1):
+            lo -= 1
+        return lo
+    hi = lo * 2
+    while not ok(hi):
+        hi *= 2
+        if hi > max_realisations:
+            return math.inf
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return hi
 
 
 def _parse_quantity(quantity):

@@ -239,10 +239,12 @@ def slice_map(field, *, axis=1, index=None, component=None, size=(1.0, 1.0, 1.0)
     return fig
 
 
-def ensemble_band(x, samples, *, label="mean", band="std", ax=None, xlabel="", ylabel="", scale=1.0):
+def ensemble_band(x, samples, *, label="mean", band="std", ax=None, xlabel="", ylabel="", scale=1.0,
+                  every=False):
     """Mean over realisations with a scatter band.
 
-    samples : (n_realisations, n_points); band : "std" (mean +- one standard deviation) or "minmax".
+    samples : (n_realisations, n_points); band : "std" (mean +- one standard deviation) or "minmax";
+    every : also draw every realisation, thin and faint, behind the band.
     """
     x = np.asarray(x, float)
     s = np.asarray(samples, float) * scale
@@ -257,7 +259,11 @@ def ensemble_band(x, samples, *, label="mean", band="std", ax=None, xlabel="", y
     else:
         raise ValueError(f"band must be 'std' or 'minmax', got {band!r}")
     fig, ax = _ax(ax)
-    line, = ax.plot(x, mean, lw=1.6, label=f"{label} ({s.shape[0]} realisations)")
+    if every:
+        for i, row in enumerate(s):
+            ax.plot(x, row, lw=0.6, color="0.55", alpha=0.45, zorder=1,
+                    label="each realisation" if i == 0 else None)
+    line, = ax.plot(x, mean, lw=1.6, zorder=3, label=f"{label} ({s.shape[0]} realisations)")
     ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, lw=0, label=what)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)

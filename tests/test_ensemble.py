@@ -6,6 +6,7 @@ Problems are tiny on purpose (8^3 voxels, 3 particles, contrast 10, Fourier disc
 import functools
 import math
 import os
+import warnings
 
 import h5py
 import numpy as np
@@ -363,3 +364,32 @@ def test_real_contrast_ensemble_is_bit_identical_on_the_pool_and_on_dask(dask_cl
     assert {r.run["pid"] for r in on_dask.realisations} <= worker_pids
     assert not {r.run["pid"] for r in local.realisations} & worker_pids
     assert_same_contents(tmp_path / "pool.h5", tmp_path / "dask.h5")
+
+
+@pytest.mark.parametrize("cv", [0.0, 0.004, 0.01, 0.05, 0.12])
+def test_realisations_for_a_one_percent_interval_is_the_smallest_count_that_reaches_it(cv):
+    from fftmre.ensemble import realisations_for
+
+    k = realisations_for(cv, rel_halfwidth=0.01)
+    half = lambda n: student_t.ppf(0.975, n - 1) * cv / math.sqrt(n)  # noqa: E731
+    assert k >= 2 and half(k) <= 0.01
+    if k > 2:
+        assert half(k - 1) > 0.01
+    # more scatter or a tighter interval never needs fewer realisations
+    assert realisations_for(2 * cv) >= k and realisations_for(cv, rel_halfwidth=0.005) >= k
+    assert math.isnan(realisations_for(math.nan))
+
+
+def test_a_partial_volume_realisation_counts_its_interface_bins_by_their_fraction():
+    from fftmre.ensemble import _describe_rve
+    from fftmre.microstructure import AUTO_PARTIAL_VOLUME, partial_volume
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rve = fftmre.random_spheres(16, 6, 0.15, min_gap=0.2, seed=3)
+    pv = partial_volume(rve, **AUTO_PARTIAL_VOLUME)
+    rec = Realisation(seed=3, index=0)
+    _describe_rve(rec, pv.rve)
+    assert rec.volume_fraction == pytest.approx(pv.volume_fraction, rel=1e-12)
+    assert rec.volume_fraction == pytest.approx(0.15, rel=0.05)  # the continuum fraction, to the bin rounding
+    assert np.count_nonzero(pv.rve.phase) / pv.rve.phase.size > rec.volume_fraction + 0.05

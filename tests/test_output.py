@@ -178,6 +178,11 @@ def test_plot_file_and_plot_functions(run, tmp_path):
     fig = plots.ensemble_band(t, np.sin(t)[None] + np.random.default_rng(1).normal(0, 0.05, (5, t.size)),
                               xlabel="t", ylabel="P")
     plots.save(fig, tmp_path / "band.png")
+    samples = np.sin(t)[None] + np.random.default_rng(1).normal(0, 0.05, (5, t.size))
+    every = plots.ensemble_band(t, samples, every=True)
+    faint = [ln for ln in every.axes[0].lines if ln.get_alpha() is not None and ln.get_alpha() < 1]
+    assert len(faint) == 5 and np.array_equal(faint[2].get_ydata(), samples[2])  # each realisation behind
+    np.testing.assert_allclose(every.axes[0].lines[-1].get_ydata(), samples.mean(axis=0))
     m = np.stack([np.zeros_like(t), np.zeros_like(t), 1 + 0.1 * np.sin(4 * t)], axis=1)
     plots.magnetization(t, m, steps=[{"t_start": 0, "t_end": 0.5, "label": "ramp"},
                                      {"t_start": 0.5, "t_end": 2, "label": "shear"}])
