@@ -17,7 +17,7 @@ from .materials.material import paper_materials
 from .scene import Scene, SceneStep, graded_growth
 
 __all__ = ["uniaxial_compression", "compression_relaxation", "magnetostriction", "magnetic_relaxation",
-           "cyclic_shear", "chain_alignment", "random_ensemble", "all_scenes", "uniaxial_F", "stress_free", "fixed_F", "simple_shear",
+           "cyclic_shear", "chain_alignment", "random_ensemble", "random_magnetostriction_ensemble", "all_scenes", "uniaxial_F", "stress_free", "fixed_F", "simple_shear",
            "hold"]
 
 X = "x"
@@ -263,21 +263,11 @@ def random_ensemble(strain=0.2, rate=0.1, *, realisations=None, particles=None, 
     and ``fftmre info`` prints the mean, std, cv and 95 % CI per quantity.
     ``full=True``: the paper's study, 16 realisations of 20 spheres, c = 0.2, minimum surface gap
     0.1 r, 32^3 voxels, 40 increments. Default: 4 realisations of 4 spheres at 12^3 with a gap of
-    0.4 r (1.1 voxel: a gap the grid resolves), 5 increments, a minute on one core.
+    0.4 r (1.1 voxel), 5 increments, a minute on one core.
     """
-    k = realisations or (16 if full else 4)
-    particles = particles or (20 if full else 4)
-    gap = min_gap if min_gap is not None else (0.1 if full else 0.4)
-    nn = n or (32 if full else 12)
+    k, particles, gap, nn, note = _ensemble_geometry(realisations, particles, volume_fraction, min_gap, n, full)
     F, P = uniaxial_F(1.0 - strain)
     inc = increments or (40 if full else 5)
-    if full:
-        note = (f"Paper scale: {k} realisations of {particles} spheres, c = {volume_fraction:g}, gap >= {gap:g} r, "
-                f"{nn}^3 voxels, particle modulus of Table 1 (contrast ~8e7); gaps below a voxel are not "
-                f"resolved at this grid (random_spheres warns).")
-    else:
-        note = (f"Small default: {k} realisations of {particles} spheres at {nn}^3, gap >= {gap:g} r, particle "
-                f"modulus of Table 1 (real contrast, rigid particles); full=True: the paper's study.")
     return Scene(
         name=_name("random_ensemble", full),
         description=(f"Monte-Carlo ensemble: {k} random RVEs under uniaxial compression by {strain:g} at {rate:g} 1/s "
@@ -289,11 +279,56 @@ def random_ensemble(strain=0.2, rate=0.1, *, realisations=None, particles=None, 
         ensemble={"realisations": k, "base_seed": base_seed})
 
 
+def random_magnetostriction_ensemble(b=15e-3, ramp_time=0.15, hold_factor=100.0, *, realisations=None,
+                                     particles=None, volume_fraction=0.2, min_gap=None, n=None, base_seed=0,
+                                     full=False):
+    """The Monte-Carlo study of random RVEs under the paper's stress-free magnetostriction (eq. 35,
+    figures 8-9): b3 ramped to ``b`` (T) in ``ramp_time`` s, then held ``hold_factor`` x as long.
+
+    Same realisations as :func:`random_ensemble` (same seeds and geometry); the paper's claim to
+    check is a scatter under 10 % of the magnetization. ``full=True``: 16 realisations of 20
+    spheres, c = 0.2, gap 0.1 r, 32^3, 20 ramp and 40 hold increments.
+    """
+    k, particles, gap, nn, note = _ensemble_geometry(realisations, particles, volume_fraction, min_gap, n, full)
+    F, P = stress_free()
+    hold_step = hold(hold_factor * ramp_time, ramp_time / (10 if full else 5), 40 if full else 5, F=F, P=P,
+                     b=[0.0, 0.0, b])
+    return Scene(
+        name=_name("random_magnetostriction_ensemble", full),
+        description=(f"Monte-Carlo ensemble: {k} random RVEs, stress free, b3 ramped to {b * 1e3:g} mT in "
+                     f"{ramp_time:g} s and held {hold_factor:g} x as long (reference study eq. 35, figs. 8-9, "
+                     f"random microstructures). Check: the spread (cv, 95 % CI) of m3 and F33 over the "
+                     f"realisations (the paper: under 10 % in magnetization).\n{note}"),
+        rve={"kind": "random", "volume_fraction": volume_fraction, "n": nn, "particles": particles, "min_gap": gap},
+        materials=_materials(True, DEFAULT_CONTRAST),
+        steps=[SceneStep(F=F, P=P, duration=ramp_time, increments=20 if full else 5, label="ramp",
+                         b=[0.0, 0.0, b]), hold_step],
+        ensemble={"realisations": k, "base_seed": base_seed})
+
+
+def _ensemble_geometry(realisations, particles, volume_fraction, min_gap, n, full):
+    """Realisations, spheres, gap (in r), grid and the scale note of the ensemble scenes."""
+    k = realisations or (16 if full else 4)
+    particles = particles or (20 if full else 4)
+    gap = min_gap if min_gap is not None else (0.1 if full else 0.4)
+    nn = n or (32 if full else 12)
+    if full:
+        note = (f"Paper scale: {k} realisations of {particles} spheres, c = {volume_fraction:g}, gap >= {gap:g} r, "
+                f"{nn}^3 voxels, particle modulus of Table 1 (contrast ~8e7); the gaps are under two voxels at "
+                f"this grid, so the voxels cut by particle surfaces become partial-volume phases (rve "
+                f"voxelisation = \"auto\"; bench/studies/SUBVOXEL_GAPS.md).")
+    else:
+        note = (f"Small default: {k} realisations of {particles} spheres at {nn}^3, gap >= {gap:g} r, particle "
+                f"modulus of Table 1 (real contrast, rigid particles); full=True: the paper's study.")
+    return k, particles, gap, nn, note
+
+
 def all_scenes(full=False):
     """Every ready-made scene at its defaults ({file stem: Scene}), as written to examples/."""
     out = {}
     for s in (uniaxial_compression(full=full), compression_relaxation(full=full), magnetostriction(full=full),
               magnetic_relaxation(full=full), cyclic_shear(period=1.0, full=full),
-              cyclic_shear(period=0.1, full=full), chain_alignment(full=full), random_ensemble(full=full)):
+              cyclic_shear(period=0.1, full=full), chain_alignment(full=full), random_ensemble(full=full),
+              random_magnetostriction_ensemble(full=full)):
         out[s.name] = s
     return out
