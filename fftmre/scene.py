@@ -10,6 +10,8 @@ A scene file has these sections (all SI units; ``fftmre validate FILE`` checks o
     lattice = "sc"                          #   | bcc_offset | file
     volume_fraction = 0.2
     n = 12                                  # voxels per edge (or [n1, n2, n3])
+    voxelisation = "auto"                   # spheres: auto | centre | partial_volume (auto: partial-
+                                            #   volume voxels where two surfaces are < 2 voxels apart)
 
     [materials.matrix]                      # phase 0; paper Table 1 values unless set here
     mu_v = 1520.0                           # Pa, modulus of the viscous branch
