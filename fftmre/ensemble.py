@@ -457,10 +457,11 @@ class EnsembleResult:
 
     @classmethod
     def from_file(cls, path, representative=("P", (2, 2))):
-        """Load every complete realisation stored in an ensemble HDF5 file (ordered by index, seed)."""
+        """Load every complete realisation stored in an ensemble HDF5 file (ordered by index, seed).
+        Works during a run too (the driver flushes after every realisation): no file lock is taken."""
         import h5py
 
-        with h5py.File(path, "r") as f:
+        with h5py.File(path, "r", locking=False) as f:
             _check_format(f, path)
             recs = [_read_group(g) for g in f["realisations"].values() if g.attrs.get("complete", False)]
         recs.sort(key=lambda r: (r.index, r.seed))
