@@ -275,6 +275,31 @@ def resolved_random(size="quick", contrast=None):
     return rve, materials, steps, opts
 
 
+def paper_random(size="quick", contrast=None):
+    """The paper's random RVE as a scene file gets it by default: 20 spheres, c = 0.2, minimum
+    surface gap 0.1 r (seed 1, the draw of bench/studies/SUBVOXEL_GAPS.md), the real contrast, an
+    elastic matrix, uniaxial compression; its gaps are under two voxels, so the voxels cut by a
+    surface become partial-volume phases (``voxelisation = "auto"``, 4 Reuss bins).
+
+    quick: 16^3 (closest pair 0.21 voxel), 20 % in 4 increments; paper: 32^3 (0.43 voxel), 20 % in
+    the paper's 20 increments. Not at CI size: 20 spheres do not fit a CI grid (tests/test_subvoxel_gaps.py
+    holds a 16^3 draw at 2 %).
+    """
+    from fftmre.microstructure import choose_voxelisation, voxelised
+
+    if size == "ci":
+        raise ValueError("paper_random has no CI size (20 spheres need >= 16^3)")
+    n = _pick(size, None, 16, 32)
+    plain = _quiet(random_spheres, n, 20, 0.2, min_gap=0.1, seed=1)
+    matrix, particle = _materials(PAPER_CONTRAST if contrast is None else contrast, viscous=False)
+    mode, _ = choose_voxelisation(plain, matrix, particle, gap_bound=0.1 * float(plain.radii.min()))
+    rve, pv = voxelised(plain, mode)
+    rve.info["min_gap_voxels"] = min_surface_gap(plain)
+    materials = pv.materials(matrix, particle)[:int(rve.phase.max()) + 1] if pv else [matrix, particle]
+    steps = [_pick(size, None, _uniaxial(0.8, 1.0, 4), _uniaxial(0.8, 1.0, 20))]
+    return rve, materials, steps, _options(size)
+
+
 def viscous_compression(size="ci", contrast=None):
     """Uniaxial compression at the fastest rate (1/s) with the viscous matrix of Table 1
     (relaxation time tau_v / mu_v = 0.145 s): the Maxwell branch stiffens the matrix up to 2.5x.
@@ -424,6 +449,8 @@ def _registry():
     add("random_gap_1voxel", close_particles, "random RVE, minimum gap one voxel, compression", gap="voxel")
     add("contrast8e7_random_resolved", resolved_random, "real contrast 7.9e7, RANDOM 20 %, every gap >= 2 voxels, "
         "no locked voxel", sizes=("quick", "paper"))
+    add("paper_random_rve", paper_random, "the paper's random RVE (20 spheres, c = 0.2, gap 0.1 r) at 7.9e7 with a "
+        "scene's default voxels (partial volume)", sizes=("quick", "paper"))
     add("viscous_fast_compression", viscous_compression, "compression at 1/s, viscous stiffening")
     add("sc_buckling", sc_buckling, "SC 30 % compression along the columns: buckling-type instability (penalty, CG)")
     add("sc_buckling_mixed", sc_buckling, "the same with the mixed formulation (MINRES)", incompressibility="mixed")
@@ -459,7 +486,14 @@ def describe(name, size="ci", built=None):
     contrast = mats[1].mu / mats[0].mu
     load = "; ".join(_step_text(s) for s in steps[:3]) + (f"; ... ({len(steps)} steps)" if len(steps) > 3 else "")
     gap = rve.info.get("min_gap_voxels")
-    return (f"{CASES[name].what}. {'x'.join(map(str, rve.shape))} voxels, particles {rve.volume_fraction:.3f}"
+    vf = rve.volume_fraction
+    pv = rve.info.get("partial_volume")
+    if pv:  # interface bins count with their mid fraction
+        bins = int(pv["bins"])
+        counts = np.bincount(rve.phase.ravel().astype(np.intp), minlength=bins + 2)[:bins + 2]
+        vf = float(counts @ np.concatenate([[0.0, 1.0], (np.arange(bins) + 0.5) / bins]) / rve.phase.size)
+    return (f"{CASES[name].what}. {'x'.join(map(str, rve.shape))} voxels, particles {vf:.3f}"
+            + (f" ({bins} partial-volume bins)" if pv else "")
             + (f" (closest pair {gap:.2f} voxel apart)" if gap is not None else "")
             + f", contrast {contrast:.2g}, {'viscous' if mats[0].mu_v else 'elastic'} matrix, "
             f"{opts.get('incompressibility', 'mixed')}; {load}")
