@@ -4,6 +4,7 @@ its solves with rigid particles.
     python -m bench.studies.subvoxel_gaps counts --grids 16,32,64 --seeds 1,2,3
     python -m bench.studies.subvoxel_gaps compare --grids 12,16 --contrasts 1e4,1e6
     python -m bench.studies.subvoxel_gaps bench --grid 32 --F33 0.98 --increments 1
+    python -m bench.studies.subvoxel_gaps magnetic --grids 16,32,64,96 --b 0.015,0.05
 
 ``counts``: at 0.1 r the closest gaps are 0.43 voxel at 32^3 and 0.86 at 64^3, so the voxelised
 particles touch. Per draw: the face-connected stiff regions (fewer than 20: particles whose voxels
@@ -205,6 +206,37 @@ def cmd_bench(a):
     _save([r], "bench")
 
 
+def cmd_magnetic(a):
+    """The magnetization of the same spheres, centre-sampled and partial volume (4 Reuss bins, midpoint
+    fractions: a scene's default), under a prescribed mean induction b3 at F = I (the magnetic
+    problem alone, Table 1's particles: chi = 30, mu0 ms = 2.5 T)."""
+    import fftmre
+    mu0 = 4e-7 * np.pi
+    matrix, particle = fftmre.paper_materials()[:2]
+    base = draw(a.grids[0], a.seed)
+    rows = []
+    for n in a.grids:
+        rve = base if n == a.grids[0] else draw(n, None, centres=(base.centres, base.radii))
+        for pv_rule in (None, "reuss"):
+            if pv_rule:
+                pv = rve.with_partial_volume(bins=4, rule=pv_rule, fraction="midpoint")
+                r, mats = pv.rve, pv.materials(matrix, particle)[:int(pv.rve.phase.max()) + 1]
+            else:
+                r, mats = rve, [matrix, particle]
+            for b in a.b:
+                c0 = time.process_time()
+                res = fftmre.solve_magnetic(r, mats, B=[0.0, 0.0, b], threads=1)
+                m3 = float(res.B[2] / mu0 - res.H[2])
+                row = dict(grid=n, seed=a.seed, partial_volume=pv_rule, b3=b, converged=bool(res.converged),
+                           H3=float(res.H[2]), m3=m3, newton=int(res.newton), cg=int(res.cg),
+                           cpu=time.process_time() - c0, gap_voxels=counts(rve)["min_gap_voxels"])
+                rows.append(row)
+                print(f"{n}^3 {'partial volume ' + pv_rule if pv_rule else 'centre-sampled'} b3 = {b * 1e3:g} mT: "
+                      f"m3 = {m3:.6g} A/m (mu0 m3 = {mu0 * m3 * 1e3:.4f} mT), {row['newton']} Newton / {row['cg']} CG, "
+                      f"{row['cpu']:.1f} s CPU", flush=True)
+    _save(rows, "magnetic")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -225,7 +257,15 @@ def main(argv=None):
     p.add_argument("--increments", type=int, default=1)
     p.add_argument("--cap", type=float, default=900.0)
     p.add_argument("--partial-volume", default=None, help="partial-volume rule of the interface voxels (e.g. reuss)")
+    p = sub.add_parser("magnetic")
+    p.add_argument("--grids", default="16,32,64")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--b", default="0.015,0.05", help="mean induction b3 (T), comma separated")
     a = ap.parse_args(argv)
+    if a.cmd == "magnetic":
+        a.grids = [int(v) for v in a.grids.split(",")]
+        a.b = [float(v) for v in a.b.split(",")]
+        cmd_magnetic(a)
     if a.cmd == "compare":
         a.grids = [int(v) for v in a.grids.split(",")]
         a.contrasts = [float(v) for v in a.contrasts.split(",")]
