@@ -711,6 +711,9 @@ class Scene:
             threads_per_worker = table.get("threads_per_worker")
         if echo:
             echo(self.summary())
+            if (workers, executor) != (table.get("workers"), table.get("scheduler")):
+                echo(f"  this run: {workers} local worker process(es)" if executor is None
+                     else f"  this run: on {executor}")
             for w in getattr(self, "build_warnings", []):
                 echo(f"  warning: {w}")
             echo(physics.report())
