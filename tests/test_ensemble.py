@@ -393,3 +393,60 @@ def test_a_partial_volume_realisation_counts_its_interface_bins_by_their_fractio
     assert rec.volume_fraction == pytest.approx(pv.volume_fraction, rel=1e-12)
     assert rec.volume_fraction == pytest.approx(0.15, rel=0.05)  # the continuum fraction, to the bin rounding
     assert np.count_nonzero(pv.rve.phase) / pv.rve.phase.size > rec.volume_fraction + 0.05
+
+
+_KILL_SCRIPT = '''
+import functools, sys, time
+import fftmre
+
+def slow_spheres(seed):
+    time.sleep(0.4)  # a realisation that takes a while, so that the kill lands mid-run
+    return fftmre.random_spheres(8, 3, 0.2, seed=seed)
+
+if __name__ == "__main__":
+    steps = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                         duration=1.0, increments=1)]
+    fftmre.ensemble(slow_spheres, [fftmre.Material(mu=1.0), fftmre.Material(mu=10.0)], steps, realisations=8,
+                    out=sys.argv[1], workers=1, solve_options=dict(discretization="fourier", tol=1e-6))
+'''
+
+
+def test_a_driver_killed_with_sigkill_resumes_without_redoing_or_corrupting(tmp_path):
+    """kill -9 of the driver (and its worker) mid-run: the file opens, the finished realisations are
+    kept as they were (not recomputed), and the resumed file equals an uninterrupted run's."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "slow_ensemble.py"
+    script.write_text(_KILL_SCRIPT)
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    cmd = lambda out: [sys.executable, str(script), str(out)]  # noqa: E731
+    killed = tmp_path / "killed.h5"
+    proc = subprocess.Popen(cmd(killed), env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def complete(path):
+        try:
+            with h5py.File(path, "r", locking=False) as f:
+                return {n: int(g.attrs["run_pid"]) for n, g in f["realisations"].items()
+                        if g.attrs.get("complete", False)}
+        except (OSError, KeyError):
+            return {}
+
+    t0 = time.monotonic()
+    while len(complete(killed)) < 2 and proc.poll() is None and time.monotonic() - t0 < 300:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the ensemble finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its worker, at once
+    proc.wait()
+    before = complete(killed)
+    assert 2 <= len(before) < 8
+    subprocess.run(cmd(killed), env=env, check=True, capture_output=True)
+    after = complete(killed)
+    assert len(after) == 8
+    assert all(after[n] == pid for n, pid in before.items())  # kept, not recomputed
+    fresh = tmp_path / "fresh.h5"
+    subprocess.run(cmd(fresh), env=env, check=True, capture_output=True)
+    assert_same_contents(killed, fresh)
