@@ -3,6 +3,7 @@ surface gap 0.1 r), real contrast, viscous matrix, saturating particles, under t
 
     python -m bench.studies.paper_ensemble run --load compression --n 32 --workers 1
     python -m bench.studies.paper_ensemble run --load magnetostriction --n 32 --workers 1
+    python -m bench.studies.paper_ensemble sensitivity --n 32
     python -m bench.studies.paper_ensemble report
 
 ``run`` solves the ready-made ensemble scene (``fftmre.scenes.random_ensemble`` or
@@ -10,6 +11,11 @@ surface gap 0.1 r), real contrast, viscous matrix, saturating particles, under t
 bench/results/paper_ensemble/<load>_<n>.h5 through ``Scene.run_ensemble``. Rerunning resumes: the
 realisations stored are not recomputed. The scene's defaults apply, so at 32^3 and 64^3 the gaps
 under two voxels get partial-volume voxels (``voxelisation = "auto"``).
+
+``sensitivity``: how the statistics move with the gap treatment, on the same 16 seeds at a light
+load: P33 at 2 % compression in one increment (elastic matrix, real contrast) and m3 under a mean
+induction of 15 mT at F = I (the magnetic problem alone), for the minimum gap 0.1 r and one voxel,
+each centre-sampled and partial volume (bench/results/paper_ensemble/sensitivity_<n>.json).
 
 ``report`` reads every such file and writes bench/studies/PAPER_ENSEMBLE.md and its band plots
 (bench/figures/paper_ensemble_*.png): per quantity at the end of the load and at the increment of
@@ -48,6 +54,105 @@ def scene(load, n, realisations=None):
 
 def path_of(load, n):
     return RESULTS / f"{load}_{n}.h5"
+
+
+def _sensitivity_variants(n):
+    """(label, min_gap in r, voxelisation) of the gap-treatment study at n^3."""
+    r = (3.0 * 0.2 / (4.0 * math.pi * 20)) ** (1.0 / 3.0)
+    one_voxel = (1.0 / n) / r
+    return [("0.1 r, partial volume (default)", 0.1, "partial_volume"), ("0.1 r, centre-sampled", 0.1, "centre"),
+            (f"one voxel ({one_voxel:.2f} r), partial volume", one_voxel, "partial_volume"),
+            (f"one voxel ({one_voxel:.2f} r), centre-sampled", one_voxel, "centre")]
+
+
+def cmd_sensitivity(args):
+    import json
+    import warnings
+
+    import fftmre
+    from fftmre.ensemble import default_seeds
+    from fftmre.microstructure import AUTO_PARTIAL_VOLUME, partial_volume
+
+    mu0 = 4e-7 * math.pi
+    matrix, particle = fftmre.paper_materials()[:2]
+    elastic = matrix.with_(mu_v=0.0)
+    step = fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.98]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                       increments=1)
+    out = RESULTS / f"sensitivity_{args.n}.json"
+    rows = json.loads(out.read_text()) if out.exists() else []
+    done = {(r["variant"], r["seed"]) for r in rows}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    for label, gap, vox in _sensitivity_variants(args.n):
+        for seed in default_seeds(args.realisations):
+            if (label, seed) in done:
+                continue
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                rve = fftmre.random_spheres(args.n, 20, 0.2, min_gap=gap, seed=seed)
+                mech, mag = [elastic, particle.with_(chi=0.0)], [matrix, particle]
+                if vox == "partial_volume":
+                    pv = partial_volume(rve, **AUTO_PARTIAL_VOLUME)
+                    top = int(pv.rve.phase.max()) + 1
+                    rve, mech, mag = pv.rve, pv.materials(*mech)[:top], pv.materials(*mag)[:top]
+                c0 = time.process_time()
+                row = dict(variant=label, seed=seed, n=args.n, min_gap=gap, voxelisation=vox)
+                try:
+                    res = fftmre.solve(rve, mech, step, threads=1, max_wall_time=args.cap)
+                    row.update(converged=True, P33=float(res.P[-1][2, 2]), newton=int(sum(res.newton_iterations)),
+                               krylov=int(sum(res.krylov_iterations)))
+                except fftmre.ConvergenceError as err:
+                    row.update(converged=False, reason=str(err.reason))
+                row["cpu_mech"] = time.process_time() - c0
+                c0 = time.process_time()
+                m = fftmre.solve_magnetic(rve, mag, B=[0.0, 0.0, 15e-3], threads=1)
+                row.update(m3=float(m.B[2] / mu0 - m.H[2]), cpu_mag=time.process_time() - c0)
+            rows.append(row)
+            out.write_text(json.dumps(rows, indent=1))
+            print(f"{label}, seed {seed}: P33 {row.get('P33')} ({row.get('newton')} / {row.get('krylov')}, "
+                  f"{row['cpu_mech']:.0f} s), m3 {row['m3']:.1f} A/m", flush=True)
+    return 0
+
+
+def _sensitivity_table(n):
+    import json
+
+    from fftmre.ensemble import realisations_for, statistics
+
+    path = RESULTS / f"sensitivity_{n}.json"
+    if not path.exists():
+        return []
+    rows = json.loads(path.read_text())
+    lines = [f"### How the statistics move with the gap treatment ({n}^3, light loads)", "",
+             "The same seeds, drawn with the paper's minimum gap 0.1 r and with a gap of one voxel, each "
+             "solved centre-sampled and partial volume: P33 at 2 % compression in one increment (elastic "
+             "matrix, 7.94e7) and m3 under a mean induction b3 = 15 mT at F = I (`fftmre.solve_magnetic`, "
+             "Table 1's particles). Command: `python -m bench.studies.paper_ensemble sensitivity --n "
+             f"{n}` (rows in bench/results/paper_ensemble/sensitivity_{n}.json).", "",
+             "| draw, voxels | realisations (converged) | P33 mean (Pa) | cv | 95 % CI (+- of the mean) | "
+             "K for +-1 % | m3 mean (A/m) | cv | K for +-1 % | CPU s per realisation (mech + mag) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for label, _, _ in _sensitivity_variants(n):
+        rs = [r for r in rows if r["variant"] == label]
+        if not rs:
+            continue
+        good = [r for r in rs if r["converged"]]
+        cells = [label, f"{len(rs)} ({len(good)})"]
+        for key in ("P33", "m3"):
+            x = np.array([r[key] for r in (good if key == "P33" else rs)])
+            if len(x) < 2:
+                cells += ["-"] * (4 if key == "P33" else 3)
+                continue
+            mean, std, ci = statistics(x)
+            cv = float(std / abs(mean))
+            half = float(0.5 * (ci[1] - ci[0]) / abs(mean))
+            k1 = realisations_for(cv)
+            cells += [f"{float(mean):.5g}", f"{100 * cv:.2f} %"] + ([f"{100 * half:.2f} %"] if key == "P33" else []) \
+                + [str(k1)]
+        cpu = np.mean([r["cpu_mech"] + r["cpu_mag"] for r in rs])
+        cells.append(f"{cpu:.0f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines
 
 
 def cmd_run(args):
@@ -138,6 +243,8 @@ def cmd_report(args):
              "stored are kept. `fftmre info FILE` prints the same statistics at the last increment.", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with "
              "other jobs (CPU seconds are the measure; wall times are upper bounds).", ""]
+    for n in sorted({int(p.stem.split("_")[1]) for p in RESULTS.glob("sensitivity_*.json")}):
+        lines += _sensitivity_table(n)
     if not files:
         lines.append("No ensemble file yet.")
     for f in files:
@@ -214,9 +321,13 @@ def main(argv=None):
     r.add_argument("--n", type=int, default=32)
     r.add_argument("--workers", type=int, default=1)
     r.add_argument("--realisations", type=int, default=None)
+    sn = sub.add_parser("sensitivity")
+    sn.add_argument("--n", type=int, default=32)
+    sn.add_argument("--realisations", type=int, default=16)
+    sn.add_argument("--cap", type=float, default=1800.0)
     sub.add_parser("report")
     args = ap.parse_args(argv)
-    return cmd_run(args) if args.cmd == "run" else cmd_report(args)
+    return {"run": cmd_run, "sensitivity": cmd_sensitivity, "report": cmd_report}[args.cmd](args)
 
 
 if __name__ == "__main__":
