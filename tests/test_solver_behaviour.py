@@ -255,3 +255,60 @@ def test_aitken_relaxed_multiplier_updates_converge_faster_to_the_same_answer(mo
     assert fast.newton_iterations.sum() < 0.9 * plain.newton_iterations.sum()
     assert fast.P[-1][2, 2] == pytest.approx(plain.P[-1][2, 2], rel=1e-5)
     assert fast.max_J_error[-1] < 1e-6 and plain.max_J_error[-1] < 1e-6
+
+
+def test_the_wall_time_budget_also_stops_a_krylov_solve_in_flight(monkeypatch):
+    """A budget that runs out inside a Krylov solve stops there (not after the whole solve: at paper
+    size one solve can take minutes), as a wall_time stop with every converged increment kept."""
+    from fftmre.solver import increment
+
+    steps = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.97]], P=COMPRESS["P"], increments=3)
+    rve = fftmre.lattice("sc", 0.2, 8)
+    full = fftmre.solve(rve, MATS, steps, tol=1e-8)
+    real = increment._with_deadline
+    late = {"on": False}
+
+    def run_out_in_flight(op, deadline):  # the clock passes the deadline at the 4th product of increment 2
+        if not late["on"]:
+            return real(op, deadline)
+        return _expire_after(real(op, float("inf")), 3)
+
+    def _expire_after(op, n):
+        count = [0]
+
+        def timed(x, out=None):
+            count[0] += 1
+            if count[0] > n:
+                raise increment._OutOfTime(count[0] - 1)
+            return op(x, out=out)
+        return timed
+
+    def after_first(result, k):
+        late["on"] = k >= 1
+
+    monkeypatch.setattr(increment, "_with_deadline", run_out_in_flight)
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, MATS, steps, tol=1e-8, max_wall_time=1e6, on_increment=after_first)
+    e = err.value
+    assert e.reason == "wall_time" and e.increment == 2
+    assert "inside a Krylov solve, after 3 operator products" in str(e)
+    assert e.result.n_increments == 1
+    assert e.result.P[-1][2, 2] == pytest.approx(full.P[1][2, 2], rel=1e-12)
+
+
+def test_a_deadline_operator_passes_products_through_until_the_clock_passes_it():
+    import time
+
+    from fftmre.solver.increment import _OutOfTime, _with_deadline
+
+    A = np.array([[2.0, 1.0], [1.0, 3.0]])
+    x = np.array([1.0, -1.0])
+    for op in (lambda v: A @ v, lambda v, out=None: np.matmul(A, v, out=out)):
+        timed = _with_deadline(op, time.perf_counter() + 3600.0)
+        np.testing.assert_array_equal(timed(x), A @ x)
+        out = np.empty(2)
+        assert timed(x, out=out) is out and np.array_equal(out, A @ x)
+        expired = _with_deadline(op, time.perf_counter() - 1.0)
+        with pytest.raises(_OutOfTime) as exc:
+            expired(x)
+        assert exc.value.applications == 0

@@ -17,6 +17,7 @@ independent of grid size, matrix stiffness and stiffness contrast.
 """
 from __future__ import annotations
 
+import inspect
 import math
 import time
 
@@ -926,6 +927,38 @@ class _CoarseRestart(Exception):
     """The coarse pressure correction was switched on: start the increment again (newton_solve)."""
 
 
+class _OutOfTime(Exception):
+    """The wall-clock budget ran out inside a Krylov solve, after ``applications`` operator products."""
+
+    def __init__(self, applications):
+        super().__init__(applications)
+        self.applications = applications
+
+
+def _with_deadline(op, deadline):
+    """``op`` as ``op(x, out=None)``, raising :class:`_OutOfTime` once ``time.perf_counter()`` passes
+    ``deadline``: one Krylov solve of thousands of iterations would otherwise overrun the budget by
+    its whole length (a 32^3 coupled solve: minutes)."""
+    try:
+        takes_out = "out" in inspect.signature(op).parameters
+    except (TypeError, ValueError):  # pragma: no cover - builtins
+        takes_out = False
+    count = [0]
+
+    def timed(x, out=None):
+        count[0] += 1
+        if time.perf_counter() > deadline:
+            raise _OutOfTime(count[0] - 1)
+        if takes_out:
+            return op(x, out=out)
+        y = op(x)
+        if out is None:
+            return y
+        out[...] = y
+        return out
+    return timed
+
+
 def newton_solve(problem, F_target, opts, log=None, H_target=None):
     """Solve one increment in place: problem.u, p, Fbar (and phi, Hbar) move to the converged state.
 
@@ -1118,12 +1151,19 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
                 problem._coarse_C = None
             else:
                 eta = min(eta, COARSE_ETA)
-        if problem.split is None:
-            # with the coarse pressure term, in its norm: there the mean-pressure residual weighs what
-            # its (small) Schur complement says, so that the step resolves it before the iterate drifts
-            dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.krylov_cap, **kw)
-        else:
-            dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
+        if opts.deadline is not None:
+            A_op = _with_deadline(A_op, opts.deadline)
+        try:
+            if problem.split is None:
+                # with the coarse pressure term, in its norm: there the mean-pressure residual weighs what
+                # its (small) Schur complement says, so that the step resolves it before the iterate drifts
+                dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.krylov_cap, **kw)
+            else:
+                dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
+        except _OutOfTime as exc:  # the iterate is the last Newton state: nothing of this solve is kept
+            stats["krylov"] += exc.applications
+            raise NewtonFailure(Reason.WALL_TIME, f"the wall-clock budget (max_wall_time) ran out inside a "
+                                f"Krylov solve, after {exc.applications} operator products", it) from None
         reached = kinfo.residual / kinfo.initial if kinfo.initial > 0 else 1.0
         if (may_restart and coarse_ok and not problem.coarse_on and not kinfo.converged
                 and not kinfo.negative_curvature and not reached <= KRYLOV_PROGRESS):
