@@ -60,6 +60,12 @@ CONCLUSION = [
     "null space's 1.51, linear systems at rest) but with a higher constant up to 48^3-64^3, and 10x the null space's "
     "count on the random RVE with one-voxel gaps, whose squeeze stiffness its Schur block does not carry: it is not "
     "the default.",
+    "- **The paper's random RVE (gap 0.1 r) with a scene's default voxels (partial volume) is flat in the grid**: "
+    "2 % compression in one increment at 8e7, 178 / 147 / 144 / 165 / 175 / 181 Krylov per Newton step on 32^3 / 48^3 "
+    "/ 64^3 / 96^3 / 128^3 / 160^3 (160^3 / 32^3 = 1.02), and 193 / 203 in the paper's 20 increments to F33 = 0.8 on "
+    "32^3 / 64^3 (1.05; bench/studies/SUBVOXEL_GAPS.md section 5, bench/STABILITY.md `paper_random_rve`). Its "
+    "interface voxels are matrix-like, so no gap narrows below the grid's own voxel as the grid is refined: the "
+    "growth of the one-voxel-gap draw above is that of its gaps, which halve with h.",
     "- **The spectral pressure block** on plain pressures (`plain-spectral0.01`, `plain-spectral0.1`) preconditioned "
     "the band at rest (SC 8e7 37 / 58 / 103) but was worse compressed (201 / 394) and failed on the random RVE with "
     "one-voxel gaps; the jump term removes the band instead.",
