@@ -100,7 +100,10 @@ def test_every_case_builds(size):
     for name in hc.names(size):
         rve, materials, steps, opts = hc.case(name, size)
         assert set(opts) <= accepted, (name, set(opts) - accepted)
-        assert len(materials) == 2 and set(np.unique(rve.phase)) == {0, 1}, name
+        if "partial_volume" in rve.info:  # a scene's default voxels: one material per interface bin
+            assert len(materials) == int(rve.phase.max()) + 1 > 2 and {0, 1} <= set(np.unique(rve.phase)), name
+        else:
+            assert len(materials) == 2 and set(np.unique(rve.phase)) == {0, 1}, name
         assert sum(s.increments for s in steps) >= 1
         assert hc.describe(name, size)
         if name == "random_gap_1voxel":
