@@ -264,8 +264,9 @@ def cmd_report(args):
             x, xlabel = res.histories["F"][0, :, 2, 2], "F33"
         else:
             x, xlabel = t, "t (s)"
-        lines += ["| quantity | at | mean | std | cv | 95 % CI of the mean (+- of it) | K for +-1 % | min .. max | paper |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| quantity | at | mean | std | cv | 95 % CI of the mean (+- of it) | K for +-1 % | min .. max | "
+                  "(max - min) / mean | paper |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         figs = []
         for q in _quantities(load):
             label, name, idx, unit, scale, shown = q
@@ -287,7 +288,8 @@ def cmd_report(args):
                 k1 = r["k1"] if isinstance(r["k1"], int) else "-"
                 lines.append(f"| {what} | {where} | {r['mean'] * scale:.5g}{u} | {r['std'] * scale:.3g} | "
                              f"{100 * r['cv']:.2f} % | {100 * r['ci_rel']:.2f} % | {k1} | "
-                             f"{r['spread'][0] * scale:.4g} .. {r['spread'][1] * scale:.4g} | {paper} |")
+                             f"{r['spread'][0] * scale:.4g} .. {r['spread'][1] * scale:.4g} | "
+                             f"{100 * (r['spread'][1] - r['spread'][0]) / abs(r['mean']):.1f} % | {paper} |")
             figs.append(_band_plot(res, load, n, q, x, xlabel))
         c = _cost(res)
         lines += ["", "K for +-1 %: realisations for a 95 % CI of the mean within +-1 % of it at that cv "
