@@ -486,14 +486,11 @@ def describe(name, size="ci", built=None):
     contrast = mats[1].mu / mats[0].mu
     load = "; ".join(_step_text(s) for s in steps[:3]) + (f"; ... ({len(steps)} steps)" if len(steps) > 3 else "")
     gap = rve.info.get("min_gap_voxels")
-    vf = rve.volume_fraction
+    from fftmre.microstructure.partial_volume import represented_fraction
+
     pv = rve.info.get("partial_volume")
-    if pv:  # interface bins count with their mid fraction
-        bins = int(pv["bins"])
-        counts = np.bincount(rve.phase.ravel().astype(np.intp), minlength=bins + 2)[:bins + 2]
-        vf = float(counts @ np.concatenate([[0.0, 1.0], (np.arange(bins) + 0.5) / bins]) / rve.phase.size)
-    return (f"{CASES[name].what}. {'x'.join(map(str, rve.shape))} voxels, particles {vf:.3f}"
-            + (f" ({bins} partial-volume bins)" if pv else "")
+    return (f"{CASES[name].what}. {'x'.join(map(str, rve.shape))} voxels, particles {represented_fraction(rve):.3f}"
+            + (f" ({pv['bins']} partial-volume bins)" if pv else "")
             + (f" (closest pair {gap:.2f} voxel apart)" if gap is not None else "")
             + f", contrast {contrast:.2g}, {'viscous' if mats[0].mu_v else 'elastic'} matrix, "
             f"{opts.get('incompressibility', 'mixed')}; {load}")

@@ -236,15 +236,11 @@ def _realise(payload, index, seed, threads):
 
 
 def _describe_rve(rec, rve):
-    phase = np.asarray(getattr(rve, "phase", rve))
+    from .microstructure.partial_volume import represented_fraction
+
     info = getattr(rve, "info", {}) or {}
-    rec.volume_fraction = float(np.count_nonzero(phase) / phase.size) if phase.size else math.nan
-    pv = info.get("partial_volume")
-    if pv and phase.size:  # interface bins count with their bin's mid fraction, not as whole particles
-        bins = int(pv["bins"])
-        weight = np.concatenate([[0.0, 1.0], (np.arange(bins) + 0.5) / bins])
-        counts = np.bincount(phase.ravel().astype(np.intp), minlength=bins + 2)[:bins + 2]
-        rec.volume_fraction = float(counts @ weight / phase.size)
+    # interface bins of a partial-volume map count with their fraction, not as whole particles
+    rec.volume_fraction = represented_fraction(rve)
     rec.requested_volume_fraction = float(info.get("requested_volume_fraction", math.nan))
     rec.centres = np.asarray(getattr(rve, "centres", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
     rec.radii = np.asarray(getattr(rve, "radii", np.zeros(0)), dtype=float).reshape(-1)

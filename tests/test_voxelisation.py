@@ -145,3 +145,12 @@ def test_every_realisation_of_an_ensemble_gets_the_voxelisation_its_min_gap_call
         assert np.array_equal(rve.phase, direct.phase)
         assert np.array_equal(rve.phase, partial_volume(plain, **AUTO_PARTIAL_VOLUME).rve.phase)
         assert rve.phase.max() == len(scene.solver_materials(every_bin=True)) - 1  # every bin is drawn
+
+
+def test_the_represented_fraction_counts_bins_at_their_midpoint_and_plain_maps_by_voxels():
+    from fftmre.microstructure import represented_fraction
+
+    rve = _quiet(random_spheres, 16, 6, 0.15, min_gap=0.2, seed=3)
+    assert represented_fraction(rve) == pytest.approx(np.count_nonzero(rve.phase) / rve.phase.size, rel=1e-15)
+    pv = partial_volume(rve, **AUTO_PARTIAL_VOLUME)   # midpoint fractions: the same sum
+    assert represented_fraction(pv.rve) == pytest.approx(pv.volume_fraction, rel=1e-12)

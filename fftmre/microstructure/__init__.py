@@ -10,7 +10,8 @@ from .chains import bcc_offset, particle_chain
 from .contact import ContactWarning, first_contact
 from .lattices import laminate, lattice, single_sphere
 from .partial_volume import (AUTO_PARTIAL_VOLUME, MIXING_RULES, RESOLVED_GAP_VOXELS, VOXELISATIONS, PartialVolume,
-                             choose_voxelisation, closest_gap_voxels, mix_modulus, partial_volume, voxelised)
+                             choose_voxelisation, closest_gap_voxels, mix_modulus, partial_volume, represented_fraction,
+                             voxelised)
 from .random import random_spheres
 from .rve import RVE, UnresolvedGapWarning, VoxelFractionWarning, rotation90_matrix
 from .voxelize import sphere_volume_fractions, voxelize_spheres
@@ -35,6 +36,7 @@ __all__ = [
     "partial_volume",
     "particle_chain",
     "random_spheres",
+    "represented_fraction",
     "rotation90_matrix",
     "single_sphere",
     "sphere_volume_fractions",

@@ -65,7 +65,7 @@ if TYPE_CHECKING:  # for the annotations only: rve.py imports this module
     from .rve import RVE
 
 __all__ = ["PartialVolume", "partial_volume", "mix_modulus", "MIXING_RULES", "VOXELISATIONS", "AUTO_PARTIAL_VOLUME",
-           "RESOLVED_GAP_VOXELS", "choose_voxelisation", "closest_gap_voxels", "voxelised"]
+           "RESOLVED_GAP_VOXELS", "choose_voxelisation", "closest_gap_voxels", "represented_fraction", "voxelised"]
 
 MIXING_RULES = ("voigt", "reuss", "geometric")
 _FRACTIONS = ("mean", "midpoint")
@@ -157,10 +157,10 @@ class PartialVolume:
         for what, m in (("matrix", matrix), ("particle", particle)):
             if not isinstance(m, Material):
                 raise TypeError(f"{what} must be an fftmre.Material, got {type(m).__name__}")
-            if m.law != "neohooke":
-                raise ValueError(f"partial-volume mixing needs neo-Hookean phases; {what} has law {m.law!r}")
-        if matrix.incompressible != particle.incompressible:
-            raise ValueError("partial-volume mixing needs both phases incompressible or both compressible")
+        why = mixable(matrix, particle)
+        if why:
+            raise ValueError(f"partial-volume mixing needs neo-Hookean phases, both incompressible or both "
+                             f"compressible: {why}")
         out = [matrix, particle]
         for k in range(self.bins):
             f = float(self.phase_fraction[2 + k])
@@ -260,6 +260,22 @@ AUTO_PARTIAL_VOLUME = dict(bins=4, rule="reuss", fraction="midpoint", subvoxel=4
 RESOLVED_GAP_VOXELS = 2.0
 
 
+def represented_fraction(rve) -> float:
+    """Particle volume fraction a phase map stands for: 1 per particle voxel and, in a partial-volume
+    map (``rve.info["partial_volume"]``), each interface bin's midpoint fraction per voxel (exact for
+    ``fraction="midpoint"``; :attr:`PartialVolume.volume_fraction` is exact for either)."""
+    phase = np.asarray(getattr(rve, "phase", rve))
+    if not phase.size:
+        return math.nan
+    pv = (getattr(rve, "info", None) or {}).get("partial_volume")
+    if not pv:
+        return float(np.count_nonzero(phase) / phase.size)
+    bins = int(pv["bins"])
+    weight = np.concatenate([[0.0, 1.0], (np.arange(bins) + 0.5) / bins])
+    counts = np.bincount(phase.ravel().astype(np.intp), minlength=bins + 2)[:bins + 2]
+    return float(counts @ weight / phase.size)
+
+
 def closest_gap_voxels(rve) -> float | None:
     """Smallest surface gap between two spheres of ``rve`` (periodic images included), in voxels
     of its coarsest direction; None without at least two spheres (or one and its images)."""
@@ -277,7 +293,7 @@ def mixable(matrix, particle) -> str:
     """Why ``matrix`` and ``particle`` cannot be mixed in partial-volume voxels ("" if they can)."""
     for what, m in (("matrix", matrix), ("particle", particle)):
         if not isinstance(m, Material) or m.law != "neohooke":
-            return f"the {what} is not a neo-Hookean fftmre.Material"
+            return f"the {what} is not a neo-Hookean fftmre.Material (law {getattr(m, 'law', None)!r})"
     if matrix.incompressible != particle.incompressible:
         return "one phase is incompressible and the other is not"
     return ""
