@@ -76,6 +76,7 @@ from .loading import FREE_MARKS, LoadError, Step, validate_steps
 from .materials.material import LAWS, Material, paper_materials
 from .microstructure.contact import contact_message, first_contact
 from .microstructure.partial_volume import RESOLVED_GAP_VOXELS, VOXELISATIONS, choose_voxelisation, voxelised
+from .microstructure.rve import UnresolvedGapWarning
 from .options import CONTROL_OPTIONS, OPTIONS, SCENE_MANAGED, OptionError, check_option
 from .run import run_scene
 
@@ -621,7 +622,7 @@ class Scene:
             if self._partial_volume is not None:
                 # the solver's particles are the fully covered voxels: the centre-sampled map's
                 # warning of gaps under a voxel no longer applies to them
-                self.build_warnings = [w for w in self.build_warnings if "less than one voxel apart" not in w]
+                self.build_warnings = [str(w.message) for w in caught if not issubclass(w.category, UnresolvedGapWarning)]
         self._rve_cache = rve
         return rve
 
@@ -1328,7 +1329,7 @@ def random_realisation(n, particles, volume_fraction, *, seed, min_gap=0.1, size
     """One realisation of an ensemble scene's random rve: :func:`fftmre.random_spheres` drawn from
     ``seed``, voxelised as decided for the whole ensemble (``"centre"`` or ``"partial_volume"``,
     :func:`fftmre.microstructure.voxelised`). Module level, so that workers can unpickle it."""
-    from .microstructure import UnresolvedGapWarning, random_spheres
+    from .microstructure import random_spheres
 
     with warnings.catch_warnings():
         if voxelisation == "partial_volume":  # its gaps are not welded: the warning does not apply
