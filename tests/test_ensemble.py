@@ -396,7 +396,7 @@ def test_a_partial_volume_realisation_counts_its_interface_bins_by_their_fractio
 
 
 _KILL_SCRIPT = '''
-import functools, sys, time
+import sys, time
 import fftmre
 
 def slow_spheres(seed):
