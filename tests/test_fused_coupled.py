@@ -145,7 +145,10 @@ def test_coupled_solve_same_history_fused_or_not(monkeypatch, load):
     """A whole coupled solve (viscous matrix, saturating particles): same Newton/Krylov counts, same answer."""
     mats = [Material(mu=1.0e3, mu_v=1.5e3, eta_v=0.2e3), Material(mu=1.0e4, chi=30.0, mu0_ms=2.5)]
     if load == "b_stress_free":
-        steps = [Step(b=[0, 0, 0.05], increments=2, duration=1.0, **STRESS_FREE)]
+        # 30 mT: at 50 mT this 8^3 cell's second increment sits near a bifurcation (the GMRES solves
+        # take ~1600 iterations of 2560 unknowns, and at tol 1e-8 the two operators' round-off led
+        # Newton to F33 = 0.96897 and 0.96714), which no longer tells the operators apart
+        steps = [Step(b=[0, 0, 0.03], increments=2, duration=1.0, **STRESS_FREE)]
     else:  # Fbar given, H given: the symmetric system (MINRES)
         # (Fbar = I: every component given to an incompressible RVE, which the field still deforms inside)
         steps = [Step(F=np.eye(3).tolist(), H=[0, 0, 2e4], increments=2, duration=1.0)]
@@ -155,7 +158,7 @@ def test_coupled_solve_same_history_fused_or_not(monkeypatch, load):
     assert np.array_equal(a.newton_iterations, b.newton_iterations)
     # the two operators differ by round-off (1e-16 relative: F, H are recomputed from the nodes); the
     # increments take hundreds of Krylov iterations in all (contrast 10, 8^3), where such a difference
-    # moves the crossing of the tolerance by a few iterations (fused 372, 1515 against 370, 1511 for
+    # moves the crossing of the tolerance by a few iterations (fused 282, 468 against 281, 469 for
     # b, 314, 1064 against 306, 1064 for H) - not by more
     ka, kb = a.krylov_iterations, b.krylov_iterations
     assert np.all(np.abs(ka - kb) <= 0.05 * kb + 2), (ka, kb)

@@ -67,11 +67,13 @@ def test_magnetostriction_matches_full_system(contrast):
     ph = f["phase"] == 1
     # a rigid particle's pressure is its mean mechanical stress's -tr(sigma) / 3 (the field's stress,
     # evaluated at F = R, left out): the full system's mean p - mu (its paper-form pressure p
-    # carries mu b = mu I; measured 2.8e-6 relative at 1e6 and at 1e7, where the full system
-    # resolves the pressure of its particle, 1e7 x the matrix, to no better)
+    # carries mu b = mu I; measured 2.8e-6 relative at 1e6). At 1e7 the full system resolves the
+    # pressure of its particle, 1e7 x the matrix, only to a few 1e-5: three GMRES variants that
+    # converge to the same tolerance gave -230.9593, -230.9613 and -230.9648 Pa, the rigid system
+    # -230.96048 Pa with each (bench/studies/GMRES_COST.md)
     p_full = float(np.mean(full.fields["pressure"][ph])) - mats[1].mu
     assert np.ptp(f["pressure"][ph]) < 1e-12 * abs(p_full)  # one mean per particle (one particle)
-    assert float(np.mean(f["pressure"][ph])) == pytest.approx(p_full, rel=1e-5)
+    assert float(np.mean(f["pressure"][ph])) == pytest.approx(p_full, rel=max(1e-5, 5e-12 * contrast))
     F = f["F"][ph]
     assert np.abs(np.einsum("nki,nkj->nij", F, F) - np.eye(3)).max() < 1e-10
     assert np.abs(f["J"][ph] - 1.0).max() < 1e-12

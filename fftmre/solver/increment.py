@@ -726,7 +726,7 @@ class NewtonOptions:
 
     def __init__(self, tol=1e-8, tol_J=1e-6, max_newton=30, krylov_tol_max=1e-2, max_krylov=2000,
                  line_search=8, stagnation=4, forcing_power=2.0, forcing_power_coef=1.0, uzawa_ratio=0.0,
-                 coupling="monolithic", gmres_memory=512e6, retry_krylov_tol_max=1e-4, rotation_update=True,
+                 coupling="monolithic", gmres_memory=256e6, retry_krylov_tol_max=1e-4, rotation_update=True,
                  krylov_growth=4.0, uzawa_aitken=True, coarse_pressure=True):
         self.tol = float(tol)
         # switch the coarse pressure correction on after a Krylov solve without progress (CellProblem.coarse_pressure)
@@ -764,12 +764,12 @@ class NewtonOptions:
 
 
     def restart(self, n):
-        """GMRES restart length for n unknowns: as long as the basis (2 vectors per iteration) fits in
+        """GMRES restart length for n unknowns: as long as the basis (one vector per iteration) fits in
         ``gmres_memory`` bytes, at least 40. The nonsymmetric part of the Newton systems is a few
         macroscopic rows, so unrestarted GMRES converges like MINRES; a short restart loses that
         (FCC under 50 mT at 6^3: GMRES(40) stalled at 1e-1 after 2000 iterations, GMRES(2000)
         converged in about 100)."""
-        return int(min(self.max_krylov, max(40, self.gmres_memory // (16.0 * n))))
+        return int(min(self.max_krylov, max(40, self.gmres_memory // (8.0 * n))))
 
 
 # a capped Krylov solve that got its residual below this fraction of its start was still converging:

@@ -55,6 +55,41 @@ def _minres_step(w, w1, w2, z, iz, oldeps, delta, igamma, x, phi):
         x[i] += phi * t
 
 
+# the chunk of w and pw that a GMRES update keeps in L2 while the basis rows stream past it (32 kB)
+_CHUNK = 4096
+
+
+@numba.njit(cache=True, inline="always")
+def _subtract_rows(y, h, i, B, c0, c1):
+    """y[c0:c1] -= sum_{r < 8} h[i + r] B[i + r, c0:c1], eight basis rows per pass over the chunk."""
+    a0, a1, a2, a3, a4, a5, a6, a7 = h[i], h[i + 1], h[i + 2], h[i + 3], h[i + 4], h[i + 5], h[i + 6], h[i + 7]
+    b0, b1, b2, b3, b4, b5, b6, b7 = B[i], B[i + 1], B[i + 2], B[i + 3], B[i + 4], B[i + 5], B[i + 6], B[i + 7]
+    for t in range(c0, c1):
+        y[t] -= ((a0 * b0[t] + a1 * b1[t]) + (a2 * b2[t] + a3 * b3[t])) \
+            + ((a4 * b4[t] + a5 * b5[t]) + (a6 * b6[t] + a7 * b7[t]))
+
+
+@numba.njit(cache=True, fastmath={"contract"})
+def _subtract_combination(y, h, B):
+    """y -= B[:k]^T h (k = h.size): the Gram-Schmidt update of GMRES's new vector, in one pass over
+    the basis. Chunked along the vectors, eight basis rows at a time, so that y is read and written
+    once per eight rows from L2 rather than once per row from memory."""
+    k = h.size
+    n = y.size
+    for c0 in range(0, n, _CHUNK):
+        c1 = min(n, c0 + _CHUNK)
+        i = 0
+        while i + 8 <= k:
+            _subtract_rows(y, h, i, B, c0, c1)
+            i += 8
+        while i < k:
+            a = h[i]
+            v = B[i]
+            for t in range(c0, c1):
+                y[t] -= a * v[t]
+            i += 1
+
+
 def _empty(*shape):
     """An uninitialised float64 array whose rows start on 64-byte boundaries.
 
@@ -114,7 +149,8 @@ class KrylovInfo:
     |theta|, number of distinct negative theta) of the Ritz values of its last Lanczos cycle, i.e. estimates
     of the extreme eigenvalues of the preconditioned operator M^1/2 A M^1/2: a stall with a tiny
     smallest |theta| is a near-singular system, not a solver fault."""
-    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown", "negative_curvature", "ritz")
+    __slots__ = ("iterations", "converged", "residual", "initial", "breakdown", "negative_curvature", "ritz",
+                 "reorthogonalizations")
 
     def __init__(self):
         self.iterations = 0
@@ -124,6 +160,7 @@ class KrylovInfo:
         self.breakdown = ""
         self.negative_curvature = False
         self.ritz = None
+        self.reorthogonalizations = 0  # GMRES: iterations whose Gram-Schmidt pass was repeated
 
 
 def _ritz(alphas, betas):
@@ -356,34 +393,54 @@ def cg(A, b, M, rtol=1e-6, maxiter=500, x0=None, truncate=False):
     return x, info
 
 
-def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
+# GMRES repeats its Gram-Schmidt pass when the pass left less than this share of the new vector's
+# M-norm squared, i.e. when the new vector's norm fell tenfold (the Daniel-Gragg-Kaufman-Stewart test
+# with eta = 0.1; "twice is enough" takes 1/sqrt(2)). On fftmre's coupled Newton systems the first
+# pass leaves 1.5-80 % (median 31 %) of it, so 1/sqrt(2) repeats nearly every pass, and skipping
+# them gave the same iterations and answers (bench/studies/GMRES_COST.md). The loss of orthogonality
+# this admits can only slow GMRES down, not fool it: a cycle ends on the true residual, not on the
+# Hessenberg estimate.
+REORTH = 0.01
+
+
+def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40, reorthogonalize="selective"):
     """Right-preconditioned restarted GMRES minimizing the M-norm of the residual.
 
     For the nonsymmetric Newton systems (macroscopic rows of magnetic problems). The Arnoldi basis
-    is M-orthonormal: v_i . M v_j = delta_ij, with z_i = M v_i kept beside v_i so that every
-    iteration costs one A and one M, like MINRES; the residual norm is then ||r||_M exactly, the
-    same stopping measure as the symmetric solvers. Classical Gram-Schmidt with one
-    re-orthogonalization (BLAS-2 on the stored basis).
+    is M-orthonormal, v_i . M v_j = delta_ij, so that the residual norm is ||r||_M exactly, the same
+    stopping measure as the symmetric solvers. Only the v_i are stored (one vector per iteration):
+    A is applied to z_j = M v_j, which comes out of the M application that measures the new vector's
+    norm, and the solution update is x += M (V^T y), one more M per cycle. An iteration thus costs
+    one A, two M and two passes over the basis (the inner products <v_i, w>_M = v_i . M w and the
+    update) where keeping Z = M V beside V cost one M and three passes and twice the memory; M is
+    linear and cheap beside the basis passes at the long restarts these systems need.
+
+    Classical Gram-Schmidt, repeated where the pass cancelled more than 1 - REORTH of the new
+    vector's squared M-norm (``reorthogonalize="selective"``) or always (``"always"``). A cycle that
+    ends by the Hessenberg estimate (converged, or out of iterations) is judged on the true residual
+    b - A x at the head of the next one. Requires M linear and symmetric positive definite.
     """
+    if reorthogonalize not in ("selective", "always"):
+        raise ValueError(f"reorthogonalize must be 'selective' or 'always', got {reorthogonalize!r}")
+    always = reorthogonalize == "always"
     n = b.size
     info = KrylovInfo()
     A, M = _with_out(A), _with_out(M)
     x = _zeros(n) if x0 is None else _copy(x0)
     m = max(1, int(restart))
     V = _empty(m + 1, n)
-    Z = _empty(m + 1, n)
     w = _empty(n)
     pw = _empty(n)
+    z = _empty(n)  # z_j = M v_j, the vector A is applied to next
     b_norm = None
     while True:
-        r, z = w, pw
         if x0 is not None or info.iterations:
-            A(x, r)
-            np.subtract(b, r, out=r)
+            A(x, w)
+            np.subtract(b, w, out=w)
         else:
-            r[...] = b
-        M(r, z)
-        beta = float(r @ z)
+            w[...] = b
+        M(w, pw)
+        beta = float(w @ pw)
         if beta < 0:
             info.breakdown = "preconditioner is not positive definite"
             return x, info
@@ -397,8 +454,8 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
             return x, info
         if info.iterations >= maxiter:
             return x, info
-        np.divide(r, beta, out=V[0])
-        np.divide(z, beta, out=Z[0])
+        np.divide(w, beta, out=V[0])
+        np.divide(pw, beta, out=z)
         H = np.zeros((m + 1, m))
         cs = np.zeros(m)
         sn = np.zeros(m)
@@ -406,15 +463,20 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
         g[0] = beta
         k = 0
         for j in range(m):
-            A(Z[j], w)
+            A(z, w)
             M(w, pw)
-            for _ in range(2):  # CGS2
-                h = Z[: j + 1] @ w
-                w -= h @ V[: j + 1]
-                pw -= h @ Z[: j + 1]
+            hn0 = float(w @ pw)
+            for sweep in range(2):
+                h = V[: j + 1] @ pw  # <v_i, w>_M
+                _subtract_combination(w, h, V)
+                M(w, pw)
+                hn = float(w @ pw)
                 H[: j + 1, j] += h
-            hn = float(w @ pw)
+                if not always and hn >= REORTH * hn0:
+                    break
+                hn0 = hn
             info.iterations += 1
+            info.reorthogonalizations += sweep
             hn = math.sqrt(hn) if hn > 0 else 0.0
             H[j + 1, j] = hn
             for i in range(j):  # apply the previous rotations to the new column
@@ -434,14 +496,15 @@ def gmres(A, b, M, rtol=1e-6, maxiter=500, x0=None, restart=40):
             if info.residual <= rtol * b_norm or info.iterations >= maxiter or hn == 0.0:
                 break
             np.divide(w, hn, out=V[j + 1])
-            np.divide(pw, hn, out=Z[j + 1])
+            np.divide(pw, hn, out=z)
         if k:
             y = np.linalg.solve(np.triu(H[:k, :k]), g[:k])
-            x += y @ Z[:k]
+            w[...] = 0.0
+            _subtract_combination(w, -y, V)  # w = V^T y
+            M(w, pw)
+            x += pw
         if info.breakdown:
             return x, info
-        if info.residual <= rtol * b_norm:
-            info.converged = True
-            return x, info
-        if info.iterations >= maxiter:
-            return x, info
+        # converged or out of iterations by the Hessenberg estimate: the loop's head decides on the
+        # true residual (one more A and M per cycle), which a basis that lost M-orthogonality can
+        # make differ from the estimate
