@@ -846,9 +846,11 @@ def run_memory(mode, cfg, command, known=()):
         for physics in cfg.get("memory_physics", MEMORY_PHYSICS):
             for disc in ("fe", "fourier"):
                 _say(f"[memory] {n}^3 {disc} {physics} ...")
-                smaller = [r for r in list(known) + rows if r.get("discretization") == disc and
-                           r.get("physics", "mechanics") == physics and r.get("n", n) < n and
-                           "bytes_per_voxel_rss" in r]
+                # this run's smaller grids first: a row kept from an earlier run may predate a saving
+                smaller = [[r for r in src if r.get("discretization") == disc and
+                            r.get("physics", "mechanics") == physics and r.get("n", n) < n and
+                            "bytes_per_voxel_rss" in r] for src in (rows, known)]
+                smaller = smaller[0] or smaller[1]
                 avail = _mem_available_bytes()
                 if smaller and avail:
                     per = max(r["bytes_per_voxel_rss"] for r in smaller)
@@ -1224,10 +1226,11 @@ def _report_memory(sec):
                      _f(r["wall"], ".0f"), "completed" if r["solve_completed"] else "stopped at the bound"])
     L.append(_table(["grid", "disc.", "physics", "RSS increase (MiB)", "bytes/voxel (RSS)",
                      "bytes/voxel (tracemalloc)", "solve wall (s)", "solve"], rows))
-    L += ["", "The bound caps the GMRES restart at 20 (its basis V, M V: 2 x 21 vectors of 5 doubles per voxel, "
-          "1.7 kB); an unbounded solve restarts after max(40, 512 MB / (16 bytes x unknowns)) iterations, so at "
-          "128^3 its basis alone is 3.3 kB per voxel. Every array, with its bytes per voxel from the code, and "
-          "what would bring the problem under 1.5 kB: bench/studies/MEMORY.md."]
+    L += ["", "The bound caps the GMRES restart at 20 (its M-orthonormal basis V: 21 vectors of 5 doubles per "
+          "voxel, 0.84 kB); an unbounded solve restarts after max(40, 256 MB / (8 bytes x unknowns)) iterations, "
+          "so at 128^3 its basis alone is 1.6 kB per voxel. The stored viscous tangents are float32. Every "
+          "array, with its bytes per voxel from the code, and what would bring the problem under 1.5 kB: "
+          "bench/studies/MEMORY.md."]
     big = [r for r in sec["rows"] if r.get("breakdown") and r.get("physics") == "coupled"]
     if big:
         largest = {}

@@ -92,6 +92,8 @@ def test_packed_viscous_tangent_is_the_symmetric_part():
     """The packed backward-Euler tangent acts as (A + A^T)/2 of the exact one."""
     pb = _problem("fourier", CASES["viscous"], True, (4, 4, 4))
     model = pb.model
+    model.viscous_tangent_dtype = np.float64  # the symmetrisation itself, free of float32's rounding
+    pb.evaluate(pb.u, pb.p, pb.Fbar)
     x = np.random.default_rng(3).standard_normal(pb.size)
     y_sym = pb.apply(x)
     model.symmetric_tangent = False

@@ -13,6 +13,11 @@ from . import viscous as vb
 
 
 _VISCOUS_CHUNK = 16384  # points of the full viscous tangent held at once (10.6 MB) before packing
+# The stored viscous tangents only ever enter the Newton operator, never the residual: in float32 their
+# relative error (6e-8) is far below the Newton tolerance and the symmetrisation's own 1e-7..1e-2, the
+# converged state is that of float64 storage, and the largest per-point array of a viscous solve halves
+# (fe: 8 Gauss points x 81 entries, 2.6 kB a viscous voxel instead of 5.2).
+VISCOUS_TANGENT_DTYPE = np.float32
 
 
 class MechanicsModel:
@@ -89,7 +94,8 @@ class MechanicsModel:
             r += n
         # the branch tangents as flat rows, allocated by the first stress(): packed symmetric (45 of 81
         # entries) when only the symmetric part is used, else in full
-        self._A_v = np.empty((0, 81))
+        self.viscous_tangent_dtype = VISCOUS_TANGENT_DTYPE
+        self._A_v = np.empty((0, 81), self.viscous_tangent_dtype)
         self._v_sym = False
         self._A_scratch = None
         # matrix-free incompressible neo-Hookean modulus per voxel (0: the law is stored); the fused
@@ -224,14 +230,15 @@ class MechanicsModel:
     def _viscous_storage(self, sym):
         """(Re)allocate the flat viscous tangent rows: 45 (packed symmetric) or 81 entries per point."""
         width = 45 if sym else 81
-        if self._A_v.shape[1] != width or self._A_v.shape[0] == 0:
+        dtype = self.viscous_tangent_dtype
+        if self._A_v.shape[1] != width or self._A_v.shape[0] == 0 or self._A_v.dtype != dtype:
             # the old rows go before the new ones are allocated (the stress call rewrites every row):
             # a switch from packed to full storage would otherwise hold both for a moment, the peak
             # of the whole solve (45 + 81 doubles a viscous point)
-            self._A_v = np.empty((0, width))
+            self._A_v = np.empty((0, width), dtype)
             for b in self.branches:
                 b["A"] = None
-            self._A_v = np.empty((sum(b["pts"].size for b in self.branches), width))
+            self._A_v = np.empty((sum(b["pts"].size for b in self.branches), width), dtype)
             r = 0
             for b in self.branches:
                 n = b["pts"].size
@@ -248,6 +255,7 @@ class MechanicsModel:
         modulus (0 where the tangent is stored), incompressible flag, the pressure the tangent sees (p,
         or p + gamma (Jbar - 1) with ``multiplier_geometry``), gamma, Jbar, the stored elastic tangents
         (n, 3, 3, 3, 3) and the viscous ones as flat rows (n, 45) packed symmetric if v_sym, else (n, 81),
+        in ``viscous_tangent_dtype`` (float32 by default),
         with the first row of each voxel (-1: none). See :meth:`tangent_apply`.
         """
         if self.multiplier_geometry and self.inc_vox.size:
