@@ -41,7 +41,7 @@ REPORT = os.path.join(HERE, "CORE.md")
 
 MATRIX_MU = 1.03e3  # Pa
 CONTRASTS = [1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 8e7]
-PARTS = ("iteration", "compile", "contrast", "memory")
+PARTS = ("iteration", "compile", "contrast", "memory", "threads")
 UNIAXIAL_F_GIVEN = [[False, False, False], [True, False, False], [True, True, True]]
 
 MODES = {
@@ -204,6 +204,102 @@ def _fft_floor(grid, log, reps, raw=False):
     return t, finite
 
 
+# MINRES's vector traffic per iteration, in vectors of the unknowns (solver/krylov.py _minres_cycle):
+# y = y/beta - a r1 with the dot z.y (reads y, r1, z, writes y: 4), y -= c r2 (3), beta^2 = r2.y (2),
+# w = (z/oldb - oldeps w1 - delta w2)/gamma and x += phi w (reads w1, w2, z, x, writes w, x: 6)
+MINRES_VECTOR_STREAMS = 15
+
+
+def _triad_kernel():
+    import numba
+
+    @numba.njit(parallel=True)
+    def triad(a, b, c, s):
+        """STREAM triad a = b + s c (3 words of traffic per entry)."""
+        for i in numba.prange(a.size):
+            a[i] = b[i] + s * c[i]
+    return triad
+
+
+def triad_bandwidth(n_doubles=1 << 24, reps=5):
+    """Best STREAM-triad bandwidth (bytes/s) over ``reps`` runs on arrays of ``n_doubles`` (128 MB each,
+    far beyond the caches), on numba's current thread count. Returns (bandwidth, all run times)."""
+    import numpy as np
+    triad = _triad_kernel()
+    a, b, c = np.zeros(n_doubles), np.ones(n_doubles), np.full(n_doubles, 2.0)
+    triad(a, b, c, 3.0)  # compile, first touch
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        triad(a, b, c, 3.0)
+        times.append(time.perf_counter() - t0)
+    return 3 * 8 * n_doubles / min(times), times
+
+
+def _operator_bytes(problem):
+    """Bytes the (fused, mechanical) Newton operator must stream once per application: the state it
+    reads (nodal u or per-point F, mu J^-2/3, the per-voxel pressure terms, stored tangents) and, per
+    scheme, its own vector traffic: fe reads du, dp and writes the result and dc; fourier's kernels
+    between the transforms read the gradient's 3 complex components and write 9, read and write the 9
+    real strain components at every point, and read 9 complex and write 3 for the divergence (the
+    transforms' own traffic is in the FFT time)."""
+    import numpy as np
+    laws = problem.model.voxel_laws(problem.Jbar, problem.p)
+    state = sum(a.nbytes for a in laws if isinstance(a, np.ndarray))
+    state += problem._nhc.nbytes + problem.dc.nbytes
+    nv, V = problem.nv, problem.size * 8
+    if problem._u_lin is not None:  # fe: F recomputed from the nodal displacement
+        return state + problem._u_lin.nbytes + 2 * V
+    nc = problem.grid.shape[0] * problem.grid.shape[1] * (problem.grid.shape[2] // 2 + 1)
+    return state + problem.F.nbytes + 2 * 12 * nc * 16 + 18 * nv * 8
+
+
+def _precond_bytes(problem):
+    """Bytes of the preconditioner's kernels between its transforms: the displacement block reads and
+    writes 3 complex components (and its stored per-frequency tangent, if any); the pressure block
+    (diagonal) reads its scaling and r and writes z."""
+    pre = problem.precond
+    g = problem.grid
+    nc = g.shape[0] * g.shape[1] * (g.shape[2] // 2 + 1)
+    b = 2 * 3 * nc * 16
+    if getattr(pre, "_Kp", None) is not None:
+        b += pre._Kp.nbytes
+    if problem.has_p:
+        b += 3 * problem.nv * 8
+    return b
+
+
+def _fused_time_per_call(discretization, mats, n, reps, threads):
+    import numpy as np
+    import fftmre
+    small, _ = build_problem(fftmre.lattice("sc", 0.2, n), mats, discretization, threads=threads)
+    compressed_state(small)
+    x = np.random.default_rng(3).standard_normal(small.size)
+    y = np.empty(small.size)
+    small.apply(x, out=y)
+    prof = _Profiler()
+    g = small.grid
+    for obj, name, cat in ((g, "rfft", "fft"), (g, "irfft", "fft"), (small.disc, "fused_apply", "fused")):
+        setattr(obj, name, prof.wrap(cat, getattr(obj, name)))
+    best = math.inf
+    for _ in range(3):
+        prof.excl.clear()
+        for _ in range(reps):
+            small.apply(x, out=y)
+        best = min(best, prof.excl.get("fused", math.inf) / reps)
+    return best, small.nv
+
+
+def operator_compute_floor(discretization, mats, sizes=(12, 20), reps=30, threads=None):
+    """Time per voxel (s) of the fused operator's non-FFT work with its data in cache: the same problem
+    on two small grids (state 0.3-3 MB, inside this machine's L3), the fused kernel timed exclusive of
+    the FFTs; the slope between the two sizes drops the per-call cost. The arithmetic floor of the
+    operator, whatever the memory system. Returns (seconds per voxel, per-call overhead in s)."""
+    (t0, n0), (t1, n1) = (_fused_time_per_call(discretization, mats, n, reps, threads) for n in sizes)
+    slope = (t1 - t0) / (n1 - n0)
+    return slope, t0 - slope * n0
+
+
 def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, threads=None):
     """Worker: part 1 at one grid size and discretization. Returns a dict."""
     import numba
@@ -264,6 +360,18 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
         raw_times.append(t_raw)
         ratios.append(t_it / t_fl)
         n_its.append(k)
+    # roofline: the FFT floor plus every stream at the bandwidth of a triad measured in this process,
+    # the operator at the larger of its stream time and its in-cache (arithmetic) time
+    bw, bw_times = triad_bandwidth()
+    V = problem.size * 8
+    op_bytes, pre_bytes = _operator_bytes(problem), _precond_bytes(problem)
+    per_voxel, per_call = operator_compute_floor(discretization, mats, threads=threads)
+    t_op_compute = per_voxel * g.n_voxels
+    roof_parts = {"fft": float(np.median(floor_times)),
+                  "vectors": MINRES_VECTOR_STREAMS * V / bw, "operator_stream": op_bytes / bw,
+                  "operator_compute": t_op_compute, "precond_stream": pre_bytes / bw}
+    roofline = (roof_parts["fft"] + roof_parts["vectors"] + max(roof_parts["operator_stream"], t_op_compute)
+                + roof_parts["precond_stream"])
     A = problem.apply
     # instrumented run: exclusive time per category
     prof = _Profiler()
@@ -309,8 +417,112 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
         "vector_bytes": nbytes_vec, "fft_in_iteration_over_floor": split.get("fft", 0.0) / med(floor_times)
         / (prof.calls.get("fft", 0) / k / max(len(log), 1)),
         "loadavg": os.getloadavg(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+        "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", ""),
         "threads_setting": int(threads) if threads else "default",
+        "bandwidth": bw, "bandwidth_runs": bw_times, "roofline": roofline, "roofline_parts": roof_parts,
+        "roofline_bytes": {"vectors": MINRES_VECTOR_STREAMS * V, "operator": op_bytes, "precond": pre_bytes},
+        "ratio_roofline": float(np.median(it_times)) / roofline, "operator_call_overhead": per_call,
     }
+
+
+def threads_case(n, discretization, counts=(1, 2), rounds=5, iters=None, contrast=1e3):
+    """Worker: time per MINRES iteration on each thread count, interleaved in one process (one problem
+    per count, its FFT plans on that many threads, numba switched per call), so that the machine's drift
+    hits every count alike; the speed-up is taken per round. BLAS stays on one thread, as in solve."""
+    import numba
+    import numpy as np
+    import fftmre
+    from fftmre.grid import default_thread_count
+    from fftmre.solver.krylov import minres
+
+    if iters is None:
+        iters = {16: 40, 24: 30, 32: 25, 48: 15, 64: 12, 96: 8, 128: 6}.get(n, 6)
+    rve = fftmre.lattice("sc", 0.2, n)
+    mats = materials_for(contrast)
+    cases = {}
+    for c in counts:
+        numba.set_num_threads(c)
+        pb, _ = build_problem(rve, mats, discretization, threads=c)
+        b = -compressed_state(pb)
+        minres(pb.apply, b, pb.apply_preconditioner, rtol=0.0, maxiter=2)  # warm-up
+        cases[c] = (pb, b)
+    times = {c: [] for c in counts}
+    for _ in range(rounds):
+        for c in counts:
+            numba.set_num_threads(c)
+            pb, b = cases[c]
+            stamps = []
+
+            def A(x, out=None, pb=pb):
+                stamps.append(time.perf_counter())
+                return pb.apply(x, out=out)
+            _, info = minres(A, b, pb.apply_preconditioner, rtol=0.0, maxiter=iters)
+            k = info.iterations
+            times[c].append((stamps[k - 1] - stamps[0]) / (k - 1))
+    bw = {}
+    for c in counts:  # the memory system's own gain from more threads: the bound of every streaming part
+        numba.set_num_threads(c)
+        bw[c] = triad_bandwidth(reps=3)[0]
+    base = counts[0]
+    speedup = {c: [tb / tc for tb, tc in zip(times[base], times[c])] for c in counts}
+    return {"n": n, "discretization": discretization, "counts": list(counts), "rounds": rounds,
+            "iterations": iters, "t_iteration": {str(c): float(np.median(times[c])) for c in counts},
+            "t_iteration_all": {str(c): times[c] for c in counts},
+            "speedup": {str(c): float(np.median(speedup[c])) for c in counts},
+            "speedup_all": {str(c): speedup[c] for c in counts},
+            "triad_bandwidth": {str(c): bw[c] for c in counts},
+            "default_threads": default_thread_count(n ** 3, numba.config.NUMBA_NUM_THREADS), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+            "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", ""), "loadavg": os.getloadavg()}
+
+
+def run_threads(mode, cfg, command):
+    rows = []
+    for n in cfg.get("thread_sizes", (16, 32, 64, 128)):
+        for disc in ("fe", "fourier"):
+            _say(f"[threads] {n}^3 {disc} ...")
+            res, status, err = _run_worker("threads", {"n": n, "discretization": disc},
+                                           env={"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}, timeout=1200)
+            if res:
+                rows.append(res[0])
+                _say(f"  speed-up 2 vs 1 thread: {res[0]['speedup'].get('2', float('nan')):.2f}")
+            else:
+                rows.append({"n": n, "discretization": disc, "error": status + ": " + err})
+                _say(f"  failed: {status}\n{err}")
+    return {"command": command, "rows": rows}
+
+
+def _report_threads(sec):
+    L = [f"Command: `{sec['command']}`", "",
+         "SC 20 %, contrast 1e3, the iteration part's MINRES problem; per thread count one problem (FFT plans on "
+         "that many threads, numba switched per call), the counts interleaved in 5 rounds in one process; "
+         "t_it = steady-state time per iteration (median); speed-up = t_it(1) / t_it(2) per round (median, "
+         "and every round). BLAS on one thread and OMP_WAIT_POLICY=PASSIVE (what fftmre.solve and `import "
+         "fftmre` set). `solve's default`: the count fftmre.solve picks for this grid (all cores from 48^3, "
+         "one below: fftmre.grid.PARALLEL_MIN_VOXELS). Target (issue #23): 2 threads >= 1.6x at 64^3 and 128^3; at "
+         "smaller grids the default is the faster count (1 thread where 2 are not faster).", ""]
+    rows = []
+    for r in sec["rows"]:
+        if "error" in r:
+            rows.append([f"{r['n']}^3", r["discretization"], "-", "-", "-", "-", r["error"][:120], "-"])
+            continue
+        sp = r["speedup"].get("2")
+        if r["n"] >= 64:
+            target = "yes" if sp >= 1.6 else "**no**"
+        else:  # small grids: met when the default is the faster count (within the rounds' noise)
+            target = "yes" if (sp >= 0.95 if r["default_threads"] > 1 else sp <= 1.15) else "**no**"
+        rows.append([f"{r['n']}^3", r["discretization"], _f(r["t_iteration"]["1"] * 1e3, ".2f"),
+                     _f(r["t_iteration"]["2"] * 1e3, ".2f"), _f(sp, ".2f"),
+                     " / ".join(_f(x, ".2f") for x in r["speedup_all"]["2"]), target,
+                     str(r["default_threads"]),
+                     _f(r["triad_bandwidth"]["2"] / r["triad_bandwidth"]["1"], ".2f") if "triad_bandwidth" in r
+                     else "-"])
+    L.append(_table(["grid", "disc.", "t_it 1 thread (ms)", "t_it 2 threads (ms)", "speed-up", "per round",
+                     "target met", "solve's default", "triad bandwidth 2 / 1 threads"], rows))
+    L += ["", "The last column bounds every part of the iteration that streams memory (vector updates, the "
+          "transforms' passes, fourier's pointwise kernels): two cores of this machine share one memory "
+          "system, so only the arithmetic (fe's element loop, 1.7x on 2 threads in cache) can gain the full "
+          "factor."]
+    return L
 
 
 def compile_case(discretization, n=16):
@@ -530,6 +742,8 @@ def worker_main(argv):
         out = compile_case(**spec)
     elif kind == "memory":
         out = memory_case(**spec)
+    elif kind == "threads":
+        out = threads_case(**spec)
     elif kind == "contrast":
         contrast_series(spec)
         return 0
@@ -747,9 +961,9 @@ def run_iteration(mode, cfg, command):
                 spec = {"n": n, "discretization": disc}
                 if threads:
                     spec["threads"] = threads
-                env = {"FFTMRE_CACHE": cache}
-                if threads:  # numpy's BLAS (the Krylov dot products) on the same thread count
-                    env["OPENBLAS_NUM_THREADS"] = str(threads)
+                # numpy's BLAS (the Krylov dot products) on one thread, as fftmre.solve runs it: its
+                # spinning threads would take the cores numba's parallel operator needs
+                env = {"FFTMRE_CACHE": cache, "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
                 res, status, err = _run_worker("iteration", spec, env=env, timeout=900)
                 if res:
                     r = res[0]
@@ -875,7 +1089,8 @@ def run_memory(mode, cfg, command, known=()):
     return {"command": command, "rows": rows}
 
 
-RUNNERS = {"iteration": run_iteration, "compile": run_compile, "contrast": run_contrast, "memory": run_memory}
+RUNNERS = {"iteration": run_iteration, "compile": run_compile, "contrast": run_contrast, "memory": run_memory,
+           "threads": run_threads}
 
 
 def main(argv=None):
@@ -1070,6 +1285,35 @@ def _report_iteration(sec):
           "per voxel for fe; the pointwise tangent between the transforms for fourier), which replaces the "
           "separate gradient / tangent / divergence passes when `CellProblem.fused` is set (mechanics; the "
           "unfused path is kept as the reference and for magnetic problems)."]
+    roof = []
+    for r in sec["rows"]:
+        if "error" in r or "roofline" not in r:
+            continue
+        rp, rb, s = r["roofline_parts"], r["roofline_bytes"], r["split"]
+        ms = lambda t: _f(t * 1e3, ".2f")  # noqa: E731
+        mb = lambda b: _f(b / 2 ** 20, ".1f")  # noqa: E731
+        met = "-" if r["n"] < 64 else ("yes" if r["ratio_roofline"] <= 1.5 else "**no**")
+        roof.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
+                     ms(r["t_iteration"]), ms(r["roofline"]), _f(r["ratio_roofline"], ".2f"), met,
+                     ms(rp["fft"]), f"{mb(rb['vectors'])} / {ms(rp['vectors'])}",
+                     f"{mb(rb['operator'])} / {ms(rp['operator_stream'])}", ms(rp["operator_compute"]),
+                     f"{mb(rb['precond'])} / {ms(rp['precond_stream'])}", _f(r["bandwidth"] / 1e9, ".1f"),
+                     f"{ms(s.get('fused', 0.0))} / {ms(s.get('vector_work', 0.0))}"])
+    if roof:
+        L += ["", "Roofline of one iteration (issue #23), every part measured in the same process as t_it: "
+              "roofline = FFT floor + vector streams / B + max(operator streams / B, operator arithmetic) + "
+              "preconditioner streams / B, B the STREAM-triad bandwidth of numba on the same thread count "
+              "(three 128 MB arrays). Streams are counted from the arrays each kernel reads and writes once: "
+              f"MINRES {MINRES_VECTOR_STREAMS} vectors of the unknowns per iteration; the operator its state "
+              "(nodal u or per-point F, mu J^-2/3, pressure terms, stored tangents) and its own vector traffic "
+              "(bench/core.py `_operator_bytes`); the preconditioner its kernels between the transforms. "
+              "`operator arithmetic`: the fused kernel's time per voxel with its data in cache (the same problem "
+              "on 12^3 and 20^3 grids, the slope between them, so the per-call cost drops out) times the voxels: "
+              "the floor of its arithmetic on this machine. Target: t_it <= 1.5 x roofline at 64^3 and 128^3.", ""]
+        L.append(_table(["grid", "disc.", "threads", "t_it (ms)", "roofline (ms)", "t_it / roofline", "<= 1.5 met",
+                         "FFT floor (ms)", "vectors (MB / ms)", "operator streams (MB / ms)",
+                         "operator arithmetic (ms)", "preconditioner streams (MB / ms)", "triad (GB/s)",
+                         "instrumented: fused / vector work (ms)"], roof))
     plan = [[f"{r['n']}^3", r["discretization"] + f" (threads {r.get('threads_setting', 'default')})",
              r.get("planner", "measure"), _f(r["plan_time"], ".2f"),
              "cold (empty wisdom)" if r.get("plan_cold") else "wisdom from the previous row",
@@ -1292,5 +1536,8 @@ def write_report(data):
         if "memory" in sec:
             L += ["### 3. Memory per voxel", ""]
             L += _report_memory(sec["memory"]) + [""]
+        if "threads" in sec:
+            L += ["### 4. Two threads against one", ""]
+            L += _report_threads(sec["threads"]) + [""]
     with open(REPORT, "w") as fh:
         fh.write("\n".join(L) + "\n")

@@ -5,7 +5,16 @@ materials (Material, paper_materials), loads (Step), the solver (solve), the mag
 (solve_magnetic), Monte-Carlo ensembles (ensemble), scenes (Scene, load_scene, scenes), outputs
 (read_result) and analysis (relaxation_time). All quantities are SI: Pa, s, T, A/m, m.
 """
-from . import scenes
+import os
+
+# numba's OpenMP threads must sleep, not spin, between parallel regions: each Krylov iteration
+# alternates numba kernels with FFTW's own threads and serial vector updates, and a spinning OpenMP
+# thread takes the core they need (SC 20 % at 64^3 on 2 threads: fe 61 ms an iteration spinning,
+# 41 ms sleeping, 69 ms on one thread; bench/CORE.md). Read when the OpenMP runtime starts, so it is
+# set before anything imports numba; a value the user set is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from . import scenes  # noqa: E402
 from ._version import __version__  # noqa: F401  (fftmre.__version__)
 from .analysis import relaxation_time
 from .calibrate import calibrate_matrix

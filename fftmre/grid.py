@@ -42,6 +42,19 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+# Below this many voxels one thread is faster: a parallel region and threaded FFTW lose more to
+# synchronisation than they gain (SC 20 %, MINRES iteration, 2 threads over 1: 0.97 (fe) and 0.79
+# (fourier) at 32^3, 1.59 and 1.23 at 48^3, 1.68 and 1.14 at 64^3; bench/CORE.md section 4)
+PARALLEL_MIN_VOXELS = 48 ** 3
+
+
+def default_thread_count(n_voxels, available=None) -> int:
+    """Threads a solve on ``n_voxels`` uses by default: every core available (``available``, else this
+    process's cores) from PARALLEL_MIN_VOXELS on, one below."""
+    cores = default_threads() if available is None else int(available)
+    return cores if n_voxels >= PARALLEL_MIN_VOXELS else 1
+
+
 def _wisdom_path() -> str:
     base = os.environ.get("FFTMRE_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "fftmre"))
     return os.path.join(base, "fftw_wisdom.pickle")
@@ -103,9 +116,7 @@ class Grid:
         if len(self.size) != 3 or min(self.size) <= 0:
             raise ValueError(f"cell size must be 3 positive lengths, got {size}")
         n_vox = int(np.prod(self.shape))
-        # threaded FFTW on small grids loses more to synchronisation (and to contention with the
-        # numba thread pool that runs between transforms) than it gains
-        self.threads = int(threads) if threads else (default_threads() if n_vox >= 32 ** 3 else 1)
+        self.threads = int(threads) if threads else default_thread_count(n_vox)
         if backend == "auto":
             backend = "pyfftw" if HAVE_PYFFTW else "scipy"
         if backend == "pyfftw" and not HAVE_PYFFTW:

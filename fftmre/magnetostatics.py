@@ -82,7 +82,7 @@ import numpy as np
 from numba import njit, prange
 
 from .discretization import make_discretization
-from .grid import Grid
+from .grid import Grid, default_thread_count
 from .materials.magnetic import _inverse3, magnetic_tangents, saturation_scalars
 from .materials.material import MU0, Material
 from .preconditioner import MagneticPreconditioner  # noqa: F401 - part of this module's API
@@ -755,7 +755,7 @@ def solve_magnetic(rve, materials, H=None, B=None, F=None, *, discretization="fe
     stress_scale : float (Pa), the scaled system's stress unit; default min (mu + mu_v) over the
         phases present (as :func:`fftmre.solve`).
     fields : keep phi, H, B at the points in the result.
-    threads : numba/FFT threads (default 1 below 32^3 voxels, else all).
+    threads : numba/FFT threads (default 1 below 48^3 voxels, else all).
 
     Returns
     -------
@@ -771,7 +771,7 @@ def solve_magnetic(rve, materials, H=None, B=None, F=None, *, discretization="fe
     ids = np.unique(phase)
     if ids.min() < 0 or ids.max() >= len(materials):
         raise ValueError(f"phase map uses ids {ids.tolist()} but only {len(materials)} materials were given")
-    n_threads = threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
+    n_threads = threads or default_thread_count(phase.size, numba.config.NUMBA_NUM_THREADS)
     previous = numba.get_num_threads()
     numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
     try:

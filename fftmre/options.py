@@ -277,7 +277,7 @@ class Run:
     round-off."""
 
     threads: object = _opt(None, _Number(1, integer=True, none=True),
-                           False, "FFT and kernel threads; None: all cores from 32^3 voxels on, else one")
+                           False, "FFT and kernel threads; None: all cores from 48^3 voxels on, else one")
     fft_backend: str = _opt("auto", _Choice("auto", "pyfftw", "scipy"), False, "FFT library")
     planner: object = _opt(None, _Choice(None, "estimate", "measure", "patient"), False,
                            "FFTW planner effort; None: $FFTMRE_FFT_PLANNER, else 'measure'")

@@ -18,6 +18,7 @@ from threadpoolctl import threadpool_limits
 
 from ..cell import build_cell_problem
 from ..materials import magnetic as mk
+from ..grid import default_thread_count
 from ..loading import LoadError, validate_steps
 from ..materials.material import MU0, Material
 from ..microstructure.contact import ContactWarning, closest_gap, contact_message, describe_F, first_contact
@@ -153,7 +154,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         ConvergenceError of reason "wall_time" whose result holds every converged increment (no
         cut-back: a smaller increment would not be cheaper). For ensembles and batch jobs, where
         one slow realisation must not hold up the others.
-    threads : int, FFT and kernel threads (default: all cores from 32^3 voxels on, one below).
+    threads : int, FFT and kernel threads (default: all cores from 48^3 voxels on, one below: fftmre.grid.PARALLEL_MIN_VOXELS).
     fft_backend, planner : see :class:`fftmre.grid.Grid`.
     fields : bool
         Keep the final local fields in ``Result.fields``: voxel-averaged F, P (Pa), pressure (Pa, the
@@ -227,7 +228,7 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
     steps = validate_steps(steps)
     phase, size = _phase_map(rve)
     particles = (getattr(rve, "centres", None), getattr(rve, "radii", None))
-    n_threads = options.run.threads or (numba.config.NUMBA_NUM_THREADS if phase.size >= 32 ** 3 else 1)
+    n_threads = options.run.threads or default_thread_count(phase.size, numba.config.NUMBA_NUM_THREADS)
     previous = numba.get_num_threads()
     # small grids: one thread; a parallel region costs more to synchronise than it saves there
     numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
