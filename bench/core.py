@@ -237,27 +237,36 @@ def triad_bandwidth(n_doubles=1 << 24, reps=5):
 
 
 def _operator_bytes(problem):
-    """Bytes the (fused, mechanical) Newton operator must stream once per application: the state it
-    reads (nodal u or per-point F, mu J^-2/3, the per-voxel pressure terms, stored tangents) and, per
-    scheme, its own vector traffic: fe reads du, dp and writes the result and dc; fourier's kernels
-    between the transforms read the gradient's 3 complex components and write 9, read and write the 9
-    real strain components at every point, and read 9 complex and write 3 for the divergence (the
-    transforms' own traffic is in the FFT time)."""
+    """Bytes the Newton operator must stream once per application: the state it reads (nodal u or
+    per-point F, mu J^-2/3, the per-voxel pressure terms, stored tangents; under a field also the nodal
+    phi or per-point H and the magnetic scalars S) and, per scheme, its own vector traffic. fe (one fused
+    pass, mechanical or coupled) reads du, dp (dphi) and writes the result and dc. fourier, mechanical
+    (fused): its kernels between the transforms read the gradient's 3 complex components and write 9,
+    read and write the 9 real strain components at every point, and read 9 complex and write 3 for the
+    divergence. fourier, coupled (the per-point path): the same spectral kernels for u and for phi
+    (1 -> 3, 3 -> 1 components), and dF, dP, dH, dB written and read once each. The transforms' own
+    traffic is in the FFT time."""
     import numpy as np
     laws = problem.model.voxel_laws(problem.Jbar, problem.p)
     state = sum(a.nbytes for a in laws if isinstance(a, np.ndarray))
-    state += problem._nhc.nbytes + problem.dc.nbytes
+    state += (problem._nhc.nbytes if problem._nhc is not None else 0) + problem.dc.nbytes
+    coupled = bool(getattr(problem, "has_phi", False))
+    if coupled:
+        state += problem.magnetic.S.nbytes
     nv, V = problem.nv, problem.size * 8
-    if problem._u_lin is not None:  # fe: F recomputed from the nodal displacement
-        return state + problem._u_lin.nbytes + 2 * V
+    if problem._u_lin is not None:  # fe: F (and H) recomputed from the nodal fields
+        return state + problem._u_lin.nbytes + (problem._phi_lin.nbytes if coupled else 0) + 2 * V
     nc = problem.grid.shape[0] * problem.grid.shape[1] * (problem.grid.shape[2] // 2 + 1)
-    return state + problem.F.nbytes + 2 * 12 * nc * 16 + 18 * nv * 8
+    if not coupled:
+        return state + problem.F.nbytes + 2 * 12 * nc * 16 + 18 * nv * 8
+    return state + problem.F.nbytes + problem.H.nbytes + 2 * (12 + 4) * nc * 16 + 2 * (9 + 9 + 3 + 3) * nv * 8
 
 
 def _precond_bytes(problem):
     """Bytes of the preconditioner's kernels between its transforms: the displacement block reads and
     writes 3 complex components (and its stored per-frequency tangent, if any); the pressure block
-    (diagonal) reads its scaling and r and writes z."""
+    (diagonal) reads its scaling and r and writes z; the potential's block (under a field) reads and
+    writes 1 complex component and reads its per-frequency inverse."""
     pre = problem.precond
     g = problem.grid
     nc = g.shape[0] * g.shape[1] * (g.shape[2] // 2 + 1)
@@ -266,62 +275,107 @@ def _precond_bytes(problem):
         b += pre._Kp.nbytes
     if problem.has_p:
         b += 3 * problem.nv * 8
+    if getattr(problem, "has_phi", False):
+        b += 2 * nc * 16 + problem.mprecond.kinv.nbytes
     return b
 
 
-def _fused_time_per_call(discretization, mats, n, reps, threads):
+def _streaming_roofline(parts):
+    """The iteration's roofline (s): its FFTs plus every byte it must stream at the triad bandwidth."""
+    return parts["fft"] + parts["vectors"] + parts["operator_stream"] + parts["precond_stream"]
+
+
+def coupled_state(n, discretization, threads=None):
+    """The fully coupled problem of bench/studies/coupled_operator.py at its fixed state: SC 20 %, the
+    paper's materials (viscous matrix, saturating particles), Fbar = diag(lam^-1/2, lam^-1/2, lam) with
+    lam = 0.97 prescribed (the symmetric system MINRES solves), Hbar = (0, 0, 5) H0, random nodal u, phi.
+    Returns (problem, -residual)."""
+    import warnings
     import numpy as np
     import fftmre
-    small, _ = build_problem(fftmre.lattice("sc", 0.2, n), mats, discretization, threads=threads)
-    compressed_state(small)
+    from fftmre.cell import build_cell_problem
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rve = fftmre.lattice("sc", 0.2, n)
+    problem = build_cell_problem(np.asarray(rve.phase), rve.size, list(fftmre.paper_materials()),
+                                 dict(discretization=discretization, rigid_particles=False, threads=threads),
+                                 magnetic=True)
+    problem.model.begin_increment(0.1)
+    lam = 0.97
+    problem.set_control(np.zeros((3, 3), bool), np.zeros((3, 3)))
+    rng = np.random.default_rng(0)
+    h = min(problem.grid.voxel_size)
+    problem.u[...] = 1e-3 * h * rng.standard_normal(problem.u.shape)
+    problem.phi[...] = 0.05 * h * rng.standard_normal(problem.phi.shape)
+    problem.Fbar = np.diag([lam ** -0.5, lam ** -0.5, lam])
+    problem.Hbar = np.array([0.0, 0.0, 5.0])
+    R, _ = problem.evaluate(problem.u, problem.p, problem.Fbar, problem.phi, problem.Hbar)
+    return problem, -R
+
+
+def state_problem(n, discretization, physics="mechanics", contrast=1e3, threads=None):
+    """(problem, rhs) of the iteration part: ``"mechanics"`` the compressed SC 20 % lattice at ``contrast``
+    (:func:`compressed_state`), ``"coupled"`` :func:`coupled_state`."""
+    import fftmre
+    if physics == "coupled":
+        return coupled_state(n, discretization, threads)
+    if physics != "mechanics":
+        raise ValueError(f"physics must be 'mechanics' or 'coupled', got {physics!r}")
+    problem, _ = build_problem(fftmre.lattice("sc", 0.2, n), materials_for(contrast), discretization,
+                               threads=threads)
+    return problem, -compressed_state(problem)
+
+
+def _operator_time_per_call(discretization, physics, n, reps, threads):
+    """Exclusive non-FFT time (s) of one operator application on an n^3 problem, best of 3 rounds."""
+    import numpy as np
+    small, _ = state_problem(n, discretization, physics, threads=threads)
     x = np.random.default_rng(3).standard_normal(small.size)
     y = np.empty(small.size)
     small.apply(x, out=y)
     prof = _Profiler()
     g = small.grid
-    for obj, name, cat in ((g, "rfft", "fft"), (g, "irfft", "fft"), (small.disc, "fused_apply", "fused")):
-        setattr(obj, name, prof.wrap(cat, getattr(obj, name)))
+    for obj, name in ((g, "rfft"), (g, "irfft")):
+        setattr(obj, name, prof.wrap("fft", getattr(obj, name)))
+    apply = prof.wrap("operator", small.apply)
     best = math.inf
     for _ in range(3):
         prof.excl.clear()
         for _ in range(reps):
-            small.apply(x, out=y)
-        best = min(best, prof.excl.get("fused", math.inf) / reps)
+            apply(x, out=y)
+        best = min(best, prof.excl.get("operator", math.inf) / reps)
     return best, small.nv
 
 
-def operator_compute_floor(discretization, mats, sizes=(12, 20), reps=30, threads=None):
-    """Time per voxel (s) of the fused operator's non-FFT work with its data in cache: the same problem
-    on two small grids (state 0.3-3 MB, inside this machine's L3), the fused kernel timed exclusive of
-    the FFTs; the slope between the two sizes drops the per-call cost. The arithmetic floor of the
-    operator, whatever the memory system. Returns (seconds per voxel, per-call overhead in s)."""
-    (t0, n0), (t1, n1) = (_fused_time_per_call(discretization, mats, n, reps, threads) for n in sizes)
+def operator_compute_floor(discretization, physics="mechanics", sizes=None, reps=30, threads=None):
+    """Time per voxel (s) of the operator's non-FFT work with its data in cache: the same problem on two
+    small grids (12^3 and 20^3 mechanical, 0.3-3 MB; 8^3 and 12^3 coupled, 2.6-9 MB: inside this
+    machine's 32 MB L3), the operator timed exclusive of the FFTs; the slope between the two sizes drops
+    the per-call cost. The arithmetic floor of the operator, whatever the memory system. Returns
+    (seconds per voxel, per-call overhead in s)."""
+    if sizes is None:
+        sizes = (8, 12) if physics == "coupled" else (12, 20)
+    (t0, n0), (t1, n1) = (_operator_time_per_call(discretization, physics, n, reps, threads) for n in sizes)
     slope = (t1 - t0) / (n1 - n0)
     return slope, t0 - slope * n0
 
 
-def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, threads=None):
-    """Worker: part 1 at one grid size and discretization. Returns a dict."""
+def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, threads=None, physics="mechanics"):
+    """Worker: part 1 at one grid size, discretization and physics (:func:`state_problem`). Returns a dict."""
     import numba
     import numpy as np
-    import fftmre
     from fftmre.solver.krylov import minres
 
     if iters is None:
         iters = {16: 30, 24: 20, 32: 12, 48: 10, 64: 8, 96: 6, 128: 5}.get(n, 5)
-    rve = fftmre.lattice("sc", 0.2, n)
-    mats = materials_for(contrast)
     t0 = time.perf_counter()
     if threads:
         numba.set_num_threads(int(threads))
-    problem, _ = build_problem(rve, mats, discretization, threads=threads)
-    t_build = time.perf_counter() - t0
+    problem, b = state_problem(n, discretization, physics, contrast, threads)
+    t_build = time.perf_counter() - t0  # the state's first evaluate included
     g = problem.grid
     plan_time = g.plan_time
-    t0 = time.perf_counter()
-    R = compressed_state(problem)
-    t_eval = time.perf_counter() - t0
-    b = -R
+    t_eval = None  # inside the build (state_problem evaluates the state)
     log, count = _record_ffts(problem)
     M = problem.apply_preconditioner
     stamps = []
@@ -365,13 +419,12 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     bw, bw_times = triad_bandwidth()
     V = problem.size * 8
     op_bytes, pre_bytes = _operator_bytes(problem), _precond_bytes(problem)
-    per_voxel, per_call = operator_compute_floor(discretization, mats, threads=threads)
+    per_voxel, per_call = operator_compute_floor(discretization, physics, threads=threads)
     t_op_compute = per_voxel * g.n_voxels
     roof_parts = {"fft": float(np.median(floor_times)),
                   "vectors": MINRES_VECTOR_STREAMS * V / bw, "operator_stream": op_bytes / bw,
                   "operator_compute": t_op_compute, "precond_stream": pre_bytes / bw}
-    roofline = (roof_parts["fft"] + roof_parts["vectors"] + max(roof_parts["operator_stream"], t_op_compute)
-                + roof_parts["precond_stream"])
+    roofline = _streaming_roofline(roof_parts)
     A = problem.apply
     # instrumented run: exclusive time per category
     prof = _Profiler()
@@ -379,7 +432,7 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     targets = [(g, "rfft", "fft"), (g, "irfft", "fft"),
                (problem.disc, "gradient", "grad_div"), (problem.disc, "divergence", "grad_div"),
                (problem.disc, "mean", "mean"), (problem.model, "tangent_apply", "constitutive"),
-               (problem.disc, "fused_apply", "fused"),
+               (problem.disc, "fused_apply", "fused"), (problem.disc, "fused_coupled_apply", "fused"),
                (problem.precond, "apply_u", "precond_kernel"), (problem.precond, "apply_p", "precond_kernel")]
     targets = [t for t in targets if hasattr(t[0], t[1])]
     for obj, name, cat in targets:
@@ -399,7 +452,8 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     med = lambda a: float(np.median(a))  # noqa: E731
     nbytes_vec = problem.size * 8
     return {
-        "n": n, "discretization": discretization, "contrast": contrast, "voxels": g.n_voxels,
+        "n": n, "discretization": discretization, "physics": physics,
+        "contrast": contrast if physics == "mechanics" else "paper", "voxels": g.n_voxels,
         "unknowns": problem.size, "fft_threads": g.threads, "numba_threads": numba.get_num_threads(),
         "iterations_per_round": n_its, "rounds": rounds,
         "t_iteration": med(it_times), "t_fft_floor": med(floor_times), "t_fft_raw": med(raw_times),
@@ -961,6 +1015,8 @@ def run_iteration(mode, cfg, command):
                 spec = {"n": n, "discretization": disc}
                 if threads:
                     spec["threads"] = threads
+                if cfg.get("physics", "mechanics") != "mechanics":
+                    spec["physics"] = cfg["physics"]
                 # numpy's BLAS (the Krylov dot products) on one thread, as fftmre.solve runs it: its
                 # spinning threads would take the cores numba's parallel operator needs
                 env = {"FFTMRE_CACHE": cache, "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -973,7 +1029,8 @@ def run_iteration(mode, cfg, command):
                          f"ratio {r['ratio']:.2f}, plan {r['plan_time']:.2f} s ({time.perf_counter() - t0:.0f} s)")
                 else:
                     rows.append({"n": n, "discretization": disc, "error": status + ": " + err,
-                                 "threads_setting": threads or "default"})
+                                 "threads_setting": threads or "default",
+                                 "physics": cfg.get("physics", "mechanics")})
                     _say(f"  failed: {status}\n{err}")
         finally:
             shutil.rmtree(cache, ignore_errors=True)
@@ -1102,6 +1159,8 @@ def main(argv=None):
     ap.add_argument("--memory-sizes", default=None, help="grid sizes of the memory part, e.g. 64,128")
     ap.add_argument("--memory-physics", default=None,
                     help=f"problems of the memory part, comma list of {', '.join(MEMORY_PHYSICS)}")
+    ap.add_argument("--physics", default=None, choices=("mechanics", "coupled"),
+                    help="iteration part: the mechanical problem (default) or the fully coupled viscous one")
     ap.add_argument("--threads", type=int, default=None,
                     help="iteration part: FFT and numba threads (default: fftmre's defaults)")
     ap.add_argument("--cap", type=float, default=None, help="per-case wall-time cap (s) of the contrast part")
@@ -1131,6 +1190,8 @@ def main(argv=None):
         cfg["contrast_cap"] = args.cap
     if args.threads:
         cfg["threads"] = args.threads
+    if args.physics:
+        cfg["physics"] = args.physics
     if args.series:
         cfg["contrast_series"] = [x.strip() for x in args.series.split(",") if x.strip()]
         bad = [x for x in cfg["contrast_series"] if x not in SERIES]
@@ -1160,6 +1221,8 @@ def main(argv=None):
             cmd += f" --sizes {args.sizes}"
         if p == "iteration" and args.threads:
             cmd += f" --threads {args.threads}"
+        if p == "iteration" and args.physics:
+            cmd += f" --physics {args.physics}"
         if p == "memory" and args.memory_sizes:
             cmd += f" --memory-sizes {args.memory_sizes}"
         if p == "memory" and args.memory_physics:
@@ -1180,17 +1243,21 @@ def main(argv=None):
         data = _load()  # merge: another invocation may have written meanwhile
         data.setdefault("machine", {})[mode] = _machine()
         data.setdefault(mode, {})
-        if p == "iteration" and mode in data and "iteration" in data[mode] and (args.sizes or args.threads):
+        if p == "iteration" and mode in data and "iteration" in data[mode] and (args.sizes or args.threads
+                                                                                or args.physics):
             # keep the rows (sizes, thread settings) not rerun, with the command that made them
             prev = data[mode]["iteration"]
             tag = args.threads or "default"
             for r in prev.get("rows", []):
                 r.setdefault("command", prev.get("command"))
+            phys = cfg.get("physics", "mechanics")
             old = [r for r in prev.get("rows", []) if not (r.get("n") in cfg["sizes"]
-                                                            and r.get("threads_setting", "default") == tag)]
+                                                            and r.get("threads_setting", "default") == tag
+                                                            and r.get("physics", "mechanics") == phys)]
             for r in out["rows"]:
                 r["command"] = cmd
-            out["rows"] = sorted(old + out["rows"], key=lambda r: (str(r.get("threads_setting", "default")),
+            out["rows"] = sorted(old + out["rows"], key=lambda r: (r.get("physics", "mechanics"),
+                                                                   str(r.get("threads_setting", "default")),
                                                                    r.get("n", 0), r.get("discretization", "")))
             out["command"] = "see the command column"
         if p == "memory" and mode in data and "memory" in data[mode] and (args.memory_sizes or args.memory_physics):
@@ -1239,6 +1306,11 @@ def _f(x, fmt=".3g", none="-"):
 _table = md_table
 
 
+def _disc_label(r):
+    """The discretization column: the scheme, and the physics when it is not the mechanical problem."""
+    return r["discretization"] + (" coupled" if r.get("physics", "mechanics") == "coupled" else "")
+
+
 def _report_iteration(sec):
     cmds = sorted({r.get("command") or sec["command"] for r in sec["rows"]})
     if len(cmds) == 1:
@@ -1249,10 +1321,10 @@ def _report_iteration(sec):
     rows, split_rows, err_rows = [], [], []
     for r in sec["rows"]:
         if "error" in r:
-            err_rows.append(f"- {r['n']}^3 {r['discretization']}: {r['error'][:300]}")
+            err_rows.append(f"- {r['n']}^3 {_disc_label(r)}: {r['error'][:300]}")
             continue
         met = "-" if r["n"] < 64 else ("yes" if r["ratio"] <= 1.5 else "**no**")
-        rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
+        rows.append([f"{r['n']}^3", _disc_label(r), str(r.get("threads_setting", "default")),
                      r["fft_components_per_iteration"],
                      _f(r["t_iteration"] * 1e3, ".1f"), _f(r.get("t_per_call_iteration", 0) * 1e3 or None, ".1f"),
                      _f(r["t_fft_floor"] * 1e3, ".1f"),
@@ -1264,7 +1336,7 @@ def _report_iteration(sec):
         s = r["split"]
         tot = r["t_iteration_instrumented"]
         pc = lambda k: f"{s.get(k, 0.0) * 1e3:.1f} ({100 * s.get(k, 0.0) / tot:.0f} %)"  # noqa: E731
-        split_rows.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
+        split_rows.append([f"{r['n']}^3", _disc_label(r), str(r.get("threads_setting", "default")),
                            _f(tot * 1e3, ".1f"), pc("fft"), pc("grad_div"),
                            pc("constitutive"), pc("fused"), pc("precond_kernel"), pc("mean"), pc("vector_work"),
                            f"{s.get('operator_glue', 0) * 1e3:.1f} / {s.get('minres_updates', 0) * 1e3:.1f}"])
@@ -1287,33 +1359,44 @@ def _report_iteration(sec):
           "unfused path is kept as the reference and for magnetic problems)."]
     roof = []
     for r in sec["rows"]:
-        if "error" in r or "roofline" not in r:
+        if "error" in r or "roofline_parts" not in r:
             continue
         rp, rb, s = r["roofline_parts"], r["roofline_bytes"], r["split"]
         ms = lambda t: _f(t * 1e3, ".2f")  # noqa: E731
         mb = lambda b: _f(b / 2 ** 20, ".1f")  # noqa: E731
-        met = "-" if r["n"] < 64 else ("yes" if r["ratio_roofline"] <= 1.5 else "**no**")
-        roof.append([f"{r['n']}^3", r["discretization"], str(r.get("threads_setting", "default")),
-                     ms(r["t_iteration"]), ms(r["roofline"]), _f(r["ratio_roofline"], ".2f"), met,
+        rl = _streaming_roofline(rp)
+        ratio = r["t_iteration"] / rl
+        met = "-" if r["n"] < 64 else ("yes" if ratio <= 1.5 else "**no**")
+        op = s.get("fused", 0.0) or (s.get("grad_div", 0.0) + s.get("constitutive", 0.0))
+        roof.append([f"{r['n']}^3", _disc_label(r), str(r.get("threads_setting", "default")),
+                     ms(r["t_iteration"]), ms(rl), _f(ratio, ".2f"), met,
                      ms(rp["fft"]), f"{mb(rb['vectors'])} / {ms(rp['vectors'])}",
-                     f"{mb(rb['operator'])} / {ms(rp['operator_stream'])}", ms(rp["operator_compute"]),
+                     f"{mb(rb['operator'])} / {ms(rp['operator_stream'])}",
                      f"{mb(rb['precond'])} / {ms(rp['precond_stream'])}", _f(r["bandwidth"] / 1e9, ".1f"),
-                     f"{ms(s.get('fused', 0.0))} / {ms(s.get('vector_work', 0.0))}"])
+                     ms(op), _f(op / rp["operator_stream"] if rp["operator_stream"] else None, ".1f"),
+                     ms(rp["operator_compute"])])
     if roof:
         L += ["", "Roofline of one iteration (issue #23), every part measured in the same process as t_it: "
-              "roofline = FFT floor + vector streams / B + max(operator streams / B, operator arithmetic) + "
-              "preconditioner streams / B, B the STREAM-triad bandwidth of numba on the same thread count "
-              "(three 128 MB arrays). Streams are counted from the arrays each kernel reads and writes once: "
+              "roofline = FFT floor + (vector + operator + preconditioner streams) / B, B the STREAM-triad "
+              "bandwidth of numba on the same thread count (three 128 MB arrays). Streams are counted from the "
+              "arrays each kernel reads and writes once: "
               f"MINRES {MINRES_VECTOR_STREAMS} vectors of the unknowns per iteration; the operator its state "
-              "(nodal u or per-point F, mu J^-2/3, pressure terms, stored tangents) and its own vector traffic "
-              "(bench/core.py `_operator_bytes`); the preconditioner its kernels between the transforms. "
-              "`operator arithmetic`: the fused kernel's time per voxel with its data in cache (the same problem "
-              "on 12^3 and 20^3 grids, the slope between them, so the per-call cost drops out) times the voxels: "
-              "the floor of its arithmetic on this machine. Target: t_it <= 1.5 x roofline at 64^3 and 128^3.", ""]
+              "(nodal u or per-point F, mu J^-2/3, pressure terms, stored tangents; under a field phi or H and "
+              "the magnetic scalars) and its own vector traffic (bench/core.py `_operator_bytes`); the "
+              "preconditioner its kernels between the transforms. `operator / its streams`: the operator's "
+              "measured non-FFT time (instrumented run) over its stream time: far above 1, the operator is "
+              "arithmetic-bound and no memory roofline describes it. `operator arithmetic, small grids`: its "
+              "non-FFT time per voxel on two small grids whose data stay in this machine's L3 (12^3 and 20^3, "
+              "8^3 and 12^3 coupled; the slope, so the per-call cost drops out) times the voxels: for fe it "
+              "exceeds the large grid's own time (short rows cost more per voxel), so it is no lower bound and "
+              "is shown for reference only. `coupled` rows: the fully coupled viscous problem of "
+              "bench/studies/coupled_operator.py (paper materials, Hbar = 5 H0, Fbar prescribed: the symmetric "
+              "system MINRES solves); under stress-free control GMRES adds its basis traffic, 2 (j + 1) vectors "
+              "at iteration j of a cycle. Target: t_it <= 1.5 x roofline at 64^3 and 128^3.", ""]
         L.append(_table(["grid", "disc.", "threads", "t_it (ms)", "roofline (ms)", "t_it / roofline", "<= 1.5 met",
                          "FFT floor (ms)", "vectors (MB / ms)", "operator streams (MB / ms)",
-                         "operator arithmetic (ms)", "preconditioner streams (MB / ms)", "triad (GB/s)",
-                         "instrumented: fused / vector work (ms)"], roof))
+                         "preconditioner streams (MB / ms)", "triad (GB/s)", "operator, measured (ms)",
+                         "operator / its streams", "operator arithmetic, small grids (ms)"], roof))
     plan = [[f"{r['n']}^3", r["discretization"] + f" (threads {r.get('threads_setting', 'default')})",
              r.get("planner", "measure"), _f(r["plan_time"], ".2f"),
              "cold (empty wisdom)" if r.get("plan_cold") else "wisdom from the previous row",
@@ -1326,13 +1409,13 @@ def _report_iteration(sec):
     big = [r for r in sec["rows"] if "error" not in r and r["n"] >= 64]
     if big:
         L += ["", "Target ratio <= 1.5 at 64^3 and 128^3: " + "; ".join(
-            f"{r['n']}^3 {r['discretization']} (threads {r.get('threads_setting', 'default')}) "
+            f"{r['n']}^3 {_disc_label(r)} (threads {r.get('threads_setting', 'default')}) "
             f"{r['ratio']:.2f} {'met' if r['ratio'] <= 1.5 else 'NOT met'}" for r in big) + "."]
         worst = {}
         for r in big:
             s = {k: v for k, v in r["split"].items() if k not in ("operator_glue", "minres_updates")}
             k = max(s, key=s.get)
-            worst[(r["n"], r["discretization"], str(r.get("threads_setting", "default")))] = \
+            worst[(r["n"], _disc_label(r), str(r.get("threads_setting", "default")))] = \
                 f"{k} {100 * s[k] / r['t_iteration_instrumented']:.0f} %"
         L += ["", "Largest share of the iteration: " + "; ".join(f"{n}^3 {d} (threads {t}): {v}"
                                                           for (n, d, t), v in worst.items()) + "."]
