@@ -99,7 +99,7 @@ class Grid:
     size : 3 floats
         Edge lengths of the periodic cell (m).
     threads : int, optional
-        FFT threads; default all cores of this process for grids of 32^3 voxels and more, else 1.
+        FFT threads; default all cores of this process for grids of PARALLEL_MIN_VOXELS (48^3) and more, else 1.
     backend : "auto" | "pyfftw" | "scipy"
         FFT library; "auto" uses pyFFTW when importable.
     planner : "estimate" | "measure" | "patient"
