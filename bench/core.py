@@ -210,6 +210,45 @@ def _fft_floor(grid, log, reps, raw=False):
 MINRES_VECTOR_STREAMS = 15
 
 
+# Flops of fe's fused mechanical operator per voxel (matrix-free incompressible neo-Hookean, no stored
+# tangent), counted from fe/fused.py and materials/neohooke.py (an FMA counts as 2): the two
+# sum-factorised gradients F and dF 2 x 324, cof(F) : dF 44 and the tangent with the pressure terms 253
+# at each of the 8 Gauss points, the divergence 360, the running mean 72, the per-voxel pressure ~30
+FE_MECHANICS_FLOPS_PER_VOXEL = 2 * 324 + 8 * (44 + 253) + 360 + 72 + 30
+
+
+def fma_peak(n=1024, reps=20000):
+    """Double-precision FMA throughput (flop/s) numba reaches on one core's current thread count with its
+    data in L1: 8 dependent FMAs per element over a 8 kB array (the loop vectorises across elements)."""
+    import numba
+    import numpy as np
+
+    @numba.njit(fastmath={"contract"})
+    def kernel(a, reps):
+        s, t = 1.0000001, 1e-9
+        for _ in range(reps):
+            for i in range(a.size):
+                x = a[i]
+                x = x * s + t
+                x = x * s + t
+                x = x * s + t
+                x = x * s + t
+                x = x * s + t
+                x = x * s + t
+                x = x * s + t
+                x = x * s + t
+                a[i] = x
+        return a
+    a = np.random.default_rng(0).random(n)
+    kernel(a, 1)
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        kernel(a, reps)
+        best = min(best, time.perf_counter() - t0)
+    return 16 * n * reps / best
+
+
 def _triad_kernel():
     import numba
 
@@ -419,11 +458,14 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
     bw, bw_times = triad_bandwidth()
     V = problem.size * 8
     op_bytes, pre_bytes = _operator_bytes(problem), _precond_bytes(problem)
+    peak = fma_peak()
+    flops = FE_MECHANICS_FLOPS_PER_VOXEL if (discretization == "fe" and physics == "mechanics") else None
     per_voxel, per_call = operator_compute_floor(discretization, physics, threads=threads)
     t_op_compute = per_voxel * g.n_voxels
     roof_parts = {"fft": float(np.median(floor_times)),
                   "vectors": MINRES_VECTOR_STREAMS * V / bw, "operator_stream": op_bytes / bw,
-                  "operator_compute": t_op_compute, "precond_stream": pre_bytes / bw}
+                  "operator_compute": t_op_compute, "precond_stream": pre_bytes / bw,
+                  "operator_flops_roof": flops * g.n_voxels / peak if flops else None}
     roofline = _streaming_roofline(roof_parts)
     A = problem.apply
     # instrumented run: exclusive time per category
@@ -476,6 +518,7 @@ def iteration_case(n, discretization, iters=None, rounds=3, contrast=1e3, thread
         "bandwidth": bw, "bandwidth_runs": bw_times, "roofline": roofline, "roofline_parts": roof_parts,
         "roofline_bytes": {"vectors": MINRES_VECTOR_STREAMS * V, "operator": op_bytes, "precond": pre_bytes},
         "ratio_roofline": float(np.median(it_times)) / roofline, "operator_call_overhead": per_call,
+        "fma_peak": peak, "operator_flops_per_voxel": flops,
     }
 
 
@@ -1362,7 +1405,7 @@ def _report_iteration(sec):
         if "error" in r or "roofline_parts" not in r:
             continue
         rp, rb, s = r["roofline_parts"], r["roofline_bytes"], r["split"]
-        ms = lambda t: _f(t * 1e3, ".2f")  # noqa: E731
+        ms = lambda t: _f(None if t is None else t * 1e3, ".2f")  # noqa: E731
         mb = lambda b: _f(b / 2 ** 20, ".1f")  # noqa: E731
         rl = _streaming_roofline(rp)
         ratio = r["t_iteration"] / rl
@@ -1374,6 +1417,12 @@ def _report_iteration(sec):
                      f"{mb(rb['operator'])} / {ms(rp['operator_stream'])}",
                      f"{mb(rb['precond'])} / {ms(rp['precond_stream'])}", _f(r["bandwidth"] / 1e9, ".1f"),
                      ms(op), _f(op / rp["operator_stream"] if rp["operator_stream"] else None, ".1f"),
+                     ms(rp.get("operator_flops_roof")), _f(op / rp["operator_flops_roof"]
+                                                          if rp.get("operator_flops_roof") else None, ".1f"),
+                     _f(r["t_iteration"] / (rl - rp["operator_stream"] + max(rp["operator_stream"],
+                                                                            rp["operator_flops_roof"]))
+                        if rp.get("operator_flops_roof") else None, ".2f"),
+                     _f(r.get("fma_peak", 0) / 1e9 or None, ".0f"),
                      ms(rp["operator_compute"])])
     if roof:
         L += ["", "Roofline of one iteration (issue #23), every part measured in the same process as t_it: "
@@ -1389,14 +1438,20 @@ def _report_iteration(sec):
               "non-FFT time per voxel on two small grids whose data stay in this machine's L3 (12^3 and 20^3, "
               "8^3 and 12^3 coupled; the slope, so the per-call cost drops out) times the voxels: for fe it "
               "exceeds the large grid's own time (short rows cost more per voxel), so it is no lower bound and "
-              "is shown for reference only. `coupled` rows: the fully coupled viscous problem of "
+              "is shown for reference only. `operator flop roof`: fe's mechanical operator counted at "
+              f"{FE_MECHANICS_FLOPS_PER_VOXEL} flops a voxel (bench/core.py `FE_MECHANICS_FLOPS_PER_VOXEL`) at the "
+              "FMA throughput numba reaches in L1 on the same threads (`FMA peak`, measured in the same process); "
+              "`t_it / (roofline with the flop roof)` replaces the operator's stream time by the larger of it "
+              "and that roof. `coupled` rows: the fully coupled viscous problem of "
               "bench/studies/coupled_operator.py (paper materials, Hbar = 5 H0, Fbar prescribed: the symmetric "
               "system MINRES solves); under stress-free control GMRES adds its basis traffic, 2 (j + 1) vectors "
               "at iteration j of a cycle. Target: t_it <= 1.5 x roofline at 64^3 and 128^3.", ""]
         L.append(_table(["grid", "disc.", "threads", "t_it (ms)", "roofline (ms)", "t_it / roofline", "<= 1.5 met",
                          "FFT floor (ms)", "vectors (MB / ms)", "operator streams (MB / ms)",
                          "preconditioner streams (MB / ms)", "triad (GB/s)", "operator, measured (ms)",
-                         "operator / its streams", "operator arithmetic, small grids (ms)"], roof))
+                         "operator / its streams", "operator flop roof (ms)", "operator / flop roof",
+                         "t_it / (roofline with the flop roof)", "FMA peak (GFLOP/s)",
+                         "operator arithmetic, small grids (ms)"], roof))
     plan = [[f"{r['n']}^3", r["discretization"] + f" (threads {r.get('threads_setting', 'default')})",
              r.get("planner", "measure"), _f(r["plan_time"], ".2f"),
              "cold (empty wisdom)" if r.get("plan_cold") else "wisdom from the previous row",
