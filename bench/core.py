@@ -218,35 +218,38 @@ FE_MECHANICS_FLOPS_PER_VOXEL = 2 * 324 + 8 * (44 + 253) + 360 + 72 + 30
 
 
 def fma_peak(n=1024, reps=20000):
-    """Double-precision FMA throughput (flop/s) numba reaches on one core's current thread count with its
-    data in L1: 8 dependent FMAs per element over a 8 kB array (the loop vectorises across elements)."""
+    """Double-precision FMA throughput (flop/s) numba reaches on its current thread count with the data
+    in L1: 8 dependent FMAs per element over an 8 kB array per thread (the loop vectorises across
+    elements; the threads work on their own arrays)."""
     import numba
     import numpy as np
 
-    @numba.njit(fastmath={"contract"})
+    @numba.njit(fastmath={"contract"}, parallel=True)
     def kernel(a, reps):
         s, t = 1.0000001, 1e-9
-        for _ in range(reps):
-            for i in range(a.size):
-                x = a[i]
-                x = x * s + t
-                x = x * s + t
-                x = x * s + t
-                x = x * s + t
-                x = x * s + t
-                x = x * s + t
-                x = x * s + t
-                x = x * s + t
-                a[i] = x
+        for c in numba.prange(a.shape[0]):
+            for _ in range(reps):
+                for i in range(a.shape[1]):
+                    x = a[c, i]
+                    x = x * s + t
+                    x = x * s + t
+                    x = x * s + t
+                    x = x * s + t
+                    x = x * s + t
+                    x = x * s + t
+                    x = x * s + t
+                    x = x * s + t
+                    a[c, i] = x
         return a
-    a = np.random.default_rng(0).random(n)
+    nt = numba.get_num_threads()
+    a = np.random.default_rng(0).random((nt, n))
     kernel(a, 1)
     best = math.inf
     for _ in range(3):
         t0 = time.perf_counter()
         kernel(a, reps)
         best = min(best, time.perf_counter() - t0)
-    return 16 * n * reps / best
+    return 16 * nt * n * reps / best
 
 
 def _triad_kernel():
@@ -1440,7 +1443,8 @@ def _report_iteration(sec):
               "exceeds the large grid's own time (short rows cost more per voxel), so it is no lower bound and "
               "is shown for reference only. `operator flop roof`: fe's mechanical operator counted at "
               f"{FE_MECHANICS_FLOPS_PER_VOXEL} flops a voxel (bench/core.py `FE_MECHANICS_FLOPS_PER_VOXEL`) at the "
-              "FMA throughput numba reaches in L1 on the same threads (`FMA peak`, measured in the same process); "
+              "FMA throughput numba reaches in L1 on the same thread count (`FMA peak`, all threads together, measured "
+              "in the same process); "
               "`t_it / (roofline with the flop roof)` replaces the operator's stream time by the larger of it "
               "and that roof. `coupled` rows: the fully coupled viscous problem of "
               "bench/studies/coupled_operator.py (paper materials, Hbar = 5 H0, Fbar prescribed: the symmetric "
