@@ -106,3 +106,25 @@ def test_laminate_uniaxial_normal_and_along(disc, axis):
     assert res.P[-1][axis, axis] == pytest.approx(mubar * (lam - lam ** -2), rel=1e-7)
     lat = [i for i in range(3) if i != axis]
     assert np.allclose(res.F[-1][lat, lat], lam ** -0.5, rtol=1e-8)
+
+
+@pytest.mark.parametrize("n, first", [(8, 5), (8, 4), (9, 6)])
+@pytest.mark.parametrize("disc", ["fe", "fourier"])
+def test_fourier_laminate_needs_no_nyquist_component(disc, n, first):
+    """Shear along layers x3 >= first of an n-voxel period: exact with "fe" for every pattern; with
+    "fourier", whose gradient has no Nyquist component on an even axis, exact when the pattern has
+    none (4 stiff voxels of 8; any pattern of 9) and 3.5 % off when it has one (3 of 8)."""
+    phase = np.zeros((2, 2, n), np.int8)
+    phase[:, :, first:] = 1
+    c = float(phase.mean())
+    mats = [Material(mu=1.0e3), Material(mu=2.0e4)]
+    g = 0.3
+    step = Step(F=[["x", "x", g], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]],
+                increments=2)
+    res = fftmre.solve(phase, mats, step, discretization=disc, tol=1e-10)
+    tau = g / ((1 - c) / mats[0].mu + c / mats[1].mu)
+    nyquist = n % 2 == 0 and np.sum(phase[0, 0] * (-1.0) ** np.arange(n)) != 0
+    if disc == "fourier" and nyquist:
+        assert abs(res.P[-1][0, 2] / tau - 1) > 0.01
+    else:
+        assert res.P[-1][0, 2] == pytest.approx(tau, rel=1e-8)
