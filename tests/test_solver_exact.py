@@ -108,12 +108,12 @@ def test_laminate_uniaxial_normal_and_along(disc, axis):
     assert np.allclose(res.F[-1][lat, lat], lam ** -0.5, rtol=1e-8)
 
 
-@pytest.mark.parametrize("n, first", [(8, 5), (8, 4), (9, 6)])
+@pytest.mark.parametrize("n, first", [(8, 5), (8, 7), (8, 4), (9, 6)])
 @pytest.mark.parametrize("disc", ["fe", "fourier"])
-def test_fourier_laminate_needs_no_nyquist_component(disc, n, first):
-    """Shear along layers x3 >= first of an n-voxel period: exact with "fe" for every pattern; with
-    "fourier", whose gradient has no Nyquist component on an even axis, exact when the pattern has
-    none (4 stiff voxels of 8; any pattern of 9) and 3.5 % off when it has one (3 of 8)."""
+def test_laminate_exact_with_a_nyquist_component(disc, n, first):
+    """Shear along the layers x3 >= first of an n-voxel period, exact for every pattern. With 3 or 1
+    stiff voxels of 8 the strain has a Nyquist component, which "fourier" carries through the real
+    symbol of its Nyquist line (with the symbol zero there, as before, it was 3.5 % and 1.9 % off)."""
     phase = np.zeros((2, 2, n), np.int8)
     phase[:, :, first:] = 1
     c = float(phase.mean())
@@ -121,10 +121,9 @@ def test_fourier_laminate_needs_no_nyquist_component(disc, n, first):
     g = 0.3
     step = Step(F=[["x", "x", g], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]],
                 increments=2)
-    res = fftmre.solve(phase, mats, step, discretization=disc, tol=1e-10)
+    res = fftmre.solve(phase, mats, step, discretization=disc, tol=1e-10, fields=True)
     tau = g / ((1 - c) / mats[0].mu + c / mats[1].mu)
-    nyquist = n % 2 == 0 and np.sum(phase[0, 0] * (-1.0) ** np.arange(n)) != 0
-    if disc == "fourier" and nyquist:
-        assert abs(res.P[-1][0, 2] / tau - 1) > 0.01
-    else:
-        assert res.P[-1][0, 2] == pytest.approx(tau, rel=1e-8)
+    assert res.P[-1][0, 2] == pytest.approx(tau, rel=1e-8)
+    gam = res.fields["F"][..., 0, 2]
+    assert np.allclose(gam[phase == 0], tau / mats[0].mu, rtol=1e-7)
+    assert np.allclose(gam[phase == 1], tau / mats[1].mu, rtol=1e-7)

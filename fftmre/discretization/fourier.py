@@ -54,6 +54,28 @@ def _spectral_divergence(Fr, x1, x2, x3, ur):
                 ur[c, a, b, 2 * k + 1] = -re
 
 
+@numba.njit(cache=True)
+def _nyquist_gradient(ur, lines, sigma, Fr):
+    """Fh[3c+d] = sigma_d uh[c] at the Nyquist lines (a, b, k, d) = (n1/2, 0, 0, 0), (0, n2/2, 0, 1),
+    (0, 0, n3/2, 2) of the even axes: a real symbol where i xi is zero (float views)."""
+    for e in range(lines.shape[0]):
+        a, b, k, d = lines[e, 0], lines[e, 1], lines[e, 2], lines[e, 3]
+        for c in range(ur.shape[0]):
+            Fr[3 * c + d, a, b, 2 * k] = sigma[e] * ur[c, a, b, 2 * k]
+            Fr[3 * c + d, a, b, 2 * k + 1] = sigma[e] * ur[c, a, b, 2 * k + 1]
+
+
+@numba.njit(cache=True)
+def _nyquist_divergence(Fr, lines, sigma, ur):
+    """uh[c] = sigma_d Fh[3c+d] at the Nyquist lines: the adjoint of :func:`_nyquist_gradient` (a real
+    symbol is its own conjugate; every other term of the divergence is zero there)."""
+    for e in range(lines.shape[0]):
+        a, b, k, d = lines[e, 0], lines[e, 1], lines[e, 2], lines[e, 3]
+        for c in range(ur.shape[0]):
+            ur[c, a, b, 2 * k] = sigma[e] * Fr[3 * c + d, a, b, 2 * k]
+            ur[c, a, b, 2 * k + 1] = sigma[e] * Fr[3 * c + d, a, b, 2 * k + 1]
+
+
 def _f(z):
     """The float64 view (re, im interleaved) of a contiguous complex array."""
     return z.view(np.float64)
@@ -115,21 +137,47 @@ def _fused_points(F, d, dFbar, nhc, inc, p, gamma, Jbar, dp, Ael, el_off, Av, v_
 class FourierCollocation(Discretization):
     """Moulinec-Suquet / Fourier-Galerkin discretization with one point per voxel.
 
-    The derivative of a trigonometric polynomial is exact; the Nyquist modes of
-    even axes have no real derivative and are removed (their symbol is zero), which
-    keeps the gradient and divergence exact transposes of each other.
+    The derivative of a trigonometric polynomial is exact. The Nyquist frequency of an even
+    axis has no real derivative (``i xi`` there would break the Hermitian symmetry of a real
+    field's spectrum) and its component of the symbol is zero, except on the Nyquist line of
+    axis d (the other two wave numbers zero, where the whole symbol would vanish): there it is
+    the real ``(pi / h_d) e_d``, which keeps the layer pattern that a laminate with an odd number
+    of stiff voxels per period needs (docs/physics.md section 8.2). A real symbol is its own
+    conjugate, so gradient and divergence stay exact transposes of each other.
     """
 
     name = "fourier"
     nq = 1
     weights = np.ones(1)
+    # "real": the Nyquist lines' symbol (pi / h_d) e_d; "zero": the common practice, kept only so
+    # that bench/studies/nyquist_symbol.py can measure the two side by side
+    nyquist_symbol = "real"
 
     def __init__(self, grid):
         super().__init__(grid)
         ks, nyq = grid.index_frequencies()
-        # wave numbers (rad/m) per axis; each symbol i xi_d depends on one axis only
+        # wave numbers (rad/m) per axis; each symbol i xi_d + re_d depends on one axis only: i xi_d
+        # off the Nyquist plane, the real pi / h_d on it
         self._xi = [np.ascontiguousarray(np.where(nyq[d], 0.0, ks[d] / grid.voxel_size[d]).ravel())
                     for d in range(3)]
+        if self.nyquist_symbol not in ("real", "zero"):
+            raise ValueError(f"nyquist_symbol must be 'real' or 'zero', got {self.nyquist_symbol!r}")
+        # the Nyquist line of an even axis d, wave numbers (pi / h_d) e_d: i xi_d is zero there and
+        # every other axis is at zero frequency, so the mode has no gradient at all with the common
+        # symbol; the real symbol pi / h_d gives it the layer pattern a (x) e_d (-1)^(i_d)
+        lines, sigma, re = [], [], []
+        for d in range(3):
+            r = np.zeros(ks[d].size)
+            if self.nyquist_symbol == "real" and nyq[d].any():
+                idx = [0, 0, 0]
+                idx[d] = int(np.flatnonzero(nyq[d].ravel())[0])
+                lines.append(idx + [d])
+                sigma.append(np.pi / grid.voxel_size[d])
+                r[idx[d]] = sigma[-1]
+            re.append(r)
+        self._re = re  # per axis: sigma_d at its Nyquist index (used only on the line)
+        self._nyq_lines = np.array(lines, dtype=np.int64).reshape(-1, 4)
+        self._nyq_sigma = np.array(sigma, dtype=np.float64)
         self._uh = {}
         self._Fh = {}
         self._Fr = {}
@@ -137,7 +185,21 @@ class FourierCollocation(Discretization):
     def symbols(self):
         sh = [(-1, 1, 1), (1, -1, 1), (1, 1, -1)]
         D = np.array([np.broadcast_to(1j * self._xi[d].reshape(sh[d]), self.grid.cshape) for d in range(3)])
+        for (a, b, k, d), sg in zip(self._nyq_lines, self._nyq_sigma):
+            D[d, a, b, k] = sg
         return D[None]
+
+    def _gradient_symbol(self, uh, Fh):
+        """Fh[3c+j] = D_j uh[c] (float views)."""
+        _spectral_gradient(uh, *self._xi, Fh)
+        if self._nyq_sigma.size:
+            _nyquist_gradient(uh, self._nyq_lines, self._nyq_sigma, Fh)
+
+    def _divergence_symbol(self, Fh, uh):
+        """uh[c] = sum_j conj(D_j) Fh[3c+j] (float views)."""
+        _spectral_divergence(Fh, *self._xi, uh)
+        if self._nyq_sigma.size:
+            _nyquist_divergence(Fh, self._nyq_lines, self._nyq_sigma, uh)
 
     def _buffers(self, c):
         """Spectra and real work arrays of a c-component gradient or divergence: leading slices of one
@@ -158,7 +220,7 @@ class FourierCollocation(Discretization):
         c = u.shape[0]
         uh, Fh, Freal = self._buffers(c)
         self.grid.rfft(u, uh)
-        _spectral_gradient(_f(uh), *self._xi, _f(Fh))
+        self._gradient_symbol(_f(uh), _f(Fh))
         self.grid.irfft(Fh, Freal)  # (3c, n1, n2, n3)
         out[:, 0, :, :] = Freal.reshape(c, 3, -1).transpose(2, 0, 1)
         return out
@@ -168,7 +230,7 @@ class FourierCollocation(Discretization):
         uh, Fh, Preal = self._buffers(c)
         Preal.reshape(3 * c, -1)[...] = P[:, 0].reshape(-1, 3 * c).T
         self.grid.rfft(Preal, Fh)
-        _spectral_divergence(_f(Fh), *self._xi, _f(uh))
+        self._divergence_symbol(_f(Fh), _f(uh))
         self.grid.irfft(uh, out)
         return out
 
@@ -184,13 +246,13 @@ class FourierCollocation(Discretization):
         mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym = laws
         uh, Fh, Freal = self._buffers(3)
         self.grid.rfft(du, uh)
-        _spectral_gradient(_f(uh), *self._xi, _f(Fh))
+        self._gradient_symbol(_f(uh), _f(Fh))
         self.grid.irfft(Fh, Freal)
         d = Freal.reshape(9, -1)
         _fused_points(F.reshape(-1, 9), d, np.ascontiguousarray(dFbar, dtype=np.float64), nhc, inc, p, gamma,
                       Jbar, dp, A_el, el_off, A_v, v_off, v_sym, dc, A_el.size > 0 or A_v.size > 0)
         self.grid.rfft(Freal, Fh)
         dPbar = Fh[:, 0, 0, 0].real.reshape(3, 3) / self.grid.n_voxels
-        _spectral_divergence(_f(Fh), *self._xi, _f(uh))
+        self._divergence_symbol(_f(Fh), _f(uh))
         self.grid.irfft(uh, out)
         return dPbar
