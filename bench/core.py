@@ -625,11 +625,30 @@ def _report_threads(sec):
     return L
 
 
-def compile_case(discretization, n=16):
-    """Worker: first vs second call of every kernel an iteration uses (numba compile or cache load)."""
+def compile_case(discretization, n=16, physics="mechanics"):
+    """Worker: first vs second call of every kernel an iteration uses (numba compile or cache load).
+
+    ``physics="coupled"``: first vs second whole solve of a fully coupled viscous problem (stress-free
+    SC 20 % under a 20 mT ramp, paper materials, 8^3, one increment), which adds the magnetic and
+    coupled kernels, GMRES and the stress measure's derivative to the mechanical ones."""
     import numpy as np
     import fftmre
     t_imp = time.perf_counter()
+    if physics == "coupled":
+        from fftmre import Step
+        rve = fftmre.lattice("sc", 0.2, 8)
+        step = Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", 0]],
+                    b=[0, 0, 0.02], duration=0.05, increments=1)
+        out = {"discretization": discretization, "n": 8, "physics": physics}
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            fftmre.solve(rve, list(fftmre.paper_materials()), [step], discretization=discretization, threads=1)
+            times.append(time.perf_counter() - t0)
+        out["solve"] = {"first": times[0], "second": times[1]}
+        out["total_first_minus_second"] = times[0] - times[1]
+        out["wall"] = time.perf_counter() - t_imp
+        return out
     rve = fftmre.lattice("sc", 0.2, n)
     mats = materials_for(1e3)
     out = {"discretization": discretization, "n": n}
@@ -1086,12 +1105,13 @@ def run_iteration(mode, cfg, command):
 def run_compile(mode, cfg, command):
     rows = []
     for cache_kind in ("empty", "warm"):
-        for disc in ("fe", "fourier"):
+        for disc, physics in (("fe", "mechanics"), ("fourier", "mechanics"), ("fe", "coupled")):
             tmp = tempfile.mkdtemp(prefix="fftmre-bench-numba-") if cache_kind == "empty" else None
             env = {"NUMBA_CACHE_DIR": tmp} if tmp else {}
-            _say(f"[compile] {disc}, {cache_kind} numba cache ...")
+            _say(f"[compile] {disc} {physics}, {cache_kind} numba cache ...")
             try:
-                res, status, err = _run_worker("compile", {"discretization": disc}, env=env, timeout=900)
+                res, status, err = _run_worker("compile", {"discretization": disc, "physics": physics}, env=env,
+                                               timeout=900)
             finally:
                 if tmp:
                     shutil.rmtree(tmp, ignore_errors=True)
@@ -1101,7 +1121,8 @@ def run_compile(mode, cfg, command):
                 rows.append(r)
                 _say(f"  first-second {r['total_first_minus_second']:.2f} s")
             else:
-                rows.append({"discretization": disc, "cache": cache_kind, "error": status + ": " + err})
+                rows.append({"discretization": disc, "physics": physics, "cache": cache_kind,
+                             "error": status + ": " + err})
                 _say(f"  failed: {status}\n{err}")
     return {"command": command, "rows": rows}
 
@@ -1485,8 +1506,14 @@ def _report_iteration(sec):
 
 def _report_compile(sec):
     L = [f"Command: `{sec['command']}`", ""]
-    rows = []
+    rows, coupled = [], []
     for r in sec["rows"]:
+        if r.get("physics", "mechanics") == "coupled":
+            coupled.append([r["discretization"], r["cache"]] + (
+                [r["error"][:200], "", ""] if "error" in r else
+                [_f(r["solve"]["first"], ".2f"), _f(r["solve"]["second"], ".2f"),
+                 _f(r["total_first_minus_second"], ".2f")]))
+            continue
         if "error" in r:
             rows.append([r["discretization"], r["cache"], "error", r["error"][:200], "", "", ""])
             continue
@@ -1498,6 +1525,13 @@ def _report_compile(sec):
                      "preconditioner first / second", "first - second total (s)", "build (s)"], rows))
     L += ["", "`empty`: NUMBA_CACHE_DIR set to a fresh directory (true compile; fe and fourier run in separate "
           "processes, so each pays for every kernel it uses). `warm`: the normal on-disk cache (load time).", ""]
+    if coupled:
+        L += ["The fully coupled viscous path (magnetic and coupled kernels, GMRES, the stress measure's "
+              "derivative): first and second whole solve of stress-free SC 20 % under a 20 mT ramp, paper "
+              "materials, 8^3, one increment, one thread.", ""]
+        L.append(_table(["disc.", "numba cache", "first solve (s)", "second solve (s)", "first - second (s)"],
+                        coupled))
+        L.append("")
     return L
 
 

@@ -156,8 +156,7 @@ class FourierCollocation(Discretization):
     def __init__(self, grid):
         super().__init__(grid)
         ks, nyq = grid.index_frequencies()
-        # wave numbers (rad/m) per axis; each symbol i xi_d + re_d depends on one axis only: i xi_d
-        # off the Nyquist plane, the real pi / h_d on it
+        # wave numbers (rad/m) per axis, zero at the Nyquist index; each i xi_d depends on one axis only
         self._xi = [np.ascontiguousarray(np.where(nyq[d], 0.0, ks[d] / grid.voxel_size[d]).ravel())
                     for d in range(3)]
         if self.nyquist_symbol not in ("real", "zero"):
