@@ -60,16 +60,21 @@ def _laminate(n=8, c=0.25):
     return rve, rve.volume_fraction
 
 
+def _shear_along_layers(rve, c, disc, g=0.3):
+    """Simple shear F13 = g of layers normal to e3 (contrast 20), the other stresses free:
+    (result, materials, the closed-form traction tau = g / <1/mu>)."""
+    mats = [Material(mu=1.0e3), Material(mu=2.0e4)]
+    step = Step(F=[["x", "x", g], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]],
+                increments=2)
+    res = fftmre.solve(rve, mats, step, discretization=disc, tol=1e-10, fields=True)
+    return res, mats, g / ((1 - c) / mats[0].mu + c / mats[1].mu)
+
+
 @pytest.mark.parametrize("disc", ["fe", "fourier"])
 def test_laminate_shear_along_layers(disc):
     """Simple shear along incompressible layers: gamma_r = tau / mu_r, tau = gbar / <1/mu>."""
     rve, c = _laminate()
-    mats = [Material(mu=1.0e3), Material(mu=2.0e4)]
-    g = 0.3
-    step = Step(F=[["x", "x", g], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]],
-                increments=2)
-    res = fftmre.solve(rve, mats, step, discretization=disc, tol=1e-10, fields=True)
-    tau = g / ((1 - c) / mats[0].mu + c / mats[1].mu)
+    res, mats, tau = _shear_along_layers(rve, c, disc)
     assert res.P[-1][0, 2] == pytest.approx(tau, rel=1e-7)
     F = res.fields["F"]
     gam = F[..., 0, 2]
@@ -116,13 +121,7 @@ def test_laminate_exact_with_a_nyquist_component(disc, n, first):
     symbol of its Nyquist line (with the symbol zero there, as before, it was 3.5 % and 1.9 % off)."""
     phase = np.zeros((2, 2, n), np.int8)
     phase[:, :, first:] = 1
-    c = float(phase.mean())
-    mats = [Material(mu=1.0e3), Material(mu=2.0e4)]
-    g = 0.3
-    step = Step(F=[["x", "x", g], [0, "x", "x"], [0, 0, "x"]], P=[[0, 0, "x"], ["x", 0, 0], ["x", "x", 0]],
-                increments=2)
-    res = fftmre.solve(phase, mats, step, discretization=disc, tol=1e-10, fields=True)
-    tau = g / ((1 - c) / mats[0].mu + c / mats[1].mu)
+    res, mats, tau = _shear_along_layers(phase, float(phase.mean()), disc)
     assert res.P[-1][0, 2] == pytest.approx(tau, rel=1e-8)
     gam = res.fields["F"][..., 0, 2]
     assert np.allclose(gam[phase == 0], tau / mats[0].mu, rtol=1e-7)
