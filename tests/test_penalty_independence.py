@@ -71,10 +71,10 @@ def _field_laminate(penalty, discretization, viscous, direction, measure, b0=0.5
     matrix, particle = fftmre.paper_materials()
     if not viscous:
         matrix = matrix.with_(mu_v=0.0)
-    # 4 stiff layers of 10: a layer pattern without a Nyquist component, which the "fourier"
-    # scheme on an even grid cannot represent (docs/physics.md section 8.2)
-    phase = np.zeros((2, 2, 10), np.int8)
-    phase[:, :, 6:] = 1
+    # 3 stiff layers of 8: the pattern has a Nyquist component, which "fourier" carries through
+    # the real symbol of its Nyquist line (docs/physics.md section 8.2)
+    phase = np.zeros((2, 2, 8), np.int8)
+    phase[:, :, 5:] = 1
     b = [b0, 0.0, 0.0] if direction == "along" else [0.0, 0.0, b0]
     step = Step(F=np.eye(3).tolist(), b=b, increments=4, duration=4.0)
     return fftmre.solve(phase, [matrix, particle], [step], penalty=penalty, tol=1e-10,
@@ -115,15 +115,15 @@ def _field_laminate_closed_form(particle, c, direction, b0=0.5):
 @pytest.mark.parametrize("penalty", [10.0, 50.0, 1000.0])
 def test_field_laminate_8e7_closed_form_at_every_penalty(penalty, viscous, discretization, direction, measure):
     """The deviatoric stress of the undeformed laminate under 0.5 T, along and normal to the layers,
-    of the total stress and of the measured one, to 1e-6 of the field's stress b0^2 / mu0 along the
-    layers and 1e-5 normal to them.
+    of the total stress and of the measured one, to 1e-6 of |<P>11 - <P>33| along the layers and
+    1e-5 of the field's stress b0^2 / mu0 normal to them.
 
     Normal to the layers the stiff layers' in-plane stress is set by their stretch at 8.2e10 Pa per
     unit strain: the |J - 1| ~ 1e-11 that a converged solve leaves (fourier at penalty 10; 1e-14 at
     50) is ~1 Pa there, 4.7e-6 of b0^2 / mu0 (fe and the other penalties: <= 3e-7)."""
     res, particle, c = _field_laminate(penalty, discretization, viscous, direction, measure)
     total, measured, total_12 = _field_laminate_closed_form(particle, c, direction)
-    scale = (1.0 if direction == "along" else 10.0) * 0.5 ** 2 / fftmre.MU0
+    scale = abs(total) if direction == "along" else 10.0 * 0.5 ** 2 / fftmre.MU0
     P, Pm = res.P[-1], res.P_mech[-1]
     assert P[0, 0] - P[2, 2] == pytest.approx(total, rel=0, abs=1e-6 * scale)
     assert P[0, 0] - P[1, 1] == pytest.approx(total_12, rel=0, abs=1e-6 * scale)
@@ -208,6 +208,9 @@ def test_oblique_magnetostriction_of_a_laminate_closed_form(penalty, discretizat
     expected = _oblique_closed_form(res, viscous)
     assert abs(expected[-1]) > 0.02
     np.testing.assert_allclose(res.F[1:, 0, 2], expected, rtol=0, atol=2e-6 * abs(expected[-1]))
+    # and one answer to 1e-6 whatever the scheme and the augmentation modulus
+    ref = _oblique(viscous=viscous)
+    np.testing.assert_allclose(res.F[-1], ref.F[-1], rtol=0, atol=1e-6 * abs(ref.F[-1, 0, 2]) + 1e-9)
     rest = res.F[1:].copy()
     rest[:, 0, 2] = 0.0
     np.testing.assert_allclose(rest, np.broadcast_to(np.eye(3), rest.shape), rtol=0, atol=1e-8)
