@@ -39,8 +39,8 @@ Preconditioner
 homogeneous reference permeability for the *same* discretization (Q1 symbols for ``"fe"``,
 spectral for ``"fourier"``); its inverse is applied with one real-to-complex FFT pair of one
 component. The zero frequency (and for ``"fourier"`` the few modes made of the Nyquist
-frequencies of two or three axes alone, which the gradient cannot see) are mapped to 0. The B-controlled average components get the exact reference block
-``1 / (N mu_ref)``. Because the preconditioner is one scalar reference medium, CG iterates do not
+frequencies of two or three axes alone, which the gradient cannot see) are mapped to 0. The
+B-controlled average components get the exact reference block ``1 / (N mu_ref)``. Because the preconditioner is one scalar reference medium, CG iterates do not
 depend on ``mu_ref`` at all (a scalar multiple of the preconditioner gives the same iterates), and
 neither does the stopping norm below; ``mu_ref`` matters only for the block balance once the
 potential is coupled into a MINRES saddle-point solve. The default is the vacuum permeability

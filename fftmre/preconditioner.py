@@ -56,22 +56,17 @@ def apply_hermitian3(Kp, xr, outr):
 
 
 @numba.njit(cache=True, parallel=True)
-def apply_isotropic_fourier(x1, x2, x3, r1, r2, r3, mu0, m, xr, outr):
-    """out = K0(D)^-1 x with K0 = mu0 |D|^2 I + m conj(D) D^T (isotropic reference), the symbol
-    D = i (x1, x2, x3), and on the Nyquist line of axis d the real r_d e_d: K0^-1 = (I - m / (mu0 + m)
-    conj(D) D^T / |D|^2) / (mu0 |D|^2), zero where D = 0. Nothing is stored per frequency.
-    x, out: float views (3, n1, n2, 2 m3)."""
+def apply_isotropic_fourier(x1, x2, x3, mu0, m, xr, outr):
+    """out = K0(xi)^-1 x with K0 = mu0 |xi|^2 I + m xi xi^T (isotropic reference, Fourier symbols i xi):
+    K0^-1 = (I - m / (mu0 + m) xi xi^T / |xi|^2) / (mu0 |xi|^2), zero where xi = 0. The wave numbers
+    come per axis (x1, x2, x3), so nothing is stored per frequency. x, out: float views (3, n1, n2, 2 m3)."""
     n1, n2, m2 = xr.shape[1], xr.shape[2], xr.shape[3]
     f = m / (mu0 + m)
     for a in numba.prange(n1):
         for b in range(n2):
             for k in range(m2 // 2):
                 s0, s1, s2 = x1[a], x2[b], x3[k]
-                # the real Nyquist symbol of axis d counts only on its line (the other axes at 0)
-                t0 = r1[a] if b == 0 and k == 0 else 0.0
-                t1 = r2[b] if a == 0 and k == 0 else 0.0
-                t2 = r3[k] if a == 0 and b == 0 else 0.0
-                q = s0 * s0 + s1 * s1 + s2 * s2 + t0 * t0 + t1 * t1 + t2 * t2
+                q = s0 * s0 + s1 * s1 + s2 * s2
                 if q == 0.0:
                     for c in range(3):
                         outr[c, a, b, 2 * k] = 0.0
@@ -79,19 +74,29 @@ def apply_isotropic_fourier(x1, x2, x3, r1, r2, r3, mu0, m, xr, outr):
                     continue
                 c1 = 1.0 / (mu0 * q)
                 c2 = f / q
-                x0r, x0i = xr[0, a, b, 2 * k], xr[0, a, b, 2 * k + 1]
-                y1r, y1i = xr[1, a, b, 2 * k], xr[1, a, b, 2 * k + 1]
-                y2r, y2i = xr[2, a, b, 2 * k], xr[2, a, b, 2 * k + 1]
-                # w = D^T x
-                wr = (t0 * x0r - s0 * x0i) + (t1 * y1r - s1 * y1i) + (t2 * y2r - s2 * y2i)
-                wi = (t0 * x0i + s0 * x0r) + (t1 * y1i + s1 * y1r) + (t2 * y2i + s2 * y2r)
-                # out_c = c1 (x_c - c2 conj(D_c) w)
-                outr[0, a, b, 2 * k] = c1 * (x0r - c2 * (t0 * wr + s0 * wi))
-                outr[0, a, b, 2 * k + 1] = c1 * (x0i - c2 * (t0 * wi - s0 * wr))
-                outr[1, a, b, 2 * k] = c1 * (y1r - c2 * (t1 * wr + s1 * wi))
-                outr[1, a, b, 2 * k + 1] = c1 * (y1i - c2 * (t1 * wi - s1 * wr))
-                outr[2, a, b, 2 * k] = c1 * (y2r - c2 * (t2 * wr + s2 * wi))
-                outr[2, a, b, 2 * k + 1] = c1 * (y2i - c2 * (t2 * wi - s2 * wr))
+                dr = s0 * xr[0, a, b, 2 * k] + s1 * xr[1, a, b, 2 * k] + s2 * xr[2, a, b, 2 * k]
+                di = s0 * xr[0, a, b, 2 * k + 1] + s1 * xr[1, a, b, 2 * k + 1] + s2 * xr[2, a, b, 2 * k + 1]
+                outr[0, a, b, 2 * k] = c1 * (xr[0, a, b, 2 * k] - c2 * s0 * dr)
+                outr[0, a, b, 2 * k + 1] = c1 * (xr[0, a, b, 2 * k + 1] - c2 * s0 * di)
+                outr[1, a, b, 2 * k] = c1 * (xr[1, a, b, 2 * k] - c2 * s1 * dr)
+                outr[1, a, b, 2 * k + 1] = c1 * (xr[1, a, b, 2 * k + 1] - c2 * s1 * di)
+                outr[2, a, b, 2 * k] = c1 * (xr[2, a, b, 2 * k] - c2 * s2 * dr)
+                outr[2, a, b, 2 * k + 1] = c1 * (xr[2, a, b, 2 * k + 1] - c2 * s2 * di)
+
+
+@numba.njit(cache=True)
+def apply_isotropic_nyquist_lines(lines, sigma, mu0, m, xr, outr):
+    """The same inverse at the Nyquist lines (a, b, k, d) of the Fourier scheme, where the symbol is
+    the real sigma_d e_d: K0^-1 = (I - m / (mu0 + m) e_d e_d^T) / (mu0 sigma_d^2) (overwrites the
+    zeros :func:`apply_isotropic_fourier` wrote there)."""
+    f = m / (mu0 + m)
+    for e in range(lines.shape[0]):
+        a, b, k, d = lines[e, 0], lines[e, 1], lines[e, 2], lines[e, 3]
+        c1 = 1.0 / (mu0 * sigma[e] * sigma[e])
+        for c in range(3):
+            g = c1 * (1.0 - f) if c == d else c1
+            outr[c, a, b, 2 * k] = g * xr[c, a, b, 2 * k]
+            outr[c, a, b, 2 * k + 1] = g * xr[c, a, b, 2 * k + 1]
 
 
 def pack_hermitian3(K):
@@ -267,8 +272,11 @@ class MechanicalPreconditioner:
 
     def _apply_closed_form(self, xh, out):
         """out = K0^-1 xh for the isotropic Fourier reference (complex (3, *cshape) arrays)."""
-        apply_isotropic_fourier(*self.disc._xi, *self.disc._re, self.mu0, self.mu0 + self.lam0 + self.gamma0,
-                                xh.view(np.float64), out.view(np.float64))
+        m = self.mu0 + self.lam0 + self.gamma0
+        apply_isotropic_fourier(*self.disc._xi, self.mu0, m, xh.view(np.float64), out.view(np.float64))
+        if self.disc._nyq_sigma.size:
+            apply_isotropic_nyquist_lines(self.disc._nyq_lines, self.disc._nyq_sigma, self.mu0, m,
+                                          xh.view(np.float64), out.view(np.float64))
 
     def update_reference(self, problem):
         """Replace the isotropic reference by the tangent of the soft phase at the current state.

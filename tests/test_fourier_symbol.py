@@ -69,7 +69,7 @@ def test_nyquist_line_mode_is_a_layer_pattern(monkeypatch, symbol):
 def test_closed_form_reference_inverse_matches_the_dense_one(shape):
     """The isotropic reference inverse the Fourier scheme applies by formula equals the inverse of
     K0 = sum w D^H C0 D built from its symbols, Nyquist lines included."""
-    from fftmre.preconditioner import apply_isotropic_fourier
+    from fftmre.preconditioner import apply_isotropic_fourier, apply_isotropic_nyquist_lines
     d = _disc(shape)
     mu0, lam0 = 1.3, 2.0
     K0 = reference_stiffness(d.symbols(), d.weights, mu0, lam0)
@@ -79,6 +79,8 @@ def test_closed_form_reference_inverse_matches_the_dense_one(shape):
     x = rng.standard_normal((3,) + d.grid.cshape) + 1j * rng.standard_normal((3,) + d.grid.cshape)
     expected = np.einsum("ij...,j...->i...", Kinv, x)
     out = np.empty_like(x)
-    apply_isotropic_fourier(*d._xi, *d._re, mu0, mu0 + lam0, x.view(np.float64), out.view(np.float64))
+    apply_isotropic_fourier(*d._xi, mu0, mu0 + lam0, x.view(np.float64), out.view(np.float64))
+    apply_isotropic_nyquist_lines(d._nyq_lines, d._nyq_sigma, mu0, mu0 + lam0, x.view(np.float64),
+                                  out.view(np.float64))
     out[:, 0, 0, 0] = 0.0
     np.testing.assert_allclose(out, expected, rtol=0, atol=1e-12 * np.abs(expected).max())

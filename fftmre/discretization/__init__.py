@@ -6,7 +6,7 @@ divergence), and gives the Fourier symbols of that gradient so that
 reference-medium Green operators can be built exactly for it.
 
 - ``"fourier"``: trigonometric collocation (Moulinec-Suquet / de Geus et al.):
-  one point per voxel centre, spectral derivative, a real symbol on the Nyquist planes.
+  one point per voxel centre, spectral derivative, a real symbol on the Nyquist lines.
 - ``"fe"``: trilinear (Q1) voxel finite elements with 2x2x2 Gauss points;
   nodes at voxel corners; real-space stencils (Ladecky et al. 2023).
 """

@@ -164,17 +164,13 @@ class FourierCollocation(Discretization):
         # the Nyquist line of an even axis d, wave numbers (pi / h_d) e_d: i xi_d is zero there and
         # every other axis is at zero frequency, so the mode has no gradient at all with the common
         # symbol; the real symbol pi / h_d gives it the layer pattern a (x) e_d (-1)^(i_d)
-        lines, sigma, re = [], [], []
+        lines, sigma = [], []
         for d in range(3):
-            r = np.zeros(ks[d].size)
             if self.nyquist_symbol == "real" and nyq[d].any():
                 idx = [0, 0, 0]
                 idx[d] = int(np.flatnonzero(nyq[d].ravel())[0])
                 lines.append(idx + [d])
                 sigma.append(np.pi / grid.voxel_size[d])
-                r[idx[d]] = sigma[-1]
-            re.append(r)
-        self._re = re  # per axis: sigma_d at its Nyquist index (used only on the line)
         self._nyq_lines = np.array(lines, dtype=np.int64).reshape(-1, 4)
         self._nyq_sigma = np.array(sigma, dtype=np.float64)
         self._uh = {}
