@@ -3,7 +3,7 @@
 Public API: microstructures (lattice, laminate, single_sphere, random_spheres, particle_chain),
 materials (Material, paper_materials), loads (Step), the solver (solve), the magnetic-only solve
 (solve_magnetic), Monte-Carlo ensembles (ensemble), scenes (Scene, load_scene, scenes), outputs
-(read_result) and analysis (relaxation_time). All quantities are SI: Pa, s, T, A/m, m.
+(read_result) and analysis (relaxation_time, held_field_response). All quantities are SI: Pa, s, T, A/m, m.
 """
 import os
 
@@ -24,6 +24,7 @@ from .magnetostatics import solve_magnetic
 from .materials import MU0, Material, paper_materials
 from .microstructure import RVE, laminate, lattice, particle_chain, random_spheres, single_sphere
 from .output import read_result
+from .pull_in import held_field_response
 from .result import Result
 from .scene import Scene, SceneError, SceneStep, load_scene
 from .solver import ConvergenceError, Reason, solve
@@ -32,4 +33,4 @@ from .solver import ConvergenceError, Reason, solve
 __all__ = ["Step", "LoadError", "Material", "paper_materials", "MU0", "Result", "solve", "ConvergenceError",
            "Reason", "RVE", "lattice", "laminate", "single_sphere", "random_spheres", "particle_chain",
            "solve_magnetic", "ensemble", "EnsembleResult", "Scene", "SceneStep", "SceneError", "load_scene",
-           "scenes", "read_result", "relaxation_time", "calibrate_matrix"]
+           "scenes", "read_result", "relaxation_time", "calibrate_matrix", "held_field_response"]

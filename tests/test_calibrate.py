@@ -17,7 +17,7 @@ def compression(rate, n=101):
 
 
 def relaxation(dt=None, t_hold=3.0):
-    """To 0.95 in 0.1 s, then hold (docs/physics.md section 7.5)."""
+    """To 0.95 in 0.1 s, then hold (docs/physics.md section 7.6)."""
     if dt is None:
         t = np.concatenate((np.linspace(0.0, 0.1, 21), np.linspace(0.1, t_hold, 146)[1:]))
     else:
