@@ -11,6 +11,7 @@ from fftmre.solver.errors import NewtonFailure
 
 MATRIX = fftmre.Material(mu=1.0e3)
 RIGID = fftmre.Material(mu=8.0e7 * 1.0e3)
+X = "x"
 
 
 def uniaxial(F33, increments, P13=0.0):
@@ -212,3 +213,39 @@ def test_the_stability_track_keeps_the_last_definite_state_before_negative_curva
     tr.accept(0.5, 4 * np.eye(3), np.ones((3, 3)), 0)
     bif = tr.bifurcation()
     assert bif["time"] == 0.25 and bif["F"][0][0] == 2.0 and "t = 0.375 s" in bif["evidence"]
+
+
+def _forced_failure(monkeypatch, at=(2, 3)):
+    import fftmre.solver.stepping as stepping
+
+    real, calls = stepping.newton_solve, [0]
+
+    def failing(*a, **k):
+        calls[0] += 1
+        if calls[0] in at:  # the predicted start of increment 2 and its retry from the accepted state
+            raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(stepping, "newton_solve", failing)
+
+
+def test_a_numerical_stop_of_a_stress_free_field_ramp_names_the_possible_limit_point(monkeypatch):
+    """A load-controlled field ramp that stops for no measured cause may have met states the field makes unstable:
+    the stop says so and names the probe (fftmre.pull_in); a strain-controlled one does not."""
+    _forced_failure(monkeypatch)
+    rve = fftmre.lattice("sc", 0.2, 6)
+    particle = fftmre.Material(mu=100.0 * MATRIX.mu, chi=30.0, mu0_ms=2.5)
+    free = fftmre.Step(F=[[X, X, X], [0, X, X], [0, 0, X]], P=[[0, 0, 0], [X, 0, 0], [X, X, 0]],
+                       duration=1.0, increments=2, b=[0.0, 0.0, 0.02])
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, [MATRIX, particle], free, max_cutbacks=0, threads=1)
+    stop = err.value.result.info["stop"]
+    assert stop["cause"] == "numerical" and stop["limit_point_possible"] is True
+    assert "magnetic pull-in" in str(err.value) and "held_field_response" in str(err.value)
+    _forced_failure(monkeypatch)
+    held = fftmre.Step(F=[[1, 0, 0], [0, 1, 0], [0, 0, 1]], duration=1.0, increments=2, b=[0.0, 0.0, 0.02])
+    with pytest.raises(fftmre.ConvergenceError) as err:
+        fftmre.solve(rve, [MATRIX, particle], held, max_cutbacks=0, threads=1)
+    stop = err.value.result.info["stop"]
+    assert stop["cause"] == "numerical" and "limit_point_possible" not in stop
+    assert "pull-in" not in str(err.value)

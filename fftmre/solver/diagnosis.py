@@ -14,7 +14,10 @@ no longer resolves from a solver setting to change:
 - ``"unresolved_gap"``: particles closer than a voxel already at rest (the geometry, not the load);
 - ``"wall_time"``: the wall-clock budget ran out;
 - ``"numerical"``: none of these: a smaller increment, a looser tolerance or other solver settings
-  are what to change.
+  are what to change. A load-controlled field ramp (a field and some prescribed stress) that stops
+  so may instead have met states the field makes unstable, the magnetic pull-in of docs/physics.md
+  section 7.5, which the failing attempts cannot show: its stop says so (``"limit_point_possible"``) and
+  :func:`fftmre.pull_in.held_field_response` measures it.
 
 :func:`particle_gap` is also what the hard-case bench reports per converged increment.
 """
@@ -247,10 +250,23 @@ def stop_cause(result, reason, *, particles, size, voxel, step, F_start, done, t
 
     budget = str(reason) == "wall_time"
     info, text = _classify(info, gap, bif, negative_curvature_now, contact_increment, increment, at)
+    if info["cause"] == "numerical" and _field_under_stress_control(step):
+        # unstable states are not visible in the load-controlled attempts themselves: a held-field probe tells
+        info["limit_point_possible"] = True
+        text += (", or the load-controlled field ramp met states the field makes unstable (magnetic pull-in: the "
+                 "particles' attraction outgrows the matrix's stiffness, so no equilibrium lies near the last one; "
+                 "fftmre.pull_in.held_field_response measures the held-field stiffness and tells which)")
     if budget and info["cause"] == "numerical":  # the budget ran out with no physical cause in sight
         info["cause"] = "wall_time"
         return info, ""
     return info, (f"the increment the budget ran out in: {text}" if budget else text)
+
+
+def _field_under_stress_control(step):
+    """Whether ``step`` applies a field and prescribes some stress (a load-controlled field ramp)."""
+    fielded = any(getattr(step, k, None) is not None for k in ("b", "B", "H"))
+    given = getattr(step, "F_given", None)
+    return bool(fielded and given is not None and not np.all(given))
 
 
 def _classify(info, gap, bif, negative_curvature_now, contact_increment, increment, at):
