@@ -37,6 +37,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from bench.core import _machine, load_json, store_json
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -607,9 +608,32 @@ def write_report(data, path=REPORT):
             for name, c in ev:
                 msg = f" Solver message: \"{_md(c['message'][:400])}\"" if c.get("message") else ""
                 out.append(f"- **{name}**: {_md(c['evidence'])}.{msg}")
+        limits = [(n, physical_limit(n, size)) for n, c in cases.items() if not c["converged"] and physical_limit(n, size)]
+        if limits:
+            out += ["", "Physical limits measured apart (the stop's cause, by a study of its own):", ""]
+            out += [f"- **{name}**: {_md(text)}" for name, text in limits]
         out.append("")
     with open(path, "w") as fh:
         fh.write("\n".join(out))
+
+
+def physical_limit(name, size):
+    """What a bench study measured of the physical limit behind a case's stop at ``size``, or "" (none studied)."""
+    if name != "magnetostriction_saturation" or size != "paper":
+        return ""
+    path = Path(__file__).resolve().parent / "results" / "pull_in.json"
+    if not path.exists():
+        return ""
+    curves = sorted(json.loads(path.read_text())["curves"].values(), key=lambda r: (r["n"], r["b_mT"]))
+    if not curves:
+        return ""
+    said = "; ".join(r["sentence"] for r in curves)
+    return (f"the field pulls the particles towards contact through states it makes unstable (magnetic pull-in), "
+            f"measured with the field held and the stretch prescribed, relaxed matrix, {curves[0]['n']}^3 "
+            f"(bench/studies/PULL_IN.md, `python -m bench.studies.pull_in`): {said}. The ramp passes 100 mT on the "
+            "viscous branch's stiffness and stops on the way to 150 mT, where even the relaxed cell held at rest has "
+            "a negative held-field stiffness and the stress-free state lies nearer contact than F33 = 0.95. Open: "
+            "whether a slow ramp's stable state folds there or moves continuously into near-contact.")
 
 
 # ----------------------------------------------------------------------------------------------

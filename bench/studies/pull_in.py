@@ -1,0 +1,156 @@
+"""Magnetic pull-in of the stress-free SC 20 % cell: the stress-free states under a held field and their stability.
+
+The hard case ``magnetostriction_saturation`` (bench/STABILITY.md: SC 20 %, paper size, the
+paper's materials, b3 ramped to 1 T in 0.15 s, stress free) converges 50 and 100 mT and then
+fails at 150 mT with no contact in sight (closest gap 5.3 voxels). This study asks where the
+stress-free states are at those fields and whether the states on the way are stable, with :func:`fftmre.pull_in.held_field_response`: the field
+held at b, the stretch F33 prescribed (lateral faces stress free), the stress P33 needed to hold
+each stretch measured. Matrix relaxed (elastic, mu = 1.03 kPa: the equilibrium curve), particles
+of Table 1 (contrast 7.9e7, chi = 30, mu0 ms = 2.5 T), ``fe``, defaults otherwise, tol 1e-8.
+
+    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m bench.studies.pull_in \
+        [--n 16] [--fields 50,75,100,150] [--cap 1500] [--resume]
+    python -m bench.studies.pull_in --report-only
+
+Writes bench/results/pull_in.json and bench/studies/PULL_IN.md.
+"""
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE.parent / "results" / "pull_in.json"
+REPORT = HERE / "PULL_IN.md"
+STRETCHES = {50: [0.95, 0.9, 0.85], 75: [0.95, 0.9, 0.85, 0.8], 100: [0.95, 0.9, 0.85, 0.8], 150: [0.95]}
+
+
+def _commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+def curve(n, b_mT, cap):
+    import fftmre
+    from fftmre.pull_in import held_field_response
+
+    rve = fftmre.lattice("sc", 0.2, n)
+    matrix, particle = fftmre.paper_materials()
+    t = time.perf_counter()
+    c0 = time.process_time()
+    r = held_field_response(rve, [matrix, particle], b_mT * 1e-3, STRETCHES.get(b_mT, [0.95, 0.9]), tol=1e-8,
+                            max_wall_time=cap)
+    res = r.result
+    return {"n": n, "b_mT": b_mT, "stretch": r.stretch.tolist(), "P33": r.stress.tolist(),
+            "stiffness": r.stiffness.tolist(), "verdict": r.verdict, "stress_free_stretch": r.stress_free_stretch,
+            "unstable_at": r.unstable_at, "sentence": r.sentence(), "complete": r.complete,
+            "error": None if r.error is None else r.error[:400],
+            "newton": [int(v) for v in res.newton_iterations[1:]], "krylov": [int(v) for v in res.krylov_iterations[1:]],
+            "wall": time.perf_counter() - t, "cpu": time.process_time() - c0, "commit": _commit(),
+            "date": time.strftime("%Y-%m-%d")}
+
+
+def _sentence(r):
+    """The curve's one-line verdict, from its stored numbers (with the current wording)."""
+    import numpy as np
+    from fftmre.pull_in import HeldFieldResponse
+
+    unstable = tuple(r["unstable_at"]) if r.get("unstable_at") else None
+    return HeldFieldResponse(b=r["b_mT"] * 1e-3, axis=2, stretch=np.asarray(r["stretch"]), stress=np.asarray(r["P33"]),
+                             stiffness=np.asarray(r["stiffness"]), verdict=r["verdict"],
+                             stress_free_stretch=r["stress_free_stretch"], unstable_at=unstable).sentence()
+
+
+def report(data):
+    rows = sorted(data["curves"].values(), key=lambda r: (r["n"], r["b_mT"]))
+    for r in rows:
+        r["sentence"] = _sentence(r)
+    out = ["# Magnetic pull-in of the stress-free SC 20 % cell: stress-free states under a held field", "", __doc__.split("\n\n")[1].strip(), "",
+           "Command: `" + data.get("command", "python -m bench.studies.pull_in") + "`. Machine: "
+           + data.get("machine", "?") + " (shared with other jobs; CPU seconds are the measure).", "",
+           "| grid | held b (mT) | F33 held | P33 to hold it (Pa) | held-field stiffness dP33/dF33 (Pa) | verdict | "
+           "field ramp at F33 = 1: Newton / Krylov | Newton per stretch | Krylov per stretch | CPU (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ramp = len(r["newton"]) - len(r["stretch"]) + 1
+        stiff = ", ".join(f"{s:.4g}" for s in r["stiffness"]) or "-"
+        out.append(f"| {r['n']}^3 | {r['b_mT']:g} | " + ", ".join(f"{v:.3f}" for v in r["stretch"]) + " | "
+                   + ", ".join(f"{v:.1f}" for v in r["P33"]) + f" | {stiff} | {r['verdict']} | "
+                   + f"{sum(r['newton'][:ramp])} / {sum(r['krylov'][:ramp])} | "
+                   + ", ".join(str(v) for v in r["newton"][ramp:]) + " | "
+                   + ", ".join(str(v) for v in r["krylov"][ramp:]) + f" | {r['cpu']:.0f} |")
+    out += ["", "F33 = 1.000 is the cell held at rest under the field, after the field's ramp (3 increments, "
+            "not listed); each further stretch is one increment with the field held. A stop inside a curve keeps "
+            "what converged before it.", ""]
+    out += ["## What the numbers say", ""] + [f"- {r['sentence']}." for r in rows]
+    notes = data.get("notes")
+    if notes:
+        out += [""] + notes
+    REPORT.write_text("\n".join(out) + "\n")
+
+
+NOTES = [
+    "The field alone, at rest, needs the tension P33(1) to hold the cell, growing as b^2 (the particles' response "
+    "is still nearly linear: 472, 1888, 4257 Pa at 50, 100, 150 mT). Compressing the cell at a held field brings "
+    "the particles of a column closer, which raises their attraction, so the held-field stiffness is the relaxed "
+    "matrix's stiffness minus the field's. At 50 mT it stays positive (7.7 to 11.3 kPa) and the stress crosses zero "
+    "at F33 = 0.9405. At 75 mT it dips from 6.4 to 4.3 kPa around F33 = 0.875 and then rises to 11.7 kPa as the gap "
+    "closes (1.2 voxels at F33 = 0.8 on this grid, moved affinely), and the stable stress-free state is far down, "
+    "at F33 = 0.830: the relaxed stress-free state runs towards near-contact between 50 and 75 mT. At 100 mT the "
+    "stiffness falls from 4.5 to 1.5 kPa between F33 = 0.975 and 0.925 with 1587 Pa still to go, and the held "
+    "solve from 0.90 to 0.85 did not converge within its 1500 s: undetermined. At 150 mT it is negative from rest "
+    "on (-303 Pa between F33 = 1 and 0.95; 4257 then 4272 Pa): released at rest under 150 mT the cell snaps past "
+    "these stretches, and any stress-free state lies closer to contact.",
+    "",
+    "What this says of the hard case's stop (SC 20 %, b3 ramped to 1 T in 0.15 s, viscous matrix): the ramp "
+    "converges at 50 and 100 mT (16^3 with its 50 mT increments: F33 = 0.975 and 0.886; 32^3: 0.890), held there "
+    "by the viscous branch (mu_v = 1.52 kPa: the relaxed cell at 100 mT still needs 1587 Pa of tension at F33 = "
+    "0.90), and fails on the way to 150 mT. The states between its last converged one and the stress-free state "
+    "at 150 mT include unstable ones (negative held-field stiffness near rest, and near zero at 100 mT), and that "
+    "stress-free state lies nearer contact than F33 = 0.95; relaxed, it is already at F33 = 0.83 at 75 mT. So the "
+    "stop is where the field pulls the particles towards contact through unstable states. Not measured here: "
+    "whether the stable state of a slow ramp folds (its stiffness going to zero) or moves continuously into "
+    "near-contact (the 75 mT curve, whose zero lies below its softest stretch, points to the second), which needs "
+    "the 100 and 150 mT curves down to contact; and whether a run with smaller increments passes 150 mT.",
+    "",
+    "Cost: with the cell held at rest (F33 = 1, so no gap closes), the Krylov iterations per Newton step of the "
+    "field ramp's last increment grow with the field, 236, 465 and 1070 at 50, 100 and 150 mT: the magnetic part "
+    "of the coupled tangent (Maxwell stresses of order b^2 / mu0 = 2, 8 and 18 kPa, against the matrix's 1.03 kPa) "
+    "is not in the isotropic mechanical reference medium of the preconditioner. That, not the geometry, is what "
+    "makes fields above ~50 mT expensive at this matrix stiffness.",
+]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=16)
+    ap.add_argument("--fields", default="50,75,100,150", help="held fields, mT")
+    ap.add_argument("--cap", type=float, default=1500.0, help="wall-clock cap per curve (s)")
+    ap.add_argument("--resume", action="store_true", help="keep the curves of the results file, solve the rest")
+    ap.add_argument("--report-only", action="store_true")
+    a = ap.parse_args(argv)
+    data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"curves": {}}
+    data["notes"] = NOTES
+    if not a.report_only:
+        data["command"] = ("NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m bench.studies.pull_in "
+                           f"--n {a.n} --fields {a.fields} --cap {a.cap:g}")
+        data["machine"] = f"{platform.machine()}, {os.cpu_count()} cores"
+        for b in (int(v) for v in a.fields.split(",")):
+            key = f"{a.n}_{b}"
+            if a.resume and key in data["curves"]:
+                continue
+            data["curves"][key] = curve(a.n, b, a.cap)
+            print(data["curves"][key]["sentence"], flush=True)
+            RESULTS.write_text(json.dumps(data, indent=1))
+    report(data)
+    RESULTS.write_text(json.dumps(data, indent=1))  # with the sentences report() refreshed
+
+
+if __name__ == "__main__":
+    main()
