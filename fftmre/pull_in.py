@@ -162,13 +162,10 @@ def held_field_response(rve, materials, b, stretches, *, axis=2, relaxed=True, r
         result = solve(rve, materials, steps, **solve_options)
     except ConvergenceError as exc:
         result, error = exc.result, str(exc)
-    rows = len(result.F) - 1 - int(ramp_increments)  # converged rows after the ramp
-    k = max(rows, -1) + 1  # with the ramp done, row int(ramp_increments) is the held rest state
-    if rows < 0:
-        got_lam, got_P = np.empty(0), np.empty(0)
-    else:
-        got_lam = np.asarray([r[axis, axis] for r in result.F[int(ramp_increments):]], float)[:k]
-        got_P = np.asarray([r[axis, axis] for r in result.P_mech[int(ramp_increments):]], float)[:k]
+    # row ramp_increments is the cell held at rest under the field (absent if the ramp stopped)
+    ramp = int(ramp_increments)
+    got_lam = np.asarray([r[axis, axis] for r in result.F[ramp:]], float)
+    got_P = np.asarray([r[axis, axis] for r in result.P_mech[ramp:]], float)
     if got_lam.size:
         verdict, free_stretch, unstable = classify_held_field_curve(got_lam, got_P)
     else:
