@@ -630,10 +630,11 @@ def physical_limit(name, size):
     said = "; ".join(r["sentence"] for r in curves)
     return (f"the field pulls the particles towards contact through states it makes unstable (magnetic pull-in), "
             f"measured with the field held and the stretch prescribed, relaxed matrix, {curves[0]['n']}^3 "
-            f"(bench/studies/PULL_IN.md, `python -m bench.studies.pull_in`): {said}. The ramp passes 100 mT on the "
-            "viscous branch's stiffness and stops on the way to 150 mT, where even the relaxed cell held at rest has "
-            "a negative held-field stiffness and the stress-free state lies nearer contact than F33 = 0.95. Open: "
-            "whether a slow ramp's stable state folds there or moves continuously into near-contact.")
+            f"(bench/studies/PULL_IN.md, `python -m bench.studies.pull_in`): {said}. The ramp's path is continuous "
+            "and steep: in 25 mT increments at 16^3 (`python -m bench.studies.pull_in --ramp 40`) it reaches 125 mT "
+            "at F33 = 0.798 and stops at 128.5 mT with the closest gap at 1.06 voxels: the particles pulled to the "
+            "grid's resolution. The 20-increment stop at 150 mT is therefore partly numerical (the 50 mT increment "
+            "and its cut-backs, GMRES at 16000 iterations, ran out of the budget).")
 
 
 # ----------------------------------------------------------------------------------------------

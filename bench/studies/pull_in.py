@@ -10,6 +10,7 @@ of Table 1 (contrast 7.9e7, chi = 30, mu0 ms = 2.5 T), ``fe``, defaults otherwis
 
     NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m bench.studies.pull_in \
         [--n 16] [--fields 50,75,100,150] [--cap 1500] [--resume]
+    ... python -m bench.studies.pull_in --ramp 40 --n 16 --cap 1800   # the hard case's own ramp
     python -m bench.studies.pull_in --report-only
 
 Writes bench/results/pull_in.json and bench/studies/PULL_IN.md.
@@ -21,6 +22,8 @@ import platform
 import subprocess
 import time
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE.parent / "results" / "pull_in.json"
@@ -67,6 +70,45 @@ def _sentence(r):
                              stress_free_stretch=r["stress_free_stretch"], unstable_at=unstable).sentence()
 
 
+def ramp(n, increments, cap):
+    """The hard case's own load (b3 to 1 T in 0.15 s, stress free, viscous matrix, real contrast) at n^3
+    in ``increments`` equal increments: F33 and the affine closest gap per converged increment, and
+    the stop."""
+    import fftmre
+    from bench import cases
+
+    rve = cases._lattice("sc", 0.2, n)
+    mats = cases._materials(cases.PAPER_CONTRAST, viscous=True)
+    steps = [cases._stress_free(0.15, increments, cases.SATURATION_B)]
+    opts = dict(cases._options("paper"), max_wall_time=cap)
+    t, c0 = time.perf_counter(), time.process_time()
+    stop = error = None
+    try:
+        res = fftmre.solve(rve, mats, steps, **opts)
+    except fftmre.ConvergenceError as exc:
+        res, error = exc.result, str(exc)
+        stop = res.info.get("stop")
+    h = float(min(rve.size)) / n
+    rows = []
+    for k in range(1, len(res.F)):
+        F = np.asarray(res.F[k])
+        g = min_gap_voxels(rve, F, h)
+        rows.append({"b_mT": float(res.b[k][2]) * 1e3, "F33": float(F[2, 2]), "gap_voxels": g,
+                     "newton": int(res.newton_iterations[k]), "krylov": int(res.krylov_iterations[k]),
+                     "cutbacks": int(res.cutbacks[k])})
+    return {"n": n, "increments": increments, "cap": cap, "rows": rows, "stop_cause": None if stop is None else stop.get("cause"),
+            "error": None if error is None else error[:600], "wall": time.perf_counter() - t,
+            "cpu": time.process_time() - c0, "commit": _commit(), "date": time.strftime("%Y-%m-%d")}
+
+
+def min_gap_voxels(rve, F, h):
+    """The closest sphere surfaces moved affinely with F, in voxels."""
+    from fftmre.solver.diagnosis import particle_gap
+
+    g = particle_gap(rve.centres, rve.radii, rve.size, h, F)
+    return None if g is None else g["gap_voxels"]
+
+
 def report(data):
     rows = sorted(data["curves"].values(), key=lambda r: (r["n"], r["b_mT"]))
     for r in rows:
@@ -89,6 +131,17 @@ def report(data):
             "not listed); each further stretch is one increment with the field held. A stop inside a curve keeps "
             "what converged before it.", ""]
     out += ["## What the numbers say", ""] + [f"- {r['sentence']}." for r in rows]
+    for key, r in sorted(data.get("ramps", {}).items()):
+        out += ["", f"### The hard case's ramp at {r['n']}^3 in {r['increments']} increments", "",
+                f"Command: `NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m bench.studies.pull_in --ramp "
+                f"{r['increments']} --n {r['n']} --cap {r.get('cap', 1500):g}` (b3 to 1 T in "
+                "0.15 s, stress free, viscous matrix, Table 1 particles, the paper-size options of bench.cases). "
+                f"CPU {r['cpu']:.0f} s; stop: {r['stop_cause'] or 'none'}.", "",
+                "| b (mT) | F33 | closest gap, affine (voxels) | Newton | Krylov | cut-backs |", "|---|---|---|---|---|---|"]
+        out += [f"| {w['b_mT']:.1f} | {w['F33']:.4f} | {w['gap_voxels']:.2f} | {w['newton']} | {w['krylov']} | "
+                f"{w['cutbacks']} |" for w in r["rows"]]
+        if r.get("error"):
+            out += ["", "Solver message: \"" + r["error"].replace("|", "\\|") + "\""]
     notes = data.get("notes")
     if notes:
         out += [""] + notes
@@ -108,16 +161,18 @@ NOTES = [
     "on (-303 Pa between F33 = 1 and 0.95; 4257 then 4272 Pa): released at rest under 150 mT the cell snaps past "
     "these stretches, and any stress-free state lies closer to contact.",
     "",
-    "What this says of the hard case's stop (SC 20 %, b3 ramped to 1 T in 0.15 s, viscous matrix): the ramp "
-    "converges at 50 and 100 mT (16^3 with its 50 mT increments: F33 = 0.975 and 0.886; 32^3: 0.890), held there "
-    "by the viscous branch (mu_v = 1.52 kPa: the relaxed cell at 100 mT still needs 1587 Pa of tension at F33 = "
-    "0.90), and fails on the way to 150 mT. The states between its last converged one and the stress-free state "
-    "at 150 mT include unstable ones (negative held-field stiffness near rest, and near zero at 100 mT), and that "
-    "stress-free state lies nearer contact than F33 = 0.95; relaxed, it is already at F33 = 0.83 at 75 mT. So the "
-    "stop is where the field pulls the particles towards contact through unstable states. Not measured here: "
-    "whether the stable state of a slow ramp folds (its stiffness going to zero) or moves continuously into "
-    "near-contact (the 75 mT curve, whose zero lies below its softest stretch, points to the second), which needs "
-    "the 100 and 150 mT curves down to contact; and whether a run with smaller increments passes 150 mT.",
+    "What this says of the hard case's stop (SC 20 %, b3 ramped to 1 T in 0.15 s, viscous matrix): the path is "
+    "continuous and steep, not a fold. In its 20 increments (50 mT) the ramp converges at 50 and 100 mT (16^3: "
+    "F33 = 0.975, 0.886; 32^3: 0.890), held there by the viscous branch (the relaxed cell at 100 mT still needs "
+    "1587 Pa of tension at F33 = 0.90), and fails on the way to 150 mT. In 40 increments (25 mT, the ramp table "
+    "below, 16^3) the same path goes on: F33 = 0.888 at 100 mT and 0.798 at 125 mT (one cut-back; the closest gap, "
+    "moved affinely, from 4.39 voxels at rest to 1.16), and stops at 128.5 mT with the gap at 1.06 voxels at the "
+    "failed attempt's target: the field pulls the particles into near-contact, through states that are unstable "
+    "at a held field (negative held-field stiffness at 150 mT from rest), and the stop comes where the gap reaches "
+    "the grid's resolution. So the 20-increment stop at 150 mT is partly numerical: smaller increments carry the "
+    "ramp to the one-voxel gap (at 32^3 that gap is reached later, near F33 = 0.76), where the solver's "
+    "gap_closing cause (a gap under one voxel at the last converged state) just misses it at 1.06-1.16 voxels. "
+    "Not measured here: the 32^3 ramp in smaller increments.",
     "",
     "Cost: with the cell held at rest (F33 = 1, so no gap closes), the Krylov iterations per Newton step of the "
     "field ramp's last increment grow with the field, 236, 465 and 1070 at 50, 100 and 150 mT: the magnetic part "
@@ -134,10 +189,15 @@ def main(argv=None):
     ap.add_argument("--cap", type=float, default=1500.0, help="wall-clock cap per curve (s)")
     ap.add_argument("--resume", action="store_true", help="keep the curves of the results file, solve the rest")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--ramp", type=int, default=None, metavar="INCREMENTS",
+                    help="instead of the held curves: the hard case's ramp to 1 T in that many increments")
     a = ap.parse_args(argv)
     data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"curves": {}}
     data["notes"] = NOTES
-    if not a.report_only:
+    if a.ramp and not a.report_only:
+        data.setdefault("ramps", {})[f"{a.n}_{a.ramp}"] = ramp(a.n, a.ramp, a.cap)
+        RESULTS.write_text(json.dumps(data, indent=1))
+    elif not a.report_only:
         data["command"] = ("NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m bench.studies.pull_in "
                            f"--n {a.n} --fields {a.fields} --cap {a.cap:g}")
         data["machine"] = f"{platform.machine()}, {os.cpu_count()} cores"
