@@ -608,7 +608,8 @@ def write_report(data, path=REPORT):
             for name, c in ev:
                 msg = f" Solver message: \"{_md(c['message'][:400])}\"" if c.get("message") else ""
                 out.append(f"- **{name}**: {_md(c['evidence'])}.{msg}")
-        limits = [(n, physical_limit(n, size)) for n, c in cases.items() if not c["converged"] and physical_limit(n, size)]
+        limits = [(n, physical_limit(n, size)) for n, c in cases.items() if not c["converged"]]
+        limits = [(n, text) for n, text in limits if text]
         if limits:
             out += ["", "Physical limits measured apart (the stop's cause, by a study of its own):", ""]
             out += [f"- **{name}**: {_md(text)}" for name, text in limits]
@@ -624,17 +625,22 @@ def physical_limit(name, size):
     path = Path(__file__).resolve().parent / "results" / "pull_in.json"
     if not path.exists():
         return ""
-    curves = sorted(json.loads(path.read_text())["curves"].values(), key=lambda r: (r["n"], r["b_mT"]))
+    data = json.loads(path.read_text())
+    curves = sorted(data["curves"].values(), key=lambda r: (r["n"], r["b_mT"]))
     if not curves:
         return ""
     said = "; ".join(r["sentence"] for r in curves)
-    return (f"the field pulls the particles towards contact through states it makes unstable (magnetic pull-in), "
+    text = (f"the field pulls the particles towards contact through states it makes unstable (magnetic pull-in), "
             f"measured with the field held and the stretch prescribed, relaxed matrix, {curves[0]['n']}^3 "
-            f"(bench/studies/PULL_IN.md, `python -m bench.studies.pull_in`): {said}. The ramp's path is continuous "
-            "and steep: in 25 mT increments at 16^3 (`python -m bench.studies.pull_in --ramp 40`) it reaches 125 mT "
-            "at F33 = 0.798 and stops at 128.5 mT with the closest gap at 1.06 voxels: the particles pulled to the "
-            "grid's resolution. The 20-increment stop at 150 mT is therefore partly numerical (the 50 mT increment "
-            "and its cut-backs, GMRES at 16000 iterations, ran out of the budget).")
+            f"(bench/studies/PULL_IN.md, `python -m bench.studies.pull_in`): {said}.")
+    for r in data.get("ramps", {}).values():
+        last = r["rows"][-1]
+        text += (f" The hard case's ramp in {r['increments']} increments at {r['n']}^3 (`python -m bench.studies.pull_in "
+                 f"--ramp {r['increments']} --n {r['n']}`) reaches {last['b_mT']:.0f} mT at F33 = {last['F33']:.3f} "
+                 f"with the closest gap at {last['gap_voxels']:.2f} voxels before it stops ({r['stop_cause']}): a "
+                 "continuous, steep path into near-contact, so the 20-increment stop at 150 mT is partly numerical "
+                 "(the 50 mT increment and its cut-backs ran out of the budget).")
+    return text
 
 
 # ----------------------------------------------------------------------------------------------
