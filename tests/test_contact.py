@@ -143,10 +143,17 @@ def test_a_failure_after_the_gap_closed_below_a_voxel_says_so(monkeypatch):
     assert "(t = 0.666667 s) the closest particles" in msg and f"are {gap:.2f} voxel apart" in msg
     assert "end the load earlier or refine the grid. Try smaller increments" in msg
     assert err.value.result.n_increments == 2
-    calls[0], fail_at[0] = 0, 2  # 1.55 voxels left: nothing to say about the gap
+    # 1.55 voxels left at the last converged state: no hint on that gap, but the failed attempt would
+    # have closed it to 0.92 voxel (from 2.20 at rest), under the two voxels the grid resolves: the
+    # stop's cause is the closing gap
+    calls[0], fail_at[0] = 0, 2
     with pytest.raises(fftmre.ConvergenceError) as err:
         fftmre.solve(*args, max_cutbacks=0, threads=1)
-    assert "voxel apart" not in str(err.value) and "; try smaller increments" in str(err.value)
+    msg = str(err.value)
+    assert "end the load earlier" not in msg and "; try smaller increments" in msg
+    stop = err.value.result.info["stop"]
+    assert stop["cause"] == "gap_closing"
+    assert stop["gap"]["attempt"]["voxels"] == pytest.approx((0.84 - 2.0 * rve.radii[0]) / 0.125, rel=1e-6)
 
 
 def test_a_failure_on_particles_closer_than_a_voxel_at_rest_blames_the_geometry(monkeypatch):

@@ -81,6 +81,44 @@ def test_a_stop_after_the_gap_closed_below_a_voxel_measures_it_and_keeps_every_i
     assert "physical cause: the load closes a particle gap" in str(err.value)
 
 
+def test_a_stop_whose_attempt_closes_the_gap_below_two_voxels_is_gap_closing(monkeypatch):
+    """SC 20 %, 8^3, F33 -> 0.96, 0.92; the second increment forced to fail: the gap at the last
+    converged Fbar, (0.96 - 2 r) / h = 1.88 voxels, still above one voxel, but the attempt would close
+    it to (0.92 - 2 r) / h = 1.56, under the two voxels the grid resolves: gap_closing, not numerical.
+    The same failure with the attempt's gap above two voxels (F33 -> 0.995, 0.99: 2.11 voxels) is numerical."""
+    import fftmre.solver.stepping as stepping
+
+    real = stepping.newton_solve
+
+    def run(F33, increments):
+        calls = [0]
+
+        def failing(*a, **k):
+            calls[0] += 1
+            if calls[0] in (2, 3):  # the predicted start of increment 2 and its retry from the accepted state
+                raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
+            return real(*a, **k)
+
+        monkeypatch.setattr(stepping, "newton_solve", failing)
+        with pytest.raises(fftmre.ConvergenceError) as err:
+            fftmre.solve(rve, [MATRIX, fftmre.Material(mu=1.0e6)], uniaxial(F33, increments), max_cutbacks=0,
+                         threads=1)
+        return err.value.result.info["stop"], str(err.value)
+
+    rve = fftmre.lattice("sc", 0.2, 8)
+    two_r = 2 * rve.radii[0]
+    stop, msg = run(0.92, 2)
+    assert stop["cause"] == "gap_closing"
+    assert stop["gap"]["last_converged"]["voxels"] == pytest.approx((0.96 - two_r) * 8, rel=1e-6)
+    assert stop["gap"]["attempt"]["voxels"] == pytest.approx((0.92 - two_r) * 8, rel=1e-6)
+    assert 1.0 < stop["gap"]["attempt"]["voxels"] < 2.0
+    assert "under 2 voxels the voxels do not resolve" in msg
+    stop, msg = run(0.99, 2)
+    assert stop["gap"]["attempt"]["voxels"] == pytest.approx((0.99 - two_r) * 8, rel=1e-6)
+    assert stop["gap"]["attempt"]["voxels"] > 2.0
+    assert stop["cause"] == "numerical" and "a numerical failure" in msg
+
+
 def test_negative_curvature_in_the_failing_attempt_reports_the_bifurcation_load(monkeypatch):
     """A failure whose attempt met negative curvature of the tangent: cause "bifurcation", load the
     last converged state (the last one with a positive definite tangent)."""

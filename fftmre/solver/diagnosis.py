@@ -10,7 +10,9 @@ no longer resolves from a solver setting to change:
   the failing increment (no matrix left between them to carry the strain);
 - ``"bifurcation"``: the tangent lost positive definiteness (negative curvature in CG) or an
   incremental shear compliance changed sign (the homogenized shear stiffness through zero);
-- ``"gap_closing"``: the load is closing a particle gap that is now under one voxel;
+- ``"gap_closing"``: the load is closing a particle gap that is now under one voxel, or that the failed
+  attempt would close from a resolved gap at rest to below the two voxels centre-sampled voxels resolve
+  (:data:`~fftmre.microstructure.RESOLVED_GAP_VOXELS`): a finer grid resolves it further;
 - ``"unresolved_gap"``: particles closer than a voxel already at rest (the geometry, not the load);
 - ``"wall_time"``: the wall-clock budget ran out;
 - ``"numerical"``: none of these: a smaller increment, a looser tolerance or other solver settings
@@ -26,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..microstructure.contact import candidate_pairs, contact_ratio, estimated_F, pair_gap
+from ..microstructure.partial_volume import RESOLVED_GAP_VOXELS
 
 __all__ = ["particle_gap", "extrapolated_F", "StabilityTrack", "shear_compliance_change", "bifurcation_from_history",
            "stop_cause", "CAUSES"]
@@ -291,12 +294,20 @@ def _classify(info, gap, bif, negative_curvature_now, contact_increment, increme
                 f"bifurcation load: t = {bif['time']:.6g} s ({_fmt_F(bif['F'])}, {_fmt_P(bif['P'])}). "
                 "To follow the post-bifurcation path pass imperfection= (a seeded perturbation, fftmre.solve)")
         return info, text
-    if gap is not None and gap["last_converged"]["voxels"] < 1.0 and gap["rest"]["voxels"] >= 1.0 \
-            and gap["attempt"]["voxels"] < gap["last_converged"]["voxels"] + 1e-12:
+    # a gap the load is closing, under a voxel already or, from a resolved gap at rest, by the failed
+    # attempt under the two voxels below which centre-sampled voxels do not resolve it (each surface is
+    # placed to half a voxel):
+    # SC 20 %, 16^3, 8e7, b3 ramped in 25 mT increments fails at 128.5 mT with the gap closing from
+    # 1.16 to 1.06 voxels, at 4.3 at rest (bench/studies/PULL_IN.md)
+    closing = gap is not None and gap["attempt"]["voxels"] < gap["last_converged"]["voxels"] + 1e-12
+    resolved_at_rest = gap is not None and gap["rest"]["voxels"] >= RESOLVED_GAP_VOXELS
+    if closing and gap["rest"]["voxels"] >= 1.0 and (gap["last_converged"]["voxels"] < 1.0 or (
+            resolved_at_rest and gap["attempt"]["voxels"] < RESOLVED_GAP_VOXELS)):
         info["cause"] = "gap_closing"
         text = ("physical cause: the load closes a particle gap below the grid's resolution. The closest particles, "
                 f"moved affinely with Fbar, are {gap['rest']['voxels']:.2f} voxel apart at rest, " + gap_text()
-                + f"; load {at}")
+                + f" (under {RESOLVED_GAP_VOXELS:g} voxels the voxels do not resolve the matrix between them; on a "
+                f"grid k times finer the same gap spans k times as many); load {at}")
         return info, text
     if gap is not None and gap["rest"]["voxels"] < 1.0:
         info["cause"] = "unresolved_gap"
