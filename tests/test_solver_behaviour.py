@@ -312,27 +312,3 @@ def test_a_deadline_operator_passes_products_through_until_the_clock_passes_it()
         with pytest.raises(_OutOfTime) as exc:
             expired(x)
         assert exc.value.applications == 0
-
-
-def test_an_attempt_over_its_krylov_budget_is_cut_back_and_the_last_one_is_not(monkeypatch):
-    """The Krylov budget (KRYLOV_BUDGET x the last accepted attempt's iterations) cuts an attempt back
-    only while a cut-back is still allowed. With a budget of ~1 iteration every budgeted attempt fails,
-    so each increment after the first converges at its last allowed halving, unbudgeted, to the
-    state the same load reaches without a budget."""
-    from fftmre.solver import stepping
-
-    rve = fftmre.lattice("sc", 0.2, 8)
-    step = Step(**COMPRESS, increments=2)
-    ref = fftmre.solve(rve, MATS, step, tol=1e-10, max_cutbacks=2)
-    assert ref.converged and ref.info.get("krylov_budget_cutbacks", 0) == 0
-    monkeypatch.setattr(stepping, "KRYLOV_BUDGET", 1e-9)
-    monkeypatch.setattr(stepping, "KRYLOV_BUDGET_FLOOR", 0.0)
-    res = fftmre.solve(rve, MATS, step, tol=1e-10, max_cutbacks=2)
-    assert res.converged
-    # increment 1 has no accepted attempt before it; increment 2 is halved twice (to a quarter, whose
-    # failure could not be cut back: no budget), its two quarters converge, the regrown second half is
-    # budgeted and halved once more
-    assert res.cutbacks[1] == 0 and res.cutbacks[2] == 3
-    assert res.info["krylov_budget_cutbacks"] == sum(res.cutbacks)
-    assert np.allclose(res.F[-1], ref.F[-1], atol=1e-8)
-    assert res.P[-1][2, 2] == pytest.approx(ref.P[-1][2, 2], rel=1e-7)

@@ -18,8 +18,6 @@ class Reason(str, Enum):
     - ``"negative_jacobian"``: every line-search step inverts a point (det F <= 0).
     - ``"branch"``: with ``imperfection=``, the converged state jumped off the branch the
       imperfection selects (its shear changed sign): an increment past a turn of the path.
-    - ``"krylov_budget"``: the attempt spent more Krylov iterations than a few times the last
-      accepted increment's (only while a cut-back is still allowed: a smaller increment is cheaper).
     - ``"wall_time"``: the ``max_wall_time`` budget ran out (stops at once, no cut-back).
 
     All but ``"wall_time"`` cut the increment back first; past ``max_cutbacks`` the solve stops with
@@ -33,7 +31,6 @@ class Reason(str, Enum):
     KRYLOV = "krylov"
     NEGATIVE_JACOBIAN = "negative_jacobian"
     BRANCH = "branch"
-    KRYLOV_BUDGET = "krylov_budget"
     WALL_TIME = "wall_time"
 
     # the bare value everywhere a string is formed (Python 3.10-3.12 differ for mixed-in enums)

@@ -738,9 +738,6 @@ class NewtonOptions:
         self.retry = False  # set by the stepping between a failed attempt and the end of its increment
         self.attempt = {}  # the statistics of the last Newton attempt (kept when it fails)
         self.deadline = None  # time.perf_counter() value after which no Newton iteration starts
-        # Krylov iterations the current attempt may spend before it is cut back (None: unbounded;
-        # set by the stepping while a cut-back is still allowed)
-        self.krylov_budget = None
         self.max_krylov = int(max_krylov)
         if not float(krylov_growth) >= 1.0:
             raise ValueError(f"krylov_growth must be a number >= 1 (1: a fixed max_krylov), got {krylov_growth!r}")
@@ -1146,13 +1143,6 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             A_op = _masked(A_op, keep)
             M_op = _masked(problem.apply_preconditioner, keep)
             N_op = _masked(problem.metric, keep)
-        maxiter = opts.krylov_cap
-        if opts.krylov_budget is not None:
-            left = int(opts.krylov_budget) - stats["krylov"]
-            if left <= 0:
-                raise NewtonFailure(Reason.KRYLOV_BUDGET, f"the attempt spent its Krylov budget ({stats['krylov']} "
-                                    f"iterations in {it} Newton iterations, {opts.krylov_budget} allowed)", it)
-            maxiter = min(maxiter, left)
         coarse_ok = krylov is minres and opts.coarse_pressure and problem.coarse_applicable
         if problem.coarse_on:
             # at this Newton step's linearization; off again once no mean-pressure mode needs it
@@ -1167,9 +1157,9 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             if problem.split is None:
                 # with the coarse pressure term, in its norm: there the mean-pressure residual weighs what
                 # its (small) Schur complement says, so that the step resolves it before the iterate drifts
-                dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=maxiter, **kw)
+                dx, kinfo = krylov(A_op, b, M_op, rtol=eta, maxiter=opts.krylov_cap, **kw)
             else:
-                dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, maxiter, kw)
+                dx, kinfo = _solve_in_metric(krylov, A_op, b, M_op, N_op, eta, opts.krylov_cap, kw)
         except _OutOfTime as exc:  # the iterate is the last Newton state: nothing of this solve is kept
             stats["krylov"] += exc.applications
             raise NewtonFailure(Reason.WALL_TIME, f"the wall-clock budget (max_wall_time) ran out inside a "

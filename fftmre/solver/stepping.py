@@ -30,14 +30,6 @@ from .increment import NewtonOptions, equilibrium_floor, krylov_hint, newton_sol
 from .predictor import extrapolate
 
 PREDICTOR_ORDER = {"linear": 1, "quadratic": 2}  # accepted states before the current one it uses
-# an attempt that has spent KRYLOV_BUDGET x the Krylov iterations of the last accepted one (and at least
-# KRYLOV_BUDGET_FLOOR x max_krylov) is cut back while a cut-back is still allowed: on a path that
-# steepens (a field pulling particles together) the large increment's Newton iterates leave the
-# basin and each Krylov solve grows to its raised bound (SC 20 %, 32^3, 8e7, b3 100 -> 150 mT: solves
-# of 16000 iterations that gained a factor 10, until the 3600 s budget ran out), where a halved
-# increment costs a few hundred per Newton step. The last attempt has no budget.
-KRYLOV_BUDGET = 5.0
-KRYLOV_BUDGET_FLOOR = 2.0
 
 logger = logging.getLogger("fftmre")
 
@@ -335,7 +327,6 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     mag_prev = None  # (kind, scaled end value) of the last magnetic control
     result._checkpoint_fn = lambda: _checkpoint(problem, model, result, here, n_total)
     k_inc = 0
-    last_krylov = None  # Krylov iterations of the last accepted attempt (the next attempt's budget)
     for n_step, step in enumerate(steps, 1):
         free = ~step.F_given
         k_first = k_inc + 1
@@ -413,9 +404,6 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     last = None if t <= result.time[-1] else (t, problem.Fbar.copy(), last_st["Pbar"] * sigma0)
                     return _stop_cause(result, fail, opts, particles, grid, step, F_start, (t - t0) / dur,
                                        (t_next - t0) / dur, materials, contact, k_inc, last, stability)
-                # a budget only while a failure could still be cut back (the test below)
-                opts.krylov_budget = (None if last_krylov is None or 0.5 * dt_sub < dt_nom / 2 ** max_cutbacks
-                                      else int(max(KRYLOV_BUDGET_FLOOR * opts.max_krylov, KRYLOV_BUDGET * last_krylov)))
                 try:
                     st = newton_solve(problem, F_target, opts, log=log if verbose > 1 else None, H_target=H_target)
                     if bias is not None:
@@ -436,8 +424,6 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                                        "raise max_wall_time or restart from result.checkpoint().", cause) from None
                     opts.retry = True
                     agg["cutbacks"] += 1
-                    if fail.reason == Reason.KRYLOV_BUDGET:
-                        result.info["krylov_budget_cutbacks"] = result.info.get("krylov_budget_cutbacks", 0) + 1
                     successes = 0
                     dt_sub *= 0.5
                     if verbose:
@@ -475,7 +461,6 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 agg["floor"] = max(agg["floor"], st["floor"])
                 agg["negative_curvature"] = agg.get("negative_curvature", 0) + st.get("negative_curvature", 0)
                 last_st = st
-                last_krylov = max(int(st["krylov"]), 1)
                 stability.accept(t, problem.Fbar, st["Pbar"] * sigma0, st.get("negative_curvature", 0))
                 successes += 1
                 if successes >= 2 and dt_sub < dt_nom:
