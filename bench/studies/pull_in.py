@@ -170,9 +170,24 @@ NOTES = [
     "failed attempt's target: the field pulls the particles into near-contact, through states that are unstable "
     "at a held field (negative held-field stiffness at 150 mT from rest), and the stop comes where the gap reaches "
     "the grid's resolution. So the 20-increment stop at 150 mT is partly numerical: smaller increments carry the "
-    "ramp to the one-voxel gap (at 32^3 that gap is reached later, near F33 = 0.76), where the solver's "
-    "gap_closing cause (a gap under one voxel at the last converged state) just misses it at 1.06-1.16 voxels. "
-    "Not measured here: the 32^3 ramp in smaller increments.",
+    "ramp to the one-voxel gap (at 32^3 that gap is reached later, near F33 = 0.76). The solver now names that "
+    "stop gap_closing (a gap resolved at rest, 4.39 voxels, that the failed attempt closes below the two voxels "
+    "the grid resolves; before, only a gap under one voxel at the last converged state counted, and the stop read "
+    "numerical). Not measured here: the 32^3 ramp in smaller increments.",
+    "",
+    "Why the 20-increment ramp stops (16^3, Newton traces of increment 3, 100 -> 150 mT): the predicted start "
+    "fails (every line-search step inverts an element in the gap along the field), and from the accepted state "
+    "Newton's first step overshoots: at a quarter of the increment (12.5 mT) the equilibrium residual goes from "
+    "3.4e-3 to 0.40 and |J - 1| to 0.18 in the first step and stays there (stagnation after 12 iterations), at an "
+    "eighth from 1.7e-3 to 0.038, and at a sixteenth Newton converges in 6 iterations: the basin shrinks like "
+    "the cube of the increment on this steep stretch. Starting the cut-back sub-increments from the linear or "
+    "quadratic extrapolation of the accepted states instead is worse (equilibrium residual 1.9 and 11 at the "
+    "start of the quarter increment: the squeezed matrix in the gap does not extrapolate). A Krylov budget per "
+    "attempt (5x the last accepted attempt's iterations, at least 2 max_krylov) changed neither the 16^3 ramp "
+    "nor the 32^3 stop (wall time at increment 3 after 3064 s, 17587 Krylov iterations): there the failed "
+    "predicted attempt is retried at full size, an attempt of 8000 iterations costs ~25 min, and on this path "
+    "the sub-increments that converge cost 3-6x the increment before them, so a relative budget cannot tell a "
+    "lost attempt from a hard good one; it was not kept.",
     "",
     "Cost: with the cell held at rest (F33 = 1, so no gap closes), the Krylov iterations per Newton step of the "
     "field ramp's last increment grow with the field, 236, 465 and 1070 at 50, 100 and 150 mT: the magnetic part "
