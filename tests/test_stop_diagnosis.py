@@ -56,17 +56,7 @@ def test_a_wall_time_stop_in_an_increment_into_contact_names_the_contact():
 def test_a_stop_after_the_gap_closed_below_a_voxel_measures_it_and_keeps_every_increment(monkeypatch):
     """SC 20 %, 8^3, F33 -> 0.92, 0.84, 0.76; the third increment forced to fail: the gap at the last
     converged Fbar (F33 = 0.84, lateral 0.84^-1/2) is (0.84 - 2 r) / h = 0.92 voxel, closing."""
-    import fftmre.solver.stepping as stepping
-
-    real, calls = stepping.newton_solve, [0]
-
-    def failing(*a, **k):
-        calls[0] += 1
-        if calls[0] in (3, 4):  # the predicted start of increment 3 and its retry from the accepted state
-            raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
-        return real(*a, **k)
-
-    monkeypatch.setattr(stepping, "newton_solve", failing)
+    _forced_failure(monkeypatch, at=(3, 4))  # the predicted start of increment 3 and its retry
     rve = fftmre.lattice("sc", 0.2, 8)
     with pytest.raises(fftmre.ConvergenceError) as err:
         fftmre.solve(rve, [MATRIX, fftmre.Material(mu=1.0e6)], uniaxial(0.76, 3), max_cutbacks=0, threads=1)
@@ -86,20 +76,8 @@ def test_a_stop_whose_attempt_closes_the_gap_below_two_voxels_is_gap_closing(mon
     converged Fbar, (0.96 - 2 r) / h = 1.88 voxels, still above one voxel, but the attempt would close
     it to (0.92 - 2 r) / h = 1.56, under the two voxels the grid resolves: gap_closing, not numerical.
     The same failure with the attempt's gap above two voxels (F33 -> 0.995, 0.99: 2.11 voxels) is numerical."""
-    import fftmre.solver.stepping as stepping
-
-    real = stepping.newton_solve
-
     def run(F33, increments):
-        calls = [0]
-
-        def failing(*a, **k):
-            calls[0] += 1
-            if calls[0] in (2, 3):  # the predicted start of increment 2 and its retry from the accepted state
-                raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
-            return real(*a, **k)
-
-        monkeypatch.setattr(stepping, "newton_solve", failing)
+        _forced_failure(monkeypatch)
         with pytest.raises(fftmre.ConvergenceError) as err:
             fftmre.solve(rve, [MATRIX, fftmre.Material(mu=1.0e6)], uniaxial(F33, increments), max_cutbacks=0,
                          threads=1)
@@ -254,6 +232,7 @@ def test_the_stability_track_keeps_the_last_definite_state_before_negative_curva
 
 
 def _forced_failure(monkeypatch, at=(2, 3)):
+    """Make the newton_solve calls numbered ``at`` of the next solve fail (stagnation)."""
     import fftmre.solver.stepping as stepping
 
     real, calls = stepping.newton_solve, [0]
