@@ -637,9 +637,17 @@ def physical_limit(name, size):
         last = r["rows"][-1]
         text += (f" The hard case's ramp in {r['increments']} increments at {r['n']}^3 (`python -m bench.studies.pull_in "
                  f"--ramp {r['increments']} --n {r['n']}`) reaches {last['b_mT']:.0f} mT at F33 = {last['F33']:.3f} "
-                 f"with the closest gap at {last['gap_voxels']:.2f} voxels before it stops ({r['stop_cause']}): a "
-                 "continuous, steep path into near-contact, so the 20-increment stop at 150 mT is partly numerical "
-                 "(the 50 mT increment and its cut-backs ran out of the budget).")
+                 f"with the closest gap at {last['gap_voxels']:.2f} voxels in its last full increment")
+        # where the cut-backs of the next increment got to: the stop message's last converged time and gap
+        t = re.search(r"\(t = ([0-9.eE+-]+) s", r.get("error") or "")
+        g = re.search(r"([0-9.]+) voxel \([0-9.]+ of the contact distance\) at the last converged", r.get("error") or "")
+        if t and g:
+            b_stop = float(t.group(1)) / 0.15 * 1000.0  # the case's ramp: 1 T in 0.15 s
+            text += f", cut back to {b_stop:.1f} mT with the gap at {float(g.group(1)):.2f} voxels,"
+        text += f" before it stops ({r['stop_cause']}): a continuous, steep path into near-contact."
+    if data.get("ramps"):
+        text += (" So the 32^3 stop on its budget inside increment 3 is one of cost, not of the solver: at 16^3 the "
+                 "same 20 increments, cut back, reach the gap at the grid's resolution.")
     return text
 
 
