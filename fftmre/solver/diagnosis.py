@@ -296,9 +296,8 @@ def _classify(info, gap, bif, negative_curvature_now, contact_increment, increme
         return info, text
     # a gap the load is closing, under a voxel already or, from a resolved gap at rest, by the failed
     # attempt under the two voxels below which centre-sampled voxels do not resolve it (each surface is
-    # placed to half a voxel):
-    # SC 20 %, 16^3, 8e7, b3 ramped in 25 mT increments fails at 128.5 mT with the gap closing from
-    # 1.16 to 1.06 voxels, at 4.3 at rest (bench/studies/PULL_IN.md)
+    # placed to half a voxel). SC 20 %, 16^3, 8e7, b3 ramped at the paper's rate: the cut-backs stop at
+    # 127-129 mT with the gap at 1.06-1.09 voxels, 4.39 at rest (bench/studies/PULL_IN.md)
     closing = gap is not None and gap["attempt"]["voxels"] < gap["last_converged"]["voxels"] + 1e-12
     resolved_at_rest = gap is not None and gap["rest"]["voxels"] >= RESOLVED_GAP_VOXELS
     if closing and gap["rest"]["voxels"] >= 1.0 and (gap["last_converged"]["voxels"] < 1.0 or (
