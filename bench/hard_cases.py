@@ -642,7 +642,9 @@ def physical_limit(name, size):
         t = re.search(r"\(t = ([0-9.eE+-]+) s", r.get("error") or "")
         g = re.search(r"([0-9.]+) voxel \([0-9.]+ of the contact distance\) at the last converged", r.get("error") or "")
         if t and g:
-            b_stop = float(t.group(1)) / 0.15 * 1000.0  # the case's ramp: 1 T in 0.15 s
+            from bench import cases as hc
+            from bench.studies.pull_in import RAMP_DURATION
+            b_stop = float(t.group(1)) / RAMP_DURATION * hc.SATURATION_B * 1000.0
             text += f", cut back to {b_stop:.1f} mT with the gap at {float(g.group(1)):.2f} voxels,"
         text += f" before it stops ({r['stop_cause']}): a continuous, steep path into near-contact."
     if data.get("ramps"):

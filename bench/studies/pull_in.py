@@ -70,6 +70,9 @@ def _sentence(r):
                              stress_free_stretch=r["stress_free_stretch"], unstable_at=unstable).sentence()
 
 
+RAMP_DURATION = 0.15  # s: the hard case ramps b3 to cases.SATURATION_B in this time
+
+
 def ramp(n, increments, cap):
     """The hard case's own load (b3 to 1 T in 0.15 s, stress free, viscous matrix, real contrast) at n^3
     in ``increments`` equal increments: F33 and the affine closest gap per converged increment, and
@@ -79,7 +82,7 @@ def ramp(n, increments, cap):
 
     rve = cases._lattice("sc", 0.2, n)
     mats = cases._materials(cases.PAPER_CONTRAST, viscous=True)
-    steps = [cases._stress_free(0.15, increments, cases.SATURATION_B)]
+    steps = [cases._stress_free(RAMP_DURATION, increments, cases.SATURATION_B)]
     opts = dict(cases._options("paper"), max_wall_time=cap)
     t, c0 = time.perf_counter(), time.process_time()
     stop = error = None
