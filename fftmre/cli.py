@@ -464,7 +464,7 @@ def _info_ensemble(args, path):
     """`fftmre info` of an ensemble file: realisations, their status and per-quantity statistics."""
     import h5py
 
-    from .ensemble import EnsembleResult
+    from .ensemble import EnsembleResult, running_checkpoints
 
     with h5py.File(path, "r", locking=False) as f:
         attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if isinstance(v, np.generic) else v)
@@ -501,6 +501,9 @@ def _info_ensemble(args, path):
         print(f"  wall time per realisation: {np.mean(walls):.3g} s mean, {np.max(walls):.3g} s max")
     for seed, status, reason, _ in res.failures:
         print(f"  seed {seed}: {status} ({reason})")
+    for seed, k, wall in running_checkpoints(path):
+        print(f"  seed {seed}: running or interrupted, checkpoint after increment {k} ({wall:.3g} s in); "
+              "rerunning the ensemble continues it from there")
     _print_ensemble_statistics(res, prescribed=prescribed)
     if args.scene:
         print("\n" + str(attrs.get("scene", "")))

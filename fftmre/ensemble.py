@@ -13,6 +13,11 @@ Design choices, in short:
 - **Resume by seed.** A realisation is stored in group ``realisations/seed_<seed>``; rerunning
   with the same ``out`` skips every seed already stored. A group is marked complete as the last
   thing written, so one cut short by a crash of the driver is discarded and run again.
+- **Long realisations resume mid-load.** A worker writes a checkpoint of its running solve
+  (the restart data of :func:`fftmre.solve` and the histories so far) every ``checkpoint_every``
+  seconds to ``<out>.checkpoints/seed_<seed>.h5``, replacing the previous one atomically; a
+  rerun continues that realisation from it, bit for bit the uninterrupted path. The driver deletes
+  the checkpoint once the realisation is in ``out``. Only the worker of a seed touches its file.
 - **Failures are data.** A solve that does not converge (:class:`fftmre.ConvergenceError`), any
   exception in the generator or the solver, and the death of a worker process are recorded with
   the seed and the reason, and the other realisations go on.
@@ -33,6 +38,7 @@ File layout (all SI units, as in :class:`fftmre.Result`)::
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import inspect
@@ -57,6 +63,7 @@ from .options import CONTROL_OPTIONS, validate_options
 from .output import FORMATS, canonical_format
 
 __all__ = ["ensemble", "EnsembleResult", "Realisation", "default_seeds", "statistics", "realisations_for",
+           "checkpoint_directory", "running_checkpoints",
            "CONVERGED", "FAILED", "CRASHED"]
 
 logger = logging.getLogger("fftmre")
@@ -82,6 +89,34 @@ _BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECL
              "NUMEXPR_NUM_THREADS")
 
 _INT64_MIN, _INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+
+#: default wall seconds between checkpoints of a running realisation: a realisation shorter than
+#: this writes none, a long one loses at most this much to an interruption
+CHECKPOINT_EVERY = 300.0
+
+
+def checkpoint_directory(out):
+    """Where the workers of the ensemble written to ``out`` keep their running realisations'
+    checkpoints: ``<out>.checkpoints/``."""
+    return f"{os.fspath(out)}.checkpoints"
+
+
+def running_checkpoints(out):
+    """[(seed, increment, wall s spent)] of the checkpoints of realisations of ``out`` that are
+    running or were interrupted (what a rerun continues from), by seed; [] if there are none."""
+    import h5py
+
+    found = []
+    directory = checkpoint_directory(out)
+    for name in sorted(os.listdir(directory)) if os.path.isdir(directory) else []:
+        if not (name.startswith("seed_") and name.endswith(".h5")):
+            continue
+        try:
+            with h5py.File(os.path.join(directory, name), "r", locking=False) as f:
+                found.append((int(f.attrs["seed"]), int(f.attrs["increment"]), float(f.attrs["wall_time"])))
+        except (OSError, KeyError):
+            continue
+    return sorted(found)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -194,12 +229,14 @@ def _numeric_histories(result):
     return out
 
 
-def _realise(payload, index, seed, threads):
+def _realise(payload, index, seed, threads, checkpoint=None):
     """Worker side: generate the RVE of ``seed``, solve it, return a Realisation.
 
     Never raises for problems of the realisation itself: they become its status, so that a bad
     seed cannot take the others down. ``payload`` is the pickled (generator, materials, steps,
-    solve_options), serialised once by the driver.
+    solve_options), serialised once by the driver. ``checkpoint`` is None or (directory, seconds
+    between checkpoints, fingerprint text): the solve continues from a checkpoint of this seed
+    found there and writes one as it goes (:class:`_Checkpoints`).
     """
     from .solver import ConvergenceError, solve  # late: keeps this module importable without numba
 
@@ -207,12 +244,20 @@ def _realise(payload, index, seed, threads):
     rec = Realisation(seed=int(seed), index=int(index))
     rec.run = {"host": socket.gethostname(), "pid": os.getpid(), "threads": int(threads),
                "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS", "")}
-    result = None
+    result, before, spent = None, {}, (0.0, 0.0)
     try:
         generator, seed_keyword, materials, steps, solve_options = pickle.loads(payload)
         rve = generator(seed=seed) if seed_keyword else generator(seed)
         _describe_rve(rec, rve)
-        result = solve(rve, materials, steps, threads=threads, **solve_options)
+        options = dict(solve_options)
+        if checkpoint is not None:
+            ck = _Checkpoints(*checkpoint)
+            found = ck.load(seed, rve)
+            if found is not None:
+                options["restart"], before, spent = found
+                rec.run["resumed_after_increment"] = int(np.asarray(options["restart"]["increment"]))
+            options["on_increment"] = ck.writer(seed, rve, before, spent, t0, c0, options.get("on_increment"))
+        result = solve(rve, materials, steps, threads=threads, **options)
         rec.status = CONVERGED
     except ConvergenceError as exc:
         rec.status, rec.reason, rec.message = FAILED, exc.reason or "convergence", str(exc)
@@ -221,7 +266,7 @@ def _realise(payload, index, seed, threads):
         rec.status, rec.reason = CRASHED, type(exc).__name__
         rec.message = "".join(traceback.format_exception(exc))
     if result is not None:
-        rec.histories = _numeric_histories(result)
+        rec.histories = _joined(before, _numeric_histories(result))
         info = getattr(result, "info", {}) or {}
         rec.run["fft_backend"] = str(info.get("fft_backend", ""))
         # set-up (grid, FFT plans, model) apart from the increments: throughput studies report
@@ -229,10 +274,127 @@ def _realise(payload, index, seed, threads):
         for key in ("setup_time", "plan_time"):
             if key in info:
                 rec.run[key] = float(info[key])
-    rec.run["wall_time"] = time.perf_counter() - t0
-    # CPU seconds of this worker process on this realisation (a worker runs one at a time)
-    rec.run["cpu_time"] = time.process_time() - c0
+    # wall and CPU seconds of this worker process on this realisation (a worker runs one at a
+    # time), plus those of the increments a checkpoint brought from earlier runs
+    rec.run["wall_time"] = spent[0] + time.perf_counter() - t0
+    rec.run["cpu_time"] = spent[1] + time.process_time() - c0
     return rec
+
+
+def _joined(before, after):
+    """The histories of a realisation continued from a checkpoint: the checkpoint's rows 0..k and
+    the continuation's rows after its first (which is increment k again)."""
+    if not before:
+        return after
+    out = {}
+    for name, rows in after.items():
+        old = before.get(name)
+        if old is None or len(rows) == 0 or len(old) == 0:
+            out[name] = rows if old is None or len(rows) else old
+        else:
+            out[name] = np.ascontiguousarray(np.concatenate([old, rows[1:]]))
+    return out
+
+
+class _Checkpoints:
+    """Checkpoints of running realisations, one HDF5 file per seed in ``directory``.
+
+    A file holds ``/restart`` (:meth:`fftmre.Result.checkpoint`), ``/histories`` (rows 0..k of
+    the realisation) and attributes: the ensemble's fingerprint, the seed, a digest of the phase
+    map, k, and the wall and CPU seconds spent up to k. It is written to a temporary name and
+    renamed over the previous one, so a worker killed while writing leaves the last good one.
+    """
+
+    FORMAT = "fftmre.realisation-checkpoint"
+
+    def __init__(self, directory, every, fingerprint):
+        self.directory, self.every, self.fingerprint = str(directory), float(every), str(fingerprint)
+
+    def path(self, seed):
+        return os.path.join(self.directory, f"{_group_name(seed)}.h5")
+
+    @staticmethod
+    def _digest(rve):
+        import hashlib
+
+        phase = np.ascontiguousarray(getattr(rve, "phase", rve))
+        return hashlib.sha1(phase.tobytes() + str(phase.shape).encode()).hexdigest()
+
+    def load(self, seed, rve):
+        """(restart dict, histories, (wall s, CPU s) spent) of a matching checkpoint, else None."""
+        import h5py
+
+        path = self.path(seed)
+        if not os.path.exists(path):
+            return None
+        try:
+            with h5py.File(path, "r", locking=False) as f:
+                a = f.attrs
+                if (a.get("format") != self.FORMAT or a.get("fingerprint") != self.fingerprint
+                        or int(a.get("seed", -1)) != int(seed) or a.get("phase_digest") != self._digest(rve)):
+                    logger.warning("fftmre.ensemble: %s is a checkpoint of another realisation or ensemble; "
+                                   "seed %d starts from the beginning", path, seed)
+                    return None
+                restart = {k: d[()] for k, d in f["restart"].items()}
+                histories = {k: d[()] for k, d in f["histories"].items()}
+                spent = (float(a["wall_time"]), float(a["cpu_time"]))
+        except (OSError, KeyError) as exc:
+            logger.warning("fftmre.ensemble: cannot read the checkpoint %s (%s); seed %d starts from the "
+                           "beginning", path, exc, seed)
+            return None
+        logger.info("fftmre.ensemble: seed %d continues after increment %d from %s", seed,
+                    int(np.asarray(restart["increment"])), path)
+        return restart, histories, spent
+
+    def writer(self, seed, rve, before, spent, t0, c0, chained=None):
+        """An ``on_increment`` callback of :func:`fftmre.solve` that checkpoints every ``every`` s."""
+        last = [time.perf_counter()]
+        digest = self._digest(rve)
+
+        def on_increment(result, k):
+            if chained is not None:
+                chained(result, k)
+            now = time.perf_counter()
+            if now - last[0] < self.every:
+                return
+            state = result.checkpoint()
+            if int(np.asarray(state["increment"])) >= int(np.asarray(state["n_total"])):
+                return  # the last increment: the realisation is about to be returned whole
+            self.save(seed, state, _joined(before, _numeric_histories(result)), digest,
+                      spent[0] + now - t0, spent[1] + time.process_time() - c0)
+            last[0] = time.perf_counter()
+
+        return on_increment
+
+    def save(self, seed, state, histories, digest, wall, cpu):
+        import h5py
+
+        path = self.path(seed)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        try:
+            os.makedirs(self.directory, exist_ok=True)
+            with h5py.File(tmp, "w") as f:
+                f.attrs.update(format=self.FORMAT, fingerprint=self.fingerprint, seed=np.int64(seed),
+                               phase_digest=digest, increment=np.int64(np.asarray(state["increment"])),
+                               wall_time=float(wall), cpu_time=float(cpu), fftmre_version=__version__)
+                r = f.create_group("restart")
+                for key, value in state.items():
+                    arr = np.asarray(value)
+                    if arr.dtype != object:
+                        r.create_dataset(key, data=arr)
+                h = f.create_group("histories")
+                for key, value in histories.items():
+                    h.create_dataset(key, data=value)
+            os.replace(tmp, path)
+        except OSError as exc:  # e.g. a worker without the driver's file system: run on, unprotected
+            logger.warning("fftmre.ensemble: cannot write the checkpoint %s (%s); seed %d runs on without one",
+                           path, exc, seed)
+            with contextlib.suppress(OSError):
+                os.remove(tmp)
+
+    def discard(self, seed):
+        with contextlib.suppress(OSError):
+            os.remove(self.path(seed))
 
 
 def _describe_rve(rec, rve):
@@ -648,7 +810,7 @@ def _child_environment(variables):
                 os.environ[k] = v
 
 
-def _run_local(tasks, payload, threads, workers, emit):
+def _run_local(tasks, payload, threads, workers, emit, checkpoint=None):
     """Run ``tasks`` [(index, seed)] on a local process pool, calling ``emit(record)`` for each.
 
     At most ``workers`` tasks are in flight, so a dying process takes only those with it. If the
@@ -671,7 +833,7 @@ def _run_local(tasks, payload, threads, workers, emit):
             def submit(queue):
                 task = queue.popleft()
                 try:
-                    inflight[pool.submit(_realise, payload, task[0], task[1], threads)] = task
+                    inflight[pool.submit(_realise, payload, task[0], task[1], threads, checkpoint)] = task
                     return True
                 except BrokenProcessPool:  # a worker died since the last wait: the task never started
                     queue.appendleft(task)
@@ -730,7 +892,7 @@ def _is_dask_client(obj):
     return type(obj).__name__ == "Client" and type(obj).__module__.startswith("distributed")
 
 
-def _run_dask(tasks, payload, threads, executor, emit):
+def _run_dask(tasks, payload, threads, executor, emit, checkpoint=None):
     """Run ``tasks`` on a Dask cluster (a Client or a scheduler address), emitting as they finish.
 
     Dask retries a task whose worker died on another worker and raises ``KilledWorker`` after
@@ -750,7 +912,7 @@ def _run_dask(tasks, payload, threads, executor, emit):
         payload_future = client.scatter(payload, broadcast=True)
         futures = {}
         for index, seed in tasks:
-            fut = client.submit(_realise, payload_future, index, seed, threads, pure=False,
+            fut = client.submit(_realise, payload_future, index, seed, threads, checkpoint, pure=False,
                                 key=f"fftmre-ensemble-{seed}-{os.getpid()}-{time.time_ns()}")
             futures[fut] = (index, seed)
         for fut in as_completed(list(futures)):
@@ -774,7 +936,7 @@ def _run_dask(tasks, payload, threads, executor, emit):
 
 def ensemble(generator, materials, steps, realisations=None, seeds=None, executor=None, out=None,
              solve_options=None, threads_per_worker=None, *, workers=None, retry_failed=False,
-             representative=("P", (2, 2)), on_result=None):
+             representative=("P", (2, 2)), on_result=None, checkpoint_every=CHECKPOINT_EVERY):
     """Solve many random realisations of an RVE and return statistics over them.
 
     Parameters
@@ -821,6 +983,13 @@ def ensemble(generator, materials, steps, realisations=None, seeds=None, executo
         ``("P", (2, 2))``: the P33 history (Pa).
     on_result : callable(Realisation), optional
         Called by the driver after each realisation has been written (progress reports).
+    checkpoint_every : float or None
+        Wall seconds between checkpoints of a running realisation (default 300; 0: after every
+        increment; None: none), written by its worker to ``<out>.checkpoints/seed_<seed>.h5``
+        (the workers must see the driver's file system). A rerun continues an interrupted
+        realisation from its checkpoint, bit for bit the uninterrupted result; its ``run``
+        provenance then adds ``resumed_after_increment``, and wall and CPU times include the
+        checkpointed part. Ignored without ``out``.
 
     Returns
     -------
@@ -835,7 +1004,8 @@ def ensemble(generator, materials, steps, realisations=None, seeds=None, executo
     seeds = _check_seeds(seeds, realisations)
     threads = 1 if threads_per_worker is None else _check_count(threads_per_worker, "threads_per_worker")
     opts = dict(solve_options or {})
-    for bad, why in (("threads", "use threads_per_worker"), ("fields", "local fields are not stored")):
+    for bad, why in (("threads", "use threads_per_worker"), ("fields", "local fields are not stored"),
+                     ("restart", "each realisation restarts from its own checkpoint (checkpoint_every)")):
         if bad in opts:
             raise ValueError(f"solve_options may not contain {bad!r}: {why}")
     opts.setdefault("planner", "estimate")
@@ -853,6 +1023,12 @@ def ensemble(generator, materials, steps, realisations=None, seeds=None, executo
         raise TypeError(f"executor must be None, a dask.distributed.Client, a cluster with a scheduler_address "
                         f"or a scheduler address string, got {type(executor).__name__}")
 
+    if checkpoint_every is not None and not (isinstance(checkpoint_every, (int, float))
+                                             and math.isfinite(checkpoint_every) and checkpoint_every >= 0):
+        raise ValueError(f"checkpoint_every must be None or seconds >= 0, got {checkpoint_every!r}")
+    checkpoints = None
+    if out is not None and checkpoint_every is not None:
+        checkpoints = _Checkpoints(checkpoint_directory(out), checkpoint_every, repr(sorted(fingerprint.items())))
     records = {}
     wanted = set(seeds)
     store = _open_store(out, fingerprint) if out is not None else None
@@ -872,6 +1048,8 @@ def ensemble(generator, materials, steps, realisations=None, seeds=None, executo
         def emit(rec):
             if store is not None:
                 _write_group(store, rec)
+            if checkpoints is not None:  # the realisation is in out now: its checkpoint has served
+                checkpoints.discard(rec.seed)
             records[rec.seed] = rec
             if rec.converged:
                 logger.info("fftmre.ensemble: seed %d converged (%.1f s)", rec.seed, rec.run.get("wall_time", 0.0))
@@ -880,15 +1058,19 @@ def ensemble(generator, materials, steps, realisations=None, seeds=None, executo
             if on_result is not None:
                 on_result(rec)
 
+        ck = None if checkpoints is None else (checkpoints.directory, checkpoints.every, checkpoints.fingerprint)
         if tasks:
             if dask_path:
-                _run_dask(tasks, payload, threads, executor, emit)
+                _run_dask(tasks, payload, threads, executor, emit, ck)
             else:
                 n_proc = workers if workers is not None else max(1, default_threads() // threads)
                 n_proc = min(_check_count(n_proc, "workers"), len(tasks))
-                _run_local(tasks, payload, threads, n_proc, emit)
+                _run_local(tasks, payload, threads, n_proc, emit, ck)
     finally:
         if store is not None:
             store.close()
+    if checkpoints is not None:
+        with contextlib.suppress(OSError):  # only when empty: other seeds' checkpoints stay
+            os.rmdir(checkpoints.directory)
     return EnsembleResult([records[s] for s in seeds], representative_quantity=representative,
                           path=None if out is None else str(out))

@@ -71,6 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .ensemble import CHECKPOINT_EVERY
 from .errors import SceneError
 from .loading import FREE_MARKS, LoadError, Step, validate_steps
 from .materials.material import LAWS, Material, paper_materials
@@ -682,7 +683,7 @@ class Scene:
                                  voxelisation=self.voxelisation[0] if self.voxelisation else "centre")
 
     def run_ensemble(self, out=None, *, executor=None, workers=None, threads_per_worker=None, retry_failed=False,
-                     on_result=None, echo=print, **options):
+                     on_result=None, echo=print, checkpoint_every=CHECKPOINT_EVERY, **options):
         """Run every realisation of an ensemble scene with :func:`fftmre.ensemble`; returns its
         :class:`fftmre.EnsembleResult`.
 
@@ -695,6 +696,8 @@ class Scene:
         retry_failed : also rerun stored realisations that failed or crashed.
         on_result : callable(Realisation) after each realisation is written.
         echo : callable for the start-of-run report; None for silence.
+        checkpoint_every : wall seconds between checkpoints of a running realisation (default
+            300; 0: every increment; None: none); see :func:`fftmre.ensemble`.
         options : override [solver] options (not ``threads``: use ``threads_per_worker``).
         """
         from .ensemble import ensemble as run_ensemble
@@ -722,7 +725,8 @@ class Scene:
                               self.solver_steps(physics),
                               seeds=self.ensemble_seeds, executor=executor, out=out,
                               solve_options=self.solve_options(**options), threads_per_worker=threads_per_worker,
-                              workers=workers, retry_failed=retry_failed, on_result=on_result)
+                              workers=workers, retry_failed=retry_failed, on_result=on_result,
+                              checkpoint_every=checkpoint_every)
         if out is not None and isinstance(self.rve, dict):
             import h5py
 

@@ -136,6 +136,12 @@ def test_bad_arguments_are_refused_before_running(tmp_path):
     assert not (tmp_path / "never.h5").exists()
     with pytest.raises(TypeError, match="picklable"):
         ensemble(GENERATOR, MATERIALS, STEPS, realisations=1, solve_options={"on_increment": (x for x in [])})
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        run(out=tmp_path / "never.h5", checkpoint_every=-1.0)
+    with pytest.raises(ValueError, match="restart"):
+        ensemble(GENERATOR, MATERIALS, STEPS, realisations=1, out=tmp_path / "never.h5",
+                 solve_options={"restart": {}})
+    assert not (tmp_path / "never.h5").exists()
 
 
 # ---- local process pool ------------------------------------------------------------------------
@@ -450,3 +456,130 @@ def test_a_driver_killed_with_sigkill_resumes_without_redoing_or_corrupting(tmp_
     fresh = tmp_path / "fresh.h5"
     subprocess.run(cmd(fresh), env=env, check=True, capture_output=True)
     assert_same_contents(killed, fresh)
+
+
+# ---- checkpoints of running realisations --------------------------------------------------------
+
+# five viscous increments: a realisation with a middle to interrupt, and a state (Fv) to carry over
+LONG_MATERIALS = [fftmre.Material(mu=1.0, mu_v=1.0, eta_v=0.5), fftmre.Material(mu=10.0)]
+LONG_STEPS = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.94]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                          duration=1.0, increments=5)]
+LONG_SEEDS = default_seeds(2)
+
+
+def _long_payload():
+    from fftmre.ensemble import _serialise, _takes_seed_keyword
+
+    return _serialise((GENERATOR, _takes_seed_keyword(GENERATOR), LONG_MATERIALS, LONG_STEPS,
+                       dict(OPTIONS, planner="estimate")))
+
+
+def _fingerprint_text():
+    from fftmre.ensemble import _fingerprint
+
+    return repr(sorted(_fingerprint(GENERATOR, LONG_MATERIALS, LONG_STEPS, dict(OPTIONS, planner="estimate")).items()))
+
+
+def _same_histories(a, b):
+    assert sorted(a.histories) == sorted(b.histories)
+    for k in a.histories:
+        if k != "wall_time":  # timing, not results
+            assert np.array_equal(a.histories[k], b.histories[k]), k
+
+
+def _interrupt_after(monkeypatch, increment):
+    """Make the next solve stop (as a kill would) right after the on_increment of ``increment``."""
+    import fftmre.solver
+
+    solve = fftmre.solver.solve
+
+    def interrupted(*args, **kw):
+        inner = kw["on_increment"]
+
+        def on_increment(result, k):
+            inner(result, k)
+            if k == increment:
+                raise KeyboardInterrupt
+        return solve(*args, **dict(kw, on_increment=on_increment))
+    monkeypatch.setattr(fftmre.solver, "solve", interrupted)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted():
+    """The first long realisation solved in one go (no checkpoints)."""
+    from fftmre.ensemble import _realise
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _realise(_long_payload(), 0, LONG_SEEDS[0], 1)
+
+
+def test_an_interrupted_realisation_continues_from_its_checkpoint_bit_for_bit(uninterrupted, tmp_path, monkeypatch):
+    from fftmre.ensemble import _realise
+
+    ck = (str(tmp_path / "ck"), 0.0, _fingerprint_text())
+    seed = LONG_SEEDS[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with monkeypatch.context() as m:
+            _interrupt_after(m, 3)
+            with pytest.raises(KeyboardInterrupt):
+                _realise(_long_payload(), 0, seed, 1, ck)
+        path = tmp_path / "ck" / f"seed_{seed}.h5"
+        with h5py.File(path, "r") as f:
+            assert int(f.attrs["increment"]) == 3 and f["histories/time"].shape == (4,)
+            assert any(k.startswith("Fv_") for k in f["restart"])  # the viscous state travels
+        resumed = _realise(_long_payload(), 0, seed, 1, ck)
+        assert resumed.converged and resumed.run["resumed_after_increment"] == 3
+        _same_histories(resumed, uninterrupted)
+        # the CPU time counts the checkpointed increments too
+        with h5py.File(path, "r") as f:
+            assert resumed.run["cpu_time"] > float(f.attrs["cpu_time"])
+
+        # a checkpoint of another ensemble, or an unreadable one, is not used: the seed starts over
+        other = (ck[0], 0.0, ck[2].replace("0.94", "0.95"))
+        fresh = _realise(_long_payload(), 0, seed, 1, other)
+        assert "resumed_after_increment" not in fresh.run
+        _same_histories(fresh, uninterrupted)
+        path.write_bytes(b"not an HDF5 file")
+        fresh = _realise(_long_payload(), 0, seed, 1, ck)
+        assert "resumed_after_increment" not in fresh.run
+
+
+def test_the_pool_resumes_a_checkpointed_realisation_and_discards_its_checkpoint(uninterrupted, tmp_path,
+                                                                                 monkeypatch, capsys):
+    from fftmre import cli
+    from fftmre.ensemble import _realise, checkpoint_directory, running_checkpoints
+
+    def run_long(out, seeds=LONG_SEEDS, **kw):
+        return ensemble(GENERATOR, LONG_MATERIALS, LONG_STEPS, seeds=seeds, out=out, solve_options=OPTIONS,
+                        workers=1, **kw)
+
+    # both files hold the second seed first; the first is added by a second run
+    fresh, out = tmp_path / "fresh.h5", tmp_path / "resumed.h5"
+    for path in (fresh, out):
+        run_long(path, seeds=LONG_SEEDS[1:], checkpoint_every=0.0)
+    run_long(fresh, checkpoint_every=None)
+    assert not os.path.exists(checkpoint_directory(fresh))
+
+    # in between, the first realisation of out was killed after increment 2
+    ck_dir = checkpoint_directory(out)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with monkeypatch.context() as m:
+            _interrupt_after(m, 2)
+            with pytest.raises(KeyboardInterrupt):
+                _realise(_long_payload(), 0, LONG_SEEDS[0], 1, (ck_dir, 0.0, _fingerprint_text()))
+    assert os.listdir(ck_dir) == [f"seed_{LONG_SEEDS[0]}.h5"]
+    assert [s_k[:2] for s_k in running_checkpoints(out)] == [(LONG_SEEDS[0], 2)]
+    capsys.readouterr()
+    assert cli.main(["info", str(out)]) == cli.EXIT_OK
+    assert f"seed {LONG_SEEDS[0]}: running or interrupted, checkpoint after increment 2" in capsys.readouterr().out
+
+    res = run_long(out, checkpoint_every=0.0)
+    assert res.realisations[0].run["resumed_after_increment"] == 2
+    assert "resumed_after_increment" not in res.realisations[1].run
+    _same_histories(res.realisations[0], uninterrupted)
+    assert_same_contents(out, fresh)
+    assert not os.path.exists(ck_dir)  # every realisation is in the file: no checkpoint is left
+    assert running_checkpoints(out) == []
