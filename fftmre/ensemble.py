@@ -17,7 +17,8 @@ Design choices, in short:
   (the restart data of :func:`fftmre.solve` and the histories so far) every ``checkpoint_every``
   seconds to ``<out>.checkpoints/seed_<seed>.h5``, replacing the previous one atomically; a
   rerun continues that realisation from it, bit for bit the uninterrupted path. The driver deletes
-  the checkpoint once the realisation is in ``out``. Only the worker of a seed touches its file.
+  the checkpoint once the realisation is in ``out``. Only the worker of a seed touches its file,
+  and a worker whose driver is gone (killed) stops at its next increment.
 - **Failures are data.** A solve that does not converge (:class:`fftmre.ConvergenceError`), any
   exception in the generator or the solver, and the death of a worker process are recorded with
   the seed and the reason, and the other realisations go on.
@@ -257,6 +258,7 @@ def _realise(payload, index, seed, threads, checkpoint=None):
                 options["restart"], before, spent = found
                 rec.run["resumed_after_increment"] = int(np.asarray(options["restart"]["increment"]))
             options["on_increment"] = ck.writer(seed, rve, before, spent, t0, c0, options.get("on_increment"))
+        options["on_increment"] = _stop_if_orphaned(options.get("on_increment"))
         result = solve(rve, materials, steps, threads=threads, **options)
         rec.status = CONVERGED
     except ConvergenceError as exc:
@@ -279,6 +281,26 @@ def _realise(payload, index, seed, threads, checkpoint=None):
     rec.run["wall_time"] = spent[0] + time.perf_counter() - t0
     rec.run["cpu_time"] = spent[1] + time.process_time() - c0
     return rec
+
+
+def _stop_if_orphaned(chained):
+    """An ``on_increment`` callback that ends this worker process once the process that started it
+    is gone (a driver killed with SIGTERM or SIGKILL cannot stop its pool): nobody would record the
+    realisation, and a rerun's worker may be continuing the same checkpoint. In the process that
+    runs the ensemble itself (no multiprocessing parent) it is ``chained`` unchanged."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return chained
+
+    def on_increment(result, k):
+        if not parent.is_alive():
+            logger.warning("fftmre.ensemble: the driver of this worker (pid %s) is gone; stopping after "
+                           "increment %d", parent.pid, k)
+            os._exit(1)
+        if chained is not None:
+            chained(result, k)
+
+    return on_increment
 
 
 def _joined(before, after):

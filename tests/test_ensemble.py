@@ -3,6 +3,7 @@
 Problems are tiny on purpose (8^3 voxels, 3 particles, contrast 10, Fourier discretization, one
 3 % compression increment: ~0.1 s a solve); most of the time goes into starting worker processes.
 """
+import contextlib
 import functools
 import math
 import os
@@ -583,3 +584,68 @@ def test_the_pool_resumes_a_checkpointed_realisation_and_discards_its_checkpoint
     assert_same_contents(out, fresh)
     assert not os.path.exists(ck_dir)  # every realisation is in the file: no checkpoint is left
     assert running_checkpoints(out) == []
+
+
+_ORPHAN_SCRIPT = '''
+import sys
+import fftmre
+
+if __name__ == "__main__":
+    steps = [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                         duration=1.0, increments=400)]
+    import functools
+    fftmre.ensemble(functools.partial(fftmre.random_spheres, 8, 3, 0.2), [fftmre.Material(mu=1.0), fftmre.Material(mu=10.0)], steps,
+                    realisations=1, out=sys.argv[1], workers=1, checkpoint_every=0.0,
+                    solve_options=dict(discretization="fourier", tol=1e-6))
+'''
+
+
+def test_a_worker_whose_driver_was_killed_stops_and_its_checkpoint_is_continued(tmp_path):
+    """kill -9 of the driver alone: its pool worker notices at its next increment and exits (it would
+    otherwise solve on for nobody); the checkpoint it left is what the rerun continues from."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from fftmre.ensemble import running_checkpoints
+
+    script = tmp_path / "orphan.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    out = tmp_path / "orphan.h5"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    driver = subprocess.Popen([sys.executable, str(script), str(out)], env=env, start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not running_checkpoints(out) and driver.poll() is None and time.monotonic() - t0 < 300:
+            time.sleep(0.05)
+        assert driver.poll() is None and running_checkpoints(out), "no realisation was running"
+        children = subprocess.run(["pgrep", "-P", str(driver.pid)], capture_output=True, text=True).stdout.split()
+        assert children
+        driver.send_signal(signal.SIGKILL)
+        driver.wait()
+        t0 = time.monotonic()
+        alive = lambda pid: os.path.exists(f"/proc/{pid}") and "zombie" not in _proc_state(pid)  # noqa: E731
+        while any(alive(pid) for pid in children) and time.monotonic() - t0 < 60:
+            time.sleep(0.1)
+        assert not any(alive(pid) for pid in children), "a worker outlived its driver"
+    finally:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(driver.pid, signal.SIGKILL)
+    (seed, k, _), = running_checkpoints(out)
+    assert 0 < k < 400
+    res = ensemble(GENERATOR, MATERIALS,
+                   [fftmre.Step(F=[["x", "x", "x"], [0, "x", "x"], [0, 0, 0.9]], P=[[0, 0, 0], ["x", 0, 0], ["x", "x", "x"]],
+                                duration=1.0, increments=400)],
+                   realisations=1, out=out, workers=1, checkpoint_every=0.0, solve_options=OPTIONS)
+    assert res.status == [CONVERGED] and res.realisations[0].run["resumed_after_increment"] >= k
+    assert running_checkpoints(out) == []
+
+
+def _proc_state(pid):
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return next((line for line in f if line.startswith("State:")), "").lower()
+    except OSError:
+        return "gone"
