@@ -3,13 +3,15 @@ surface gap 0.1 r), real contrast, viscous matrix, saturating particles, under t
 
     python -m bench.studies.paper_ensemble run --load compression --n 32 --workers 1
     python -m bench.studies.paper_ensemble run --load magnetostriction --n 32 --workers 1
+    python -m bench.studies.paper_ensemble run --load compression --n 64 --workers 1      # 8 realisations
     python -m bench.studies.paper_ensemble sensitivity --n 32
     python -m bench.studies.paper_ensemble report
 
 ``run`` solves the ready-made ensemble scene (``fftmre.scenes.random_ensemble`` or
 ``random_magnetostriction_ensemble``, ``full=True``: the same 16 seeds and spheres in both) into
 bench/results/paper_ensemble/<load>_<n>.h5 through ``Scene.run_ensemble``. Rerunning resumes: the
-realisations stored are not recomputed. The scene's defaults apply, so at 32^3 and 64^3 the gaps
+realisations stored are not recomputed, and one that was running continues from its checkpoint
+(<file>.checkpoints/, written every 300 s), so a 64^3 realisation of several hours may span runs. The scene's defaults apply, so at 32^3 and 64^3 the gaps
 under two voxels get partial-volume voxels (``voxelisation = "auto"``).
 
 ``sensitivity``: how the statistics move with the gap treatment, on the same 16 seeds at a light
@@ -43,6 +45,12 @@ LOADS = ("compression", "magnetostriction")
 #: the paper's section 4.1 statement on the scatter between random realisations
 PAPER_SCATTER = {"compression": ("P33", "~5 % in the stress-strain curves"),
                  "magnetostriction": ("m3", "< 10 % in the magnetization profiles")}
+
+
+def study_size(n):
+    """Realisations of the study at n^3: the first 16 seeds at 32^3 and below, 8 above (their cost
+    is 8-10x a 32^3 one)."""
+    return 16 if n <= 32 else 8
 
 
 def scene(load, n, realisations=None):
@@ -157,7 +165,7 @@ def _sensitivity_table(n):
 
 def cmd_run(args):
     RESULTS.mkdir(parents=True, exist_ok=True)
-    sc = scene(args.load, args.n, args.realisations).validate()
+    sc = scene(args.load, args.n, args.realisations or study_size(args.n)).validate()
     out = path_of(args.load, args.n)
     t0 = time.perf_counter()
     res = sc.run_ensemble(str(out), workers=args.workers, threads_per_worker=1)
@@ -206,6 +214,24 @@ def _cost(res):
     return dict(cpu=cpu, wall=wall, newton=newton, krylov=krylov)
 
 
+def _cost_lines(res, n):
+    """The cost paragraph: CPU and wall s per converged realisation, throughput, the study's total."""
+    c = _cost(res)
+    if not c["cpu"]:
+        return []
+    cpu, wall = np.array(c["cpu"]), np.array(c["wall"])
+    per_h = 2 * 3600.0 / cpu.mean()
+    k = study_size(n)
+    total = k * cpu.mean() / 3600.0
+    return [f"Cost per converged realisation: {cpu.mean():.0f} s CPU mean ({cpu.min():.0f} .. "
+            f"{cpu.max():.0f}), {wall.mean():.0f} s wall mean; Newton {np.mean(c['newton']):.0f}, "
+            f"Krylov {np.mean(c['krylov']):.0f} per realisation (mean). "
+            f"Realisations per hour on 2 cores (one per core): {per_h:.2f}. "
+            f"The study's {k} realisations: {total:.2f} CPU h, "
+            f"{total / 2:.2f} h on this machine; on N cluster cores, one realisation per core: "
+            f"{cpu.mean() / 3600.0:.2f} h x ceil({k} / N) ({k} cores: {cpu.mean() / 60:.0f} min).", ""]
+
+
 def _band_plot(res, load, n, q, x, xlabel):
     import matplotlib
 
@@ -223,7 +249,7 @@ def _band_plot(res, load, n, q, x, xlabel):
 
 
 def cmd_report(args):
-    from fftmre.ensemble import EnsembleResult
+    from fftmre.ensemble import EnsembleResult, running_checkpoints
 
     files = sorted(RESULTS.glob("*.h5"))
     lines = ["# The paper's Monte-Carlo study at Table 1's materials", "",
@@ -238,9 +264,13 @@ def cmd_report(args):
              "Commands (one thread per realisation, `NUMBA_NUM_THREADS=1`):", "",
              "    python -m bench.studies.paper_ensemble run --load compression --n 32 --workers 1",
              "    python -m bench.studies.paper_ensemble run --load magnetostriction --n 32 --workers 1",
+             "    python -m bench.studies.paper_ensemble run --load compression --n 64 --workers 1   # 8 realisations",
+             "    python -m bench.studies.paper_ensemble run --load magnetostriction --n 64 --workers 1",
              "    python -m bench.studies.paper_ensemble report", "",
              "A run resumes from its file (bench/results/paper_ensemble/<load>_<n>.h5): the realisations "
-             "stored are kept. `fftmre info FILE` prints the same statistics at the last increment.", "",
+             "stored are kept, and one that was running continues from its checkpoint (`<file>.checkpoints/`, "
+             "written every 300 s of its solve; listed below as running). `fftmre info FILE` prints the same "
+             "statistics at the last increment.", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with "
              "other jobs (CPU seconds are the measure; wall times are upper bounds).", ""]
     for n in sorted({int(p.stem.split("_")[1]) for p in RESULTS.glob("sensitivity_*.json")}):
@@ -253,11 +283,16 @@ def cmd_report(args):
         res = EnsembleResult.from_file(str(f))
         k_good = int(res.converged.sum())
         lines += [f"## {load}, {n}^3", "",
-                  f"{len(res)} realisation(s) stored of {len(scene(load, n).ensemble_seeds)}, {k_good} converged"
+                  f"{len(res)} realisation(s) stored of the study's {study_size(n)}, {k_good} converged"
                   + (": " + "; ".join(f"seed {s} {st} ({r})" for s, st, r, _ in res.failures) if res.failures else "")
-                  + ".", ""]
+                  + "."]
+        running = running_checkpoints(f)
+        if running:
+            lines[-1] += " Running or interrupted, continued by the next run: " + "; ".join(
+                f"seed {s} after increment {k} ({w:.0f} s in)" for s, k, w in running) + "."
+        lines.append("")
         if k_good < 2:
-            lines += ["Fewer than two converged realisations: no statistics yet.", ""]
+            lines += ["Fewer than two converged realisations: no statistics yet.", ""] + _cost_lines(res, n)
             continue
         t = res.histories["time"][0]
         if load == "compression":
@@ -291,21 +326,9 @@ def cmd_report(args):
                              f"{r['spread'][0] * scale:.4g} .. {r['spread'][1] * scale:.4g} | "
                              f"{100 * (r['spread'][1] - r['spread'][0]) / abs(r['mean']):.1f} % | {paper} |")
             figs.append(_band_plot(res, load, n, q, x, xlabel))
-        c = _cost(res)
         lines += ["", "K for +-1 %: realisations for a 95 % CI of the mean within +-1 % of it at that cv "
                   "(`fftmre.ensemble.realisations_for`). For stretches the scatter is that of F - 1, "
-                  "the deformation itself.", ""]
-        if c["cpu"]:
-            cpu, wall = np.array(c["cpu"]), np.array(c["wall"])
-            per_h = 2 * 3600.0 / cpu.mean()
-            total = len(scene(load, n).ensemble_seeds) * cpu.mean() / 3600.0
-            lines += [f"Cost per converged realisation: {cpu.mean():.0f} s CPU mean ({cpu.min():.0f} .. "
-                      f"{cpu.max():.0f}), {wall.mean():.0f} s wall mean; Newton {np.mean(c['newton']):.0f}, "
-                      f"Krylov {np.mean(c['krylov']):.0f} per realisation (mean). "
-                      f"Realisations per hour on 2 cores (one per core): {per_h:.1f}. "
-                      f"The study's {len(scene(load, n).ensemble_seeds)} realisations: {total:.2f} CPU h, "
-                      f"{total / 2:.2f} h on this machine; on N cluster cores, one realisation per core: "
-                      f"{cpu.mean() / 3600.0:.2f} h x ceil(16 / N) (16 cores: {cpu.mean() / 60:.0f} min).", ""]
+                  "the deformation itself.", ""] + _cost_lines(res, n)
         for p in figs:
             lines.append(f"![{p.stem}](../figures/{p.name})")
         lines.append("")
