@@ -95,8 +95,8 @@ def test_no_viscous_state_without_branch():
 @pytest.mark.parametrize("predictor", ["none", "quadratic"])
 def test_cut_back_matches_small_increments(monkeypatch, predictor):
     """A failed increment is halved; the run ends where a run with those halves from the start does.
-    With the predictor, a failure from a predicted start is first retried from the accepted state at
-    the same increment, so the second failure of that increment is the one that halves it."""
+    With the predictor, a failure from a predicted start is a miss: the halves start from the
+    accepted state, not from another prediction."""
     phase = np.zeros((2, 2, 4), int)
     phase[:, :, 3] = 1
     mats = [MATRIX, Material(mu=20e3)]
@@ -105,7 +105,7 @@ def test_cut_back_matches_small_increments(monkeypatch, predictor):
 
     def failing_once(problem, F_target, opts, log=None, **kw):
         calls["n"] += 1
-        if calls["n"] in ((2,) if predictor == "none" else (2, 3)):  # the second increment fails (twice)
+        if calls["n"] == 2:  # the second increment fails once
             raise NewtonFailure("max_iterations", "forced failure", 0)
         return real(problem, F_target, opts, log, **kw)
 

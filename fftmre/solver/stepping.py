@@ -181,8 +181,8 @@ def solve(rve, materials, steps, *, discretization="fe", tol=1e-8, tol_J=1e-6, m
         closest rigid motion, :mod:`fftmre.solver.predictor`), or the last accepted state ("none").
         The converged answer is the same within the tolerances; SC 20 % at 8e7, 20 increments to
         F33 = 0.8: 45-47 % fewer Krylov iterations at 16^3-32^3 (bench/studies/PREDICTOR.md). An
-        increment whose predicted start fails is solved again from the accepted state before any
-        cut-back (``Result.info["predictor_misses"]`` counts them).
+        increment whose predicted start fails is cut back like any failed one and solved again from
+        the accepted state (``Result.info["predictor_misses"]`` counts them).
     imperfection : None (default), float in (0, 0.1], or {"amplitude": a, "seed": s}
         A load imperfection that lets a buckling follow its post-bifurcation path: a shear stress of
         magnitude ``a`` times the matrix's rest shear modulus (Pa / Pa; ``Material.rest_modulus`` of
@@ -412,10 +412,13 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     result.info["krylov_cap"] = opts.krylov_cap
                     _restore(problem, snapshot)
                     if predicted and fail.reason != Reason.WALL_TIME:
-                        # the path bent: the same increment again from the last accepted state
+                        # the path bent, or the increment is too large: again from the last accepted
+                        # state, and at half the size (the cut-back below). A full-size retry cost a
+                        # second failing attempt wherever the increment itself was too large (a field
+                        # ramp closing a gap: ~25 min an attempt at 32^3), and halving where only the
+                        # prediction was poor costs a sub-increment (bench/studies/PREDICTOR.md)
                         missed = True
                         result.info["predictor_misses"] = result.info.get("predictor_misses", 0) + 1
-                        continue
                     if fail.reason == Reason.WALL_TIME:  # no cut-back: a smaller increment is not cheaper
                         # what made it slow, where the physics says (an increment into contact)
                         cause = stop_here(fail)
