@@ -360,7 +360,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         # (time, state) of the accepted states of this step before the current one (the predictor's)
         history = _restart_history(restart) if restart is not None and k_restart >= k_first else []
         here["history"] = history
-        missed = False  # the prediction of this increment failed: retry it from the accepted state
+        missed = False  # the prediction of this increment failed: its halves start from the accepted state
         for i in range(1, step.increments + 1):
             k_inc += 1
             if k_inc <= k_restart:
