@@ -56,7 +56,7 @@ def test_a_wall_time_stop_in_an_increment_into_contact_names_the_contact():
 def test_a_stop_after_the_gap_closed_below_a_voxel_measures_it_and_keeps_every_increment(monkeypatch):
     """SC 20 %, 8^3, F33 -> 0.92, 0.84, 0.76; the third increment forced to fail: the gap at the last
     converged Fbar (F33 = 0.84, lateral 0.84^-1/2) is (0.84 - 2 r) / h = 0.92 voxel, closing."""
-    _forced_failure(monkeypatch, at=(3, 4))  # the predicted start of increment 3 and its retry
+    _forced_failure(monkeypatch, at=(3,))  # the predicted start of increment 3
     rve = fftmre.lattice("sc", 0.2, 8)
     with pytest.raises(fftmre.ConvergenceError) as err:
         fftmre.solve(rve, [MATRIX, fftmre.Material(mu=1.0e6)], uniaxial(0.76, 3), max_cutbacks=0, threads=1)
@@ -106,7 +106,7 @@ def test_negative_curvature_in_the_failing_attempt_reports_the_bifurcation_load(
 
     def failing(problem, F_target, opts, **k):
         calls[0] += 1
-        if calls[0] in (2, 3):  # the predicted start of increment 2 and its retry
+        if calls[0] == 2:  # the predicted start of increment 2 (cut back at once: the stop)
             opts.attempt = {"negative_curvature": 3}
             raise NewtonFailure("stagnation", "Newton stagnated (forced)", 4)
         return real(problem, F_target, opts, **k)
@@ -231,7 +231,7 @@ def test_the_stability_track_keeps_the_last_definite_state_before_negative_curva
     assert bif["time"] == 0.25 and bif["F"][0][0] == 2.0 and "t = 0.375 s" in bif["evidence"]
 
 
-def _forced_failure(monkeypatch, at=(2, 3)):
+def _forced_failure(monkeypatch, at=(2,)):
     """Make the newton_solve calls numbered ``at`` of the next solve fail (stagnation)."""
     import fftmre.solver.stepping as stepping
 
@@ -239,7 +239,7 @@ def _forced_failure(monkeypatch, at=(2, 3)):
 
     def failing(*a, **k):
         calls[0] += 1
-        if calls[0] in at:  # the predicted start of increment 2 and its retry from the accepted state
+        if calls[0] in at:  # by default the predicted start of increment 2, which is then cut back
             raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
         return real(*a, **k)
 
