@@ -128,8 +128,8 @@ def test_a_failure_after_the_gap_closed_below_a_voxel_says_so(monkeypatch):
 
     def failing(*a, **k):
         calls[0] += 1
-        # the increment's attempt from its predicted start and its retry from the accepted state
-        if calls[0] in (fail_at[0], fail_at[0] + 1):
+        # the increment's attempt from its predicted start (with max_cutbacks=0 the stop)
+        if calls[0] == fail_at[0]:
             raise NewtonFailure("stagnation", "Newton stagnated (forced)", 1)
         return real(*a, **k)
 
