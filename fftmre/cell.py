@@ -6,6 +6,8 @@ the Newton loop or the Krylov solves directly: a study of the preconditioner mea
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .discretization import SCHEMES, make_discretization
@@ -68,6 +70,7 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
                            viscous_update=form.viscous_update)
     delta = _stabilisation(form, model, disc)
     local = model.ref_modulus * model.incompressible_mask  # the pressure block's scaling (per voxel)
+    locked = None
     if model.inc_vox.size and delta:
         # stabilised pressures: one fixed augmentation STAB_PENALTY in every incompressible phase,
         # not the user's penalty. J - 1 = -G p at the solution of a stabilised phase, so gamma enters its
@@ -83,7 +86,8 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
         # voxel) keep a plain pressure whose Schur complement the particles' stiffness makes tiny: a
         # large augmentation with the matching pressure scaling conditions them (J = 1 exactly there,
         # so it does not change the answer). 12^3, contrast 1e3, 0.42-voxel gaps: 27482 MINRES
-        # iterations instead of 99537 (plain pressures: 47892)
+        # iterations instead of 99537 (plain pressures: 47892). Not where rigid bodies drop the
+        # pressure (_release_dropped)
         clusters = disc.rigid_clusters(model.ref_modulus.reshape(grid.shape))
         if clusters is not None:
             locked = np.zeros(model.n_voxels, bool)
@@ -103,10 +107,32 @@ def build_cell_problem(phase, size, materials, options=None, *, magnetic=False):
     if magnetic:
         mag = MagneticModel(model.phases, grid.n_voxels * disc.nq, sigma0)
         mprecond = MagneticPreconditioner(disc, mag.reference_permeability())
-    return CellProblem(disc, model, precond, mu0=1.0, mixed=form.incompressibility == "mixed",
-                       particle_split=options.krylov.particle_split, pressure_filter=form.pressure_filter,
-                       pressure_stabilisation=delta,
-                       magnetic=mag, magnetic_precond=mprecond, rigid_particles=form.rigid_particles)
+    problem = CellProblem(disc, model, precond, mu0=1.0, mixed=form.incompressibility == "mixed",
+                          particle_split=options.krylov.particle_split, pressure_filter=form.pressure_filter,
+                          pressure_stabilisation=delta,
+                          magnetic=mag, magnetic_precond=mprecond, rigid_particles=form.rigid_particles)
+    if locked is not None and problem.bodies is not None:
+        _release_dropped(problem, locked)
+    return problem
+
+
+def _release_dropped(problem, locked):
+    """Back to STAB_PENALTY on the locked voxels whose pressure the rigid bodies drop.
+
+    There J = 1 is no longer a constraint (the bodies' relative motion sets J) and the augmentation is
+    the voxel's only resistance to a change of volume: LOCKED_PENALTY made it a near-incompressible
+    voxel again, the locking the dropped constraint removes, and the answer depended on it. The paper's
+    20 spheres with one-voxel gaps at 16^3, 8e7, F33 = 0.91: P33 -1588 Pa at 1000, -968 at 10, -694 on
+    the same spheres at 32^3 (gaps >= 2 voxels); F33 reached 0.91 and 0.82
+    (bench/studies/LOCKED_PENALTY.md).
+    """
+    dropped = locked & problem.bodies.between
+    if not dropped.any():
+        return
+    problem.model.gamma[dropped] *= STAB_PENALTY / LOCKED_PENALTY
+    f = (STAB_PENALTY + 4.0 / 3.0) / (LOCKED_PENALTY + 4.0 / 3.0)  # the pressure block's scaling with it
+    problem.precond.s.reshape(-1)[dropped] *= math.sqrt(f)
+    problem.precond.pdiag[dropped] *= f
 
 
 def _stabilisation(form, model, disc):

@@ -200,3 +200,28 @@ def test_a_scene_of_the_draw_gets_partial_volume_voxels_and_converges_softer_tha
     assert abs(P[0, 0]) < 1e-5 * MATRIX.mu and abs(P[1, 1]) < 1e-5 * MATRIX.mu
     matrix_only = MATRIX.mu * (0.98 - 0.98 ** -2)
     assert 1.5 < P[2, 2] / matrix_only < centre_sampled.P[-1][2, 2] / matrix_only
+
+
+def test_the_pressures_the_bodies_drop_keep_the_stabilised_augmentation(monkeypatch):
+    """A locked voxel whose pressure the rigid bodies drop has no J = 1 constraint left: its augmentation
+    is its only volume stiffness, so the larger LOCKED_PENALTY (which conditions the locked voxels that
+    keep their pressure, and does not change their answer) must not reach it, or it locks the bodies
+    again and the stress depends on it (bench/studies/LOCKED_PENALTY.md)."""
+    from fftmre import cell
+
+    phase = gap_pair()
+    pb = _problem(phase)
+    dropped = pb.bodies.between
+    assert dropped.sum() == 9  # the voxels between the cubes
+    plain = pb.model.gamma[0]  # voxel (0, 0, 0): matrix far from the cubes
+    assert np.allclose(pb.model.gamma[dropped], plain, rtol=1e-12)
+    # a 2 % compression across the gap, the other faces stress free: the same answer at either penalty
+    step = Step(F=[[0.98, "x", "x"], [0, "x", "x"], [0, 0, "x"]], P=[["x", 0, 0], ["x", 0, 0], ["x", "x", 0]],
+                increments=1)
+    P = {}
+    for pen in (10.0, 1000.0):
+        monkeypatch.setattr(cell, "LOCKED_PENALTY", pen)
+        res = fftmre.solve(phase, _mats(), [step], tol=1e-10)
+        assert res.info["rigid_particles"]
+        P[pen] = res.P[-1][0, 0]
+    assert P[10.0] == pytest.approx(P[1000.0], rel=1e-12)
