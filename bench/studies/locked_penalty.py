@@ -11,6 +11,7 @@ augmentation is what resists it.
 
     NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m bench.studies.locked_penalty
     ... python -m bench.studies.locked_penalty --reference 32     # the same spheres on a finer grid
+    ... python -m bench.studies.locked_penalty --ensemble-seed 2440950710608614359   # a paper realisation again
     python -m bench.studies.locked_penalty --report-only
 
 Cases: ``random20_voxel`` (bench/studies/predictor.py: the paper's 20 spheres, c = 0.2, every gap
@@ -20,7 +21,8 @@ increments). Per penalty: the increments converged, F33 reached, Newton, Krylov,
 the increments every penalty reached, relative to the largest penalty's. ``--reference n``: the same
 spheres as ``random20_voxel`` voxelised on n^3 (every gap >= 2 voxels at 32^3: no locked voxel), the
 same load to the last increment every penalty reached: the resolved P33 the penalties are measured
-against.
+against. ``--ensemble-seed s``: that realisation of the paper's compression ensemble at 32^3 solved
+again with this code, against the one stored in bench/results/paper_ensemble/compression_32.h5.
 Rows in bench/results/locked_penalty.json; bench/studies/LOCKED_PENALTY.md is written from them.
 """
 from __future__ import annotations
@@ -105,6 +107,41 @@ def reference(n, increments):
             "gap_voxels": float(gap), "commit": core.git_commit(), "date": time.strftime("%Y-%m-%d")}
 
 
+def ensemble_seed(seed, load="compression", n=32):
+    """A realisation of bench/studies/paper_ensemble.py's study solved again, against the stored one."""
+    import importlib
+
+    import h5py
+
+    from bench.studies import paper_ensemble
+
+    E = importlib.import_module("fftmre.ensemble")
+    sc = paper_ensemble.scene(load, n)
+    phys = sc.active_physics()
+    opts = dict(sc.solve_options(), planner="estimate")
+    payload = E._serialise((sc.realisation_generator(), True, sc.solver_materials(phys, every_bin=True),
+                            sc.solver_steps(phys), opts))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rec = E._realise(payload, 0, seed, 1)
+        rve = sc.realisation_generator()(seed=seed)
+    from fftmre import cell
+    pb = cell.build_cell_problem(rve.phase, rve.size, sc.solver_materials(phys, every_bin=True)[:int(rve.phase.max()) + 1])
+    with h5py.File(paper_ensemble.path_of(load, n), "r", locking=False) as f:
+        old = {k: d[()] for k, d in f[f"realisations/seed_{seed}/histories"].items()}
+    a, b = rec.histories["P"][:, 2, 2], old["P"][:, 2, 2]
+    return {"case": "paper_ensemble_seed", "penalty": -1.0, "released": hasattr(cell, "_release_dropped"),
+            "load": load, "n": n, "seed": int(seed),
+            "dropped_voxels": int(pb.bodies.between.sum()) if pb.bodies is not None else 0,
+            "P33_end_new": float(a[-1]), "P33_end_old": float(b[-1]),
+            "max_rel_diff": float(np.max(np.abs(a - b)) / np.max(np.abs(b))),
+            "krylov_new": int(rec.histories["krylov_iterations"].sum()), "krylov_old": int(old["krylov_iterations"].sum()),
+            "newton_new": int(rec.histories["newton_iterations"].sum()), "newton_old": int(old["newton_iterations"].sum()),
+            "cpu": rec.run["cpu_time"], "commit": core.git_commit(),
+            "old_commit": f"the stored realisation of bench/results/paper_ensemble/{load}_{n}.h5",
+            "date": time.strftime("%Y-%m-%d")}
+
+
 def _key(r):
     return (r["case"], r["penalty"], bool(r.get("released", False)))
 
@@ -121,6 +158,8 @@ def report():
              "| case | released | LOCKED_PENALTY | increments converged | F33 reached | Newton | Krylov | CPU s | stop | "
              "P33 at the last increment all reached (Pa) | rel. to the largest penalty | commit |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    seeds = [r for r in rows if r["case"] == "paper_ensemble_seed"]
+    rows = [r for r in rows if r["case"] != "paper_ensemble_seed"]
     refs = [r for r in rows if r["case"].startswith("reference_")]
     for case, rel in sorted({_key(r)[::2] for r in rows} - {_key(r)[::2] for r in refs}):
         rs = sorted((r for r in rows if _key(r)[::2] == (case, rel)), key=lambda r: r["penalty"])
@@ -143,6 +182,14 @@ def report():
                       f"{'released' if _key(r)[2] else 'before'}, LOCKED_PENALTY {r['penalty']:g}: "
                       f"{(r['P33'][k] - p_ref) / abs(p_ref):+.1%}"
                       for r in rs if r["increments"] >= k) + ".", ""]
+    for r in seeds:
+        lines += [f"The paper's ensemble ({r['load']}, {r['n']}^3, partial-volume voxels): seed {r['seed']}, whose "
+                  f"bodies drop {r['dropped_voxels']} locked voxels' pressures, solved again with them released "
+                  f"({r['commit']}): P33 at the end {r['P33_end_new']:.6g} Pa against {r['P33_end_old']:.6g} in "
+                  f"{r['old_commit']} ({(r['P33_end_new'] - r['P33_end_old']) / abs(r['P33_end_old']):+.2%}; "
+                  f"{r['max_rel_diff']:.2%} at most over the history), Newton {r['newton_new']} against "
+                  f"{r['newton_old']}, Krylov {r['krylov_new']} against {r['krylov_old']}. Of the first three seeds "
+                  "the bodies drop 5, 10 and 0 such pressures.", ""]
     with open(REPORT, "w") as f:
         f.write("\n".join(lines))
     print(f"wrote {REPORT}")
@@ -155,8 +202,13 @@ def main(argv=None):
     ap.add_argument("--penalties", default=",".join(f"{p:g}" for p in PENALTIES))
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--reference", type=int, default=0, help="solve the resolved reference on this grid only")
+    ap.add_argument("--ensemble-seed", type=int, default=None, help="solve this paper-ensemble realisation again")
     args = ap.parse_args(argv)
-    if args.reference:
+    if args.ensemble_seed is not None:
+        row = ensemble_seed(args.ensemble_seed)
+        core.store_row(JSON, row, key=_key)
+        print(json.dumps(row), flush=True)
+    elif args.reference:
         common = min(r["increments"] for r in core.load_rows(JSON) if r["case"] == "random20_voxel")  # all variants
         row = reference(args.reference, common)
         core.store_row(JSON, row, key=_key)
