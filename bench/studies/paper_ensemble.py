@@ -271,6 +271,9 @@ def cmd_report(args):
              "stored are kept, and one that was running continues from its checkpoint (`<file>.checkpoints/`, "
              "written every 300 s of its solve; listed below as running). `fftmre info FILE` prints the same "
              "statistics at the last increment.", "",
+             "The realisations stored so far were solved before 2bf858a, with the larger augmentation on the few "
+             "matrix voxels whose pressure the rigid bodies drop (0-10 a draw); solved again with them released, the "
+             "draw with 10 moves by 0.13 % in P33 (bench/studies/LOCKED_PENALTY.md), far inside the scatter below.", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with "
              "other jobs (CPU seconds are the measure; wall times are upper bounds).", ""]
     for n in sorted({int(p.stem.split("_")[1]) for p in RESULTS.glob("sensitivity_*.json")}):
