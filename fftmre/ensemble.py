@@ -311,10 +311,8 @@ def _joined(before, after):
     out = {}
     for name, rows in after.items():
         old = before.get(name)
-        if old is None or len(rows) == 0 or len(old) == 0:
-            out[name] = rows if old is None or len(rows) else old
-        else:
-            out[name] = np.ascontiguousarray(np.concatenate([old, rows[1:]]))
+        both = old is not None and len(old) and len(rows)
+        out[name] = np.ascontiguousarray(np.concatenate([old, rows[1:]])) if both else rows
     return out
 
 

@@ -360,7 +360,6 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
         # (time, state) of the accepted states of this step before the current one (the predictor's)
         history = _restart_history(restart) if restart is not None and k_restart >= k_first else []
         here["history"] = history
-        missed = False  # the prediction of this increment failed: its halves start from the accepted state
         for i in range(1, step.increments + 1):
             k_inc += 1
             if k_inc <= k_restart:
@@ -395,7 +394,8 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 F_target = np.where(step.F_given, F_t, problem.Fbar)
                 snapshot = _snapshot(problem)
                 model.begin_increment(t_next - t)
-                predicted = (predictor != "none" and history and not missed and not opts.retry
+                # a cut-back (opts.retry) starts its halves from the accepted state, not a prediction
+                predicted = (predictor != "none" and history and not opts.retry
                              and extrapolate(problem, history[-PREDICTOR_ORDER[predictor]:], t, t_next, F_target))
 
                 def stop_here(fail):
@@ -415,9 +415,9 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                         # the path bent, or the increment is too large: again from the last accepted
                         # state, and at half the size (the cut-back below). A full-size retry cost a
                         # second failing attempt wherever the increment itself was too large (a field
-                        # ramp closing a gap: ~25 min an attempt at 32^3), and halving where only the
-                        # prediction was poor costs a sub-increment (bench/studies/PREDICTOR.md)
-                        missed = True
+                        # ramp closing a gap: ~25 min an attempt at 32^3; the 16^3 ramp reaches the same
+                        # stop in 786 s CPU instead of 1025, bench/studies/PULL_IN.md), and halving where
+                        # only the prediction was poor costs one sub-increment more
                         result.info["predictor_misses"] = result.info.get("predictor_misses", 0) + 1
                     if fail.reason == Reason.WALL_TIME:  # no cut-back: a smaller increment is not cheaper
                         # what made it slow, where the physics says (an increment into contact)
@@ -452,7 +452,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                     continue
                 result.info["krylov_cap"] = opts.krylov_cap
                 result.info["coarse_pressure"] = problem.coarse_on
-                history, missed = (history + [(t, snapshot)])[-2:], False
+                history = (history + [(t, snapshot)])[-2:]
                 here["history"] = history
                 t = t_next
                 model.accept()
