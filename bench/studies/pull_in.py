@@ -168,7 +168,7 @@ NOTES = [
     "continuous and steep, not a fold. In its 20 increments (50 mT) the ramp converges at 50 and 100 mT (16^3: "
     "F33 = 0.975, 0.886; 32^3: 0.890), held there by the viscous branch (the relaxed cell at 100 mT still needs "
     "1587 Pa of tension at F33 = 0.90). On the way to 150 mT, at 16^3, its cut-backs carry it to t = 0.0191 s "
-    "(127.3 mT), where it stops with the gap at 1.09 voxels (the 20-increment ramp table below, 1025 s CPU); the "
+    "(127.3 mT), where it stops with the gap at 1.09 voxels (the 20-increment ramp table below: 786 s CPU since a failed predicted start is cut back at once, 1025 s with its full-size retry); the "
     "32^3 run stops on the bench's 3600 s budget inside increment 3 instead (bench/STABILITY.md). In 40 increments (25 mT, the ramp table "
     "below, 16^3) the same path goes on: F33 = 0.888 at 100 mT and 0.798 at 125 mT (one cut-back; the closest gap, "
     "moved affinely, from 4.39 voxels at rest to 1.16), and stops at 128.5 mT with the gap at 1.06 voxels at the "
