@@ -327,6 +327,7 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
     mag_prev = None  # (kind, scaled end value) of the last magnetic control
     result._checkpoint_fn = lambda: _checkpoint(problem, model, result, here, n_total)
     k_inc = 0
+    reference_stale = True  # the tangent reference medium is not yet the start state's
     for n_step, step in enumerate(steps, 1):
         free = ~step.F_given
         k_first = k_inc + 1
@@ -372,11 +373,13 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 F_t = F_start + (F_end - F_start) * frac
                 P_t = P_start + (P_end - P_start) * frac
                 H_target = None
-                if reference_medium == "tangent" and not has_field:
-                    # the accepted state's tangent (problem.F, p are those of its last evaluation;
-                    # after a cut-back the restored start state is re-evaluated first)
+                if reference_medium == "tangent" and not has_field and reference_stale:
+                    # the tangent of the state the increment starts from: evaluated here only at the
+                    # solve's start; an accepted increment updates it from its own last evaluation
+                    # (below), and a failed attempt leaves it as it was
                     problem.evaluate(problem.u, problem.p, problem.Fbar)
                     precond.update_reference(problem)
+                    reference_stale = False
                 if mag is None:
                     problem.set_control(free, np.where(free, P_t, 0.0), stress_measure=stress_measure)
                 else:
@@ -455,6 +458,10 @@ def _solve(phase, size, materials, steps, options, particles=(None, None)):
                 history = (history + [(t, snapshot)])[-2:]
                 here["history"] = history
                 t = t_next
+                if reference_medium == "tangent" and not has_field:
+                    # Newton's last evaluation was at the accepted state: its tangent, before accept()
+                    # moves Fv_old (re-evaluating it there cost a return map and a stress an increment)
+                    precond.update_reference(problem)
                 model.accept()
                 if t >= t_goal - 1e-12 * dur:
                     opts.retry = False

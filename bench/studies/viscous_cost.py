@@ -1,0 +1,241 @@
+"""What a viscous realisation of the paper's ensemble spends its time on, and the viscous tangent
+computed only where the operator uses it.
+
+    python -m bench.studies.viscous_cost                       # 32^3, the first 8 of 40 increments
+    python -m bench.studies.viscous_cost --n 32 --increments 8 --seed 7347442707431823221
+    python -m bench.studies.viscous_cost --report-only
+
+The problem: one realisation of the paper's compression ensemble (``fftmre.scenes.random_ensemble
+(full=True, n=n)``: 20 spheres, c = 0.2, gap 0.1 r, partial-volume voxels, Table 1's viscous matrix,
+real contrast, uniaxial compression at 0.1 1/s, lateral faces stress free), its first ``increments``
+increments of the 40 to F33 = 0.8, one thread. Solved twice in one process, the viscous tangent
+computed lazily (``MechanicsModel.lazy_viscous_tangent = True``, the default: at the operator's first
+use after a stress evaluation) and eagerly (with every stress evaluation, as before). Per run: process
+CPU time of the solve, of the viscous return map and of its tangent (the kernels wrapped with
+``time.process_time``), of the fused Q1 operator, the number of stress evaluations and of tangent
+computations; and whether the two runs' histories (P33, Newton and Krylov counts per increment) are
+identical to the bit.
+
+Results: bench/results/viscous_cost.json; report: bench/studies/VISCOUS_COST.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "bench" / "results" / "viscous_cost.json"
+REPORT = ROOT / "bench" / "studies" / "VISCOUS_COST.md"
+SEED = 7347442707431823221  # the fastest of the 16 paper-ensemble draws at 32^3
+
+
+class _Timers:
+    """Wrap module functions with CPU-time and call counters."""
+
+    def __init__(self):
+        self.t = {}
+        self.calls = {}
+        self._undo = []
+
+    def wrap(self, module, name, label):
+        orig = getattr(module, name, None)
+        if orig is None:  # an older fftmre (the --before checkout)
+            return
+
+        def timed(*a, **k):
+            t0 = time.process_time()
+            try:
+                return orig(*a, **k)
+            finally:
+                self.t[label] = self.t.get(label, 0.0) + time.process_time() - t0
+                self.calls[label] = self.calls.get(label, 0) + 1
+
+        setattr(module, name, timed)
+        self._undo.append((module, name, orig))
+
+    def restore(self):
+        for module, name, orig in reversed(self._undo):
+            setattr(module, name, orig)
+        self._undo = []
+
+
+def _problem(n, increments, seed):
+    import fftmre
+    from bench.studies import paper_ensemble as pe
+
+    sc = pe.scene("compression", n)
+    physics = sc.active_physics()
+    rve = sc.realisation_generator()(seed=seed)
+    materials = sc.solver_materials(physics, every_bin=True)
+    full = sc.solver_steps(physics)[0]
+    F = [list(row) for row in full.F]
+    F[2][2] = 1.0 - (1.0 - full.F[2][2]) * increments / full.increments
+    step = fftmre.Step(F=F, P=full.P, duration=full.duration * increments / full.increments,
+                       increments=increments)
+    return rve, materials, [step], sc.solve_options()
+
+
+def run_one(n, increments, seed, lazy):
+    import fftmre
+    import fftmre.discretization.fe as fe
+    from fftmre.materials import model as model_mod
+    from fftmre.materials import viscous as vb
+
+    rve, materials, steps, options = _problem(n, increments, seed)
+    timers = _Timers()
+    timers.wrap(vb, "isochoric_stress", "return map (lazy)")
+    timers.wrap(vb, "isochoric_tangent", "tangent (lazy)")
+    timers.wrap(vb, "isochoric_branch", "return map + tangent (eager)")
+    timers.wrap(model_mod.nh, "pack_symmetric", "pack symmetric")
+    timers.wrap(fe, "q1_fused_apply", "fused Q1 operator")
+    model_mod.MechanicsModel.lazy_viscous_tangent = lazy
+    evaluations = {"n": 0}
+    from fftmre.solver import increment as inc_mod
+    orig_eval = inc_mod.CellProblem.evaluate
+
+    def counted(self, *a, **k):
+        evaluations["n"] += 1
+        return orig_eval(self, *a, **k)
+
+    inc_mod.CellProblem.evaluate = counted
+    try:
+        c0, w0 = time.process_time(), time.perf_counter()
+        res = fftmre.solve(rve, materials, steps, threads=1, **options)
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    finally:
+        inc_mod.CellProblem.evaluate = orig_eval
+        timers.restore()
+    return {"lazy": lazy, "cpu": cpu, "wall": wall, "kernels_cpu": timers.t, "kernel_calls": timers.calls,
+            "evaluations": evaluations["n"], "fftmre": str(Path(fftmre.__file__).parents[1]),
+            "P33": [float(x) for x in np.asarray(res.P)[:, 2, 2]],
+            "newton": [int(x) for x in res.newton_iterations], "krylov": [int(x) for x in res.krylov_iterations]}
+
+
+def _commit(root=ROOT):
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=32)
+    ap.add_argument("--increments", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=SEED)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--before", help="a checkout of fftmre to solve the same problem with (e.g. the commit "
+                                     "before the change), for a third row")
+    ap.add_argument("--worker", choices=("lazy", "eager"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print("RESULT " + json.dumps(run_one(args.n, args.increments, args.seed, args.worker == "lazy")))
+        return
+    if not args.report_only:
+        runs = []
+        # each run in a fresh process (its kernels loaded from the numba cache before the solve's timer);
+        # --before: the same problem solved by another checkout of fftmre, e.g. the commit before this one
+        variants = [("lazy", ROOT, "this"), ("eager", ROOT, "this")]
+        if args.before:
+            variants.insert(0, ("eager", Path(args.before).resolve(), "before"))
+        for mode, root, label in variants:
+            # this file run as a script on the fftmre (and bench) of ``root``
+            env = dict(os.environ, PYTHONPATH=str(root), NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", mode, "--n", str(args.n),
+                   "--increments", str(args.increments), "--seed", str(args.seed)]
+            # the warm-up: the first increment of a 1-increment solve compiles or loads every kernel
+            subprocess.run(cmd[:3] + [mode, "--n", "12", "--increments", "1"], env=env, cwd=root, check=True,
+                           capture_output=True)
+            out = subprocess.run(cmd, env=env, cwd=root, check=True, capture_output=True, text=True).stdout
+            run = json.loads(next(line[7:] for line in out.splitlines() if line.startswith("RESULT ")))
+            run["label"], run["commit"] = label, _commit(root)
+            runs.append(run)
+            print(f"{label} {mode}: CPU {run['cpu']:.1f} s", flush=True)
+        load = os.getloadavg()[0]
+        data = {"n": args.n, "increments": args.increments, "seed": args.seed, "runs": runs, "commit": _commit(),
+                "load_average": load, "machine": platform.processor() or platform.machine(),
+                "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(data, indent=1))
+    write_report(json.loads(RESULTS.read_text()))
+
+
+def write_report(data):
+    runs = data["runs"]
+    labels = ["return map + tangent (eager)", "return map (lazy)", "tangent (lazy)", "pack symmetric",
+              "fused Q1 operator"]
+
+    def visc(r):
+        return sum(r["kernels_cpu"].get(lab, 0.0) for lab in labels[:4])
+
+    def name(r):
+        if r["label"] == "before":
+            return f"before ({r['commit']}): eager, the reference medium re-evaluated each increment"
+        return ("lazy (default)" if r["lazy"] else "eager") + f", this commit ({r['commit']})"
+
+    def row(r):
+        k = r["kernels_cpu"]
+        cells = [f"{k[lab]:.1f} ({r['kernel_calls'][lab]})" if lab in k else "-" for lab in labels]
+        return (f"| {name(r)} | {r['cpu']:.1f} | {r['wall']:.1f} | {r['evaluations']} | " + " | ".join(cells)
+                + f" | {visc(r):.1f} ({100 * visc(r) / r['cpu']:.0f} %) |")
+
+    def same(a, b):
+        return a["P33"] == b["P33"] and a["newton"] == b["newton"] and a["krylov"] == b["krylov"]
+
+    n, inc = data["n"], data["increments"]
+    lazy = next(r for r in runs if r["label"] == "this" and r["lazy"])
+    eager = next(r for r in runs if r["label"] == "this" and not r["lazy"])
+    before = next((r for r in runs if r["label"] == "before"), None)
+    cmd = f"python -m bench.studies.viscous_cost --n {n} --increments {inc} --seed {data['seed']}"
+    if before is not None:
+        cmd += " --before <checkout of the commit before>"
+    lines = [
+        "# The cost of the viscous branch in a paper-ensemble realisation",
+        "",
+        f"Generated by `{cmd}` (bench/studies/viscous_cost.py; the module docstring gives the problem) from "
+        f"bench/results/viscous_cost.json; {data['date']}, load average {data['load_average']:.1f} (a shared "
+        "2-core machine: CPU seconds are the figures to compare; each run in its own process, kernels loaded "
+        "from the cache by a warm-up solve first).",
+        "",
+        f"One realisation of the paper's compression ensemble at {n}^3 (seed {data['seed']}), its first {inc} of 40 "
+        "increments, one thread. CPU seconds of the solve and of its kernels (calls in parentheses; the return "
+        "map and tangent kernels are called per viscous phase bin, the tangent in chunks of 16384 points).",
+        "",
+        "| run | solve CPU (s) | wall (s) | stress evaluations | " + " | ".join(labels)
+        + " | viscous kernels, share |",
+        "|---|---|---|---|" + "---|" * len(labels) + "---|",
+    ]
+    lines += [row(r) for r in runs]
+    lines += [
+        "",
+        f"- Lazy and eager tangent on this commit: histories identical to the bit (P33, Newton and Krylov counts "
+        f"per increment): **{'yes' if same(lazy, eager) else 'NO'}**; viscous kernels {visc(eager):.1f} -> "
+        f"{visc(lazy):.1f} s CPU ({100 * (1 - visc(lazy) / visc(eager)):.0f} % less), the solve {eager['cpu']:.1f} "
+        f"-> {lazy['cpu']:.1f} s ({100 * (1 - lazy['cpu'] / eager['cpu']):.0f} % less).",
+    ]
+    if before is not None:
+        dP = max(abs(a - b) / max(abs(b), 1e-300) for a, b in zip(lazy["P33"][1:], before["P33"][1:]))
+        lines += [
+            f"- Against the commit before: {before['evaluations']} -> {lazy['evaluations']} stress evaluations "
+            f"(the reference medium's tangent is taken from Newton's last evaluation of the accepted state instead "
+            f"of a new one), the solve {before['cpu']:.1f} -> {lazy['cpu']:.1f} s CPU "
+            f"({100 * (1 - lazy['cpu'] / before['cpu']):.0f} % less); Newton {sum(before['newton'])} -> "
+            f"{sum(lazy['newton'])}, Krylov {sum(before['krylov'])} -> {sum(lazy['krylov'])}; P33 per increment "
+            f"within {dP:.1e} relative (the solves' tolerance; the reference tangent now has the increment's own "
+            "Fv_old, not the accepted one with a further step of the last dt).",
+        ]
+    REPORT.write_text("\n".join(lines) + "\n")
+    print(f"wrote {REPORT}")
+
+
+if __name__ == "__main__":
+    main()
