@@ -291,3 +291,39 @@ def test_scene_solver_table_takes_the_option(tmp_path):
     f.write_text(base + "rigid_particles = 1\n")
     with pytest.raises(SceneError, match="rigid_particles: must be one of"):
         load_scene(f)
+
+
+def test_reference_medium_follows_the_accepted_state_without_a_new_evaluation(monkeypatch):
+    """With rigid bodies the reference medium is the deformed matrix's tangent ('auto' -> 'tangent'),
+    updated after every accepted increment from Newton's last evaluation of that state: the solve
+    evaluates the stress once at the start, once for the first reference medium, at the start of every
+    attempt and at every line-search trial (a Newton iteration starts from the trial it took), nothing
+    more; and the reference it builds equals the one of a fresh evaluation of the accepted state
+    (elastic matrix: the same state)."""
+    from fftmre import preconditioner as pc
+    from fftmre.solver import increment as inc
+
+    counts = {"evaluate": 0}
+    refs = []
+    orig_eval, orig_ref = inc.CellProblem.evaluate, pc.MechanicalPreconditioner.update_reference
+
+    def evaluate(self, *a, **k):
+        counts["evaluate"] += 1
+        return orig_eval(self, *a, **k)
+
+    def update_reference(self, problem):
+        orig_ref(self, problem)
+        refs.append((self.C0.copy(), problem))
+
+    monkeypatch.setattr(inc.CellProblem, "evaluate", evaluate)
+    monkeypatch.setattr(pc.MechanicalPreconditioner, "update_reference", update_reference)
+    res = fftmre.solve(_sc(8), _materials(), _uniaxial(0.94, 3))
+    assert res.info["rigid_particles"] and res.info["reference_medium"] == "tangent"
+    assert int(np.sum(res.cutbacks)) == 0
+    newton = int(np.sum(res.newton_iterations))
+    assert counts["evaluate"] == 2 + newton + (len(res.newton_iterations) - 1)
+    assert len(refs) == 1 + (len(res.newton_iterations) - 1)  # the start, then every accepted increment
+    C_last, problem = refs[-1]
+    problem.evaluate(problem.u, problem.p, problem.Fbar)  # the accepted (final) state, evaluated afresh
+    orig_ref(problem.precond, problem)
+    assert np.array_equal(problem.precond.C0, C_last)

@@ -1001,10 +1001,15 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
     opts.capped, opts.stalled = [], []
     uzawa_prev, omega = None, 1.0  # last multiplier update and its relaxation (Aitken)
     bodies = problem.bodies  # the particles as rigid bodies: the Newton unknowns are their space's
+    evaluated = None  # the residual of the state the line search left, evaluated there last
     for it in range(opts.max_newton + 1):
         if opts.deadline is not None and time.perf_counter() > opts.deadline:
             raise NewtonFailure(Reason.WALL_TIME, "the wall-clock budget (max_wall_time) ran out", it)
-        R, info = problem.newton_residual(problem.u, problem.p, Fbar)
+        if evaluated is not None:
+            R, info = evaluated
+            evaluated = None
+        else:
+            R, info = problem.newton_residual(problem.u, problem.p, Fbar)
         problem.Fbar_iterate = Fbar  # problem.Fbar keeps the last converged state until this one converges
         if not np.all(np.isfinite(R)):
             bad = ~np.isfinite(problem.P).all(axis=(1, 2, 3))
@@ -1254,6 +1259,11 @@ def _newton_attempt(problem, F_target, opts, log=None, H_target=None, may_restar
             problem.Hbar = H_try
         if problem.gauge:
             _apply_gauge(problem, Fbar, info_t["Pmech"])
+        else:
+            # the line search's last evaluation is of this state (the problem's arrays too): the next
+            # iteration starts from it instead of evaluating the stress, the return map and the
+            # field again (one evaluation a Newton iteration; the same numbers)
+            evaluated = (Rt, info_t)
         taken = alpha if accepted else 2.0 * alpha  # the loop halves alpha once more after its last try
         stats.setdefault("alphas", []).append(taken)
         if log and (taken < 1.0 or not accepted):
