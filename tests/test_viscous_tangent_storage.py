@@ -27,7 +27,7 @@ def _tangents(disc, dtype, symmetric):
     p = 0.3 * rng.standard_normal(phase.size)
     P = np.zeros_like(F)
     model.stress(F, p, P, np.ones(phase.size))
-    return model.voxel_laws(np.ones(phase.size), p)[7], P
+    return model._A_v, P
 
 
 @pytest.mark.parametrize("disc", ["fe", "fourier"])

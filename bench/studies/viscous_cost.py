@@ -1,20 +1,19 @@
-"""What a viscous realisation of the paper's ensemble spends its time on, and the viscous tangent
-computed only where the operator uses it.
+"""What a viscous realisation of the paper's ensemble spends its time on, and two savings: a Newton
+iteration that starts from the residual its line search evaluated, and the tangent reference medium
+taken from Newton's last evaluation of the accepted state (both from the same commit).
 
-    python -m bench.studies.viscous_cost                       # 32^3, the first 8 of 40 increments
-    python -m bench.studies.viscous_cost --n 32 --increments 8 --seed 7347442707431823221
+    git worktree add --detach /tmp/before <the commit before>      # the "before" row
+    python -m bench.studies.viscous_cost --n 32 --increments 8 --seed 7347442707431823221 --before /tmp/before
     python -m bench.studies.viscous_cost --report-only
 
 The problem: one realisation of the paper's compression ensemble (``fftmre.scenes.random_ensemble
 (full=True, n=n)``: 20 spheres, c = 0.2, gap 0.1 r, partial-volume voxels, Table 1's viscous matrix,
 real contrast, uniaxial compression at 0.1 1/s, lateral faces stress free), its first ``increments``
-increments of the 40 to F33 = 0.8, one thread. Solved twice in one process, the viscous tangent
-computed lazily (``MechanicsModel.lazy_viscous_tangent = True``, the default: at the operator's first
-use after a stress evaluation) and eagerly (with every stress evaluation, as before). Per run: process
-CPU time of the solve, of the viscous return map and of its tangent (the kernels wrapped with
-``time.process_time``), of the fused Q1 operator, the number of stress evaluations and of tangent
-computations; and whether the two runs' histories (P33, Newton and Krylov counts per increment) are
-identical to the bit.
+increments of the 40 to F33 = 0.8, one thread, solved by this checkout and, with ``--before``, by
+another; each run in its own process after a warm-up solve that loads the kernels. Per run: process
+CPU time of the solve, of the viscous return map with its tangent and of the fused Q1 operator (the
+kernels wrapped with ``time.process_time``), the number of stress evaluations, and how far the two
+runs' histories (P33, Newton and Krylov counts per increment) are apart.
 
 Results: bench/results/viscous_cost.json; report: bench/studies/VISCOUS_COST.md.
 """
@@ -83,7 +82,7 @@ def _problem(n, increments, seed):
     return rve, materials, [step], sc.solve_options()
 
 
-def run_one(n, increments, seed, lazy):
+def run_one(n, increments, seed):
     import fftmre
     import fftmre.discretization.fe as fe
     from fftmre.materials import model as model_mod
@@ -91,12 +90,9 @@ def run_one(n, increments, seed, lazy):
 
     rve, materials, steps, options = _problem(n, increments, seed)
     timers = _Timers()
-    timers.wrap(vb, "isochoric_stress", "return map (lazy)")
-    timers.wrap(vb, "isochoric_tangent", "tangent (lazy)")
-    timers.wrap(vb, "isochoric_branch", "return map + tangent (eager)")
+    timers.wrap(vb, "isochoric_branch", "viscous return map + tangent")
     timers.wrap(model_mod.nh, "pack_symmetric", "pack symmetric")
     timers.wrap(fe, "q1_fused_apply", "fused Q1 operator")
-    model_mod.MechanicsModel.lazy_viscous_tangent = lazy
     evaluations = {"n": 0}
     from fftmre.solver import increment as inc_mod
     orig_eval = inc_mod.CellProblem.evaluate
@@ -113,7 +109,7 @@ def run_one(n, increments, seed, lazy):
     finally:
         inc_mod.CellProblem.evaluate = orig_eval
         timers.restore()
-    return {"lazy": lazy, "cpu": cpu, "wall": wall, "kernels_cpu": timers.t, "kernel_calls": timers.calls,
+    return {"cpu": cpu, "wall": wall, "kernels_cpu": timers.t, "kernel_calls": timers.calls,
             "evaluations": evaluations["n"], "fftmre": str(Path(fftmre.__file__).parents[1]),
             "P33": [float(x) for x in np.asarray(res.P)[:, 2, 2]],
             "newton": [int(x) for x in res.newton_iterations], "krylov": [int(x) for x in res.krylov_iterations]}
@@ -135,31 +131,31 @@ def main(argv=None):
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--before", help="a checkout of fftmre to solve the same problem with (e.g. the commit "
                                      "before the change), for a third row")
-    ap.add_argument("--worker", choices=("lazy", "eager"), help=argparse.SUPPRESS)
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print("RESULT " + json.dumps(run_one(args.n, args.increments, args.seed, args.worker == "lazy")))
+        print("RESULT " + json.dumps(run_one(args.n, args.increments, args.seed)))
         return
     if not args.report_only:
         runs = []
         # each run in a fresh process (its kernels loaded from the numba cache before the solve's timer);
         # --before: the same problem solved by another checkout of fftmre, e.g. the commit before this one
-        variants = [("lazy", ROOT, "this"), ("eager", ROOT, "this")]
+        variants = [(ROOT, "this")]
         if args.before:
-            variants.insert(0, ("eager", Path(args.before).resolve(), "before"))
-        for mode, root, label in variants:
+            variants.insert(0, (Path(args.before).resolve(), "before"))
+        for root, label in variants:
             # this file run as a script on the fftmre (and bench) of ``root``
             env = dict(os.environ, PYTHONPATH=str(root), NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", mode, "--n", str(args.n),
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--n", str(args.n),
                    "--increments", str(args.increments), "--seed", str(args.seed)]
             # the warm-up: the first increment of a 1-increment solve compiles or loads every kernel
-            subprocess.run(cmd[:3] + [mode, "--n", "12", "--increments", "1"], env=env, cwd=root, check=True,
+            subprocess.run(cmd[:3] + ["--n", "12", "--increments", "1"], env=env, cwd=root, check=True,
                            capture_output=True)
             out = subprocess.run(cmd, env=env, cwd=root, check=True, capture_output=True, text=True).stdout
             run = json.loads(next(line[7:] for line in out.splitlines() if line.startswith("RESULT ")))
             run["label"], run["commit"] = label, _commit(root)
             runs.append(run)
-            print(f"{label} {mode}: CPU {run['cpu']:.1f} s", flush=True)
+            print(f"{label}: CPU {run['cpu']:.1f} s", flush=True)
         load = os.getloadavg()[0]
         data = {"n": args.n, "increments": args.increments, "seed": args.seed, "runs": runs, "commit": _commit(),
                 "load_average": load, "machine": platform.processor() or platform.machine(),
@@ -171,33 +167,21 @@ def main(argv=None):
 
 def write_report(data):
     runs = data["runs"]
-    labels = ["return map + tangent (eager)", "return map (lazy)", "tangent (lazy)", "pack symmetric",
-              "fused Q1 operator"]
-
-    def visc(r):
-        return sum(r["kernels_cpu"].get(lab, 0.0) for lab in labels[:4])
-
-    def name(r):
-        if r["label"] == "before":
-            return f"before ({r['commit']}): eager, the reference medium re-evaluated each increment"
-        return ("lazy (default)" if r["lazy"] else "eager") + f", this commit ({r['commit']})"
+    labels = ["viscous return map + tangent", "pack symmetric", "fused Q1 operator"]
 
     def row(r):
         k = r["kernels_cpu"]
         cells = [f"{k[lab]:.1f} ({r['kernel_calls'][lab]})" if lab in k else "-" for lab in labels]
-        return (f"| {name(r)} | {r['cpu']:.1f} | {r['wall']:.1f} | {r['evaluations']} | " + " | ".join(cells)
-                + f" | {visc(r):.1f} ({100 * visc(r) / r['cpu']:.0f} %) |")
-
-    def same(a, b):
-        return a["P33"] == b["P33"] and a["newton"] == b["newton"] and a["krylov"] == b["krylov"]
+        v = k.get(labels[0], 0.0) + k.get(labels[1], 0.0)
+        return (f"| {r['label']} ({r['commit']}) | {r['cpu']:.1f} | {r['wall']:.1f} | {r['evaluations']} | "
+                + " | ".join(cells) + f" | {v:.1f} ({100 * v / r['cpu']:.0f} %) |")
 
     n, inc = data["n"], data["increments"]
-    lazy = next(r for r in runs if r["label"] == "this" and r["lazy"])
-    eager = next(r for r in runs if r["label"] == "this" and not r["lazy"])
+    this = next(r for r in runs if r["label"] == "this")
     before = next((r for r in runs if r["label"] == "before"), None)
     cmd = f"python -m bench.studies.viscous_cost --n {n} --increments {inc} --seed {data['seed']}"
     if before is not None:
-        cmd += " --before <checkout of the commit before>"
+        cmd += f" --before <checkout of {before['commit']}>"
     lines = [
         "# The cost of the viscous branch in a paper-ensemble realisation",
         "",
@@ -207,32 +191,37 @@ def write_report(data):
         "from the cache by a warm-up solve first).",
         "",
         f"One realisation of the paper's compression ensemble at {n}^3 (seed {data['seed']}), its first {inc} of 40 "
-        "increments, one thread. CPU seconds of the solve and of its kernels (calls in parentheses; the return "
-        "map and tangent kernels are called per viscous phase bin, the tangent in chunks of 16384 points).",
+        "increments, one thread. CPU seconds of the solve and of its kernels (calls in parentheses: the return "
+        "map per viscous phase bin and evaluation, in chunks of 16384 points).",
         "",
-        "| run | solve CPU (s) | wall (s) | stress evaluations | " + " | ".join(labels)
-        + " | viscous kernels, share |",
+        "| run | solve CPU (s) | wall (s) | stress evaluations | " + " | ".join(labels) + " | viscous share |",
         "|---|---|---|---|" + "---|" * len(labels) + "---|",
     ]
     lines += [row(r) for r in runs]
+    if before is not None:
+        dP = max(abs(a - b) / max(abs(b), 1e-300) for a, b in zip(this["P33"][1:], before["P33"][1:]))
+        lines += [
+            "",
+            f"- {before['evaluations']} -> {this['evaluations']} stress evaluations: a Newton iteration starts from "
+            "the residual of the trial its line search took (it evaluated the same state twice), and the tangent "
+            "reference medium (the default with rigid particles) is built from Newton's last evaluation of the "
+            "accepted state instead of a new one. The solve "
+            f"{before['cpu']:.1f} -> {this['cpu']:.1f} s CPU (**{100 * (1 - this['cpu'] / before['cpu']):.0f} % "
+            f"less**); Newton {sum(before['newton'])} -> {sum(this['newton'])}, Krylov {sum(before['krylov'])} -> "
+            f"{sum(this['krylov'])}; P33 per increment within {dP:.1e} relative (the reference tangent now has the "
+            "increment's own Fv_old, not the accepted one advanced by a further step of the last dt; without a "
+            "viscous branch or rigid particles the histories are the same to the bit).",
+        ]
     lines += [
         "",
-        f"- Lazy and eager tangent on this commit: histories identical to the bit (P33, Newton and Krylov counts "
-        f"per increment): **{'yes' if same(lazy, eager) else 'NO'}**; viscous kernels {visc(eager):.1f} -> "
-        f"{visc(lazy):.1f} s CPU ({100 * (1 - visc(lazy) / visc(eager)):.0f} % less), the solve {eager['cpu']:.1f} "
-        f"-> {lazy['cpu']:.1f} s ({100 * (1 - lazy['cpu'] / eager['cpu']):.0f} % less).",
+        "Measured and not kept: computing the viscous tangent only when the operator first needs it (the return "
+        "map split into its local Newton iteration and its tangent, recomputed from the converged Fv, the same "
+        "numbers to the bit). Before the evaluations above were removed it saved a fifth of the viscous kernels "
+        "(6 % of this solve); after, every evaluation but the accepted state's is linearized and that state's "
+        "tangent builds the reference medium, so it computed the tangent at 352 of 368 chunks and cost 13 % more "
+        "in the viscous kernels than computing both together (the recomputed state and Jacobian): 133.5 s against "
+        "125.8 s CPU on this problem (commit 15721de, bench/results/viscous_cost_lazy.json).",
     ]
-    if before is not None:
-        dP = max(abs(a - b) / max(abs(b), 1e-300) for a, b in zip(lazy["P33"][1:], before["P33"][1:]))
-        lines += [
-            f"- Against the commit before: {before['evaluations']} -> {lazy['evaluations']} stress evaluations "
-            f"(the reference medium's tangent is taken from Newton's last evaluation of the accepted state instead "
-            f"of a new one), the solve {before['cpu']:.1f} -> {lazy['cpu']:.1f} s CPU "
-            f"({100 * (1 - lazy['cpu'] / before['cpu']):.0f} % less); Newton {sum(before['newton'])} -> "
-            f"{sum(lazy['newton'])}, Krylov {sum(before['krylov'])} -> {sum(lazy['krylov'])}; P33 per increment "
-            f"within {dP:.1e} relative (the solves' tolerance; the reference tangent now has the increment's own "
-            "Fv_old, not the accepted one with a further step of the last dt).",
-        ]
     REPORT.write_text("\n".join(lines) + "\n")
     print(f"wrote {REPORT}")
 

@@ -31,11 +31,6 @@ class MechanicsModel:
     stress_scale : float (Pa), divides every modulus
     """
 
-    #: compute the viscous tangent when the operator first needs it, not at every stress call: the
-    #: tangent of a converged state or of a rejected line-search point is never used, and the return
-    #: map's linearization is half its cost (bench/studies/VISCOUS_COST.md); the same result to the bit
-    lazy_viscous_tangent = True
-
     def __init__(self, materials, phase, nq, weights, stress_scale, penalty=1.0, viscous_update="backward_euler"):
         self.materials = list(materials)
         self.nq = int(nq)
@@ -103,10 +98,6 @@ class MechanicsModel:
         self._A_v = np.empty((0, 81), self.viscous_tangent_dtype)
         self._v_sym = False
         self._A_scratch = None
-        # _pending: (F, sym, dt) of the last stress call whose viscous tangent is not computed yet;
-        # "lost" once accept() / set_state() changed Fv_old under it
-        self._pending = None
-        self.tangent_fallbacks = 0
         # matrix-free incompressible neo-Hookean modulus per voxel (0: the law is stored); the fused
         # operators compile that one kernel in, so a matrix-free law must be this one
         self._nh_mu = np.zeros(self.n_voxels)
@@ -130,7 +121,6 @@ class MechanicsModel:
 
     def accept(self):
         """The increment converged: its Fv becomes the start of the next one."""
-        self._lose_pending()
         for b in self.branches:
             b["Fv_old"][...] = b["Fv"]
 
@@ -139,7 +129,6 @@ class MechanicsModel:
         return {f"Fv_{b['pid']}": b["Fv_old"].copy() for b in self.branches}
 
     def set_state(self, state):
-        self._lose_pending()
         for b in self.branches:
             key = f"Fv_{b['pid']}"
             if key in state:
@@ -182,74 +171,34 @@ class MechanicsModel:
         # the symmetric Krylov solvers valid at the price of a linear Newton tail of that relative size;
         # it is stored packed, the full tangent passing through a scratch block of _VISCOUS_CHUNK points.
         sym = self.viscous_method == vb.BACKWARD_EULER and self.symmetric_tangent
-        lazy = self.lazy_viscous_tangent and self.viscous_method == vb.BACKWARD_EULER
-        self._pending = None
-        if self.branches and lazy:
-            for b in self.branches:
-                m = b["mat"]
-                vb.isochoric_stress(F, b["pts"], b["Fv_old"], m.mu_v / self.scale, m.tau_v / self.scale, self.dt,
-                                    b["Fv"], P, b["flags"])
-                self.failed_points += int(np.count_nonzero(b["flags"]))
-            # F is the caller's array: the operator that asks for the tangent follows this call at the
-            # same F (see tangent_apply)
-            self._pending = (F, sym, self.dt)
-        elif self.branches:
-            self._viscous_tangents(F, sym, self.dt, full=True, P=P)
-        if self.inc_vox.size:
-            nh.pressure_stress(F, self.inc_vox, self.nq, self.w, p, self.gamma, P, Jbar)
-        return P
-
-    def _viscous_tangents(self, F, sym, dt, full=False, P=None):
-        """The branches' tangents at F into their flat rows (packed symmetric if ``sym``); ``full``: the
-        whole return map with them (P += P_v, Fv, flags), else the tangent at the Fv and flags of the
-        last stress call."""
-        self._viscous_storage(sym)
+        if self.branches:
+            self._viscous_storage(sym)
         for b in self.branches:
             m = b["mat"]
-            args = (m.mu_v / self.scale, m.tau_v / self.scale, dt)
-            n = b["pts"].size
-            step = _VISCOUS_CHUNK if sym else max(n, 1)
-            for s in range(0, n, step):
-                e = min(n, s + step)
-                if sym:
+            args = (m.mu_v / self.scale, m.tau_v / self.scale, self.dt, self.viscous_method)
+            if not sym:
+                vb.isochoric_branch(F, b["pts"], b["Fv_old"], *args, b["Fv"], P, b["A"].reshape(-1, 3, 3, 3, 3),
+                                    b["flags"])
+            else:
+                n = b["pts"].size
+                for s in range(0, n, _VISCOUS_CHUNK):
+                    e = min(n, s + _VISCOUS_CHUNK)
                     if self._A_scratch is None or self._A_scratch.shape[0] < e - s:
                         self._A_scratch = np.empty((e - s, 3, 3, 3, 3))
                     At = self._A_scratch[:e - s]
-                else:
-                    At = b["A"].reshape(-1, 3, 3, 3, 3)[s:e]
-                if full:
-                    vb.isochoric_branch(F, b["pts"][s:e], b["Fv_old"][s:e], *args, self.viscous_method,
-                                        b["Fv"][s:e], P, At, b["flags"][s:e])
-                else:
-                    self.tangent_fallbacks += vb.isochoric_tangent(F, b["pts"][s:e], b["Fv_old"][s:e], *args,
-                                                                   b["Fv"][s:e], b["flags"][s:e], At)
-                if sym:
+                    vb.isochoric_branch(F, b["pts"][s:e], b["Fv_old"][s:e], *args, b["Fv"][s:e], P, At,
+                                        b["flags"][s:e])
                     nh.pack_symmetric(At, b["A"][s:e])
-            if full:
-                self.failed_points += int(np.count_nonzero(b["flags"]))
-
-    def _lose_pending(self):
-        if self._pending is not None:
-            self._pending = "lost"
-
-    def ensure_tangent(self):
-        """Compute the viscous tangents the last :meth:`stress` call left pending (the operator's first
-        use at a state; a no-op when they are current)."""
-        if self._pending is None:
-            return
-        if isinstance(self._pending, str):
-            raise RuntimeError("the viscous tangent of the last stress evaluation is gone: the accepted state "
-                               "(Fv_old) changed after it; evaluate the stress again before applying the tangent")
-        F, sym, dt = self._pending
-        self._pending = None
-        self._viscous_tangents(F, sym, dt)
+            self.failed_points += int(np.count_nonzero(b["flags"]))
+        if self.inc_vox.size:
+            nh.pressure_stress(F, self.inc_vox, self.nq, self.w, p, self.gamma, P, Jbar)
+        return P
 
     def tangent_apply(self, F, p, Jbar, dF, dp, dP, dc):
         """dP = dP/dF [dF] + dP/dp [dp] and dc = linearized voxel volume change (incompressible voxels).
 
         Must follow a call of :meth:`stress` at the same F and p (stored tangents).
         """
-        self.ensure_tangent()
         for pid, mat, vox, pts in self.phases:
             law = self.laws[pid]
             if law.matrix_free:
@@ -309,7 +258,6 @@ class MechanicsModel:
         in ``viscous_tangent_dtype`` (float32 by default),
         with the first row of each voxel (-1: none). See :meth:`tangent_apply`.
         """
-        self.ensure_tangent()
         if self.multiplier_geometry and self.inc_vox.size:
             p = p + self.gamma * (Jbar - 1.0)
         return (self._nh_mu, self.incompressible_mask, p, self.gamma, Jbar, self._A_el, self._el_off,

@@ -579,62 +579,18 @@ def viscous_point(F, Fvo, mu_v, tau_v, dt, method, Fv, P, T, ws):
     """One point: Fv at t+dt from F (t+dt) and Fv_old, P_v = mu_v F Cv^-1 and dP_v/dF; returns a flag.
 
     F, Fvo, Fv, P: (3, 3); T: (3, 3, 3, 3); ws from viscous_workspace()."""
-    flag, kv = _return_map(F, Fvo, mu_v, tau_v, dt, method, Fv, P, T, ws)
-    if flag != CONVERGED or kv == 0.0:
-        return flag
-    if not _tangent(F, Fvo, kv, mu_v, method, Fv, P, T, ws):
-        _frozen(F, Fvo, mu_v, Fv, P, T, ws[0])
-        return BREAKDOWN
-    return CONVERGED
-
-
-@numba.njit(cache=True)
-def viscous_point_tangent(F, Fvo, mu_v, tau_v, dt, flag, Fv, P, T, ws):
-    """dP_v/dF (and P_v) of the backward-Euler branch at an Fv that :func:`_return_map` returned for
-    the same F, Fv_old, dt with ``flag``: the tangent of :func:`viscous_point`, bit for bit, computed
-    apart so that states whose tangent is never used do not pay for it. Fv is not changed; where the
-    point's flag is not CONVERGED, T is the frozen branch's. Returns False where the tangent's
-    linear system is singular (T is then the frozen branch's too; :func:`viscous_point` would have
-    flagged the point BREAKDOWN)."""
-    s33, m99, v9, piv, v3 = ws
-    Fs = s33[_T2]
-    J = _inv3(F, s33[_FINV])
-    kv = dt * mu_v / (SQRT2 * tau_v * J) if J > 0.0 and math.isfinite(J) else 0.0
-    if flag != CONVERGED or kv == 0.0 or not math.isfinite(kv):
-        _frozen(F, Fvo, mu_v, Fs, P, T, s33)
-        return True
-    # the state and Jacobian _newton left at its solution, recomputed there
-    u = v9[2]
-    for i in range(3):
-        for j in range(3):
-            u[3 * i + j] = Fv[i, j]
-            Fs[i, j] = Fv[i, j]
-    _state(F, u, Fvo, kv, BACKWARD_EULER, Fs, s33, v9[0], v3)
-    _jacobian(Fs, Fvo, kv, BACKWARD_EULER, s33, m99[0])
-    _branch_stress(F, Fs, mu_v, s33, P)
-    if _tangent(F, Fvo, kv, mu_v, BACKWARD_EULER, Fs, P, T, ws):
-        return True
-    _frozen(F, Fvo, mu_v, Fs, P, T, s33)
-    return False
-
-
-@numba.njit(cache=True)
-def _return_map(F, Fvo, mu_v, tau_v, dt, method, Fv, P, T, ws):
-    """Fv at t+dt and P_v at one point; returns (flag, k). k = 0 where the frozen branch answered
-    (its tangent then in T); else T is untouched and the workspace holds the converged state and
-    dR/du for :func:`_tangent`."""
     s33, m99, v9, piv, v3 = ws
     J = _inv3(F, s33[_FINV])
     if not (J > 0.0 and math.isfinite(J)):
         _frozen(F, Fvo, mu_v, Fv, P, T, s33)
-        return BREAKDOWN, 0.0
+        return BREAKDOWN
     kv = dt * mu_v / (SQRT2 * tau_v * J)
     if kv == 0.0:
         _frozen(F, Fvo, mu_v, Fv, P, T, s33)
-        return CONVERGED, 0.0
+        return CONVERGED
     if not math.isfinite(kv):
         _frozen(F, Fvo, mu_v, Fv, P, T, s33)
-        return BREAKDOWN, 0.0
+        return BREAKDOWN
 
     # dev Ce of the frozen branch (Fv = Fv_old)
     u = v9[2]
@@ -694,17 +650,8 @@ def _return_map(F, Fvo, mu_v, tau_v, dt, method, Fv, P, T, ws):
                 break
     if flag != CONVERGED:
         _frozen(F, Fvo, mu_v, Fv, P, T, s33)
-        return flag, 0.0
-    # P_v before the tangent: it leaves Fv^-1, Fv^-T and Fe as _state had them at the solution
-    _branch_stress(F, Fv, mu_v, s33, P)
-    return CONVERGED, kv
+        return flag
 
-
-@numba.njit(cache=True)
-def _tangent(F, Fvo, kv, mu_v, method, Fv, P, T, ws):
-    """T = dP_v/dF at the converged Fv, P = P_v, with the workspace as _return_map left it; False
-    where dR/du is singular (T not written)."""
-    s33, m99, v9, piv, v3 = ws
     # du/dF = -(dR/du)^-1 dR/dF at the converged point, then dFv/dF
     n = 6 if method == EXPONENTIAL else 9
     jac = m99[0][:n, :n]
@@ -712,7 +659,8 @@ def _tangent(F, Fvo, kv, mu_v, method, Fv, P, T, ws):
     dFv = m99[3]
     _jac_f(F, Fv, kv, method, s33, dR)
     if not _lu_factor(jac, piv):
-        return False
+        _frozen(F, Fvo, mu_v, Fv, P, T, s33)
+        return BREAKDOWN
     _lu_solve_cols(jac, piv, dR, v9[1])
     if method == EXPONENTIAL:
         H = s33[_H]
@@ -732,6 +680,7 @@ def _tangent(F, Fvo, kv, mu_v, method, Fv, P, T, ws):
             for c in range(9):
                 dFv[a, c] = -dR[a, c]
 
+    _branch_stress(F, Fv, mu_v, s33, P)
     Fvi = s33[_FVI]
     Fe = s33[_FE]
     Cvi = s33[_CF]
@@ -757,7 +706,7 @@ def _tangent(F, Fvo, kv, mu_v, method, Fv, P, T, ws):
                     if i == k:
                         s += mu_v * Cvi[l, j]
                     T[i, j, k, l] = s
-    return True
+    return CONVERGED
 
 
 # points per parallel work item: enough to amortize one workspace per chunk
@@ -810,107 +759,6 @@ def viscous_step(F, Fv_old, mu_v, tau_v, dt, method="backward_euler"):
 
 # -- isochoric form for incompressible phases ---------------------------------------------------
 
-#: what :func:`_isochoric_point` computes
-_BOTH, _STRESS, _TANGENT = 0, 1, 2
-
-
-@numba.njit(cache=True, inline="always")
-def _isochoric_point(F, Fvo, mu_v, tau_v, dt, method, Fv, P, A, flag, mode, ws, Fh, Ph, Ah, Fi, G, H, ds):
-    """One point of :func:`isochoric_branch` (mode _BOTH), its stress (_STRESS: Fv, P += P_v, flag
-    returned) or its tangent at the Fv and flag of a _STRESS call (_TANGENT: A written; returns 0,
-    or 1 where the tangent's system was singular and the frozen branch's tangent was used)."""
-    J = _inv3(F, Fi)  # Fi = F^-1, so F^-T_kl = Fi[l, k]
-    if not (J > 0.0 and math.isfinite(J)):
-        if mode != _TANGENT:
-            for i in range(3):
-                for j in range(3):
-                    Fv[i, j] = Fvo[i, j]
-        if mode != _STRESS:
-            for i in range(3):
-                for j in range(3):
-                    for k in range(3):
-                        for l in range(3):
-                            A[i, j, k, l] = 0.0
-        return BREAKDOWN if mode != _TANGENT else 0
-    a = J ** (-1.0 / 3.0)
-    for i in range(3):
-        for j in range(3):
-            Fh[i, j] = a * F[i, j]
-    if mode == _BOTH:
-        out = viscous_point(Fh, Fvo, mu_v, tau_v, dt, method, Fv, Ph, Ah, ws)
-    elif mode == _STRESS:
-        out = _return_map(Fh, Fvo, mu_v, tau_v, dt, method, Fv, Ph, Ah, ws)[0]
-    else:
-        out = 0 if viscous_point_tangent(Fh, Fvo, mu_v, tau_v, dt, flag, Fv, Ph, Ah, ws) else 1
-    s = 0.0
-    for i in range(3):
-        for j in range(3):
-            s += Ph[i, j] * Fh[i, j]
-    if mode != _TANGENT:
-        for i in range(3):
-            for j in range(3):
-                P[i, j] += a * Ph[i, j] - s / 3.0 * Fi[j, i]
-    if mode == _STRESS:
-        return out
-    # G = Ah : F, H_kl = F : Ah[:, :, k, l]; GF = G : F
-    GF = 0.0
-    for i in range(3):
-        for j in range(3):
-            g = 0.0
-            h = 0.0
-            for k in range(3):
-                for l in range(3):
-                    g += Ah[i, j, k, l] * F[k, l]
-                    h += F[k, l] * Ah[k, l, i, j]
-            G[i, j] = g
-            H[i, j] = h
-    for i in range(3):
-        for j in range(3):
-            GF += G[i, j] * F[i, j]
-    PF = s / a  # Ph : F
-    for k in range(3):
-        for l in range(3):
-            ds[k, l] = a * a * (H[k, l] - Fi[l, k] * GF / 3.0) + a * (Ph[k, l] - Fi[l, k] * PF / 3.0)
-    for i in range(3):
-        for j in range(3):
-            for k in range(3):
-                for l in range(3):
-                    A[i, j, k, l] = (-a * Fi[l, k] * Ph[i, j] / 3.0
-                                     + a * a * (Ah[i, j, k, l] - Fi[l, k] * G[i, j] / 3.0)
-                                     - ds[k, l] * Fi[j, i] / 3.0
-                                     + s / 3.0 * Fi[l, i] * Fi[j, k])
-    return out
-
-
-@numba.njit(cache=True, inline="always")
-def _isochoric_points(F, idx, Fv_old, mu_v, tau_v, dt, method, Fv_new, P, A, flags, mode):
-    """_isochoric_point over the points idx, in parallel chunks; returns the sum of its results
-    (mode _TANGENT: the points whose tangent fell back to the frozen branch's)."""
-    n = idx.size
-    nchunk = (n + _CHUNK - 1) // _CHUNK
-    total = 0
-    for c in numba.prange(nchunk):
-        ws = _workspace()
-        Fh = np.empty((3, 3))
-        Ph = np.empty((3, 3))
-        Ah = np.empty((3, 3, 3, 3))
-        Fi = np.empty((3, 3))
-        G = np.empty((3, 3))
-        H = np.empty((3, 3))
-        ds = np.empty((3, 3))
-        for r in range(c * n // nchunk, (c + 1) * n // nchunk):
-            m = idx[r]
-            # the pass that leaves P (A) alone is given a one-row stand-in
-            out = _isochoric_point(F[m], Fv_old[r], mu_v, tau_v, dt, method, Fv_new[r],
-                                   P[m if mode != _TANGENT else 0], A[r if mode != _STRESS else 0], flags[r],
-                                   mode, ws, Fh, Ph, Ah, Fi, G, H, ds)
-            if mode == _TANGENT:
-                total += out
-            else:
-                flags[r] = out
-    return total
-
-
 @numba.njit(cache=True, parallel=True)
 def isochoric_branch(F, idx, Fv_old, mu_v, tau_v, dt, method, Fv_new, P, A, flags):
     """Branch of an incompressible phase, evaluated on the isochoric part of F: P[idx] += P_v, A = dP_v/dF.
@@ -925,22 +773,63 @@ def isochoric_branch(F, idx, Fv_old, mu_v, tau_v, dt, method, Fv_new, P, A, flag
     F, P: (M, 3, 3) all points; idx: (n,) points of the phase; Fv_old, Fv_new (n, 3, 3);
     A (n, 3, 3, 3, 3); flags (n,) as :func:`viscous_update`.
     """
-    _isochoric_points(F, idx, Fv_old, mu_v, tau_v, dt, method, Fv_new, P, A, flags, _BOTH)
-
-
-@numba.njit(cache=True, parallel=True)
-def isochoric_stress(F, idx, Fv_old, mu_v, tau_v, dt, Fv_new, P, flags):
-    """:func:`isochoric_branch` without its tangent (backward Euler): Fv_new, P[idx] += P_v, flags.
-    The tangent follows from :func:`isochoric_tangent` at the same arguments, when it is needed."""
-    A = np.empty((1, 3, 3, 3, 3))
-    _isochoric_points(F, idx, Fv_old, mu_v, tau_v, dt, BACKWARD_EULER, Fv_new, P, A, flags, _STRESS)
-
-
-@numba.njit(cache=True, parallel=True)
-def isochoric_tangent(F, idx, Fv_old, mu_v, tau_v, dt, Fv_new, flags, A):
-    """A = dP_v/dF of :func:`isochoric_branch` (backward Euler), bit for bit, at the Fv_new and flags
-    an :func:`isochoric_stress` call left for the same F, Fv_old, dt. Returns the points whose tangent
-    system was singular (the frozen branch's tangent stands in there; isochoric_branch would have
-    flagged them and frozen their stress too)."""
-    P = np.empty((1, 3, 3))
-    return _isochoric_points(F, idx, Fv_old, mu_v, tau_v, dt, BACKWARD_EULER, Fv_new, P, A, flags, _TANGENT)
+    n = idx.size
+    nchunk = (n + _CHUNK - 1) // _CHUNK
+    for c in numba.prange(nchunk):
+        ws = _workspace()
+        Fh = np.empty((3, 3))
+        Ph = np.empty((3, 3))
+        Ah = np.empty((3, 3, 3, 3))
+        Fi = np.empty((3, 3))
+        G = np.empty((3, 3))
+        H = np.empty((3, 3))
+        ds = np.empty((3, 3))
+        for r in range(c * n // nchunk, (c + 1) * n // nchunk):
+            m = idx[r]
+            J = _inv3(F[m], Fi)  # Fi = F^-1, so F^-T_kl = Fi[l, k]
+            if not (J > 0.0 and math.isfinite(J)):
+                flags[r] = BREAKDOWN
+                for i in range(3):
+                    for j in range(3):
+                        Fv_new[r, i, j] = Fv_old[r, i, j]
+                        for k in range(3):
+                            for l in range(3):
+                                A[r, i, j, k, l] = 0.0
+                continue
+            a = J ** (-1.0 / 3.0)
+            for i in range(3):
+                for j in range(3):
+                    Fh[i, j] = a * F[m, i, j]
+            flags[r] = viscous_point(Fh, Fv_old[r], mu_v, tau_v, dt, method, Fv_new[r], Ph, Ah, ws)
+            s = 0.0
+            for i in range(3):
+                for j in range(3):
+                    s += Ph[i, j] * Fh[i, j]
+            # G = Ah : F, H_kl = F : Ah[:, :, k, l]; GF = G : F
+            GF = 0.0
+            for i in range(3):
+                for j in range(3):
+                    g = 0.0
+                    h = 0.0
+                    for k in range(3):
+                        for l in range(3):
+                            g += Ah[i, j, k, l] * F[m, k, l]
+                            h += F[m, k, l] * Ah[k, l, i, j]
+                    G[i, j] = g
+                    H[i, j] = h
+            for i in range(3):
+                for j in range(3):
+                    GF += G[i, j] * F[m, i, j]
+            PF = s / a  # Ph : F
+            for k in range(3):
+                for l in range(3):
+                    ds[k, l] = a * a * (H[k, l] - Fi[l, k] * GF / 3.0) + a * (Ph[k, l] - Fi[l, k] * PF / 3.0)
+            for i in range(3):
+                for j in range(3):
+                    P[m, i, j] += a * Ph[i, j] - s / 3.0 * Fi[j, i]
+                    for k in range(3):
+                        for l in range(3):
+                            A[r, i, j, k, l] = (-a * Fi[l, k] * Ph[i, j] / 3.0
+                                                + a * a * (Ah[i, j, k, l] - Fi[l, k] * G[i, j] / 3.0)
+                                                - ds[k, l] * Fi[j, i] / 3.0
+                                                + s / 3.0 * Fi[l, i] * Fi[j, k])
