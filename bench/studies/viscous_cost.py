@@ -130,7 +130,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=SEED)
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--before", help="a checkout of fftmre to solve the same problem with (e.g. the commit "
-                                     "before the change), for a third row")
+                                     "before the change), for a second row")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
