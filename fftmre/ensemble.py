@@ -311,8 +311,12 @@ def _joined(before, after):
     out = {}
     for name, rows in after.items():
         old = before.get(name)
-        both = old is not None and len(old) and len(rows)
-        out[name] = np.ascontiguousarray(np.concatenate([old, rows[1:]])) if both else rows
+        if old is None or not len(old):
+            out[name] = rows
+        elif not len(rows):  # a continuation that recorded nothing keeps what the checkpoint holds
+            out[name] = old
+        else:
+            out[name] = np.ascontiguousarray(np.concatenate([old, rows[1:]]))
     return out
 
 

@@ -649,3 +649,14 @@ def _proc_state(pid):
             return next((line for line in f if line.startswith("State:")), "").lower()
     except OSError:
         return "gone"
+
+
+def test_joined_histories_keep_the_checkpoint_where_the_continuation_recorded_nothing():
+    from fftmre.ensemble import _joined
+
+    before = {"P": np.arange(3.0), "t": np.arange(3.0)}
+    out = _joined(before, {"P": np.array([2.0, 3.0]), "t": np.array([]), "new": np.array([7.0])})
+    assert np.array_equal(out["P"], [0.0, 1.0, 2.0, 3.0])  # row k once
+    assert np.array_equal(out["t"], before["t"])
+    assert np.array_equal(out["new"], [7.0])
+    assert _joined({}, {"P": np.array([1.0])})["P"][0] == 1.0
