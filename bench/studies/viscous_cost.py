@@ -4,6 +4,7 @@ taken from Newton's last evaluation of the accepted state (both from the same co
 
     git worktree add --detach /tmp/before <the commit before>      # the "before" row
     python -m bench.studies.viscous_cost --n 32 --increments 8 --seed 7347442707431823221 --before /tmp/before
+    python -m bench.studies.viscous_cost --round packed_rows --before /tmp/before   # a later change, its own json
     python -m bench.studies.viscous_cost --report-only
 
 The problem: one realisation of the paper's compression ensemble (``fftmre.scenes.random_ensemble
@@ -15,7 +16,12 @@ CPU time of the solve, of the viscous return map with its tangent and of the fus
 kernels wrapped with ``time.process_time``), the number of stress evaluations, and how far the two
 runs' histories (P33, Newton and Krylov counts per increment) are apart.
 
-Results: bench/results/viscous_cost.json; report: bench/studies/VISCOUS_COST.md.
+Each change measured this way is a round (``ROUNDS``): its pair of runs in its own json, its own table.
+Every worker also times the stored-row kernel of the fused operator alone (``tile_flat_add`` on random
+rows: 210000 points, the viscous Gauss points of a 32^3 realisation, packed symmetric and full; best of 7).
+
+Results: bench/results/viscous_cost.json (round ``evaluations``), bench/results/viscous_cost_<round>.json;
+report: bench/studies/VISCOUS_COST.md.
 """
 from __future__ import annotations
 
@@ -32,6 +38,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "bench" / "results" / "viscous_cost.json"
+#: the changes measured, in order: round -> what the "before" and "this" rows differ by
+ROUNDS = {
+    "evaluations": "a Newton iteration starts from the residual its line search evaluated; the tangent reference "
+                   "medium is built from Newton's last evaluation of the accepted state (15721de, dc47a56)",
+    "packed_rows": "the fused operator's packed symmetric viscous rows applied by a written-out kernel "
+                   "(materials/neohooke.py `_tile_packed_add`: each entry read once, nine independent sums)",
+}
 REPORT = ROOT / "bench" / "studies" / "VISCOUS_COST.md"
 SEED = 7347442707431823221  # the fastest of the 16 paper-ensemble draws at 32^3
 
@@ -82,6 +95,34 @@ def _problem(n, increments, seed):
     return rve, materials, [step], sc.solve_options()
 
 
+def time_row_kernel(points=210000, repeats=7):
+    """Best-of-``repeats`` CPU ms of ``tile_flat_add`` over ``points`` random float32 rows, packed and full."""
+    import numba
+    from fftmre.materials import neohooke as nh
+
+    T = nh.TILE
+    block = nh.TILE_ROWS * T
+
+    @numba.njit
+    def drive(A, ws, sym):
+        for p in range(A.shape[0]):
+            nh.tile_flat_add(A, p, ws, ((p // T) % 8) * block, p % T, sym)
+
+    out = {}
+    rng = np.random.default_rng(0)
+    for sym, width in ((True, 45), (False, 81)):
+        A = rng.standard_normal((points, width)).astype(np.float32)
+        ws = rng.standard_normal(8 * block)
+        drive(A[:10], ws, sym)
+        best = np.inf
+        for _ in range(repeats):
+            t0 = time.process_time()
+            drive(A, ws, sym)
+            best = min(best, time.process_time() - t0)
+        out["packed" if sym else "full"] = 1e3 * best
+    return out
+
+
 def run_one(n, increments, seed):
     import fftmre
     import fftmre.discretization.fe as fe
@@ -110,6 +151,7 @@ def run_one(n, increments, seed):
         inc_mod.CellProblem.evaluate = orig_eval
         timers.restore()
     return {"cpu": cpu, "wall": wall, "kernels_cpu": timers.t, "kernel_calls": timers.calls,
+            "row_kernel_ms": time_row_kernel(),
             "evaluations": evaluations["n"], "fftmre": str(Path(fftmre.__file__).parents[1]),
             "P33": [float(x) for x in np.asarray(res.P)[:, 2, 2]],
             "newton": [int(x) for x in res.newton_iterations], "krylov": [int(x) for x in res.krylov_iterations]}
@@ -129,6 +171,8 @@ def main(argv=None):
     ap.add_argument("--increments", type=int, default=8)
     ap.add_argument("--seed", type=int, default=SEED)
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--round", default="evaluations", choices=list(ROUNDS),
+                    help="which change the pair of runs measures (its own json and table)")
     ap.add_argument("--before", help="a checkout of fftmre to solve the same problem with (e.g. the commit "
                                      "before the change), for a second row")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -160,68 +204,103 @@ def main(argv=None):
         data = {"n": args.n, "increments": args.increments, "seed": args.seed, "runs": runs, "commit": _commit(),
                 "load_average": load, "machine": platform.processor() or platform.machine(),
                 "date": time.strftime("%Y-%m-%d %H:%M:%S")}
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text(json.dumps(data, indent=1))
-    write_report(json.loads(RESULTS.read_text()))
+        data["round"] = args.round
+        out = _results(args.round)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(data, indent=1))
+    write_report({r: json.loads(_results(r).read_text()) for r in ROUNDS if _results(r).exists()})
 
 
-def write_report(data):
-    runs = data["runs"]
+def _results(round_):
+    return RESULTS if round_ == "evaluations" else RESULTS.with_name(f"viscous_cost_{round_}.json")
+
+
+def write_report(rounds):
+    """VISCOUS_COST.md from {round: its json data}, one section per round in ROUNDS order."""
     labels = ["viscous return map + tangent", "pack symmetric", "fused Q1 operator"]
 
     def row(r):
         k = r["kernels_cpu"]
         cells = [f"{k[lab]:.1f} ({r['kernel_calls'][lab]})" if lab in k else "-" for lab in labels]
         v = k.get(labels[0], 0.0) + k.get(labels[1], 0.0)
+        rk = r.get("row_kernel_ms")
+        rk = f"{rk['packed']:.1f} / {rk['full']:.1f}" if rk else "-"
         return (f"| {r['label']} ({r['commit']}) | {r['cpu']:.1f} | {r['wall']:.1f} | {r['evaluations']} | "
-                + " | ".join(cells) + f" | {v:.1f} ({100 * v / r['cpu']:.0f} %) |")
+                + " | ".join(cells) + f" | {v:.1f} ({100 * v / r['cpu']:.0f} %) | {rk} |")
 
-    n, inc = data["n"], data["increments"]
-    this = next(r for r in runs if r["label"] == "this")
-    before = next((r for r in runs if r["label"] == "before"), None)
-    cmd = f"python -m bench.studies.viscous_cost --n {n} --increments {inc} --seed {data['seed']}"
-    if before is not None:
-        cmd += f" --before <checkout of {before['commit']}>"
     lines = [
         "# The cost of the viscous branch in a paper-ensemble realisation",
         "",
-        f"Generated by `{cmd}` (bench/studies/viscous_cost.py; the module docstring gives the problem) from "
-        f"bench/results/viscous_cost.json; {data['date']}, load average {data['load_average']:.1f} (a shared "
-        "2-core machine: CPU seconds are the figures to compare; each run in its own process, kernels loaded "
-        "from the cache by a warm-up solve first).",
-        "",
-        f"One realisation of the paper's compression ensemble at {n}^3 (seed {data['seed']}), its first {inc} of 40 "
-        "increments, one thread. CPU seconds of the solve and of its kernels (calls in parentheses: the return "
-        "map per viscous phase bin and evaluation, in chunks of 16384 points).",
-        "",
-        "| run | solve CPU (s) | wall (s) | stress evaluations | " + " | ".join(labels) + " | viscous share |",
-        "|---|---|---|---|" + "---|" * len(labels) + "---|",
+        "Generated by bench/studies/viscous_cost.py (the module docstring gives the problem and the commands), one "
+        "section per change measured. A shared 2-core machine: CPU seconds are the figures to compare; each run in "
+        "its own process, kernels loaded from the cache by a warm-up solve first. The problem: one realisation of "
+        "the paper's compression ensemble, its first increments of the 40 to F33 = 0.8, one thread. CPU seconds of "
+        "the solve and of its kernels (calls in parentheses: the return map per viscous phase bin and evaluation, "
+        "in chunks of 16384 points); `row kernel`: `tile_flat_add` alone on 210000 random rows, packed symmetric / "
+        "full (CPU ms, best of 7).",
     ]
-    lines += [row(r) for r in runs]
-    if before is not None:
-        dP = max(abs(a - b) / max(abs(b), 1e-300) for a, b in zip(this["P33"][1:], before["P33"][1:]))
+    for name, data in rounds.items():
+        runs = data["runs"]
+        n, inc = data["n"], data["increments"]
+        this = next(r for r in runs if r["label"] == "this")
+        before = next((r for r in runs if r["label"] == "before"), None)
+        cmd = f"python -m bench.studies.viscous_cost --n {n} --increments {inc} --seed {data['seed']}"
+        if name != "evaluations":
+            cmd += f" --round {name}"
+        if before is not None:
+            cmd += f" --before <checkout of {before['commit']}>"
         lines += [
             "",
-            f"- {before['evaluations']} -> {this['evaluations']} stress evaluations: a Newton iteration starts from "
-            "the residual of the trial its line search took (it evaluated the same state twice), and the tangent "
-            "reference medium (the default with rigid particles) is built from Newton's last evaluation of the "
-            "accepted state instead of a new one. The solve "
-            f"{before['cpu']:.1f} -> {this['cpu']:.1f} s CPU (**{100 * (1 - this['cpu'] / before['cpu']):.0f} % "
-            f"less**); Newton {sum(before['newton'])} -> {sum(this['newton'])}, Krylov {sum(before['krylov'])} -> "
-            f"{sum(this['krylov'])}; P33 per increment within {dP:.1e} relative (the reference tangent now has the "
-            "increment's own Fv_old, not the accepted one advanced by a further step of the last dt; without a "
-            "viscous branch or rigid particles the histories are the same to the bit).",
+            f"## {ROUNDS[name]}",
+            "",
+            f"`{cmd}` -> bench/results/{_results(name).name}; {data['date']}, load average "
+            f"{data['load_average']:.1f}; {n}^3, seed {data['seed']}, the first {inc} increments.",
+            "",
+            "| run | solve CPU (s) | wall (s) | stress evaluations | " + " | ".join(labels)
+            + " | viscous share | row kernel (ms) |",
+            "|---|---|---|---|" + "---|" * len(labels) + "---|---|",
         ]
-    lines += [
-        "",
-        "Measured and not kept: computing the viscous tangent only when the operator first needs it (the return "
-        "map split into its local Newton iteration and its tangent, recomputed from the converged Fv, the same "
-        "numbers to the bit). Before the evaluations above were removed it saved a fifth of the viscous kernels "
-        "(6 % of this solve); after, every evaluation but the accepted state's is linearized and that state's "
-        "tangent builds the reference medium, so it computed the tangent at 352 of 368 chunks and cost 13 % more "
-        "in the viscous kernels than computing both together (the recomputed state and Jacobian): 133.5 s against "
-        "125.8 s CPU on this problem (commit 15721de, bench/results/viscous_cost_lazy.json).",
-    ]
+        lines += [row(r) for r in runs]
+        if before is None:
+            continue
+        dP = max(abs(a - b) / max(abs(b), 1e-300) for a, b in zip(this["P33"][1:], before["P33"][1:]))
+        same = this["P33"] == before["P33"] and this["newton"] == before["newton"] \
+            and this["krylov"] == before["krylov"]
+        counts = (f"Newton {sum(before['newton'])} -> {sum(this['newton'])}, Krylov {sum(before['krylov'])} -> "
+                  f"{sum(this['krylov'])}")
+        cpu = (f"the solve {before['cpu']:.1f} -> {this['cpu']:.1f} s CPU "
+               f"(**{100 * (1 - this['cpu'] / before['cpu']):.0f} % less**)")
+        if name == "evaluations":
+            lines += [
+                "",
+                f"- {before['evaluations']} -> {this['evaluations']} stress evaluations: a Newton iteration starts "
+                "from the residual of the trial its line search took (it evaluated the same state twice), and the "
+                "tangent reference medium (the default with rigid particles) is built from Newton's last evaluation "
+                f"of the accepted state instead of a new one; {cpu}; {counts}; P33 per increment within {dP:.1e} "
+                "relative (the reference tangent now has the increment's own Fv_old, not the accepted one advanced "
+                "by a further step of the last dt; without a viscous branch or rigid particles the histories are "
+                "the same to the bit).",
+                "",
+                "Measured and not kept: computing the viscous tangent only when the operator first needs it (the "
+                "return map split into its local Newton iteration and its tangent, recomputed from the converged "
+                "Fv, the same numbers to the bit). Before the evaluations above were removed it saved a fifth of "
+                "the viscous kernels (6 % of this solve); after, every evaluation but the accepted state's is "
+                "linearized and that state's tangent builds the reference medium, so it computed the tangent at "
+                "352 of 368 chunks and cost 13 % more in the viscous kernels than computing both together (the "
+                "recomputed state and Jacobian): 133.5 s against 125.8 s CPU on this problem (commit 15721de, "
+                "bench/results/viscous_cost_lazy.json).",
+            ]
+        else:
+            fo = (before["kernels_cpu"].get(labels[2], 0.0), this["kernels_cpu"].get(labels[2], 0.0))
+            rk = (before.get("row_kernel_ms"), this.get("row_kernel_ms"))
+            kern = (f"the packed row kernel {rk[0]['packed']:.1f} -> {rk[1]['packed']:.1f} ms, the full one "
+                    f"{rk[0]['full']:.1f} -> {rk[1]['full']:.1f} ms; " if rk[0] and rk[1] else "")
+            lines += [
+                "",
+                f"- {kern}the fused operator {fo[0]:.1f} -> {fo[1]:.1f} s CPU over the solve; {cpu}; {counts}; "
+                + ("P33, Newton and Krylov counts of every increment **the same to the bit** (the same products "
+                   "summed in the same order)." if same else f"P33 per increment within {dP:.1e} relative."),
+            ]
     REPORT.write_text("\n".join(lines) + "\n")
     print(f"wrote {REPORT}")
 

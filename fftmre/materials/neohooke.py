@@ -278,11 +278,72 @@ def flat_tangent_apply(A, idx, dF, dP, accumulate, sym):
                     dP[m, i, j] = s
 
 
+@numba.njit(cache=True, inline="always")
+def _tile_packed_add(A, r, ws, q0, k):
+    """dP rows of tile point k += S : dF, S the symmetric 9 x 9 whose upper triangle is the packed row A[r]."""
+    # written out: the loop over (a, b) with a packed-index lookup ran 1.7x slower (bench/studies/VISCOUS_COST.md);
+    # here each entry is read once and the nine sums are independent (the same sums, in the same order)
+    a00, a01, a02, a03, a04 = A[r, 0], A[r, 1], A[r, 2], A[r, 3], A[r, 4]
+    a05, a06, a07, a08 = A[r, 5], A[r, 6], A[r, 7], A[r, 8]
+    a11, a12, a13, a14 = A[r, 9], A[r, 10], A[r, 11], A[r, 12]
+    a15, a16, a17, a18 = A[r, 13], A[r, 14], A[r, 15], A[r, 16]
+    a22, a23, a24, a25, a26, a27, a28 = A[r, 17], A[r, 18], A[r, 19], A[r, 20], A[r, 21], A[r, 22], A[r, 23]
+    a33, a34, a35, a36, a37, a38 = A[r, 24], A[r, 25], A[r, 26], A[r, 27], A[r, 28], A[r, 29]
+    a44, a45, a46, a47, a48 = A[r, 30], A[r, 31], A[r, 32], A[r, 33], A[r, 34]
+    a55, a56, a57, a58 = A[r, 35], A[r, 36], A[r, 37], A[r, 38]
+    a66, a67, a68 = A[r, 39], A[r, 40], A[r, 41]
+    a77, a78 = A[r, 42], A[r, 43]
+    a88 = A[r, 44]
+    i = q0 + 9 * TILE + k
+    d0, d1, d2 = ws[i], ws[i + TILE], ws[i + 2 * TILE]
+    d3, d4, d5 = ws[i + 3 * TILE], ws[i + 4 * TILE], ws[i + 5 * TILE]
+    d6, d7, d8 = ws[i + 6 * TILE], ws[i + 7 * TILE], ws[i + 8 * TILE]
+    o = q0 + 18 * TILE + k
+    ws[o] += a00 * d0 + a01 * d1 + a02 * d2 + a03 * d3 + a04 * d4 + a05 * d5 + a06 * d6 + a07 * d7 + a08 * d8
+    ws[o + 1 * TILE] += a01 * d0 + a11 * d1 + a12 * d2 + a13 * d3 + a14 * d4 + a15 * d5 + a16 * d6 + a17 * d7 + a18 * d8
+    ws[o + 2 * TILE] += a02 * d0 + a12 * d1 + a22 * d2 + a23 * d3 + a24 * d4 + a25 * d5 + a26 * d6 + a27 * d7 + a28 * d8
+    ws[o + 3 * TILE] += a03 * d0 + a13 * d1 + a23 * d2 + a33 * d3 + a34 * d4 + a35 * d5 + a36 * d6 + a37 * d7 + a38 * d8
+    ws[o + 4 * TILE] += a04 * d0 + a14 * d1 + a24 * d2 + a34 * d3 + a44 * d4 + a45 * d5 + a46 * d6 + a47 * d7 + a48 * d8
+    ws[o + 5 * TILE] += a05 * d0 + a15 * d1 + a25 * d2 + a35 * d3 + a45 * d4 + a55 * d5 + a56 * d6 + a57 * d7 + a58 * d8
+    ws[o + 6 * TILE] += a06 * d0 + a16 * d1 + a26 * d2 + a36 * d3 + a46 * d4 + a56 * d5 + a66 * d6 + a67 * d7 + a68 * d8
+    ws[o + 7 * TILE] += a07 * d0 + a17 * d1 + a27 * d2 + a37 * d3 + a47 * d4 + a57 * d5 + a67 * d6 + a77 * d7 + a78 * d8
+    ws[o + 8 * TILE] += a08 * d0 + a18 * d1 + a28 * d2 + a38 * d3 + a48 * d4 + a58 * d5 + a68 * d6 + a78 * d7 + a88 * d8
+
+
+@numba.njit(cache=True, inline="always")
+def _tile_full_add(A, r, ws, q0, k):
+    """dP rows of tile point k += A[r] : dF for a full row (A[r, 9 a + b] = dP_a / dF_b)."""
+    # written out like the packed one: with the loop here instead, tile_flat_add compiled both paths
+    # slower (packed 20 ms against 14 on 210000 rows; the same sums in the same order either way)
+    i = q0 + 9 * TILE + k
+    d0, d1, d2 = ws[i], ws[i + TILE], ws[i + 2 * TILE]
+    d3, d4, d5 = ws[i + 3 * TILE], ws[i + 4 * TILE], ws[i + 5 * TILE]
+    d6, d7, d8 = ws[i + 6 * TILE], ws[i + 7 * TILE], ws[i + 8 * TILE]
+    o = q0 + 18 * TILE + k
+    ws[o] += (A[r, 0] * d0 + A[r, 1] * d1 + A[r, 2] * d2 + A[r, 3] * d3 + A[r, 4] * d4
+              + A[r, 5] * d5 + A[r, 6] * d6 + A[r, 7] * d7 + A[r, 8] * d8)
+    ws[o + 1 * TILE] += (A[r, 9] * d0 + A[r, 10] * d1 + A[r, 11] * d2 + A[r, 12] * d3 + A[r, 13] * d4
+                         + A[r, 14] * d5 + A[r, 15] * d6 + A[r, 16] * d7 + A[r, 17] * d8)
+    ws[o + 2 * TILE] += (A[r, 18] * d0 + A[r, 19] * d1 + A[r, 20] * d2 + A[r, 21] * d3 + A[r, 22] * d4
+                         + A[r, 23] * d5 + A[r, 24] * d6 + A[r, 25] * d7 + A[r, 26] * d8)
+    ws[o + 3 * TILE] += (A[r, 27] * d0 + A[r, 28] * d1 + A[r, 29] * d2 + A[r, 30] * d3 + A[r, 31] * d4
+                         + A[r, 32] * d5 + A[r, 33] * d6 + A[r, 34] * d7 + A[r, 35] * d8)
+    ws[o + 4 * TILE] += (A[r, 36] * d0 + A[r, 37] * d1 + A[r, 38] * d2 + A[r, 39] * d3 + A[r, 40] * d4
+                         + A[r, 41] * d5 + A[r, 42] * d6 + A[r, 43] * d7 + A[r, 44] * d8)
+    ws[o + 5 * TILE] += (A[r, 45] * d0 + A[r, 46] * d1 + A[r, 47] * d2 + A[r, 48] * d3 + A[r, 49] * d4
+                         + A[r, 50] * d5 + A[r, 51] * d6 + A[r, 52] * d7 + A[r, 53] * d8)
+    ws[o + 6 * TILE] += (A[r, 54] * d0 + A[r, 55] * d1 + A[r, 56] * d2 + A[r, 57] * d3 + A[r, 58] * d4
+                         + A[r, 59] * d5 + A[r, 60] * d6 + A[r, 61] * d7 + A[r, 62] * d8)
+    ws[o + 7 * TILE] += (A[r, 63] * d0 + A[r, 64] * d1 + A[r, 65] * d2 + A[r, 66] * d3 + A[r, 67] * d4
+                         + A[r, 68] * d5 + A[r, 69] * d6 + A[r, 70] * d7 + A[r, 71] * d8)
+    ws[o + 8 * TILE] += (A[r, 72] * d0 + A[r, 73] * d1 + A[r, 74] * d2 + A[r, 75] * d3 + A[r, 76] * d4
+                         + A[r, 77] * d5 + A[r, 78] * d6 + A[r, 79] * d7 + A[r, 80] * d8)
+
+
 @numba.njit(cache=True)
 def tile_flat_add(A, r, ws, q0, k, sym):
     """dP rows of point k of the tile block at q0 += A[r] : dF for a flat stored row (see flat_tangent_apply)."""
-    for a in range(9):
-        s = 0.0
-        for b in range(9):
-            s += _flat_entry(A, r, a, b, sym) * ws[q0 + (9 + b) * TILE + k]
-        ws[q0 + (18 + a) * TILE + k] += s
+    if sym:
+        _tile_packed_add(A, r, ws, q0, k)
+    else:
+        _tile_full_add(A, r, ws, q0, k)
