@@ -254,11 +254,12 @@ class MechanicsModel:
         Returns (mu, inc, p, gamma, Jbar, A_el, el_off, A_v, v_off, v_sym): matrix-free neo-Hookean
         modulus (0 where the tangent is stored), incompressible flag, the pressure the tangent sees (p,
         or p + gamma (Jbar - 1) with ``multiplier_geometry``), gamma, Jbar, the stored elastic tangents
-        (n, 3, 3, 3, 3) and the viscous ones as flat rows (n, 45) packed symmetric if v_sym, else (n, 81),
+        as flat rows (n, 81) (a view of the (n, 3, 3, 3, 3) store) and the viscous ones as flat rows
+        (n, 45) packed symmetric if v_sym, else (n, 81),
         in ``viscous_tangent_dtype`` (float32 by default),
         with the first row of each voxel (-1: none). See :meth:`tangent_apply`.
         """
         if self.multiplier_geometry and self.inc_vox.size:
             p = p + self.gamma * (Jbar - 1.0)
-        return (self._nh_mu, self.incompressible_mask, p, self.gamma, Jbar, self._A_el, self._el_off,
+        return (self._nh_mu, self.incompressible_mask, p, self.gamma, Jbar, self._A_el.reshape(-1, 81), self._el_off,
                 self._A_v, self._v_off, self._v_sym)

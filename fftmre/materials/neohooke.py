@@ -142,14 +142,9 @@ def tile_neohooke_pressure_tangent(ws, q0, L):
 
 @numba.njit(cache=True)
 def tile_stored_add(A, r, ws, q0, k):
-    """dP rows of point k of the tile block at q0 += A[r] : dF (laws without a matrix-free kernel)."""
-    for i in range(3):
-        for j in range(3):
-            s = 0.0
-            for a in range(3):
-                for b in range(3):
-                    s += A[r, i, j, a, b] * ws[q0 + (9 + 3 * a + b) * TILE + k]
-            ws[q0 + (18 + 3 * i + j) * TILE + k] += s
+    """dP rows of point k of the tile block at q0 += A[r] : dF (laws without a matrix-free kernel; A the
+    stored tangents as flat rows (n, 81), A[r, 9 (3 i + j) + 3 a + b] = dP_ij / dF_ab)."""
+    _tile_full_add(A, r, ws, q0, k)
 
 
 # -- per-voxel incompressibility: Lagrangian -p (Jbar - 1) + gamma/2 (Jbar - 1)^2 --
