@@ -177,3 +177,48 @@ def test_fused_walk_over_a_voxel_subset_partitions_the_operator(shape):
     assert np.array_equal(dcb[active.ravel()], np.zeros(active.sum()))
     assert np.abs(dca + dcb - dc).max() < 1e-13 * np.abs(dc).max()
     assert not np.isnan(ya).any() and not np.isnan(yb).any()
+
+
+def test_written_out_row_kernels_repeat_the_per_point_products_to_the_bit():
+    """The tile kernels (written out per row) against the per-point loops: the same sums in the same order."""
+    import numba
+
+    from fftmre.materials import neohooke as nh
+
+    T, block = nh.TILE, nh.TILE_ROWS * nh.TILE
+
+    @numba.njit
+    def tile_apply(A, dF, sym, stored):
+        # point p sits at tile position k = p of block 0; its dF in rows 9-17, dP accumulates in rows 18-26
+        out = np.zeros_like(dF)
+        ws = np.zeros(block)
+        for p in range(dF.shape[0]):
+            for b in range(9):
+                ws[(9 + b) * T + p] = dF[p, b // 3, b % 3]
+            if stored:
+                nh.tile_stored_add(A, p, ws, 0, p)
+            else:
+                nh.tile_flat_add(A, p, ws, 0, p, sym)
+            for a in range(9):
+                out[p, a // 3, a % 3] = ws[(18 + a) * T + p]
+        return out
+
+    rng = np.random.default_rng(5)
+    n = T
+    dF = rng.standard_normal((n, 3, 3))
+    idx = np.arange(n)
+    for sym, width in ((True, 45), (False, 81)):
+        A = rng.standard_normal((n, width)).astype(np.float32)
+        ref = np.zeros_like(dF)
+        nh.flat_tangent_apply(A, idx, dF, ref, False, sym)
+        assert np.array_equal(tile_apply(A, dF, sym, False), ref)
+        full = np.zeros((n, 9, 9))
+        for a in range(9):
+            for b in range(9):
+                full[:, a, b] = A[:, nh.SYM9[a, b]] if sym else A[:, 9 * a + b]
+        expect = np.einsum("nab,nb->na", full, dF.reshape(n, 9)).reshape(n, 3, 3)
+        assert np.allclose(tile_apply(A, dF, sym, False), expect, rtol=1e-13, atol=1e-13)
+    A = rng.standard_normal((n, 3, 3, 3, 3))
+    ref = np.zeros_like(dF)
+    nh.stored_tangent_apply(A, idx, dF, ref, False)
+    assert np.array_equal(tile_apply(A.reshape(n, 81), dF, False, True), ref)

@@ -301,6 +301,22 @@ def write_report(rounds):
                 + ("P33, Newton and Krylov counts of every increment **the same to the bit** (the same products "
                    "summed in the same order)." if same else f"P33 per increment within {dP:.1e} relative."),
             ]
+            lines += [
+                "- The same written-out full-row kernel applies the stored tangents of laws without a matrix-free "
+                "one (Saint-Venant-Kirchhoff, compressible neo-Hookean; `tile_stored_add`, now on flat (n, 81) "
+                "views): 22.8 -> 16.6 ms on 262144 random float64 rows, bit-identical; on the GooseFFT problem "
+                "(bench/goose.py, 32^3, F12 = 1, one thread) <P>_12 the same to the bit, fe 6.2 -> 6.1 s and "
+                "fourier 2.08 -> 1.98 s CPU (its stored tangent is a small part there).",
+                "- Measured and not taken: letting the compiler contract the products into FMAs (`fastmath="
+                "{\"contract\"}`) brings the packed kernel to 10.5 ms and the full one to 13.5, but changes the "
+                "operator at round-off, so the solves would no longer repeat the earlier realisations bit for bit; "
+                "and starting the return map's local Newton from the previous evaluation's Fv instead of the "
+                "linearized predictor (16^3 realisation, its 84 return-map calls, 423808 points): from the "
+                "predictor 78 % of the points converge after one step and the polishing one, 21 % need no step "
+                "at all (dt = 0), and the warm start moves 20 % from two iterations to one but needs a second "
+                "residual to choose its start: 7.2 -> 7.7 us a point, slower, so the return map is its "
+                "linearization and tangent (the 9 x 9 solves and the chain rule), not its iterations.",
+            ]
     REPORT.write_text("\n".join(lines) + "\n")
     print(f"wrote {REPORT}")
 
